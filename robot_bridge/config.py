@@ -1,0 +1,92 @@
+"""All of the bridge's configuration, in one dataclass."""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+
+# Ten objects the PR2 gripper (0.09 m opening) can hold, from ../shared/objects.
+DEFAULT_OBJECTS: tuple[str, ...] = (
+    "plastic_apple",
+    "plastic_orange",
+    "plastic_lemon",
+    "plastic_banana",
+    "soap",
+    "glue_1",
+    "suger_1",
+    "large_marker",
+    "remote_controller_1",
+    "correction_fluid",
+)
+
+
+def default_objects_dir() -> Path:
+    """``$CROWDGRASP_OBJECTS_DIR``, else ``../shared/objects`` next to the checkout."""
+    env = os.environ.get("CROWDGRASP_OBJECTS_DIR")
+    if env:
+        return Path(env)
+    return Path(__file__).resolve().parents[2] / "shared" / "objects"
+
+
+@dataclass(frozen=True)
+class TopicNames:
+    """Topic names the grasp recorder and the sim use; PR2 defaults, configurable per robot."""
+
+    joint_states: str = "/joint_states"
+    tf: str = "/tf"
+    head_rgb: str = "/head_mount_kinect/rgb/image_raw/compressed"
+    head_points: str = "/head_mount_kinect/depth_registered/points"
+    forearm_rgb: str = "/{side}_forearm_cam/image_raw/compressed"
+    pose_goal: str = "/{side}_arm_pose_goal"
+    gripper_command: str = "/{side}_gripper_controller/command"
+    pressure: str = "/pressure/{side}_gripper_motor"
+    head_command: str = "/head_traj_controller/command"
+    goal_status: str = "/crowdgrasp/goal_status"
+    grasp_events: str = "/crowdgrasp/grasp_events"
+    highlighted_section: str = "/crowdgrasp/highlighted_section"
+    label_service: str = "/crowdgrasp/label_grasp"
+    state_service: str = "/crowdgrasp/get_state"
+    reset_service: str = "/crowdgrasp/reset_table"
+    robot_description_service: str = "/crowdgrasp/robot_description"
+
+    def side(self, template: str, side: str) -> str:
+        return template.format(side=side[0])
+
+
+@dataclass
+class BridgeConfig:
+    """One bridge in front of one robot (``kind`` "sim" or "ros")."""
+
+    robot_id: str
+    secret: str
+    port: int = 9090  # 0 picks a free port; BridgeServer.port tells which
+    host: str = "127.0.0.1"
+    kind: str = "sim"
+    upstream_url: str | None = None  # kind "ros": the robot's own rosbridge_server
+    backend_url: str | None = None  # None: records are spooled but not posted
+    robot_token: str | None = None
+    spool_dir: Path = field(default_factory=lambda: Path("var/grasp-spool"))
+    clock_skew_s: float = 30.0
+    topics: TopicNames = field(default_factory=TopicNames)
+    # simulation
+    objects_dir: Path = field(default_factory=default_objects_dir)
+    object_names: tuple[str, ...] = DEFAULT_OBJECTS
+    seed: int | None = None
+    physics_hz: float = 240.0
+    realtime: bool = True  # False: step as fast as possible (tests)
+    joint_state_hz: float = 100.0
+    tf_hz: float = 20.0
+    camera_width: int = 320
+    camera_height: int = 240
+    camera_fps: float = 15.0
+    kinect_width: int = 640  # the grasp capture is always full Kinect resolution
+    kinect_height: int = 480
+    # protocol server
+    default_queue_length: int = 4  # per subscription, when the client asks for 0
+    max_message_bytes: int = 8 * 1024 * 1024
+    send_timeout_s: float = 10.0
+    # grasp upload
+    upload_retry_initial_s: float = 1.0
+    upload_retry_max_s: float = 60.0
+    upload_timeout_s: float = 15.0

@@ -1,0 +1,76 @@
+"""Shared helpers for the bridge tests: MAC grants and an asyncio loop in a background thread."""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import secrets
+import threading
+import time
+from collections.abc import Callable, Coroutine
+from concurrent.futures import Future
+from typing import Any
+
+from robot_bridge.auth import compute_mac
+
+SECRET = "abcdefghijklmnop"
+ROBOT_ID = "pr2-test"
+
+
+def grant(level: str = "control", *, end_in: float = 600, t_offset: float = 0, secret: str = SECRET,
+          robot_id: str = ROBOT_ID, rand: str | None = None, client: str = "10.0.0.7") -> dict[str, Any]:
+    """The auth fields the backend would issue."""
+    now = int(time.time())
+    t, end = now + int(t_offset), now + int(end_in)
+    rand = rand or secrets.token_hex(8)
+    dest = f"robot:{robot_id}"
+    mac = compute_mac(secret, client, dest, rand, t, level, end)
+    return {"op": "auth", "mac": mac, "client": client, "dest": dest, "rand": rand, "t": t, "level": level, "end": end}
+
+
+class LoopThread:
+    """An asyncio event loop on its own thread, for driving async servers from sync tests."""
+
+    def __init__(self) -> None:
+        self.loop = asyncio.new_event_loop()
+        self.thread = threading.Thread(target=self.loop.run_forever, name="test-loop", daemon=True)
+        self.thread.start()
+
+    def run(self, coroutine: Coroutine[Any, Any, Any], timeout: float = 30) -> Any:
+        future: Future[Any] = asyncio.run_coroutine_threadsafe(coroutine, self.loop)
+        return future.result(timeout)
+
+    def call(self, function: Callable[[], Any], timeout: float = 10) -> Any:
+        async def wrapper() -> Any:
+            return function()
+
+        return self.run(wrapper(), timeout)
+
+    def close(self) -> None:
+        self.loop.call_soon_threadsafe(self.loop.stop)
+        self.thread.join(5)
+        self.loop.close()
+
+
+def recv_json(ws: Any, timeout: float = 5.0) -> dict[str, Any]:
+    return json.loads(ws.recv(timeout=timeout))
+
+
+def recv_until(ws: Any, predicate: Callable[[dict[str, Any]], bool], timeout: float = 5.0) -> dict[str, Any]:
+    deadline = time.monotonic() + timeout
+    while True:
+        remaining = deadline - time.monotonic()
+        if remaining <= 0:
+            raise TimeoutError("no matching message")
+        message = recv_json(ws, remaining)
+        if predicate(message):
+            return message
+
+
+def wait_for(predicate: Callable[[], bool], timeout: float = 5.0, interval: float = 0.02) -> bool:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if predicate():
+            return True
+        time.sleep(interval)
+    return predicate()
