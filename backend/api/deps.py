@@ -1,0 +1,127 @@
+"""Request dependencies: database session, settings, blob store, the caller (user or robot)."""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from typing import Annotated
+
+from fastapi import Depends, HTTPException, Path, Request, status
+from sqlalchemy import select
+from sqlalchemy.orm import Session
+
+from backend.core.blobstore import BlobStore
+from backend.core.config import Settings
+from backend.core.db import utcnow
+from backend.core.security import token_digest
+from backend.models import AuthToken, Robot, Role, User
+
+
+def get_settings(request: Request) -> Settings:
+    return request.app.state.settings
+
+
+def get_db(request: Request) -> Iterator[Session]:
+    session: Session = request.app.state.sessionmaker()
+    try:
+        yield session
+    finally:
+        session.rollback()  # anything a route did not commit explicitly is discarded
+        session.close()
+
+
+def get_blobs(request: Request) -> BlobStore:
+    return request.app.state.blobs
+
+
+SettingsDep = Annotated[Settings, Depends(get_settings)]
+SessionDep = Annotated[Session, Depends(get_db)]
+BlobsDep = Annotated[BlobStore, Depends(get_blobs)]
+
+
+def bearer_or_cookie(request: Request, settings: SettingsDep) -> str | None:
+    header = request.headers.get("authorization", "")
+    if header.lower().startswith("bearer "):
+        return header[7:].strip() or None
+    return request.cookies.get(settings.session_cookie_name)
+
+
+def _login_token(db: Session, token: str | None) -> AuthToken | None:
+    if not token:
+        return None
+    row = db.scalar(select(AuthToken).where(AuthToken.token_hash == token_digest(token)))
+    if row is None or row.revoked or row.expires_at <= utcnow():
+        return None
+    return row
+
+
+def get_current_token(db: SessionDep, token: Annotated[str | None, Depends(bearer_or_cookie)]) -> AuthToken:
+    row = _login_token(db, token)
+    if row is None:
+        raise HTTPException(status.HTTP_401_UNAUTHORIZED, "not logged in: log in or send a valid bearer token",
+                            headers={"WWW-Authenticate": "Bearer"})
+    if not row.user.is_active:
+        raise HTTPException(status.HTTP_403_FORBIDDEN, "this account is deactivated")
+    return row
+
+
+def get_current_user(token: Annotated[AuthToken, Depends(get_current_token)]) -> User:
+    return token.user
+
+
+def get_optional_user(db: SessionDep, token: Annotated[str | None, Depends(bearer_or_cookie)]) -> User | None:
+    row = _login_token(db, token)
+    return row.user if row is not None and row.user.is_active else None
+
+
+CurrentToken = Annotated[AuthToken, Depends(get_current_token)]
+CurrentUser = Annotated[User, Depends(get_current_user)]
+OptionalUser = Annotated[User | None, Depends(get_optional_user)]
+
+
+def require_researcher(user: CurrentUser) -> User:
+    if user.role not in (Role.researcher, Role.admin):
+        raise HTTPException(status.HTTP_403_FORBIDDEN, "this needs a researcher or admin account")
+    return user
+
+
+def require_admin(user: CurrentUser) -> User:
+    if user.role != Role.admin:
+        raise HTTPException(status.HTTP_403_FORBIDDEN, "this needs an admin account")
+    return user
+
+
+ResearcherUser = Annotated[User, Depends(require_researcher)]
+AdminUser = Annotated[User, Depends(require_admin)]
+
+
+def get_optional_robot(db: SessionDep, request: Request) -> Robot | None:
+    header = request.headers.get("authorization", "")
+    if not header.lower().startswith("bearer "):
+        return None
+    return db.scalar(select(Robot).where(Robot.token_hash == token_digest(header[7:].strip())))
+
+
+def get_current_robot(robot: Annotated[Robot | None, Depends(get_optional_robot)]) -> Robot:
+    if robot is None:
+        raise HTTPException(status.HTTP_401_UNAUTHORIZED, "this needs a robot token (Authorization: Bearer <token>)",
+                            headers={"WWW-Authenticate": "Bearer"})
+    return robot
+
+
+CurrentRobot = Annotated[Robot, Depends(get_current_robot)]
+OptionalRobot = Annotated[Robot | None, Depends(get_optional_robot)]
+
+
+def is_staff(user: User) -> bool:
+    return user.role in (Role.researcher, Role.admin)
+
+
+def get_or_404(db: Session, model: type, item_id: int, what: str):  # noqa: ANN201 - returns the model instance
+    obj = db.get(model, item_id)
+    if obj is None:
+        raise HTTPException(status.HTTP_404_NOT_FOUND, f"{what} {item_id} not found")
+    return obj
+
+
+# Path and query ids are bounded so an absurd number is a 422, not a database overflow.
+ItemId = Annotated[int, Path(ge=1, le=2_147_483_647)]

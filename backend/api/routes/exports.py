@@ -1,0 +1,41 @@
+"""Study exports: session logs as CSV (RMS's log export)."""
+
+from __future__ import annotations
+
+import csv
+import io
+
+from fastapi import APIRouter, Response
+from sqlalchemy import select
+
+from backend.api.deps import ItemId, ResearcherUser, SessionDep, get_or_404
+from backend.models import Condition, RobotSession, SessionLog, Study
+
+router = APIRouter(tags=["exports"])
+
+COLUMNS = ["study_id", "session_id", "user_id", "condition", "interface", "robot_id", "session_started_at",
+           "session_ended_at", "end_reason", "log_id", "log_time", "log_type", "log_label", "log_entry"]
+
+
+@router.get("/studies/{study_id}/export.csv", response_class=Response,
+            responses={200: {"content": {"text/csv": {}}, "description": "One row per log entry"}})
+def export_logs(study_id: ItemId, _: ResearcherUser, db: SessionDep) -> Response:
+    """Every session of the study with its log entries, one row per entry (a session without entries gets
+    one row with empty log columns). Researcher only."""
+    study: Study = get_or_404(db, Study, study_id, "study")
+    out = io.StringIO()
+    writer = csv.writer(out)
+    writer.writerow(COLUMNS)
+    conditions = {c.id: c for c in db.scalars(select(Condition).where(Condition.study_id == study.id))}
+    for session in db.scalars(select(RobotSession).where(RobotSession.study_id == study.id).order_by(RobotSession.id)):
+        condition = conditions.get(session.condition_id)
+        head = [study.id, session.id, session.user_id, condition.name if condition else "",
+                condition.interface if condition else "", session.robot_id, session.started_at.isoformat(),
+                session.ended_at.isoformat() if session.ended_at else "", session.end_reason or ""]
+        logs = list(db.scalars(select(SessionLog).where(SessionLog.session_id == session.id).order_by(SessionLog.id)))
+        if not logs:
+            writer.writerow(head + [""] * 5)
+        for entry in logs:
+            writer.writerow(head + [entry.id, entry.created_at.isoformat(), entry.type.value, entry.label, entry.entry])
+    return Response(out.getvalue(), media_type="text/csv",
+                    headers={"Content-Disposition": f'attachment; filename="study-{study.id}-logs.csv"'})

@@ -1,0 +1,58 @@
+"""Users: who am I, and admin management of roles."""
+
+from __future__ import annotations
+
+from typing import Annotated
+
+from fastapi import APIRouter, HTTPException, Query, status
+from sqlalchemy import select
+
+from backend.api.deps import AdminUser, CurrentUser, ItemId, SessionDep, get_or_404
+from backend.models import Role, User
+from backend.schemas import UserOut, UserUpdate
+
+router = APIRouter(prefix="/users", tags=["users"])
+
+
+@router.get("/me", response_model=UserOut)
+def read_me(user: CurrentUser) -> User:
+    """The logged-in account."""
+    return user
+
+
+@router.patch("/me", response_model=UserOut)
+def update_me(body: UserUpdate, user: CurrentUser, db: SessionDep) -> User:
+    """Change your own display name or mark the tutorial done. Roles and activation are admin-only."""
+    if body.role is not None or body.is_active is not None:
+        raise HTTPException(status.HTTP_403_FORBIDDEN, "only an admin may change role or is_active")
+    if body.display_name is not None:
+        user.display_name = body.display_name
+    if body.tutorial_done is not None:
+        user.tutorial_done = body.tutorial_done
+    db.commit()
+    return user
+
+
+@router.get("", response_model=list[UserOut])
+def list_users(_: AdminUser, db: SessionDep, role: Role | None = None,
+               limit: Annotated[int, Query(ge=1, le=1000)] = 100,
+               offset: Annotated[int, Query(ge=0, le=2_147_483_647)] = 0) -> list[User]:
+    """All accounts (admin)."""
+    query = select(User).order_by(User.id).limit(limit).offset(offset)
+    if role is not None:
+        query = query.where(User.role == role)
+    return list(db.scalars(query))
+
+
+@router.patch("/{user_id}", response_model=UserOut)
+def update_user(user_id: ItemId, body: UserUpdate, admin: AdminUser, db: SessionDep) -> User:
+    """Change a user's role, activation or name (admin). Admins cannot demote or deactivate themselves."""
+    user: User = get_or_404(db, User, user_id, "user")
+    if user.id == admin.id and ((body.role is not None and body.role != Role.admin) or body.is_active is False):
+        raise HTTPException(status.HTTP_409_CONFLICT, "you cannot demote or deactivate your own admin account")
+    for field in ("display_name", "role", "is_active", "tutorial_done"):
+        value = getattr(body, field)
+        if value is not None:
+            setattr(user, field, value)
+    db.commit()
+    return user

@@ -1,0 +1,189 @@
+"""Backend commands of the ``crowdgrasp`` CLI: serve, users, worker, db."""
+
+from __future__ import annotations
+
+import logging
+import os
+import secrets
+import signal
+import subprocess
+import sys
+from datetime import timedelta
+from pathlib import Path
+
+import click
+from sqlalchemy import select
+
+from backend.core.config import Settings, get_settings
+from backend.core.db import session_scope, utcnow
+from backend.core.migrate import upgrade
+from backend.core.security import new_token, token_digest
+from backend.models import Condition, Robot, RobotKind, Role, Study, User
+from backend.services import accounts
+
+log = logging.getLogger(__name__)
+
+SEED_EMAIL = "researcher@crowdgrasp.local"
+SIM_ROBOT_NAME = "sim-pr2"
+
+
+def _settings(data_dir: Path | None) -> Settings:
+    if data_dir is not None:
+        os.environ["CROWDGRASP_DATA_DIR"] = str(data_dir)
+        get_settings.cache_clear()
+    return get_settings()
+
+
+@click.group()
+def db() -> None:
+    """Database maintenance."""
+
+
+@db.command("upgrade")
+@click.option("--data-dir", type=click.Path(path_type=Path), default=None, help="Overrides CROWDGRASP_DATA_DIR.")
+def db_upgrade(data_dir: Path | None) -> None:
+    """Apply all migrations to the configured database."""
+    settings = _settings(data_dir)
+    settings.data_dir.mkdir(parents=True, exist_ok=True)
+    upgrade(settings.sqlalchemy_url)
+    click.echo(f"database at {settings.sqlalchemy_url} is up to date")
+
+
+@click.group()
+def users() -> None:
+    """Manage accounts."""
+
+
+@users.command("create")
+@click.option("--email", required=True)
+@click.option("--password", required=True, help="At least 8 characters.")
+@click.option("--role", type=click.Choice([r.value for r in Role]), default=Role.researcher.value, show_default=True)
+@click.option("--data-dir", type=click.Path(path_type=Path), default=None)
+def users_create(email: str, password: str, role: str, data_dir: Path | None) -> None:
+    """Create an account (for scripting researcher and admin logins)."""
+    if len(password) < 8:
+        raise click.BadParameter("must be at least 8 characters", param_hint="--password")
+    settings = _settings(data_dir)
+    settings.data_dir.mkdir(parents=True, exist_ok=True)
+    upgrade(settings.sqlalchemy_url)
+    try:
+        with session_scope(settings.sqlalchemy_url) as session:
+            user = accounts.create_user(session, email, password, Role(role))
+            user_id = user.id
+    except accounts.AccountError as exc:
+        raise click.ClickException(exc.detail) from exc
+    click.echo(f"created {role} {email} (id {user_id})")
+
+
+def seed(settings: Settings, sim_bridge_url: str) -> tuple[str, str | None, int, str, str]:
+    """First start: a researcher login, the simulated robot and an on-the-fly demo study.
+
+    Returns (email, password or None when it was made earlier, sim robot id, robot token, robot secret).
+    The sim robot's credentials are re-issued on every start: this process owns that bridge.
+    """
+    login_file = settings.data_dir / "researcher-login.txt"
+    password = None
+    with session_scope(settings.sqlalchemy_url) as session:
+        if session.scalar(select(User.id).where(User.email == SEED_EMAIL)) is None:
+            password = secrets.token_urlsafe(9)
+            accounts.create_user(session, SEED_EMAIL, password, Role.researcher, display_name="Researcher")
+            login_file.write_text(f"{SEED_EMAIL}\n{password}\n")
+            login_file.chmod(0o600)
+        robot = session.scalar(select(Robot).where(Robot.name == SIM_ROBOT_NAME))
+        token, secret = new_token(), secrets.token_urlsafe(24)[:32]
+        if robot is None:
+            robot = Robot(name=SIM_ROBOT_NAME, kind=RobotKind.sim, bridge_url=sim_bridge_url, secret=secret,
+                          token_hash=token_digest(token), description="The simulated PR2 started by crowdgrasp serve")
+            session.add(robot)
+            session.flush()
+            now = utcnow()
+            study = Study(name="Pick and label household objects",
+                          description="Drive the robot, pick up an object, tell us what it is, place it in the "
+                                      "highlighted section.",
+                          start_date=now - timedelta(minutes=1), end_date=now + timedelta(days=365),
+                          session_minutes=10, on_the_fly_allowed=True, anonymous_allowed=True, repeatable=True)
+            session.add(study)
+            session.flush()
+            session.add(Condition(study_id=study.id, name="teleop", interface="teleop", robot_id=robot.id))
+        else:
+            robot.secret, robot.token_hash, robot.bridge_url = secret, token_digest(token), sim_bridge_url
+        robot_id = robot.id
+    return SEED_EMAIL, password, robot_id, token, secret
+
+
+@click.command()
+@click.option("--host", default="127.0.0.1", show_default=True)
+@click.option("--port", default=8000, show_default=True, type=int)
+@click.option("--data-dir", type=click.Path(path_type=Path), default=None, help="Overrides CROWDGRASP_DATA_DIR.")
+@click.option("--bridge-port", default=9090, show_default=True, type=int, help="Port of the simulated robot.")
+@click.option("--no-bridge", is_flag=True, help="Do not start the simulated robot.")
+@click.option("--no-worker", is_flag=True, help="Do not start a Celery worker.")
+def serve(host: str, port: int, data_dir: Path | None, bridge_port: int, no_bridge: bool, no_worker: bool) -> None:
+    """Run the whole platform on the embedded default: API + frontend, a Celery worker, the simulated PR2."""
+    import uvicorn
+
+    from backend.main import create_app
+
+    settings = _settings(data_dir)
+    settings.data_dir.mkdir(parents=True, exist_ok=True)
+    upgrade(settings.sqlalchemy_url)
+    bridge_url = f"ws://{host}:{bridge_port}"
+    email, password, robot_id, token, secret = seed(settings, bridge_url)
+
+    children: list[subprocess.Popen[bytes]] = []
+    env = {**os.environ, "CROWDGRASP_DATA_DIR": str(settings.data_dir.resolve())}
+    exe = [sys.executable, "-m", "crowdgrasp.cli"]
+    if not no_worker:
+        children.append(subprocess.Popen([*exe, "worker", "--concurrency", "1"], env=env))
+    if not no_bridge:
+        children.append(subprocess.Popen(
+            [*exe, "bridge", "--robot-id", str(robot_id), "--sim", "--host", host, "--port", str(bridge_port),
+             "--backend-url", f"http://{host}:{port}", "--spool-dir", str(settings.data_dir / "bridge-spool")],
+            env={**env, "CROWDGRASP_ROBOT_TOKEN": token, "CROWDGRASP_ROBOT_SECRET": secret}))
+
+    url = f"http://{host}:{port}"
+    click.echo(f"\nCrowdGrasp is running at {url}  (API docs: {url}/docs)")
+    if password:
+        click.echo(f"Researcher login: {email} / {password}  (also saved in {settings.data_dir / 'researcher-login.txt'})")
+    else:
+        click.echo(f"Researcher login: {email}, password in {settings.data_dir / 'researcher-login.txt'}")
+    if not no_bridge:
+        click.echo(f"Simulated PR2 (robot {robot_id}) at {bridge_url}")
+    click.echo("")
+    try:
+        uvicorn.run(create_app(settings), host=host, port=port, log_level="info")
+    finally:
+        for child in children:
+            child.send_signal(signal.SIGTERM)
+        for child in children:
+            try:
+                child.wait(timeout=10)
+            except subprocess.TimeoutExpired:
+                child.kill()
+
+
+@click.command()
+@click.option("--concurrency", default=2, show_default=True, type=int)
+@click.option("--queues", default="builds,registration,recognition", show_default=True)
+@click.option("--loglevel", default="INFO", show_default=True)
+def worker(concurrency: int, queues: str, loglevel: str) -> None:
+    """Run a Celery worker on the configured broker (embedded SQLite transport by default)."""
+    from backend.core.celery_app import get_celery
+
+    get_celery().worker_main(["worker", f"--concurrency={concurrency}", f"--queues={queues}",
+                              f"--loglevel={loglevel}", "--without-gossip", "--without-mingle"])
+
+
+@click.command("import")
+@click.argument("directory", type=click.Path(exists=True, file_okay=False, path_type=Path))
+def dataset_import(directory: Path) -> None:
+    """Import a dataset folder (manifest.csv + clouds) as grasp records."""
+    raise click.ClickException("dataset import is not available yet in this version")
+
+
+@click.command("export")
+@click.argument("directory", type=click.Path(file_okay=False, path_type=Path))
+@click.option("--study", "study_id", type=int, required=True)
+def dataset_export(directory: Path, study_id: int) -> None:
+    """Export a study's grasp records as a dataset folder."""
+    raise click.ClickException("dataset export is not available yet in this version")

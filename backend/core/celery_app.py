@@ -1,0 +1,51 @@
+"""The Celery application shared by the backend (which only enqueues, by task name) and the workers.
+
+The web process never imports the task modules: ``include`` is read only when a worker starts,
+so Open3D stays out of the API server.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+from functools import lru_cache
+
+from celery import Celery
+
+from backend.core.config import Settings, get_settings
+
+QUEUE_BUILDS = "builds"
+QUEUE_RECOGNITION = "recognition"
+QUEUE_REGISTRATION = "registration"
+
+
+def make_celery(settings: Settings | None = None) -> Celery:
+    settings = settings or get_settings()
+    settings.data_dir.mkdir(parents=True, exist_ok=True)
+    # Task modules load only in worker processes (and only once they exist in this install).
+    include = ["worker.tasks"] if importlib.util.find_spec("worker.tasks") is not None else []
+    app = Celery("crowdgrasp", broker=settings.celery_broker_url, backend=settings.celery_result_backend,
+                 include=include)
+    app.conf.update(
+        task_acks_late=True,
+        task_reject_on_worker_lost=True,
+        worker_prefetch_multiplier=1,
+        task_track_started=True,
+        task_serializer="json",
+        result_serializer="json",
+        accept_content=["json"],
+        result_extended=True,
+        task_default_queue=QUEUE_BUILDS,
+        task_routes={
+            "worker.tasks.build_models": {"queue": QUEUE_BUILDS},
+            "worker.tasks.evaluate": {"queue": QUEUE_BUILDS},
+            "worker.tasks.register_pair": {"queue": QUEUE_REGISTRATION},
+            "worker.tasks.recognize": {"queue": QUEUE_RECOGNITION},
+        },
+        broker_connection_retry_on_startup=True,
+    )
+    return app
+
+
+@lru_cache
+def get_celery() -> Celery:
+    return make_celery()

@@ -1,0 +1,67 @@
+"""Passwords, opaque login/robot tokens, and rosauth-style MACs for robot access."""
+
+from __future__ import annotations
+
+import hashlib
+import hmac
+import secrets
+from dataclasses import asdict, dataclass
+
+from argon2 import PasswordHasher
+from argon2.exceptions import InvalidHashError, VerificationError
+
+_hasher = PasswordHasher()  # argon2id with the library's current recommended parameters
+
+# Verifying against this keeps a login for an unknown email as slow as one for a known email.
+_DUMMY_HASH = _hasher.hash("not-a-real-password")
+
+
+def hash_password(password: str) -> str:
+    return _hasher.hash(password)
+
+
+def verify_password(password: str, password_hash: str | None) -> bool:
+    try:
+        return _hasher.verify(password_hash or _DUMMY_HASH, password) and password_hash is not None
+    except (VerificationError, InvalidHashError):
+        return False
+
+
+def new_token() -> str:
+    return secrets.token_urlsafe(32)
+
+
+def token_digest(token: str) -> str:
+    """Tokens are stored only as their sha256, so a database leak grants no access."""
+    return hashlib.sha256(token.encode()).hexdigest()
+
+
+@dataclass(frozen=True)
+class MacFields:
+    """The fields of a rosbridge ``auth`` op (rosauth's Authentication.srv)."""
+
+    mac: str
+    client: str
+    dest: str
+    rand: str
+    t: int
+    level: str
+    end: int
+
+    def as_dict(self) -> dict[str, str | int]:
+        return asdict(self)
+
+
+def rosauth_mac(secret: str, client: str, dest: str, rand: str, t: int, level: str, end: int) -> str:
+    """rosauth's MAC: sha512 over the plain concatenation, t and end as decimal integer seconds."""
+    return hashlib.sha512(f"{secret}{client}{dest}{rand}{int(t)}{level}{int(end)}".encode()).hexdigest()
+
+
+def issue_mac(secret: str, client: str, dest: str, level: str, t: int, end: int) -> MacFields:
+    rand = secrets.token_hex(16)
+    return MacFields(rosauth_mac(secret, client, dest, rand, t, level, end), client, dest, rand, t, level, end)
+
+
+def mac_matches(secret: str, fields: MacFields) -> bool:
+    expected = rosauth_mac(secret, fields.client, fields.dest, fields.rand, fields.t, fields.level, fields.end)
+    return hmac.compare_digest(expected, fields.mac)

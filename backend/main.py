@@ -1,0 +1,122 @@
+"""The FastAPI application: REST API under /api/v1, OpenAPI at /docs, and the built frontend at /."""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import AsyncIterator
+from contextlib import asynccontextmanager
+
+from fastapi import APIRouter, FastAPI
+from fastapi.responses import FileResponse, HTMLResponse, JSONResponse, Response
+from starlette.types import ASGIApp, Message, Receive, Scope, Send
+
+from backend.api.errors import install_error_handlers
+from backend.api.routes import appointments, auth, exports, grasps, objects, queue, robots, sessions, studies, users
+from backend.core.blobstore import BlobStore
+from backend.core.config import Settings, get_settings
+from backend.core.db import sessionmaker_for
+from backend.services.sessions import SessionReaper
+
+log = logging.getLogger(__name__)
+
+DESCRIPTION = """CrowdGrasp's REST API: accounts, RMS-style studies and sessions, robot access (rosauth MACs),
+grasp records with their point clouds. Errors are JSON `{"detail": ...}` with a 4xx code.
+Log in with `POST /api/v1/auth/login`; send the returned token as `Authorization: Bearer <token>`
+(or let the browser carry the HttpOnly cookie). Bridges use their robot token the same way."""
+
+
+class BodySizeLimit:
+    """Refuse request bodies over the limit with 413, before anything parses them (also when chunked)."""
+
+    def __init__(self, app: ASGIApp, limit: int) -> None:
+        self.app, self.limit = app, limit
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] != "http":
+            await self.app(scope, receive, send)
+            return
+        declared = dict(scope.get("headers") or []).get(b"content-length")
+        if declared is not None and declared.isdigit() and int(declared) > self.limit:
+            await JSONResponse({"detail": f"request body over the {self.limit} byte limit"}, status_code=413)(
+                scope, receive, send)
+            return
+        seen = 0
+
+        async def counting_receive() -> Message:
+            nonlocal seen
+            message = await receive()
+            if message["type"] == "http.request":
+                seen += len(message.get("body", b""))
+                if seen > self.limit:
+                    raise _TooLarge()
+            return message
+
+        try:
+            await self.app(scope, counting_receive, send)
+        except _TooLarge:
+            await JSONResponse({"detail": f"request body over the {self.limit} byte limit"}, status_code=413)(
+                scope, receive, send)
+
+
+class _TooLarge(Exception):
+    pass
+
+
+def api_router() -> APIRouter:
+    router = APIRouter()
+    for module in (auth, users, robots, studies, appointments, queue, sessions, grasps, objects, exports):
+        router.include_router(module.router)
+
+    @router.get("/health", tags=["meta"])
+    def health() -> dict[str, str]:
+        """Liveness probe."""
+        return {"status": "ok"}
+
+    return router
+
+
+def create_app(settings: Settings | None = None, *, run_reaper: bool = True) -> FastAPI:
+    settings = settings or get_settings()
+    settings.data_dir.mkdir(parents=True, exist_ok=True)
+    settings.signing_key()
+    make_session = sessionmaker_for(settings.sqlalchemy_url)
+
+    @asynccontextmanager
+    async def lifespan(_: FastAPI) -> AsyncIterator[None]:
+        reaper = SessionReaper(make_session, settings) if run_reaper else None
+        if reaper:
+            reaper.start()
+        try:
+            yield
+        finally:
+            if reaper:
+                reaper.stop()
+
+    app = FastAPI(title="CrowdGrasp", version="0.1.0", description=DESCRIPTION, lifespan=lifespan,
+                  openapi_url=f"{settings.api_prefix}/openapi.json", docs_url="/docs", redoc_url=None)
+    app.state.settings = settings
+    app.state.sessionmaker = make_session
+    app.state.blobs = BlobStore(settings.blob_root)
+    install_error_handlers(app)
+    app.include_router(api_router(), prefix=settings.api_prefix)
+    # Leave room for multipart framing around the largest allowed cloud.
+    app.add_middleware(BodySizeLimit, limit=settings.max_upload_bytes + 1024 * 1024)
+    _mount_frontend(app, settings)
+    return app
+
+
+def _mount_frontend(app: FastAPI, settings: Settings) -> None:
+    dist = settings.frontend_dist
+    index = dist / "index.html"
+
+    @app.get("/{path:path}", include_in_schema=False, response_model=None)
+    def frontend(path: str) -> Response:
+        if path.startswith(settings.api_prefix.strip("/")):
+            return JSONResponse({"detail": f"no API endpoint at /{path}"}, status_code=404)
+        candidate = (dist / path).resolve()
+        if path and candidate.is_file() and dist.resolve() in candidate.parents:
+            return FileResponse(candidate)
+        if index.is_file():
+            return FileResponse(index)  # single-page app: the client router handles the path
+        return HTMLResponse("<h1>CrowdGrasp</h1><p>The frontend is not built: run <code>make frontend</code>. "
+                            "The API is at <a href='/docs'>/docs</a>.</p>")

@@ -1,0 +1,284 @@
+"""The relational model: accounts, RMS-style studies, robot sessions, grasp records."""
+
+from __future__ import annotations
+
+import enum
+from datetime import datetime
+from typing import Any
+
+from sqlalchemy import (
+    JSON,
+    Boolean,
+    Enum,
+    Float,
+    ForeignKey,
+    Index,
+    Integer,
+    String,
+    Text,
+    UniqueConstraint,
+)
+from sqlalchemy.orm import Mapped, mapped_column, relationship
+
+from backend.core.db import Base, UTCDateTime, utcnow
+
+
+def _enum(cls: type[enum.Enum], name: str) -> Enum:
+    # Store values (lowercase strings) and use a CHECK constraint, identical on SQLite and PostgreSQL.
+    return Enum(cls, name=name, native_enum=False, values_callable=lambda e: [m.value for m in e], length=32)
+
+
+class Role(str, enum.Enum):
+    participant = "participant"
+    researcher = "researcher"
+    admin = "admin"
+
+
+class RobotKind(str, enum.Enum):
+    sim = "sim"
+    ros = "ros"
+
+
+class AppointmentStatus(str, enum.Enum):
+    booked = "booked"
+    active = "active"
+    completed = "completed"
+    cancelled = "cancelled"
+    missed = "missed"
+
+
+class SessionStatus(str, enum.Enum):
+    live = "live"
+    ended = "ended"
+
+
+class QueueStatus(str, enum.Enum):
+    waiting = "waiting"
+    ready = "ready"  # a slot was made for them; they must begin before offer_expires_at
+    started = "started"
+    left = "left"
+    expired = "expired"
+
+
+class LogType(str, enum.Enum):
+    string = "string"
+    numeric = "numeric"
+    json = "json"
+    score = "score"
+
+
+class User(Base):
+    __tablename__ = "users"
+
+    id: Mapped[int] = mapped_column(primary_key=True)
+    email: Mapped[str | None] = mapped_column(String(320), unique=True)
+    display_name: Mapped[str] = mapped_column(String(120), default="")
+    password_hash: Mapped[str | None] = mapped_column(String(255))
+    role: Mapped[Role] = mapped_column(_enum(Role, "role"), default=Role.participant)
+    is_active: Mapped[bool] = mapped_column(Boolean, default=True)
+    is_anonymous: Mapped[bool] = mapped_column(Boolean, default=False)
+    tutorial_done: Mapped[bool] = mapped_column(Boolean, default=False)
+    created_at: Mapped[datetime] = mapped_column(UTCDateTime, default=utcnow)
+
+
+class AuthToken(Base):
+    """A login session: the cookie and the bearer token are the same opaque secret, stored hashed."""
+
+    __tablename__ = "auth_tokens"
+
+    id: Mapped[int] = mapped_column(primary_key=True)
+    token_hash: Mapped[str] = mapped_column(String(64), unique=True)
+    user_id: Mapped[int] = mapped_column(ForeignKey("users.id", ondelete="CASCADE"), index=True)
+    created_at: Mapped[datetime] = mapped_column(UTCDateTime, default=utcnow)
+    expires_at: Mapped[datetime] = mapped_column(UTCDateTime)
+    revoked: Mapped[bool] = mapped_column(Boolean, default=False)
+
+    user: Mapped[User] = relationship()
+
+
+class LoginAttempt(Base):
+    """Kept in the database so the rate limit holds across server processes."""
+
+    __tablename__ = "login_attempts"
+    __table_args__ = (Index("ix_login_attempts_email_at", "email", "at"), Index("ix_login_attempts_ip_at", "ip", "at"))
+
+    id: Mapped[int] = mapped_column(primary_key=True)
+    email: Mapped[str] = mapped_column(String(320))
+    ip: Mapped[str] = mapped_column(String(64))
+    at: Mapped[datetime] = mapped_column(UTCDateTime, default=utcnow)
+    success: Mapped[bool] = mapped_column(Boolean)
+
+
+class Robot(Base):
+    __tablename__ = "robots"
+
+    id: Mapped[int] = mapped_column(primary_key=True)
+    name: Mapped[str] = mapped_column(String(120), unique=True)
+    kind: Mapped[RobotKind] = mapped_column(_enum(RobotKind, "robot_kind"))
+    bridge_url: Mapped[str] = mapped_column(String(500))
+    # The rosauth shared secret: needed in clear to compute MACs, never returned after creation.
+    secret: Mapped[str] = mapped_column(String(200))
+    token_hash: Mapped[str] = mapped_column(String(64), unique=True)
+    description: Mapped[str] = mapped_column(Text, default="")
+    created_at: Mapped[datetime] = mapped_column(UTCDateTime, default=utcnow)
+
+
+class Study(Base):
+    __tablename__ = "studies"
+
+    id: Mapped[int] = mapped_column(primary_key=True)
+    name: Mapped[str] = mapped_column(String(200))
+    description: Mapped[str] = mapped_column(Text, default="")
+    start_date: Mapped[datetime] = mapped_column(UTCDateTime)
+    end_date: Mapped[datetime] = mapped_column(UTCDateTime)
+    session_minutes: Mapped[int] = mapped_column(Integer, default=10)  # 0 = unlimited
+    anonymous_allowed: Mapped[bool] = mapped_column(Boolean, default=False)
+    on_the_fly_allowed: Mapped[bool] = mapped_column(Boolean, default=False)
+    parallel_allowed: Mapped[bool] = mapped_column(Boolean, default=False)
+    repeatable: Mapped[bool] = mapped_column(Boolean, default=False)
+    owner_id: Mapped[int | None] = mapped_column(ForeignKey("users.id", ondelete="SET NULL"))
+    created_at: Mapped[datetime] = mapped_column(UTCDateTime, default=utcnow)
+
+    conditions: Mapped[list[Condition]] = relationship(back_populates="study", cascade="all, delete-orphan")
+
+
+class Condition(Base):
+    """RMS's unit of assignment: study × interface variant × robot."""
+
+    __tablename__ = "conditions"
+    __table_args__ = (UniqueConstraint("study_id", "name"),)
+
+    id: Mapped[int] = mapped_column(primary_key=True)
+    study_id: Mapped[int] = mapped_column(ForeignKey("studies.id", ondelete="CASCADE"), index=True)
+    name: Mapped[str] = mapped_column(String(120))
+    interface: Mapped[str] = mapped_column(String(120), default="teleop")
+    robot_id: Mapped[int] = mapped_column(ForeignKey("robots.id", ondelete="RESTRICT"), index=True)
+
+    study: Mapped[Study] = relationship(back_populates="conditions")
+    robot: Mapped[Robot] = relationship()
+
+
+class Slot(Base):
+    __tablename__ = "slots"
+    __table_args__ = (Index("ix_slots_robot_start", "robot_id", "start"),)
+
+    id: Mapped[int] = mapped_column(primary_key=True)
+    condition_id: Mapped[int] = mapped_column(ForeignKey("conditions.id", ondelete="CASCADE"), index=True)
+    study_id: Mapped[int] = mapped_column(ForeignKey("studies.id", ondelete="CASCADE"), index=True)
+    # Denormalised from the condition so robot-wide overlap checks are one indexed query.
+    robot_id: Mapped[int] = mapped_column(ForeignKey("robots.id", ondelete="RESTRICT"))
+    start: Mapped[datetime] = mapped_column(UTCDateTime)
+    end: Mapped[datetime | None] = mapped_column(UTCDateTime)  # None: unlimited on-the-fly session
+    on_the_fly: Mapped[bool] = mapped_column(Boolean, default=False)
+
+    condition: Mapped[Condition] = relationship()
+
+
+class Appointment(Base):
+    __tablename__ = "appointments"
+    __table_args__ = (Index("ix_appointments_user_status", "user_id", "status"),)
+
+    id: Mapped[int] = mapped_column(primary_key=True)
+    slot_id: Mapped[int] = mapped_column(ForeignKey("slots.id", ondelete="CASCADE"), index=True)
+    study_id: Mapped[int] = mapped_column(ForeignKey("studies.id", ondelete="CASCADE"), index=True)
+    user_id: Mapped[int] = mapped_column(ForeignKey("users.id", ondelete="CASCADE"))
+    status: Mapped[AppointmentStatus] = mapped_column(_enum(AppointmentStatus, "appointment_status"))
+    # Exactly one live booking per slot: NULL for cancelled rows so they don't collide.
+    slot_claim: Mapped[int | None] = mapped_column(Integer, unique=True)
+    created_at: Mapped[datetime] = mapped_column(UTCDateTime, default=utcnow)
+
+    slot: Mapped[Slot] = relationship()
+
+
+class RobotSession(Base):
+    __tablename__ = "sessions"
+
+    id: Mapped[int] = mapped_column(primary_key=True)
+    appointment_id: Mapped[int] = mapped_column(ForeignKey("appointments.id", ondelete="CASCADE"), unique=True)
+    study_id: Mapped[int] = mapped_column(ForeignKey("studies.id", ondelete="CASCADE"), index=True)
+    condition_id: Mapped[int] = mapped_column(ForeignKey("conditions.id", ondelete="CASCADE"))
+    robot_id: Mapped[int] = mapped_column(ForeignKey("robots.id", ondelete="RESTRICT"), index=True)
+    user_id: Mapped[int] = mapped_column(ForeignKey("users.id", ondelete="CASCADE"), index=True)
+    status: Mapped[SessionStatus] = mapped_column(_enum(SessionStatus, "session_status"))
+    started_at: Mapped[datetime] = mapped_column(UTCDateTime, default=utcnow)
+    ends_at: Mapped[datetime | None] = mapped_column(UTCDateTime)
+    ended_at: Mapped[datetime | None] = mapped_column(UTCDateTime)
+    end_reason: Mapped[str | None] = mapped_column(String(40))
+
+    appointment: Mapped[Appointment] = relationship()
+    condition: Mapped[Condition] = relationship()
+    user: Mapped[User] = relationship()
+
+
+class SessionLog(Base):
+    """RMS's ``logs`` table: what happened in a session, for the study export."""
+
+    __tablename__ = "session_logs"
+
+    id: Mapped[int] = mapped_column(primary_key=True)
+    session_id: Mapped[int] = mapped_column(ForeignKey("sessions.id", ondelete="CASCADE"), index=True)
+    type: Mapped[LogType] = mapped_column(_enum(LogType, "log_type"))
+    label: Mapped[str] = mapped_column(String(200))
+    entry: Mapped[str] = mapped_column(Text)
+    created_at: Mapped[datetime] = mapped_column(UTCDateTime, default=utcnow)
+
+
+class QueueEntry(Base):
+    __tablename__ = "queue_entries"
+    __table_args__ = (Index("ix_queue_study_status", "study_id", "status", "id"),)
+
+    id: Mapped[int] = mapped_column(primary_key=True)
+    study_id: Mapped[int] = mapped_column(ForeignKey("studies.id", ondelete="CASCADE"))
+    user_id: Mapped[int] = mapped_column(ForeignKey("users.id", ondelete="CASCADE"), index=True)
+    status: Mapped[QueueStatus] = mapped_column(_enum(QueueStatus, "queue_status"))
+    appointment_id: Mapped[int | None] = mapped_column(ForeignKey("appointments.id", ondelete="SET NULL"))
+    created_at: Mapped[datetime] = mapped_column(UTCDateTime, default=utcnow)
+    offer_expires_at: Mapped[datetime | None] = mapped_column(UTCDateTime)
+    note: Mapped[str] = mapped_column(String(300), default="")
+
+
+class CanonicalObject(Base):
+    """A physical object in the study; crowd labels are mapped onto it."""
+
+    __tablename__ = "objects"
+
+    id: Mapped[int] = mapped_column(primary_key=True)
+    name: Mapped[str] = mapped_column(String(200), unique=True)
+    description: Mapped[str] = mapped_column(Text, default="")
+    aliases: Mapped[list[str]] = mapped_column(JSON, default=list)
+    created_at: Mapped[datetime] = mapped_column(UTCDateTime, default=utcnow)
+
+
+class Grasp(Base):
+    __tablename__ = "grasps"
+    __table_args__ = (
+        UniqueConstraint("robot_id", "idempotency_key"),
+        Index("ix_grasps_study_created", "study_id", "created_at"),
+    )
+
+    id: Mapped[int] = mapped_column(primary_key=True)
+    session_id: Mapped[int | None] = mapped_column(ForeignKey("sessions.id", ondelete="SET NULL"), index=True)
+    study_id: Mapped[int | None] = mapped_column(ForeignKey("studies.id", ondelete="SET NULL"))
+    robot_id: Mapped[int | None] = mapped_column(ForeignKey("robots.id", ondelete="SET NULL"))
+    source: Mapped[str] = mapped_column(String(20), default="robot")  # robot | import
+    idempotency_key: Mapped[str | None] = mapped_column(String(100))
+    created_at: Mapped[datetime] = mapped_column(UTCDateTime, default=utcnow)
+    captured_at: Mapped[datetime] = mapped_column(UTCDateTime)
+    raw_label: Mapped[str | None] = mapped_column(String(200))
+    object_id: Mapped[int | None] = mapped_column(ForeignKey("objects.id", ondelete="SET NULL"), index=True)
+    cloud_sha256: Mapped[str] = mapped_column(String(64))
+    cloud_format: Mapped[str] = mapped_column(String(8))  # pcd | ply, as uploaded
+    cloud_points: Mapped[int] = mapped_column(Integer)
+    cloud_has_color: Mapped[bool] = mapped_column(Boolean)
+    sensor_frame: Mapped[str] = mapped_column(String(120), default="")
+    camera_pose: Mapped[dict[str, Any] | None] = mapped_column(JSON)
+    gripper_pose: Mapped[dict[str, Any] | None] = mapped_column(JSON)
+    finger_forces: Mapped[dict[str, Any] | None] = mapped_column(JSON)
+    arm: Mapped[str | None] = mapped_column(String(10))
+    success: Mapped[bool] = mapped_column(Boolean, default=True)
+    lift_height: Mapped[float | None] = mapped_column(Float)
+    placement_section: Mapped[int | None] = mapped_column(Integer)
+    placement_hit: Mapped[bool | None] = mapped_column(Boolean)
+    extra: Mapped[dict[str, Any]] = mapped_column(JSON, default=dict)
+
+    canonical_object: Mapped[CanonicalObject | None] = relationship()

@@ -1,0 +1,367 @@
+"""Request and response bodies of the REST API (pydantic); their docs become the OpenAPI text."""
+
+from __future__ import annotations
+
+from datetime import datetime
+from typing import Annotated, Any, Literal
+
+from pydantic import AfterValidator, BaseModel, ConfigDict, EmailStr, Field, field_validator
+
+from backend.models import AppointmentStatus, LogType, QueueStatus, Role, RobotKind, SessionStatus
+
+
+def _no_nul(value: str) -> str:
+    if "\x00" in value:
+        raise ValueError("must not contain NUL characters")
+    return value
+
+
+def _aware(value: datetime) -> datetime:
+    if value.tzinfo is None:
+        raise ValueError("must include a timezone, e.g. 2026-01-31T14:00:00Z")
+    return value
+
+
+Text = Annotated[str, AfterValidator(_no_nul)]
+Name = Annotated[str, Field(min_length=1, max_length=200), AfterValidator(_no_nul)]
+AwareDatetime = Annotated[datetime, AfterValidator(_aware)]
+DbInt = Annotated[int, Field(ge=1, le=2_147_483_647)]
+
+
+class ORMModel(BaseModel):
+    model_config = ConfigDict(from_attributes=True)
+
+
+# --- accounts -------------------------------------------------------------------------------
+
+class RegisterIn(BaseModel):
+    email: EmailStr = Field(max_length=320)
+    password: Annotated[str, Field(min_length=8, max_length=256), AfterValidator(_no_nul)]
+    display_name: Annotated[str, Field(max_length=120), AfterValidator(_no_nul)] = ""
+
+
+class LoginIn(BaseModel):
+    email: Annotated[str, Field(min_length=1, max_length=320), AfterValidator(_no_nul)]
+    password: Annotated[str, Field(min_length=1, max_length=256), AfterValidator(_no_nul)]
+
+
+class UserOut(ORMModel):
+    id: int
+    email: str | None
+    display_name: str
+    role: Role
+    is_active: bool
+    is_anonymous: bool
+    tutorial_done: bool
+    created_at: datetime
+
+
+class LoginOut(BaseModel):
+    access_token: str = Field(description="Send as `Authorization: Bearer <token>`; the same value is set as an HttpOnly cookie.")
+    token_type: Literal["bearer"] = "bearer"
+    expires_at: datetime
+    user: UserOut
+
+
+class UserUpdate(BaseModel):
+    """Admins change roles and activation; users change their own display name and tutorial flag."""
+
+    display_name: Annotated[str, Field(max_length=120), AfterValidator(_no_nul)] | None = None
+    role: Role | None = None
+    is_active: bool | None = None
+    tutorial_done: bool | None = None
+
+
+class Message(BaseModel):
+    detail: str
+
+
+# --- robots -----------------------------------------------------------------------------------
+
+class RobotIn(BaseModel):
+    name: Name
+    kind: RobotKind
+    bridge_url: Annotated[str, Field(min_length=1, max_length=500, pattern=r"^wss?://\S+$"), AfterValidator(_no_nul)]
+    description: Annotated[str, Field(max_length=2000), AfterValidator(_no_nul)] = ""
+    secret: Annotated[str, Field(min_length=16, max_length=200), AfterValidator(_no_nul)] | None = Field(
+        None, description="rosauth shared secret; generated when omitted. A real rosauth node needs exactly 16 characters.")
+
+
+class RobotUpdate(BaseModel):
+    name: Name | None = None
+    bridge_url: Annotated[str, Field(min_length=1, max_length=500, pattern=r"^wss?://\S+$"), AfterValidator(_no_nul)] | None = None
+    description: Annotated[str, Field(max_length=2000), AfterValidator(_no_nul)] | None = None
+
+
+class RobotOut(ORMModel):
+    id: int
+    name: str
+    kind: RobotKind
+    bridge_url: str
+    description: str
+    created_at: datetime
+
+
+class RobotCredentials(RobotOut):
+    """Returned once, at creation or rotation: configure the bridge with these."""
+
+    secret: str
+    token: str
+
+
+# --- studies ----------------------------------------------------------------------------------
+
+class StudyBase(BaseModel):
+    name: Name
+    description: Annotated[str, Field(max_length=10_000), AfterValidator(_no_nul)] = ""
+    start_date: AwareDatetime
+    end_date: AwareDatetime
+    session_minutes: int = Field(10, ge=0, le=24 * 60, description="Length of every session; 0 means unlimited.")
+    anonymous_allowed: bool = False
+    on_the_fly_allowed: bool = False
+    parallel_allowed: bool = False
+    repeatable: bool = False
+
+
+class StudyIn(StudyBase):
+    pass
+
+
+class StudyUpdate(BaseModel):
+    name: Name | None = None
+    description: Annotated[str, Field(max_length=10_000), AfterValidator(_no_nul)] | None = None
+    start_date: AwareDatetime | None = None
+    end_date: AwareDatetime | None = None
+    session_minutes: int | None = Field(None, ge=0, le=24 * 60)
+    anonymous_allowed: bool | None = None
+    on_the_fly_allowed: bool | None = None
+    parallel_allowed: bool | None = None
+    repeatable: bool | None = None
+
+
+class ConditionIn(BaseModel):
+    name: Name
+    interface: Annotated[str, Field(min_length=1, max_length=120), AfterValidator(_no_nul)] = "teleop"
+    robot_id: DbInt
+
+
+class ConditionOut(ORMModel):
+    id: int
+    study_id: int
+    name: str
+    interface: str
+    robot_id: int
+
+
+class StudyOut(ORMModel, StudyBase):
+    id: int
+    owner_id: int | None
+    created_at: datetime
+    conditions: list[ConditionOut]
+
+
+class SlotSeries(BaseModel):
+    first_start: AwareDatetime
+    count: int = Field(ge=1, le=500)
+    gap_minutes: int = Field(0, ge=0, le=7 * 24 * 60, description="Minutes between one slot's end and the next one's start.")
+
+
+class SlotsIn(BaseModel):
+    """Either explicit `starts`, or a `series`; each slot lasts the study's session length."""
+
+    condition_id: DbInt
+    starts: list[AwareDatetime] | None = Field(None, max_length=500)
+    series: SlotSeries | None = None
+
+
+class SlotOut(ORMModel):
+    id: int
+    study_id: int
+    condition_id: int
+    robot_id: int
+    start: datetime
+    end: datetime | None
+    on_the_fly: bool
+    booked: bool = False
+
+
+# --- booking, queue, sessions -----------------------------------------------------------------
+
+class AppointmentOut(ORMModel):
+    id: int
+    slot_id: int
+    study_id: int
+    user_id: int
+    status: AppointmentStatus
+    created_at: datetime
+    slot: SlotOut
+
+
+class QueueOut(BaseModel):
+    study_id: int
+    status: QueueStatus
+    position: int | None = Field(None, description="1 = next in line; null once a slot is ready.")
+    estimated_wait_seconds: float | None = None
+    appointment: AppointmentOut | None = Field(None, description="Set when status is `ready`: begin it now.")
+    offer_expires_at: datetime | None = None
+    note: str = ""
+
+
+class MacOut(BaseModel):
+    mac: str
+    client: str
+    dest: str
+    rand: str
+    t: int
+    level: str
+    end: int
+
+
+class SessionStartOut(BaseModel):
+    session_id: int
+    robot_url: str
+    robot_id: int
+    interface: str
+    auth: MacOut = Field(description="Send as a rosbridge `auth` op before anything else.")
+    ends_at: datetime | None
+
+
+class LogIn(BaseModel):
+    type: LogType
+    label: Annotated[str, Field(min_length=1, max_length=200), AfterValidator(_no_nul)]
+    entry: Any = Field(description="string, number or JSON value, per `type`; `score` takes a number")
+
+
+class LogOut(ORMModel):
+    id: int
+    session_id: int
+    type: LogType
+    label: str
+    entry: str
+    created_at: datetime
+
+
+class GraspSummary(ORMModel):
+    id: int
+    raw_label: str | None
+    object_id: int | None
+    success: bool
+    placement_section: int | None
+    placement_hit: bool | None
+    captured_at: datetime
+
+
+class SessionOut(ORMModel):
+    id: int
+    appointment_id: int
+    study_id: int
+    condition_id: int
+    robot_id: int
+    user_id: int
+    status: SessionStatus
+    started_at: datetime
+    ends_at: datetime | None
+    ended_at: datetime | None
+    end_reason: str | None
+    score: float = 0
+    grasps: list[GraspSummary] = []
+
+
+# --- grasps -----------------------------------------------------------------------------------
+
+Vec3 = Annotated[list[float], Field(min_length=3, max_length=3)]
+Quat = Annotated[list[float], Field(min_length=4, max_length=4)]
+
+
+class Pose(BaseModel):
+    frame: Annotated[str, Field(max_length=120), AfterValidator(_no_nul)] = "base_link"
+    position: Vec3
+    orientation: Quat = Field(description="quaternion x, y, z, w")
+
+    @field_validator("position", "orientation")
+    @classmethod
+    def _finite(cls, values: list[float]) -> list[float]:
+        if any(v != v or v in (float("inf"), float("-inf")) for v in values):
+            raise ValueError("must be finite numbers")
+        return values
+
+
+ForceSeries = Annotated[list[Annotated[list[float], Field(min_length=2, max_length=2)]], Field(max_length=10_000)]
+
+
+class GraspMetadata(BaseModel):
+    """The `metadata` part of a grasp upload (DESIGN.md's grasp record)."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    captured_at: AwareDatetime
+    raw_label: Annotated[str, Field(max_length=200), AfterValidator(_no_nul)] | None = None
+    sensor_frame: Annotated[str, Field(max_length=120), AfterValidator(_no_nul)] = ""
+    camera_pose: Pose | None = None
+    gripper_pose: Pose
+    finger_forces: dict[Annotated[str, Field(max_length=40)], ForceSeries] = Field(default_factory=dict)
+    success: bool = True
+    lift_height: float | None = Field(None, ge=-10, le=10)
+    placement_section: int | None = Field(None, ge=0, le=100)
+    placement_hit: bool | None = None
+    arm: Literal["left", "right"] | None = None
+    session_id: DbInt | None = Field(None, description="Optional; the backend checks it against the robot's session at captured_at.")
+    extra: dict[str, Any] = Field(default_factory=dict)
+
+
+class GraspOut(ORMModel):
+    id: int
+    session_id: int | None
+    study_id: int | None
+    robot_id: int | None
+    source: str
+    created_at: datetime
+    captured_at: datetime
+    raw_label: str | None
+    object_id: int | None
+    cloud_sha256: str
+    cloud_format: str
+    cloud_points: int
+    cloud_has_color: bool
+    sensor_frame: str
+    camera_pose: dict[str, Any] | None
+    gripper_pose: dict[str, Any] | None
+    finger_forces: dict[str, Any] | None
+    arm: str | None
+    success: bool
+    lift_height: float | None
+    placement_section: int | None
+    placement_hit: bool | None
+
+
+class GraspUpdate(BaseModel):
+    """Participants set `raw_label` during their session; robots set placement; researchers anything here."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    raw_label: Annotated[str, Field(min_length=1, max_length=200), AfterValidator(_no_nul)] | None = None
+    object_id: DbInt | None = None
+    placement_section: int | None = Field(None, ge=0, le=100)
+    placement_hit: bool | None = None
+    success: bool | None = None
+
+
+class GraspPage(BaseModel):
+    items: list[GraspOut]
+    total: int
+    limit: int
+    offset: int
+
+
+class ObjectIn(BaseModel):
+    name: Name
+    description: Annotated[str, Field(max_length=2000), AfterValidator(_no_nul)] = ""
+    aliases: list[Annotated[str, Field(min_length=1, max_length=200), AfterValidator(_no_nul)]] = Field(default_factory=list, max_length=200)
+
+
+class ObjectOut(ORMModel):
+    id: int
+    name: str
+    description: str
+    aliases: list[str]
+    created_at: datetime

@@ -1,0 +1,88 @@
+"""Creating accounts, logging in (with rate limits) and logging out."""
+
+from __future__ import annotations
+
+import logging
+from datetime import timedelta
+
+from sqlalchemy import delete, func, select
+from sqlalchemy.orm import Session
+
+from backend.core.config import Settings
+from backend.core.db import utcnow
+from backend.core.security import hash_password, new_token, token_digest, verify_password
+from backend.models import AuthToken, LoginAttempt, Role, User
+
+log = logging.getLogger(__name__)
+
+
+class AccountError(Exception):
+    def __init__(self, status_code: int, detail: str, retry_after: int | None = None) -> None:
+        super().__init__(detail)
+        self.status_code, self.detail, self.retry_after = status_code, detail, retry_after
+
+
+def normalise_email(email: str) -> str:
+    return email.strip().lower()
+
+
+def create_user(db: Session, email: str, password: str, role: Role = Role.participant, display_name: str = "") -> User:
+    email = normalise_email(email)
+    if db.scalar(select(User.id).where(User.email == email)) is not None:
+        raise AccountError(409, f"an account with email {email} already exists")
+    user = User(email=email, password_hash=hash_password(password), role=role, display_name=display_name or email.split("@")[0])
+    db.add(user)
+    db.flush()
+    log.info("created %s account %s (id %d)", role.value, email, user.id)
+    return user
+
+
+def create_guest(db: Session) -> User:
+    user = User(email=None, password_hash=None, role=Role.participant, display_name="Guest", is_anonymous=True)
+    db.add(user)
+    db.flush()
+    user.display_name = f"Guest {user.id}"
+    return user
+
+
+def issue_login_token(db: Session, user: User, settings: Settings) -> tuple[str, AuthToken]:
+    token = new_token()
+    row = AuthToken(token_hash=token_digest(token), user_id=user.id,
+                    expires_at=utcnow() + timedelta(minutes=settings.auth_token_ttl_minutes))
+    db.add(row)
+    db.flush()
+    return token, row
+
+
+def check_login_rate(db: Session, email: str, ip: str, settings: Settings) -> None:
+    """Refuse when this account had too many failures, or this IP too many attempts, in the window."""
+    since = utcnow() - timedelta(seconds=settings.login_window_seconds)
+    failures = db.scalar(select(func.count()).select_from(LoginAttempt).where(
+        LoginAttempt.email == email, LoginAttempt.at >= since, LoginAttempt.success.is_(False))) or 0
+    if failures >= settings.login_max_failures_per_account:
+        raise AccountError(429, f"too many failed logins for {email}; try again in a few minutes",
+                           retry_after=settings.login_window_seconds)
+    attempts = db.scalar(select(func.count()).select_from(LoginAttempt).where(
+        LoginAttempt.ip == ip, LoginAttempt.at >= since)) or 0
+    if attempts >= settings.login_max_attempts_per_ip:
+        raise AccountError(429, "too many login attempts from this address; try again in a few minutes",
+                           retry_after=settings.login_window_seconds)
+
+
+def login(db: Session, email: str, password: str, ip: str, settings: Settings) -> tuple[str, AuthToken]:
+    email = normalise_email(email)
+    check_login_rate(db, email, ip, settings)
+    user = db.scalar(select(User).where(User.email == email))
+    ok = verify_password(password, user.password_hash if user else None)
+    db.add(LoginAttempt(email=email, ip=ip, success=ok and user is not None))
+    # Old attempts are only needed for the window; trim them as we go.
+    db.execute(delete(LoginAttempt).where(LoginAttempt.at < utcnow() - timedelta(seconds=settings.login_window_seconds * 2)))
+    if not ok or user is None:
+        db.commit()  # the failure must count even though the request fails
+        raise AccountError(401, "wrong email or password")
+    if not user.is_active:
+        db.commit()
+        raise AccountError(403, "this account is deactivated")
+    token, row = issue_login_token(db, user, settings)
+    db.commit()
+    return token, row
