@@ -1,0 +1,70 @@
+"""Dataset folders (manifest.csv + clouds) and the object splits used for tuning and evaluation.
+
+Tuning (the merge classifier's training pairs, every threshold and default of the recogniser)
+uses only :data:`TUNING_OBJECTS`; the benchmark's 10-object set is :data:`EVAL10_OBJECTS`,
+disjoint from it, and the 30-object set reports the 20 untuned objects separately.
+"""
+
+from __future__ import annotations
+
+import csv
+import logging
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from .perception.cloud import Cloud
+from .perception.errors import CloudError
+from .perception.io import read_cloud
+
+log = logging.getLogger(__name__)
+
+TUNING_OBJECTS: tuple[str, ...] = (
+    "black_marker", "blue_cup", "fork", "large_clamp", "plastic_apple", "plastic_banana", "shampoo",
+    "soap", "stapler_1", "knife",
+)
+#: Ten objects never used for tuning (a seeded draw from the other twenty).
+EVAL10_OBJECTS: tuple[str, ...] = (
+    "blue_marker", "correction_fluid", "glue_1", "mini_claw_hammer_1", "phillips_screwdriver",
+    "plastic_orange", "plastic_peach", "remote_controller_1", "spoon", "suger_2",
+)
+
+
+@dataclass
+class Entry:
+    path: Path
+    label: str
+    row: dict = field(default_factory=dict)
+
+    @property
+    def object_pose(self) -> np.ndarray | None:
+        s = self.row.get("object_pose")
+        return np.array([float(v) for v in s.split()]).reshape(4, 4) if s else None
+
+
+def read_manifest(directory: str | Path) -> list[Entry]:
+    """Entries of ``directory/manifest.csv`` (header ``cloud,label``; more columns allowed)."""
+    d = Path(directory)
+    path = d / "manifest.csv"
+    if not path.exists():
+        raise CloudError(f"{d}: no manifest.csv (dataset folders hold manifest.csv + clouds)", "missing")
+    with open(path, newline="") as f:
+        reader = csv.DictReader(f)
+        if not reader.fieldnames or "cloud" not in reader.fieldnames or "label" not in reader.fieldnames:
+            raise CloudError(f"{path}: header must have 'cloud' and 'label' columns", "bad_header")
+        return [Entry(d / r["cloud"], r["label"].strip(), dict(r)) for r in reader if r.get("cloud")]
+
+
+def load_dataset(directory: str | Path, labels: set[str] | None = None) -> tuple[list[tuple[Entry, Cloud]], list[tuple[str, str]]]:
+    """Read every cloud of a dataset folder; unreadable ones are returned as ``(path, reason)``."""
+    out, bad = [], []
+    for e in read_manifest(directory):
+        if labels is not None and e.label not in labels:
+            continue
+        try:
+            out.append((e, read_cloud(e.path)))
+        except CloudError as exc:
+            log.warning("%s", exc)
+            bad.append((str(e.path), str(exc)))
+    return out, bad

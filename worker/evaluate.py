@@ -1,0 +1,117 @@
+"""The paper's evaluation protocol: repeated random sub-sampling, per object.
+
+Each iteration splits every object's views at random into a training part (``train_fraction``)
+and a test part; models are built from the training views only (Algorithm 1, or the plain
+baseline: every training view its own model and brute-force registration against all of them),
+and every test view is recognised. An "unknown" answer counts as wrong.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass
+
+import numpy as np
+from tqdm import tqdm
+
+from .perception.builder import BuildConfig, ViewItem, build_models
+from .perception.classifier import MergeClassifier
+from .perception.cloud import Cloud, validate
+from .perception.errors import CloudError
+from .perception.recognition import DEFAULT_MIN_SCORE, DEFAULT_SHORTLIST, UNKNOWN, build_index, recognize
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class EvalConfig:
+    iterations: int = 5
+    train_fraction: float = 0.5
+    seed: int = 0
+    baseline: bool = False  # every training view its own model, no shortlist
+    alpha: float = 0.5
+    shortlist: int = DEFAULT_SHORTLIST
+    min_score: float = DEFAULT_MIN_SCORE
+    voxel: float = 0.004
+    max_queries: int | None = None  # per iteration, a random subset of the test views (for slow baselines)
+
+
+def split(labels: list[str], fraction: float, rng: np.random.Generator) -> tuple[list[int], list[int]]:
+    """Per label, a random ``fraction`` of the indices for training (at least one each side when possible)."""
+    train, test = [], []
+    by: dict[str, list[int]] = {}
+    for i, lab in enumerate(labels):
+        by.setdefault(lab, []).append(i)
+    for lab in sorted(by):
+        idx = list(rng.permutation(by[lab]))
+        k = int(round(len(idx) * fraction))
+        k = min(max(k, 1), len(idx) - 1) if len(idx) > 1 else len(idx)
+        train += idx[:k]
+        test += idx[k:]
+    return sorted(train), sorted(test)
+
+
+def evaluate(items: list[tuple[str, str, Cloud]], config: EvalConfig | None = None,
+             classifier: MergeClassifier | None = None, progress: bool = True) -> dict:
+    """Run the protocol on ``items`` = ``[(view_id, label, cloud), ...]``; returns the result document."""
+    cfg = config or EvalConfig()
+    rng = np.random.default_rng(cfg.seed)
+    clean, skipped = [], []
+    for vid, lab, c in items:
+        try:
+            clean.append((vid, lab, validate(c, name=vid)))
+        except CloudError as exc:
+            skipped.append({"view": vid, "reason": str(exc)})
+    labels_all = sorted({lab for _, lab, _ in clean})
+    pos = {lab: i for i, lab in enumerate(labels_all + [UNKNOWN])}
+    confusion = np.zeros((len(labels_all), len(labels_all) + 1), dtype=int)
+    iterations, build_s, latencies, models_per_object = [], [], [], []
+    bar_total = cfg.iterations
+    outer = tqdm(range(cfg.iterations), desc="evaluate", unit="iter", disable=not progress, total=bar_total)
+    for it in outer:
+        train, test = split([lab for _, lab, _ in clean], cfg.train_fraction, rng)
+        if cfg.max_queries is not None and len(test) > cfg.max_queries:
+            test = sorted(rng.choice(test, cfg.max_queries, replace=False).tolist())
+        t0 = time.perf_counter()
+        report = build_models([ViewItem(clean[i][2], clean[i][1], (), clean[i][0]) for i in train], classifier,
+                              BuildConfig(voxel=cfg.voxel, seed=cfg.seed + it, merge=not cfg.baseline))
+        index = build_index(report.models, cfg.voxel)
+        build_s.append(time.perf_counter() - t0)
+        per_obj = {lab: sum(m.label == lab for m in report.models) for lab in labels_all}
+        models_per_object.append(float(np.mean(list(per_obj.values()))))
+        correct = 0
+        it_conf = np.zeros_like(confusion)
+        for i in tqdm(test, desc=f"recognise {it + 1}/{cfg.iterations}", unit="view", leave=False, disable=not progress):
+            vid, lab, c = clean[i]
+            r = recognize(c, index, alpha=cfg.alpha, shortlist_size=0 if cfg.baseline else cfg.shortlist,
+                          min_score=cfg.min_score, seed=cfg.seed, validated=True)
+            latencies.append(r.seconds * 1000)
+            it_conf[pos[lab], pos[r.label]] += 1
+            correct += r.label == lab
+        confusion += it_conf
+        acc = correct / max(len(test), 1)
+        iterations.append({"iteration": it, "accuracy": acc, "train_views": len(train), "test_views": len(test),
+                           "models": len(report.models), "build_s": build_s[-1], "merges": report.merges,
+                           "pair_tests": report.pairs_tested,
+                           "per_label_accuracy": {lab: (float(it_conf[pos[lab], pos[lab]] / it_conf[pos[lab]].sum())
+                                                        if it_conf[pos[lab]].sum() else None) for lab in labels_all}})
+        outer.set_postfix(acc=f"{acc:.3f}")
+        log.info("iteration %d: accuracy %.3f (%d test views, %d models, build %.1f s)", it, acc, len(test),
+                 len(report.models), build_s[-1])
+    accs = np.array([r["accuracy"] for r in iterations])
+    lat = np.array(latencies) if latencies else np.zeros(1)
+    keep_unknown = bool(confusion[:, -1].any())
+    cols = labels_all + ([UNKNOWN] if keep_unknown else [])
+    matrix = confusion if keep_unknown else confusion[:, :-1]
+    return {
+        "method": "baseline" if cfg.baseline else "graph",
+        "accuracy_mean": float(accs.mean()), "accuracy_std": float(accs.std()),
+        "iterations": iterations,
+        "confusion": {"labels": labels_all, "predicted": cols, "matrix": matrix.tolist()},
+        "models_per_object": float(np.mean(models_per_object)),
+        "timing": {"build_s": float(np.mean(build_s)), "recognize_ms_p50": float(np.percentile(lat, 50)),
+                   "recognize_ms_p95": float(np.percentile(lat, 95)), "queries": int(len(latencies))},
+        "config": {k: getattr(cfg, k) for k in cfg.__dataclass_fields__},
+        "views": len(clean), "objects": len(labels_all), "skipped": skipped,
+    }

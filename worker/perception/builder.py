@@ -1,0 +1,259 @@
+"""Algorithm 1 of Kent et al.: object models from a graph of accepted pairwise merges.
+
+Per object label, every view (and every existing model of that label, so new data merges into
+existing models) is a node. An edge joins two nodes when the merge classifier accepts the
+registration of the smaller onto the larger. Edges are then collapsed one at a time: the two
+nodes are merged into one (the target moved by its registration and the union downsampled to the
+voxel size), every edge touching either is dropped, and the merged node is tested against the
+remaining nodes for new edges, until no edge is left. Each remaining node is a model.
+
+Every model keeps, for each source view, the 4×4 transform from that view's frame into the model
+frame, and carries the views' grasps through those transforms.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass, field
+from typing import Callable, Iterable
+
+import numpy as np
+
+from .classifier import MergeClassifier
+from .cloud import Cloud, concatenate, validate
+from .descriptor import Descriptor, describe
+from .errors import CloudError
+from .grasps import Grasp
+from .metrics import DELTA_FACTOR, MergeMetrics, merge_metrics
+from .preprocess import DEFAULT_VOXEL, Prepared, prepare, voxel_downsample
+from .registration import RANSAC_MAX_ITERATIONS, Registration, register
+
+log = logging.getLogger(__name__)
+
+#: The largest number of points a model keeps (after voxel downsampling); larger unions are
+#: downsampled further, in steps of 1.25 v.
+MAX_MODEL_POINTS = 6000
+
+
+@dataclass(frozen=True)
+class ViewItem:
+    """One input view: a segmented cloud, its label and the grasps recorded on it (in its frame)."""
+
+    cloud: Cloud
+    label: str
+    grasps: tuple[Grasp, ...] = ()
+    view_id: str = ""
+    viewpoint: np.ndarray | None = None
+
+
+@dataclass
+class ModelView:
+    """A source view of a model: its id, view-frame → model-frame transform and descriptor."""
+
+    view_id: str
+    transform: np.ndarray
+    descriptor: Descriptor | None = None
+
+
+@dataclass
+class ObjectModel:
+    """A merged model of one object: cloud in the model frame, source views and grasps."""
+
+    model_id: str
+    label: str
+    cloud: Cloud
+    views: list[ModelView]
+    grasps: list[Grasp]
+    voxel: float
+    meta: dict = field(default_factory=dict)
+
+    @property
+    def view_ids(self) -> list[str]:
+        return [v.view_id for v in self.views]
+
+
+@dataclass
+class PairDecision:
+    """A tested candidate merge of ``target`` onto ``base``."""
+
+    base: int
+    target: int
+    registration: Registration
+    metrics: MergeMetrics
+    p_success: float
+    accepted: bool
+
+
+@dataclass
+class BuildConfig:
+    voxel: float = DEFAULT_VOXEL
+    delta_factor: float = DELTA_FACTOR
+    method: str = "ransac"
+    seed: int = 0
+    order: str = "best"  # "best": highest-probability edge first; "random": as the paper
+    merge: bool = True  # False: the plain baseline, every view its own model
+    ransac_iterations: int = RANSAC_MAX_ITERATIONS
+
+
+@dataclass
+class BuildReport:
+    models: list[ObjectModel]
+    skipped: list[tuple[str, str]]
+    pairs_tested: int
+    merges: int
+    seconds: float
+    decisions: list[dict] = field(default_factory=list)
+
+
+@dataclass
+class _Node:
+    cloud: Cloud
+    prepared: Prepared
+    views: list[ModelView]
+    grasps: list[Grasp]
+    model_id: str | None = None
+    meta: dict = field(default_factory=dict)
+
+
+def _prepared_view(item: ViewItem, voxel: float) -> Prepared:
+    return prepare(item.cloud, voxel, viewpoint=item.viewpoint)
+
+
+def _cap(cloud: Cloud, voxel: float) -> Cloud:
+    v = voxel
+    while len(cloud) > MAX_MODEL_POINTS:
+        v *= 1.25
+        cloud = voxel_downsample(cloud, v)
+    return cloud
+
+
+def evaluate_pair(target: Prepared, base: Prepared, classifier: MergeClassifier | None, delta: float,
+                  method: str = "ransac", seed: int = 0,
+                  max_iterations: int = RANSAC_MAX_ITERATIONS) -> tuple[Registration, MergeMetrics, float]:
+    """Register ``target`` onto ``base``, compute eqs. 1–7 and the classifier's P(success)."""
+    r = register(target, base, method=method, seed=seed, max_iterations=max_iterations)
+    m = merge_metrics(base.cloud, target.cloud.transformed(r.transformation), delta)
+    p = float(classifier.probability(m)[0]) if classifier is not None else float("nan")
+    return r, m, p
+
+
+def _test(nodes: dict[int, _Node], a: int, b: int, classifier: MergeClassifier, cfg: BuildConfig) -> PairDecision:
+    # the base is the larger node, as the metrics are taken over the base's points
+    base, target = (a, b) if len(nodes[a].prepared) >= len(nodes[b].prepared) else (b, a)
+    r, m, p = evaluate_pair(nodes[target].prepared, nodes[base].prepared, classifier,
+                            cfg.delta_factor * cfg.voxel, cfg.method, cfg.seed, cfg.ransac_iterations)
+    return PairDecision(base, target, r, m, p, p >= classifier.accept_threshold)
+
+
+def _merge(b: _Node, t: _Node, reg: Registration, voxel: float) -> _Node:
+    tr = reg.transformation
+    union = concatenate([b.cloud, t.cloud.transformed(tr)])
+    merged = _cap(voxel_downsample(union, voxel), voxel)
+    views = b.views + [ModelView(v.view_id, tr @ v.transform, v.descriptor) for v in t.views]
+    grasps = b.grasps + [g.transformed(tr) for g in t.grasps]
+    return _Node(merged, prepare(merged, voxel, outliers=False), views, grasps, b.model_id or t.model_id)
+
+
+def graph_merge(nodes: list[_Node], classifier: MergeClassifier, cfg: BuildConfig,
+                decisions: list[dict] | None = None, progress: Callable[[int], None] | None = None) -> tuple[list[_Node], int, int]:
+    """Algorithm 1 on ``nodes``; returns the final nodes, pairs tested and merges made."""
+    rng = np.random.default_rng(cfg.seed)
+    live: dict[int, _Node] = dict(enumerate(nodes))
+    next_id = len(nodes)
+    edges: list[PairDecision] = []
+    tested = 0
+
+    def record(d: PairDecision) -> None:
+        if decisions is not None:
+            decisions.append({"base": live[d.base].views[0].view_id, "target": live[d.target].views[0].view_id,
+                              "metrics": d.metrics.to_dict(), "p_success": d.p_success, "accepted": d.accepted,
+                              "fitness": d.registration.fitness})
+
+    keys = list(live)
+    for i, a in enumerate(keys):  # lines 4-8
+        for b in keys[i + 1:]:
+            d = _test(live, a, b, classifier, cfg)
+            tested += 1
+            record(d)
+            if progress:
+                progress(1)
+            if d.accepted:
+                edges.append(d)
+    merges = 0
+    while edges:  # lines 9-20
+        if cfg.order == "random":
+            e = edges.pop(int(rng.integers(len(edges))))
+        else:
+            edges.sort(key=lambda d: (d.p_success, -d.metrics.d_err))
+            e = edges.pop()
+        merged = _merge(live[e.base], live[e.target], e.registration, cfg.voxel)
+        del live[e.base], live[e.target]
+        edges = [d for d in edges if d.base not in (e.base, e.target) and d.target not in (e.base, e.target)]
+        nid = next_id
+        next_id += 1
+        live[nid] = merged
+        merges += 1
+        for other in list(live):
+            if other == nid:
+                continue
+            d = _test(live, nid, other, classifier, cfg)
+            tested += 1
+            record(d)
+            if d.accepted:
+                edges.append(d)
+    return list(live.values()), tested, merges
+
+
+def _node_from_model(m: ObjectModel) -> _Node:
+    return _Node(m.cloud, prepare(m.cloud, m.voxel, outliers=False), list(m.views), list(m.grasps), m.model_id, dict(m.meta))
+
+
+def build_models(items: Iterable[ViewItem], classifier: MergeClassifier | None = None,
+                 config: BuildConfig | None = None, existing: Iterable[ObjectModel] = (),
+                 progress: Callable[[int], None] | None = None, keep_decisions: bool = False) -> BuildReport:
+    """Build object models per label from ``items`` (merging into ``existing`` models of the same label).
+
+    Views that fail validation are skipped and listed in ``report.skipped`` as ``(view_id, reason)``;
+    the other views still build. ``progress`` is called with the number of pair tests done.
+    """
+    cfg = config or BuildConfig()
+    if cfg.merge and classifier is None:
+        from .classifier import load_default
+        classifier = load_default()
+    t0 = time.perf_counter()
+    skipped: list[tuple[str, str]] = []
+    by_label: dict[str, list[_Node]] = {}
+    for k, item in enumerate(items):
+        vid = item.view_id or f"view{k}"
+        try:
+            cloud = validate(item.cloud, name=vid)
+            prep = prepare(cloud, cfg.voxel, viewpoint=item.viewpoint)
+            if len(prep) < 10:
+                raise CloudError(f"{vid}: only {len(prep)} points after downsampling to {cfg.voxel} m", "too_few")
+        except CloudError as exc:
+            log.warning("skipping view %s: %s", vid, exc)
+            skipped.append((vid, str(exc)))
+            continue
+        desc = describe(prep.cloud)
+        node = _Node(prep.cloud, prep, [ModelView(vid, np.eye(4), desc)],
+                     [Grasp(g.pose, g.attempts, g.successes, g.grasp_id, g.source_view or vid, g.meta) for g in item.grasps])
+        by_label.setdefault(item.label, []).append(node)
+    for m in existing:
+        by_label.setdefault(m.label, []).insert(0, _node_from_model(m))
+    models: list[ObjectModel] = []
+    decisions: list[dict] | None = [] if keep_decisions else None
+    tested = merges = 0
+    for label in sorted(by_label):
+        nodes = by_label[label]
+        if cfg.merge and len(nodes) > 1:
+            nodes, t, mg = graph_merge(nodes, classifier, cfg, decisions, progress)  # type: ignore[arg-type]
+            tested += t
+            merges += mg
+        for i, n in enumerate(nodes):
+            mid = n.model_id or f"{label}#{i}:{n.views[0].view_id}"
+            models.append(ObjectModel(mid, label, n.cloud, n.views, n.grasps, cfg.voxel, n.meta))
+    dt = time.perf_counter() - t0
+    log.info("built %d models from %d labels in %.1f s (%d pair tests, %d merges, %d views skipped)",
+             len(models), len(by_label), dt, tested, merges, len(skipped))
+    return BuildReport(models, skipped, tested, merges, dt, decisions or [])

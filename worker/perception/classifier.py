@@ -1,0 +1,229 @@
+"""The merge classifier: a C4.5-style entropy decision tree over the seven merge metrics.
+
+Trained with scikit-learn's CART using entropy (information-gain) splits on the continuous
+metrics, the way C4.5 treats continuous attributes, then exported to plain JSON so a model file
+can be read and applied without scikit-learn. The training picks, by stratified k-fold
+cross-validation, the depth, leaf size, class weight and acceptance threshold with the best
+accuracy among those whose false-positive rate (failed merges accepted) stays under a bound —
+accepting a bad merge corrupts a model, so false positives cost more than misses (paper, §IV).
+
+A classifier file holds the tree, the threshold, the training set, the cross-validated figures,
+the format version and free-form provenance.
+"""
+
+from __future__ import annotations
+
+import datetime as _dt
+import json
+import logging
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from .errors import ModelError
+from .metrics import METRIC_NAMES, MergeMetrics
+
+log = logging.getLogger(__name__)
+
+FORMAT = "crowdgrasp.merge_classifier"
+VERSION = 1
+DEFAULT_PATH = Path(__file__).resolve().parent.parent / "merge_classifier.json"
+#: Stand-ins for colour metrics of colourless clouds: the worst values possible.
+NAN_FILL = {"c_err": float(np.sqrt(3.0)), "c_avg": 3.0, "c_dev": 3.0}
+
+
+def _fill(x: np.ndarray) -> np.ndarray:
+    x = np.array(x, dtype=np.float64, copy=True).reshape(-1, len(METRIC_NAMES))
+    for k, v in NAN_FILL.items():
+        col = METRIC_NAMES.index(k)
+        x[np.isnan(x[:, col]), col] = v
+    return np.nan_to_num(x, nan=0.0, posinf=1e9)
+
+
+@dataclass
+class MergeClassifier:
+    """A decision tree on the seven metrics; ``predict`` says whether a merge is successful."""
+
+    feature: list[int]
+    threshold: list[float]
+    left: list[int]
+    right: list[int]
+    p_success: list[float]
+    accept_threshold: float = 0.5
+    features: tuple[str, ...] = METRIC_NAMES
+    cv: dict = field(default_factory=dict)
+    params: dict = field(default_factory=dict)
+    training_set: dict = field(default_factory=dict)
+    provenance: dict = field(default_factory=dict)
+    version: int = VERSION
+
+    # ------------------------------------------------------------------ inference
+    def probability(self, metrics: "MergeMetrics | np.ndarray") -> np.ndarray:
+        """P(successful merge) of each row (the leaf's share of successful training pairs)."""
+        x = _fill(metrics.as_vector() if isinstance(metrics, MergeMetrics) else metrics)
+        out = np.empty(len(x))
+        for r, row in enumerate(x):
+            node = 0
+            while self.left[node] >= 0:
+                node = self.left[node] if row[self.feature[node]] <= self.threshold[node] else self.right[node]
+            out[r] = self.p_success[node]
+        return out
+
+    def predict(self, metrics: "MergeMetrics | np.ndarray") -> np.ndarray:
+        """Boolean array: accept each merge?"""
+        return self.probability(metrics) >= self.accept_threshold
+
+    def accepts(self, metrics: MergeMetrics) -> bool:
+        """Whether one candidate merge is predicted successful."""
+        return bool(self.predict(metrics)[0])
+
+    @property
+    def depth(self) -> int:
+        def d(n: int) -> int:
+            return 0 if self.left[n] < 0 else 1 + max(d(self.left[n]), d(self.right[n]))
+        return d(0)
+
+    def describe(self) -> str:
+        """The tree as indented text rules."""
+        lines: list[str] = []
+
+        def walk(n: int, indent: str) -> None:
+            if self.left[n] < 0:
+                verdict = "merge" if self.p_success[n] >= self.accept_threshold else "reject"
+                lines.append(f"{indent}-> {verdict} (p={self.p_success[n]:.2f})")
+                return
+            name = self.features[self.feature[n]]
+            lines.append(f"{indent}{name} <= {self.threshold[n]:.5g}")
+            walk(self.left[n], indent + "  ")
+            lines.append(f"{indent}{name} > {self.threshold[n]:.5g}")
+            walk(self.right[n], indent + "  ")
+
+        walk(0, "")
+        return "\n".join(lines)
+
+    # ------------------------------------------------------------------ persistence
+    def to_dict(self) -> dict:
+        return {"format": FORMAT, "version": self.version, "features": list(self.features),
+                "accept_threshold": self.accept_threshold,
+                "tree": {"feature": self.feature, "threshold": self.threshold, "left": self.left,
+                         "right": self.right, "p_success": self.p_success},
+                "cv": self.cv, "params": self.params, "provenance": self.provenance,
+                "training_set": self.training_set}
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "MergeClassifier":
+        if d.get("format") != FORMAT:
+            raise ModelError(f"not a merge classifier file (format {d.get('format')!r})")
+        if int(d.get("version", -1)) > VERSION:
+            raise ModelError(f"merge classifier version {d.get('version')} is newer than supported {VERSION}")
+        if tuple(d["features"]) != METRIC_NAMES:
+            raise ModelError(f"merge classifier features {d['features']} differ from {list(METRIC_NAMES)}")
+        t = d["tree"]
+        return cls([int(v) for v in t["feature"]], [float(v) for v in t["threshold"]],
+                   [int(v) for v in t["left"]], [int(v) for v in t["right"]],
+                   [float(v) for v in t["p_success"]], float(d["accept_threshold"]), METRIC_NAMES,
+                   d.get("cv", {}), d.get("params", {}), d.get("training_set", {}), d.get("provenance", {}),
+                   int(d["version"]))
+
+    def save(self, path: str | Path) -> None:
+        Path(path).write_text(json.dumps(self.to_dict(), indent=1))
+
+    @classmethod
+    def load(cls, path: str | Path) -> "MergeClassifier":
+        try:
+            return cls.from_dict(json.loads(Path(path).read_text()))
+        except (KeyError, ValueError, TypeError) as exc:
+            raise ModelError(f"{path}: malformed merge classifier ({exc})") from exc
+
+
+def load_default() -> MergeClassifier:
+    """The classifier shipped in ``worker/merge_classifier.json``."""
+    return MergeClassifier.load(DEFAULT_PATH)
+
+
+def _from_sklearn(tree, accept_threshold: float) -> MergeClassifier:
+    t = tree.tree_
+    values = t.value[:, 0, :]
+    classes = list(tree.classes_)
+    pos = classes.index(1) if 1 in classes else None
+    # sklearn stores (weighted) class fractions; recompute unweighted leaf shares is not possible
+    # after class weighting, so p_success is the weighted share, which the threshold was tuned on.
+    share = values[:, pos] / np.maximum(values.sum(axis=1), 1e-12) if pos is not None else np.zeros(len(values))
+    return MergeClassifier([int(f) if f >= 0 else -1 for f in t.feature], [float(v) for v in t.threshold],
+                           [int(v) for v in t.children_left], [int(v) for v in t.children_right],
+                           [float(v) for v in share], accept_threshold)
+
+
+def _rates(y: np.ndarray, pred: np.ndarray) -> tuple[float, float, float]:
+    acc = float((pred == y).mean())
+    neg = y == 0
+    fpr = float(pred[neg].mean()) if neg.any() else 0.0
+    pos = y == 1
+    tpr = float(pred[pos].mean()) if pos.any() else 0.0
+    return acc, fpr, tpr
+
+
+def train(x: np.ndarray, y: np.ndarray, *, max_fpr: float = 0.03, folds: int = 5, seed: int = 0,
+          depths: tuple[int, ...] = (2, 3, 4, 5, 6, 8), leaves: tuple[int, ...] = (2, 5, 10, 20),
+          neg_weights: tuple[float, ...] = (1.0, 2.0, 4.0),
+          thresholds: tuple[float, ...] = (0.5, 0.6, 0.7, 0.8, 0.9, 0.95),
+          provenance: dict | None = None) -> MergeClassifier:
+    """Train the merge classifier on metric rows ``x`` (N×7) and labels ``y`` (1 = successful merge).
+
+    Model selection by stratified ``folds``-fold cross-validation: among the settings whose
+    cross-validated false-positive rate is ≤ ``max_fpr`` the most accurate wins (ties: the
+    shallower tree); if none qualifies, the lowest false-positive rate wins. The final tree is
+    refitted on all the data.
+    """
+    from sklearn.model_selection import StratifiedKFold
+    from sklearn.tree import DecisionTreeClassifier
+
+    x = _fill(x)
+    y = np.asarray(y, dtype=int)
+    if len(np.unique(y)) < 2:
+        raise ValueError("training a merge classifier needs both successful and failed merges")
+    k = max(2, min(folds, int(np.bincount(y).min())))
+    splits = list(StratifiedKFold(k, shuffle=True, random_state=seed).split(x, y))
+    best = None
+    for depth in depths:
+        for leaf in leaves:
+            for w in neg_weights:
+                probs = np.zeros(len(y))
+                for tr, te in splits:
+                    clf = DecisionTreeClassifier(criterion="entropy", max_depth=depth, min_samples_leaf=leaf,
+                                                 class_weight={0: w, 1: 1.0}, random_state=seed).fit(x[tr], y[tr])
+                    probs[te] = _from_sklearn(clf, 0.5).probability(x[te])
+                for th in thresholds:
+                    acc, fpr, tpr = _rates(y, probs >= th)
+                    ok = fpr <= max_fpr
+                    key = (ok, acc if ok else -fpr, -depth, acc)
+                    if best is None or key > best[0]:
+                        best = (key, dict(max_depth=depth, min_samples_leaf=leaf, neg_weight=w, threshold=th),
+                                dict(accuracy=acc, fpr=fpr, tpr=tpr, folds=k))
+    assert best is not None
+    _, params, cv = best
+    clf = DecisionTreeClassifier(criterion="entropy", max_depth=params["max_depth"],
+                                 min_samples_leaf=params["min_samples_leaf"],
+                                 class_weight={0: params["neg_weight"], 1: 1.0}, random_state=seed).fit(x, y)
+    model = _from_sklearn(clf, params["threshold"])
+    train_acc, train_fpr, train_tpr = _rates(y, model.predict(x))
+    model.cv = {**cv, "n": int(len(y)), "n_success": int(y.sum()), "max_fpr": max_fpr,
+                "train_accuracy": train_acc, "train_fpr": train_fpr}
+    model.params = {**params, "criterion": "entropy"}
+    model.training_set = {"features": list(METRIC_NAMES), "x": x.tolist(), "y": y.tolist()}
+    model.provenance = {"trained_at": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
+                        **(provenance or {})}
+    log.info("merge classifier: cv accuracy %.3f, fpr %.3f (%d pairs, depth %d)", cv["accuracy"], cv["fpr"],
+             len(y), model.depth)
+    return model
+
+
+def retrain(base: MergeClassifier | None, x_new: np.ndarray, y_new: np.ndarray, **kwargs: object) -> MergeClassifier:
+    """Retrain from researcher verdicts: the new pairs plus ``base``'s training set, if any."""
+    x_new = np.asarray(x_new, dtype=np.float64).reshape(-1, len(METRIC_NAMES))
+    y_new = np.asarray(y_new, dtype=int)
+    if base is not None and base.training_set.get("x"):
+        x_new = np.vstack([np.asarray(base.training_set["x"]), x_new])
+        y_new = np.concatenate([np.asarray(base.training_set["y"], dtype=int), y_new])
+    return train(x_new, y_new, **kwargs)  # type: ignore[arg-type]

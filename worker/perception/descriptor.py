@@ -1,0 +1,83 @@
+"""A cheap global descriptor of a segmented view, for the recognition shortlist.
+
+Three parts, each invariant to the cloud's frame:
+
+- colour: a 2-D histogram of chromaticity ``(r, g) / (r + g + b)`` (8×8 bins, insensitive to
+  brightness changes) and an 8-bin histogram of brightness ``(r + g + b) / 3``;
+- shape: the D2 shape distribution (histogram of distances between random point pairs, 16 bins
+  up to 0.4 m);
+- size: the view's diameter.
+
+:func:`descriptor_distance` combines Hellinger distances of the histograms with the absolute log
+ratio of the diameters.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .cloud import Cloud
+from .metrics import diameter
+
+CHROMA_BINS = 8
+BRIGHT_BINS = 8
+D2_BINS = 16
+D2_MAX_M = 0.4
+D2_PAIRS = 4000
+WEIGHTS = {"chroma": 1.0, "bright": 0.3, "d2": 1.0, "size": 0.5}
+
+
+@dataclass(frozen=True)
+class Descriptor:
+    chroma: np.ndarray
+    bright: np.ndarray
+    d2: np.ndarray
+    diameter: float
+
+    def to_dict(self) -> dict:
+        return {"chroma": self.chroma.tolist(), "bright": self.bright.tolist(), "d2": self.d2.tolist(),
+                "diameter": self.diameter}
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "Descriptor":
+        return cls(np.asarray(d["chroma"]), np.asarray(d["bright"]), np.asarray(d["d2"]), float(d["diameter"]))
+
+
+def _norm(h: np.ndarray) -> np.ndarray:
+    s = h.sum()
+    return h / s if s > 0 else np.full_like(h, 1.0 / h.size, dtype=np.float64)
+
+
+def describe(cloud: Cloud, seed: int = 0) -> Descriptor:
+    """The descriptor of one (downsampled) view."""
+    pts = cloud.points
+    if cloud.colors is not None:
+        c = cloud.colors
+        s = c.sum(axis=1)
+        ok = s > 0.05
+        chroma = c[ok, :2] / s[ok, None]
+        ch, _, _ = np.histogram2d(chroma[:, 0], chroma[:, 1], bins=CHROMA_BINS, range=[[0, 1], [0, 1]])
+        br, _ = np.histogram(s / 3.0, bins=BRIGHT_BINS, range=(0, 1))
+        ch, br = _norm(ch.ravel()), _norm(br.astype(np.float64))
+    else:
+        ch = np.full(CHROMA_BINS * CHROMA_BINS, 1.0 / CHROMA_BINS ** 2)
+        br = np.full(BRIGHT_BINS, 1.0 / BRIGHT_BINS)
+    rng = np.random.default_rng(seed)
+    i = rng.integers(0, len(pts), D2_PAIRS)
+    j = rng.integers(0, len(pts), D2_PAIRS)
+    d = np.linalg.norm(pts[i] - pts[j], axis=1)
+    d2, _ = np.histogram(np.minimum(d, D2_MAX_M - 1e-9), bins=D2_BINS, range=(0, D2_MAX_M))
+    return Descriptor(ch, br, _norm(d2.astype(np.float64)), diameter(pts))
+
+
+def _hellinger(a: np.ndarray, b: np.ndarray) -> float:
+    return float(np.sqrt(max(0.0, 1.0 - np.sqrt(a * b).sum())))
+
+
+def descriptor_distance(a: Descriptor, b: Descriptor) -> float:
+    """Weighted sum of histogram Hellinger distances and the log diameter ratio (0 = identical)."""
+    size = abs(np.log(max(a.diameter, 1e-4) / max(b.diameter, 1e-4)))
+    return (WEIGHTS["chroma"] * _hellinger(a.chroma, b.chroma) + WEIGHTS["bright"] * _hellinger(a.bright, b.bright)
+            + WEIGHTS["d2"] * _hellinger(a.d2, b.d2) + WEIGHTS["size"] * float(size))
