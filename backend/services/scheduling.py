@@ -147,8 +147,8 @@ def cancel_appointment(db: Session, appointment: Appointment) -> None:
     appointment.status = AppointmentStatus.cancelled
     appointment.slot_claim = None
     slot = appointment.slot
-    if slot.on_the_fly:
-        db.delete(slot)
+    if slot.on_the_fly:  # an on-the-fly slot exists only for this appointment: close it, keep the record
+        slot.end = max(slot.start, utcnow())
     entry = db.scalar(select(QueueEntry).where(QueueEntry.appointment_id == appointment.id))
     if entry is not None and entry.status == QueueStatus.ready:
         entry.status = QueueStatus.left
