@@ -34,6 +34,8 @@ _PLY_TYPES = {"char": "i1", "int8": "i1", "uchar": "u1", "uint8": "u1", "short":
 
 
 def sniff_format(data: bytes, filename: str | None = None) -> str:
+    if not data:
+        raise CloudFormatError("the cloud file is empty")
     head = data[:64].lstrip()
     if head.startswith(b"ply"):
         return "ply"
@@ -46,8 +48,6 @@ def sniff_format(data: bytes, filename: str | None = None) -> str:
 
 def read_cloud(data: bytes, filename: str | None = None) -> Cloud:
     """Parse PCD or PLY bytes; NaN points (organised clouds) are dropped."""
-    if not data:
-        raise CloudFormatError("the cloud file is empty")
     fmt = sniff_format(data, filename)
     cloud = _read_pcd(data) if fmt == "pcd" else _read_ply(data)
     finite = np.isfinite(cloud.points).all(axis=1)
