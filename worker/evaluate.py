@@ -19,7 +19,7 @@ from .perception.builder import BuildConfig, ViewItem, build_models
 from .perception.classifier import MergeClassifier
 from .perception.cloud import Cloud, validate
 from .perception.errors import CloudError
-from .perception.recognition import DEFAULT_MIN_SCORE, DEFAULT_SHORTLIST, UNKNOWN, build_index, recognize
+from .perception.recognition import DEFAULT_MIN_SCORE, DEFAULT_RANSAC_ITERATIONS, DEFAULT_SHORTLIST, UNKNOWN, build_index, recognize
 
 log = logging.getLogger(__name__)
 
@@ -34,6 +34,7 @@ class EvalConfig:
     shortlist: int = DEFAULT_SHORTLIST
     min_score: float = DEFAULT_MIN_SCORE
     voxel: float = 0.004
+    ransac_iterations: int = DEFAULT_RANSAC_ITERATIONS
     max_queries: int | None = None  # per iteration, a random subset of the test views (for slow baselines)
 
 
@@ -85,7 +86,8 @@ def evaluate(items: list[tuple[str, str, Cloud]], config: EvalConfig | None = No
         for i in tqdm(test, desc=f"recognise {it + 1}/{cfg.iterations}", unit="view", leave=False, disable=not progress):
             vid, lab, c = clean[i]
             r = recognize(c, index, alpha=cfg.alpha, shortlist_size=0 if cfg.baseline else cfg.shortlist,
-                          min_score=cfg.min_score, seed=cfg.seed, validated=True)
+                          min_score=cfg.min_score, seed=cfg.seed, validated=True,
+                          ransac_iterations=cfg.ransac_iterations)
             latencies.append(r.seconds * 1000)
             it_conf[pos[lab], pos[r.label]] += 1
             correct += r.label == lab

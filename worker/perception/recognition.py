@@ -39,6 +39,7 @@ D_SCALE = 5.0  # norm(d_err) reaches 1 at 5 v
 C_SCALE = 0.3  # norm(c_err) reaches 1 at an RGB distance of 0.3
 DEFAULT_MIN_SCORE = 0.35
 DEFAULT_SHORTLIST = 5
+DEFAULT_RANSAC_ITERATIONS = 5000
 
 
 @dataclass
@@ -123,10 +124,10 @@ def shortlist(query: Descriptor, index: ModelIndex, k: int) -> list[tuple[float,
 
 
 def score_candidate(query: Prepared, im: IndexedModel, alpha: float, seed: int = 0,
-                    method: str = "ransac") -> Candidate:
+                    method: str = "ransac", ransac_iterations: int = DEFAULT_RANSAC_ITERATIONS) -> Candidate:
     """Register the query onto one model and score it by eq. 8."""
     v = query.voxel
-    r = register(query, im.prepared, method=method, seed=seed)
+    r = register(query, im.prepared, method=method, seed=seed, max_iterations=ransac_iterations)
     q = query.cloud.transformed(r.transformation)
     dist, idx = im.tree.query(q.points, k=1)
     d_err = float(dist.mean())
@@ -141,7 +142,8 @@ def score_candidate(query: Prepared, im: IndexedModel, alpha: float, seed: int =
 
 def recognize(cloud: Cloud, index: ModelIndex, *, alpha: float = 0.5, shortlist_size: int = DEFAULT_SHORTLIST,
               min_score: float = DEFAULT_MIN_SCORE, viewpoint: np.ndarray | None = None, seed: int = 0,
-              method: str = "ransac", validated: bool = False) -> Recognition:
+              method: str = "ransac", validated: bool = False,
+              ransac_iterations: int = DEFAULT_RANSAC_ITERATIONS) -> Recognition:
     """Recognise one segmented cloud; ``shortlist_size`` ≤ 0 registers against every model."""
     t0 = time.perf_counter()
     if not validated:
@@ -152,7 +154,7 @@ def recognize(cloud: Cloud, index: ModelIndex, *, alpha: float = 0.5, shortlist_
     short = shortlist(describe(q.cloud), index, shortlist_size)
     cands = []
     for dist, im in short:
-        c = score_candidate(q, im, alpha, seed, method)
+        c = score_candidate(q, im, alpha, seed, method, ransac_iterations)
         c.shortlist_distance = float(dist)
         cands.append(c)
     cands.sort(key=lambda c: c.s_err)

@@ -10,7 +10,8 @@ parameter                          value   role
 RANSAC correspondence distance     1.5 v   inlier bound while sampling
 RANSAC edge-length checker         0.9     prunes correspondence triples early
 FGR maximum correspondence         1.5 v
-ICP maximum correspondence         1.5 v   final refinement
+coarse ICP maximum correspondence  3 v     point-to-plane, widens the basin
+ICP maximum correspondence         1.5 v   final (coloured) refinement
 =================================  ======  =====================================
 """
 
@@ -30,6 +31,7 @@ reg = o3d.pipelines.registration
 RANSAC_DISTANCE_FACTOR = 1.5
 FGR_DISTANCE_FACTOR = 1.5
 ICP_DISTANCE_FACTOR = 1.5
+COARSE_ICP_DISTANCE_FACTOR = 3.0
 RANSAC_MAX_ITERATIONS = 20_000
 RANSAC_CONFIDENCE = 0.999
 
@@ -78,10 +80,22 @@ def _global(target: Prepared, base: Prepared, method: str, max_iterations: int, 
 
 
 def refine(target: Prepared, base: Prepared, init: np.ndarray, max_iteration: int = 30,
-           use_color: bool = True) -> Registration:
-    """ICP refinement from ``init``: coloured ICP if both clouds have colour, else point-to-plane."""
+           use_color: bool = True, coarse: bool = False) -> Registration:
+    """ICP refinement from ``init``: coloured ICP if both clouds have colour, else point-to-plane.
+
+    With ``coarse`` a point-to-plane pass with a ``3 v`` correspondence bound runs first, widening
+    the basin of convergence of the final ``1.5 v`` pass.
+    """
     d = ICP_DISTANCE_FACTOR * base.voxel
     crit = reg.ICPConvergenceCriteria(relative_fitness=1e-6, relative_rmse=1e-6, max_iteration=max_iteration)
+    colored = use_color and target.pcd.has_colors() and base.pcd.has_colors()
+    if coarse and colored:
+        try:
+            init = reg.registration_colored_icp(target.pcd, base.pcd, COARSE_ICP_DISTANCE_FACTOR * base.voxel, init,
+                                                reg.TransformationEstimationForColoredICP(lambda_geometric=0.968),
+                                                reg.ICPConvergenceCriteria(1e-6, 1e-6, 15)).transformation
+        except RuntimeError:
+            pass
     colored = use_color and target.pcd.has_colors() and base.pcd.has_colors()
     try:
         if colored:

@@ -1,0 +1,99 @@
+"""Algorithm 1: graph of accepted merges, transforms kept, new data merging into existing models."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from worker.perception.builder import BuildConfig, ViewItem, build_models
+from worker.perception.classifier import MergeClassifier
+from worker.perception.cloud import Cloud
+from worker.perception.grasps import Grasp, pose_matrix
+from worker.perception.io import read_cloud
+from worker.perception.store import model_from_bytes, model_to_bytes
+
+ACCEPT_ALL = MergeClassifier([-1], [0.0], [-1], [-1], [1.0], 0.5)
+REJECT_ALL = MergeClassifier([-1], [0.0], [-1], [-1], [0.0], 0.5)
+
+
+def _turn(deg: float, shift: tuple[float, float, float]) -> np.ndarray:
+    a = np.radians(deg)
+    return pose_matrix(shift, [0, np.sin(a / 2), 0, np.cos(a / 2)])
+
+
+@pytest.fixture
+def views(realdata):
+    cloud = read_cloud(realdata / "mosd_dev" / "clouds" / "cookie_tin_00.pcd")
+    # three overlapping crops of one real view, each moved into its own frame
+    x = cloud.points[:, 0]
+    lo, hi = np.percentile(x, [0, 100])
+    crops = [cloud.select(x < lo + 0.75 * (hi - lo)), cloud.select(x > lo + 0.25 * (hi - lo)),
+             cloud.select((x > lo + 0.1 * (hi - lo)) & (x < lo + 0.9 * (hi - lo)))]
+    moves = [np.eye(4), _turn(40, (0.1, 0, 0.05)), _turn(-30, (-0.05, 0.02, 0))]
+    out = []
+    for k, (c, m) in enumerate(zip(crops, moves)):
+        grasp = Grasp(m @ pose_matrix([0.0, 0.1, 0.7], [0, 0, 0, 1]), 2, 1 + (k == 1), f"g{k}")
+        out.append(ViewItem(c.transformed(m), "cookie_tin", (grasp,), f"v{k}", viewpoint=m[:3, 3]))
+    return out, moves
+
+
+def test_accepted_merges_collapse_into_one_model_with_every_transform(views):
+    items, moves = views
+    report = build_models(items, ACCEPT_ALL, BuildConfig())
+    assert len(report.models) == 1 and report.merges == 2
+    model = report.models[0]
+    assert sorted(model.view_ids) == ["v0", "v1", "v2"]
+    # every view's transform maps its frame into the model frame: the same physical point agrees
+    probe = np.array([0.0, 0.1, 0.7, 1.0])
+    placed = [v.transform @ moves[int(v.view_id[1])] @ probe for v in model.views]
+    for p in placed[1:]:
+        assert np.linalg.norm(p[:3] - placed[0][:3]) < 0.01
+    # grasps were recorded at the same physical pose in each view: they coincide in the model frame
+    pos = np.array([g.pose[:3, 3] for g in model.grasps])
+    assert np.linalg.norm(pos - pos[0], axis=1).max() < 0.01
+    assert {g.source_view for g in model.grasps} == {"v0", "v1", "v2"}
+
+
+def test_rejected_merges_keep_one_model_per_view(views):
+    items, _ = views
+    report = build_models(items, REJECT_ALL, BuildConfig())
+    assert len(report.models) == 3 and report.merges == 0 and report.pairs_tested == 3
+
+
+def test_new_views_merge_into_existing_models(views):
+    items, _ = views
+    first = build_models(items[:2], ACCEPT_ALL, BuildConfig())
+    assert len(first.models) == 1
+    second = build_models(items[2:], ACCEPT_ALL, BuildConfig(), existing=first.models)
+    assert len(second.models) == 1
+    assert sorted(second.models[0].view_ids) == ["v0", "v1", "v2"]
+    assert second.models[0].model_id == first.models[0].model_id
+
+
+def test_unusable_views_are_skipped_and_reported(views):
+    items, _ = views
+    bad = [ViewItem(Cloud(np.zeros((0, 3))), "cookie_tin", (), "empty"),
+           ViewItem(Cloud(items[0].cloud.points * 1000, items[0].cloud.colors), "mug", (), "millimetres"),
+           ViewItem(Cloud(items[0].cloud.points), "mug", (), "greyscale")]
+    report = build_models(items + bad, REJECT_ALL, BuildConfig())
+    assert {v for v, _ in report.skipped} == {"empty", "millimetres", "greyscale"}
+    reasons = dict(report.skipped)
+    assert "empty" in reasons["empty"] and "scale" in reasons["millimetres"] and "colour" in reasons["greyscale"]
+    assert {m.label for m in report.models} == {"cookie_tin"}
+
+
+def test_baseline_keeps_every_view(views):
+    items, _ = views
+    report = build_models(items, None, BuildConfig(merge=False))
+    assert len(report.models) == 3 and report.pairs_tested == 0
+
+
+def test_model_blob_round_trip(views):
+    items, _ = views
+    model = build_models(items, ACCEPT_ALL, BuildConfig()).models[0]
+    back = model_from_bytes(model_to_bytes(model))
+    assert back.model_id == model.model_id and back.view_ids == model.view_ids
+    np.testing.assert_allclose(back.cloud.points, model.cloud.points, atol=1e-6)
+    np.testing.assert_allclose(back.views[1].transform, model.views[1].transform)
+    assert [g.successes for g in back.grasps] == [g.successes for g in model.grasps]
+    assert back.views[0].descriptor is not None

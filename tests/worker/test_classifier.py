@@ -1,0 +1,66 @@
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from worker.perception.classifier import DEFAULT_PATH, MergeClassifier, load_default, retrain, train
+from worker.perception.errors import ModelError
+from worker.perception.metrics import MergeMetrics
+
+
+def _data(rng, n=300):
+    # successful merges: high overlap, small distance error; failures: the opposite, with overlap
+    y = rng.random(n) < 0.4
+    overlap = np.where(y, rng.uniform(0.6, 1.0, n), rng.uniform(0.0, 0.7, n))
+    d_err = np.where(y, rng.uniform(0.001, 0.004, n), rng.uniform(0.003, 0.03, n))
+    rest = rng.random((n, 5))
+    return np.c_[overlap, d_err, rest], y.astype(int)
+
+
+def test_train_bounds_false_positives_and_round_trips(rng, tmp_path):
+    x, y = _data(rng)
+    clf = train(x, y, max_fpr=0.03)
+    assert clf.cv["fpr"] <= 0.03
+    assert clf.cv["accuracy"] > 0.9
+    assert clf.params["criterion"] == "entropy"
+    path = tmp_path / "clf.json"
+    clf.save(path)
+    back = MergeClassifier.load(path)
+    np.testing.assert_array_equal(back.predict(x), clf.predict(x))
+    doc = json.loads(path.read_text())
+    assert doc["version"] == 1 and len(doc["training_set"]["y"]) == len(y)
+    good = MergeMetrics(0.95, 0.002, 0.1, 0.0, 0.0, 10, 0.001)
+    bad = MergeMetrics(0.1, 0.02, 0.5, 0.3, 0.1, 300, 0.05)
+    assert clf.accepts(good) and not clf.accepts(bad)
+
+
+def test_retrain_keeps_the_old_training_set(rng):
+    x, y = _data(rng, 200)
+    base = train(x, y)
+    x2, y2 = _data(rng, 50)
+    again = retrain(base, x2, y2)
+    assert again.cv["n"] == 250
+
+
+def test_single_class_is_refused(rng):
+    with pytest.raises(ValueError, match="both"):
+        train(rng.random((20, 7)), np.ones(20, int))
+
+
+def test_wrong_file_is_refused(tmp_path):
+    p = tmp_path / "x.json"
+    p.write_text(json.dumps({"format": "something else"}))
+    with pytest.raises(ModelError):
+        MergeClassifier.load(p)
+
+
+def test_default_classifier_ships_with_its_figures():
+    assert DEFAULT_PATH.exists()
+    clf = load_default()
+    for key in ("accuracy", "fpr", "n", "folds"):
+        assert key in clf.cv
+    assert clf.training_set["x"] and len(clf.training_set["x"]) == clf.cv["n"]
+    assert clf.depth >= 1
+    assert "rendered" in clf.provenance["source"]

@@ -1,0 +1,52 @@
+"""Pairwise registration on real sensor pairs."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from worker.perception.io import read_cloud
+from worker.perception.preprocess import prepare
+from worker.perception.registration import register
+
+
+def _rotation(rng: np.random.Generator, angle: float) -> np.ndarray:
+    axis = rng.normal(size=3)
+    axis /= np.linalg.norm(axis)
+    k = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
+    t = np.eye(4)
+    t[:3, :3] = np.eye(3) + np.sin(angle) * k + (1 - np.cos(angle)) * k @ k
+    return t
+
+
+def test_bunny_scans_register(realdata):
+    # bun4 is the same bunny scanned from a view ~35 degrees around the vertical axis from bun0
+    base = prepare(read_cloud(realdata / "bun0.pcd"), 0.004, outliers=False)
+    target = prepare(read_cloud(realdata / "bun4.pcd"), 0.004, outliers=False)
+    r = register(target, base)
+    assert r.fitness > 0.8
+    assert r.inlier_rmse < 0.0035  # metres, at a 6 mm correspondence bound
+    angle = np.degrees(np.arccos((np.trace(r.transformation[:3, :3]) - 1) / 2))
+    assert 25 < angle < 45
+
+
+def test_indoor_fragments_register(realdata):
+    base = prepare(read_cloud(realdata / "cloud_bin_0.pcd"), 0.05)
+    target = prepare(read_cloud(realdata / "cloud_bin_1.pcd"), 0.05)
+    r = register(target, base)
+    assert r.fitness > 0.6
+    assert r.inlier_rmse < 0.04
+
+
+def test_known_transform_is_recovered(realdata, rng):
+    """A real Kinect view moved by a known rigid transform is put back (coloured ICP)."""
+    cloud = read_cloud(realdata / "mosd_dev" / "clouds" / "cookie_tin_00.pcd")
+    truth = _rotation(rng, np.radians(70))
+    truth[:3, 3] = [0.3, -0.2, 0.1]
+    base = prepare(cloud, 0.004)
+    target = prepare(cloud.transformed(np.linalg.inv(truth)), 0.004, viewpoint=np.linalg.inv(truth)[:3, 3])
+    r = register(target, base)
+    err = np.linalg.norm(target.cloud.transformed(r.transformation).points
+                         - target.cloud.transformed(truth).points, axis=1).mean()
+    assert err < 0.004
+    assert r.method == "ransac+colored_icp"
