@@ -41,6 +41,7 @@ class TopicNames:
     pose_goal: str = "/{side}_arm_pose_goal"
     gripper_command: str = "/{side}_gripper_controller/command"
     pressure: str = "/pressure/{side}_gripper_motor"
+    gripper_state: str = "/{side}_gripper_controller/state"
     head_command: str = "/head_traj_controller/command"
     goal_status: str = "/crowdgrasp/goal_status"
     grasp_events: str = "/crowdgrasp/grasp_events"
@@ -64,9 +65,11 @@ class BridgeConfig:
     host: str = "127.0.0.1"
     kind: str = "sim"
     upstream_url: str | None = None  # kind "ros": the robot's own rosbridge_server
+    upstream_secret: str | None = None  # if that rosbridge runs rosauth: the proxy authenticates with it
+    upstream_robot_id: str | None = None  # dest robot id for that MAC (default: robot_id)
     backend_url: str | None = None  # None: records are spooled but not posted
     robot_token: str | None = None
-    spool_dir: Path = field(default_factory=lambda: Path("var/grasp-spool"))
+    spool_dir: Path = field(default_factory=lambda: Path("var/grasp-spool"))  # also holds the table state
     clock_skew_s: float = 30.0
     topics: TopicNames = field(default_factory=TopicNames)
     # simulation

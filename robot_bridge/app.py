@@ -1,0 +1,147 @@
+"""Assembles a bridge from its configuration: protocol server, robot kind, recorder, uploader."""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import logging
+from collections.abc import Callable
+from typing import Any
+
+from robot_bridge.config import BridgeConfig
+from robot_bridge.connection import ClientConnection
+from robot_bridge.graph import LocalGraph, ServiceFailure
+from robot_bridge.recorder import GraspRecorder, GraspSource
+from robot_bridge.server import OpHandler, RosbridgeServer
+from robot_bridge.uploader import GraspUploader
+
+log = logging.getLogger(__name__)
+
+
+class Bridge:
+    """One running bridge. ``await start()`` returns the bound port; ``await stop()`` undoes it."""
+
+    def __init__(self, config: BridgeConfig) -> None:
+        if config.kind not in ("sim", "ros"):
+            raise ValueError(f"unknown robot kind {config.kind!r}")
+        if config.kind == "ros" and not config.upstream_url:
+            raise ValueError("kind 'ros' needs upstream_url (the robot's rosbridge_server)")
+        self.config = config
+        self.graph = LocalGraph()
+        self.server: RosbridgeServer | None = None
+        self.uploader: GraspUploader | None = None
+        self.recorder: GraspRecorder | None = None
+        self.world: Any = None
+        self.renderer: Any = None
+        self.robot: Any = None
+        self.proxy: Any = None
+        self.port: int | None = None
+
+    async def start(self) -> int:
+        config = self.config
+        loop = asyncio.get_running_loop()
+        handler: OpHandler
+        source: GraspSource
+        if config.kind == "sim":
+            source = await self._start_sim(loop)
+            handler = self.graph
+        else:
+            from robot_bridge.proxy import RosGraspSource, UpstreamLink, UpstreamProxy
+
+            link = UpstreamLink(config.upstream_url or "", secret=config.upstream_secret,
+                                robot_id=config.upstream_robot_id or config.robot_id)
+            link.start()
+            self.proxy = UpstreamProxy(link, self.graph)
+            source = RosGraspSource(link, config.topics)
+            await source.start()
+            handler = self.proxy
+        self.uploader = GraspUploader(config.spool_dir, config.backend_url, config.robot_token, config.upload_retry_initial_s,
+                                      config.upload_retry_max_s, config.upload_timeout_s)
+        self.uploader.start()
+        from robot_bridge.sim.scene import section_at, table_sections
+
+        self.graph.add_topic(config.topics.grasp_events, "std_msgs/String", robot_publishes=True)
+        self.graph.add_topic(config.topics.highlighted_section, "std_msgs/Int32", robot_publishes=True, latch=True)
+        self.recorder = GraspRecorder(source, self.uploader, section_at, len(table_sections()), seed=config.seed,
+                                      on_event=self._publish_event)
+        self._add_recorder_services(self.recorder)
+        self.recorder.start()
+        self.server = RosbridgeServer(handler, config.robot_id, config.secret, config.clock_skew_s, config.default_queue_length,
+                                      config.max_message_bytes, config.send_timeout_s)
+        self.port = await self.server.start(config.host, config.port)
+        return self.port
+
+    async def _start_sim(self, loop: asyncio.AbstractEventLoop) -> GraspSource:
+        from robot_bridge.sim.physics import SimWorld
+        from robot_bridge.sim.render import Renderer
+        from robot_bridge.sim.robot import SimRobot
+
+        config = self.config
+        object_dirs = [config.objects_dir / name for name in config.object_names]
+        missing = [str(d) for d in object_dirs if not (d / "collision.obj").exists()]
+        if missing:
+            raise FileNotFoundError(f"object meshes not found: {', '.join(missing)} (set CROWDGRASP_OBJECTS_DIR)")
+        # loading meshes and settling the table takes seconds: keep the event loop free meanwhile
+        self.world = await asyncio.to_thread(
+            SimWorld, object_dirs, config.physics_hz, config.joint_state_hz, config.seed,
+            config.spool_dir / "table-state.json", config.realtime)
+        self.renderer = await asyncio.to_thread(Renderer, self.world.spec)
+        self.robot = SimRobot(config, self.world, self.renderer, self.graph)
+        self.robot.start(loop)
+        self.world.start()
+        return self.robot
+
+    def _publish_event(self, event: dict[str, Any]) -> None:
+        log.info("grasp event: %s", event)
+        self.graph.publish(self.config.topics.grasp_events, {"data": json.dumps(event)})
+        if event.get("type") in ("labelled", "placed"):
+            section = event.get("highlighted_section") if event["type"] == "labelled" else 0
+            self.graph.publish(self.config.topics.highlighted_section, {"data": section or 0})
+
+    def _add_recorder_services(self, recorder: GraspRecorder) -> None:
+        async def label(args: dict[str, Any], client: ClientConnection) -> dict[str, Any]:
+            text = args.get("label")
+            if not isinstance(text, str):
+                raise ServiceFailure("'label' must be a string")
+            grasp_id = args.get("grasp_id") or None
+            try:
+                result = await recorder.label(text, grasp_id if isinstance(grasp_id, str) else None)
+            except ValueError as exc:
+                raise ServiceFailure(str(exc)) from exc
+            return {"success": True, "message": "labelled", **result}
+
+        async def state(args: dict[str, Any], client: ClientConnection) -> dict[str, Any]:
+            return {"state": json.dumps(recorder.state())}
+
+        topics = self.config.topics
+        self.graph.add_service(topics.label_service, "crowdgrasp/LabelGrasp", label, request_fields=("label", "grasp_id"))
+        self.graph.add_service(topics.state_service, "crowdgrasp/GetState", state, control_only=False)
+
+    async def stop(self) -> None:
+        if self.server is not None:
+            await self.server.close()
+        if self.recorder is not None:
+            await self.recorder.stop()
+        if self.uploader is not None:
+            await self.uploader.stop()
+        if self.robot is not None:
+            await self.robot.stop()
+        if self.proxy is not None:
+            await self.proxy.close()
+        if self.world is not None:
+            await asyncio.to_thread(self.world.stop)
+        if self.renderer is not None:
+            await asyncio.to_thread(self.renderer.close)
+
+
+async def run_bridge(config: BridgeConfig, stop: asyncio.Event, on_ready: Callable[[int], None] | None = None) -> None:
+    """Run a bridge until ``stop`` is set; ``on_ready(port)`` is called once it listens."""
+    bridge = Bridge(config)
+    try:
+        port = await bridge.start()
+        log.info("bridge for robot:%s (%s) ready on ws://%s:%d", config.robot_id, config.kind, config.host, port)
+        if on_ready is not None:
+            on_ready(port)
+        await stop.wait()
+    finally:
+        await bridge.stop()

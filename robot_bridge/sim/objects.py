@@ -1,0 +1,183 @@
+"""Household objects for the table: mass and inertia computed from each collision mesh.
+
+The scanned objects' URDFs carry a placeholder 0.1 kg; here each convex part of ``collision.obj``
+is split into tetrahedra about its centroid to get volume, centre of mass and inertia tensor, and a
+density gives the mass. A fresh URDF with those values (principal axes) is written next to a cache.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+from scipy.spatial import ConvexHull
+from scipy.spatial.transform import Rotation
+
+log = logging.getLogger(__name__)
+
+# Plausible bulk densities (kg/m^3) of the scanned objects' hulls; plastic fruit is hollow.
+DENSITIES = {"plastic_": 250.0, "marker": 700.0, "soap": 1000.0, "glue": 600.0, "suger": 600.0,
+             "remote": 600.0, "correction": 800.0, "cup": 150.0}
+DEFAULT_DENSITY = 500.0
+MASS_RANGE = (0.02, 0.6)  # kg; clamped so every object stays liftable by the 0.09 m gripper
+
+
+@dataclass(frozen=True)
+class MassProperties:
+    volume: float
+    mass: float
+    centre_of_mass: np.ndarray  # (3,) in the mesh frame
+    inertia: np.ndarray  # (3, 3) about the centre of mass
+    extent: np.ndarray  # (3,) bounding-box size
+
+
+@dataclass(frozen=True)
+class ObjectModel:
+    name: str
+    urdf_path: Path
+    mass: MassProperties
+
+
+def read_convex_parts(path: Path) -> list[np.ndarray]:
+    """Vertices of each ``o`` part of a (V-HACD style) collision OBJ."""
+    parts: list[list[list[float]]] = [[]]
+    for line in path.read_text().splitlines():
+        if line.startswith("o ") and parts[-1]:
+            parts.append([])
+        elif line.startswith("v "):
+            parts[-1].append([float(v) for v in line.split()[1:4]])
+    return [np.asarray(p) for p in parts if len(p) >= 4]
+
+
+def mass_properties(parts: list[np.ndarray], density: float) -> MassProperties:
+    """Volume, centre of mass and inertia of the union of convex parts (overlaps counted twice)."""
+    total_volume, first_moment = 0.0, np.zeros(3)
+    second = np.zeros((3, 3))  # integral of x x^T dV about the mesh origin
+    for vertices in parts:
+        hull = ConvexHull(vertices)
+        apex = vertices[hull.vertices].mean(axis=0)
+        for simplex in hull.simplices:
+            a, b, c = vertices[simplex]
+            tetra = np.stack([apex, a, b, c])
+            volume = abs(np.linalg.det(np.stack([a - apex, b - apex, c - apex]))) / 6.0
+            if volume <= 0:
+                continue
+            total_volume += volume
+            first_moment += volume * tetra.mean(axis=0)
+            # exact second moment of a tetrahedron: V/20 (sum x_i x_i^T + (sum x_i)(sum x_i)^T)
+            s = tetra.sum(axis=0)
+            second += volume / 20.0 * (tetra.T @ tetra + np.outer(s, s))
+    if total_volume <= 0:
+        raise ValueError("collision mesh has no volume")
+    com = first_moment / total_volume
+    covariance = second / total_volume - np.outer(com, com)
+    all_vertices = np.concatenate(parts)
+    mass = float(np.clip(density * total_volume, *MASS_RANGE))
+    inertia = mass * (np.trace(covariance) * np.eye(3) - covariance)
+    return MassProperties(total_volume, mass, com, inertia, np.ptp(all_vertices, axis=0))
+
+
+def density_for(name: str) -> float:
+    for key, density in DENSITIES.items():
+        if key in name:
+            return density
+    return DEFAULT_DENSITY
+
+
+def prepare_object(source_dir: Path, cache_dir: Path) -> ObjectModel:
+    """Compute mass properties and write ``<cache>/<name>.urdf`` pointing at the source meshes."""
+    name = source_dir.name
+    properties = mass_properties(read_convex_parts(source_dir / "collision.obj"), density_for(name))
+    eigenvalues, axes = np.linalg.eigh(properties.inertia)
+    if np.linalg.det(axes) < 0:
+        axes[:, 0] *= -1
+    rpy = Rotation.from_matrix(axes).as_euler("xyz")
+    com = properties.centre_of_mass
+    urdf = "\n".join([
+        '<?xml version="1.0"?>',
+        f'<robot name="{name}">',
+        '<link name="baseLink">',
+        '<contact><lateral_friction value="0.9"/><spinning_friction value="0.003"/><rolling_friction value="0.0001"/></contact>',
+        f'<inertial><origin xyz="{com[0]:.6f} {com[1]:.6f} {com[2]:.6f}" rpy="{rpy[0]:.6f} {rpy[1]:.6f} {rpy[2]:.6f}"/>',
+        f'<mass value="{properties.mass:.5f}"/>',
+        f'<inertia ixx="{max(eigenvalues[0], 1e-7):.4e}" ixy="0" ixz="0" iyy="{max(eigenvalues[1], 1e-7):.4e}" iyz="0" izz="{max(eigenvalues[2], 1e-7):.4e}"/></inertial>',
+        f'<visual><geometry><mesh filename="{_render_mesh(source_dir, cache_dir / name)}"/></geometry></visual>',
+        f'<collision><geometry><mesh filename="{(source_dir / "collision.obj").resolve()}"/></geometry></collision>',
+        "</link>",
+        "</robot>",
+    ])
+    cache_dir.mkdir(parents=True, exist_ok=True)
+    path = cache_dir / f"{name}.urdf"
+    path.write_text(urdf)
+    log.debug("%s: volume %.1f cm^3, mass %.3f kg", name, properties.volume * 1e6, properties.mass)
+    return ObjectModel(name=name, urdf_path=path, mass=properties)
+
+
+def _render_mesh(source_dir: Path, target_dir: Path, face_budget: int = 2500) -> Path:
+    """A light copy of the textured mesh, with its material and texture beside it."""
+    target_dir.mkdir(parents=True, exist_ok=True)
+    for extra in source_dir.iterdir():
+        if extra.suffix in (".mtl", ".png", ".jpg", ".jpeg") and not (target_dir / extra.name).exists():
+            (target_dir / extra.name).symlink_to(extra.resolve())
+    target = target_dir / "textured.obj"
+    for cells in (24, 16, 12):
+        if decimate_obj(source_dir / "textured.obj", target, cells) <= face_budget:
+            break
+    return target.resolve()
+
+
+def resting_orientations(extent: np.ndarray) -> list[tuple[float, float, float]]:
+    """Euler angles that lay an object on one of its broad faces (a stable pose to drop from)."""
+    options = [(0.0, 0.0, 0.0), (math.pi / 2, 0.0, 0.0), (0.0, math.pi / 2, 0.0)]
+    # an elongated object is never stood on its end: it would topple and roll off
+    if extent[2] > 2.0 * min(extent[0], extent[1]):
+        options = [options[1], options[2]]
+    return options
+
+
+def decimate_obj(source: Path, target: Path, cells_across: int = 24) -> int:
+    """Write a vertex-clustered copy of a textured OBJ; returns its face count.
+
+    The scans carry 10k-20k triangles each, which dominates TinyRenderer's frame time; clustering
+    vertices on a grid (keeping each corner's own texture coordinate) cuts that tenfold.
+    """
+    positions: list[list[float]] = []
+    header: list[str] = []
+    texcoords: list[str] = []
+    faces: list[list[tuple[int, str]]] = []
+    for line in source.read_text().splitlines():
+        if line.startswith("v "):
+            positions.append([float(v) for v in line.split()[1:4]])
+        elif line.startswith("vt "):
+            texcoords.append(line)
+        elif line.startswith("f "):
+            corners = []
+            for token in line.split()[1:]:
+                index, _, rest = token.partition("/")
+                corners.append((int(index) - 1, rest))
+            for k in range(1, len(corners) - 1):  # fan-triangulate polygons
+                faces.append([corners[0], corners[k], corners[k + 1]])
+        elif line.startswith(("mtllib", "usemtl")):
+            header.append(line)
+    vertices = np.asarray(positions)
+    cell = float(np.ptp(vertices, axis=0).max()) / cells_across
+    keys = np.floor((vertices - vertices.min(axis=0)) / cell).astype(np.int64)
+    _, cluster, counts = np.unique(keys, axis=0, return_inverse=True, return_counts=True)
+    cluster = cluster.reshape(-1)
+    centres = np.zeros((counts.size, 3))
+    np.add.at(centres, cluster, vertices)
+    centres /= counts[:, None]
+    kept = []
+    for face in faces:
+        ids = [int(cluster[v]) for v, _ in face]
+        if len(set(ids)) == 3:
+            kept.append(" ".join(f"{i + 1}/{rest}" if rest else f"{i + 1}" for i, (_, rest) in zip(ids, face)))
+    mtl_lines = [h for h in header if h.startswith("mtllib")][:1]
+    use_lines = [h for h in header if h.startswith("usemtl")][:1]
+    body = [*mtl_lines, *(f"v {x:.6f} {y:.6f} {z:.6f}" for x, y, z in centres), *texcoords, *use_lines,
+            *(f"f {face}" for face in kept)]
+    target.write_text("\n".join(body) + "\n")
+    return len(kept)

@@ -1,0 +1,183 @@
+"""The simulated PR2 end to end, driven by roslibpy: cameras, arm goals, a grasp, its label and placement."""
+
+from __future__ import annotations
+
+import base64
+import io
+import json
+import math
+import time
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pybullet as p
+import pytest
+import roslibpy
+from PIL import Image
+from websockets.sync.client import connect
+
+from bridge_fake_backend import TOKEN, FakeBackend
+from bridge_helpers import ROBOT_ID, SECRET, LoopThread, grant, recv_until, wait_for
+from robot_bridge.app import Bridge
+from robot_bridge.config import BridgeConfig
+from robot_bridge.pcd import read_pcd
+from robot_bridge.sim.scene import TABLE_TOP_Z, table_sections
+
+pytestmark = [pytest.mark.timeout(240), pytest.mark.slow]
+BASE_LINK_Z = 0.051
+
+
+class SimFixture:
+    def __init__(self, loop: LoopThread, bridge: Bridge, backend: FakeBackend) -> None:
+        self.loop, self.bridge, self.backend = loop, bridge, backend
+        self.url = f"ws://127.0.0.1:{bridge.port}"
+        self.world = bridge.world
+
+    def link_position(self, name: str) -> np.ndarray:
+        return np.asarray(self.world.latest.link_poses[self.world.scene.links[name]][0])
+
+
+@pytest.fixture(scope="module")
+def sim(tmp_path_factory: pytest.TempPathFactory) -> Iterator[SimFixture]:
+    backend = FakeBackend()
+    loop = LoopThread()
+    config = BridgeConfig(robot_id=ROBOT_ID, secret=SECRET, port=0, backend_url=backend.url, robot_token=TOKEN,
+                          spool_dir=tmp_path_factory.mktemp("spool"), seed=3, upload_retry_initial_s=0.1)
+    bridge = Bridge(config)
+    loop.run(bridge.start(), timeout=90)
+    yield SimFixture(loop, bridge, backend)
+    loop.run(bridge.stop(), timeout=30)
+    loop.close()
+    backend.close()
+
+
+@pytest.fixture()
+def ros(sim: SimFixture) -> Iterator[roslibpy.Ros]:
+    client = roslibpy.Ros(host="127.0.0.1", port=sim.bridge.port)
+    auth = grant("control")
+    client.authenticate(auth["mac"], auth["client"], auth["dest"], auth["rand"], auth["t"], auth["level"], auth["end"])
+    client.run(timeout=10)
+    yield client
+    client.close()
+    wait_for(lambda: sim.bridge.server is not None and sim.bridge.server.controller is None)
+
+
+def test_lists_topics_and_streams_camera_frames_only_while_watched(sim: SimFixture, ros: roslibpy.Ros) -> None:
+    topics = ros.get_topics()
+    for topic in ("/joint_states", "/tf", "/head_mount_kinect/rgb/image_raw/compressed", "/l_forearm_cam/image_raw/compressed",
+                  "/l_arm_pose_goal", "/r_gripper_controller/command", "/head_traj_controller/command", "/crowdgrasp/grasp_events"):
+        assert topic in topics
+    assert "/crowdgrasp/label_grasp" in ros.get_services()
+    frames: list[dict[str, Any]] = []
+    camera = roslibpy.Topic(ros, "/head_mount_kinect/rgb/image_raw/compressed", "sensor_msgs/CompressedImage")
+    camera.subscribe(frames.append)
+    assert wait_for(lambda: len(frames) >= 3, timeout=10)
+    image = Image.open(io.BytesIO(base64.b64decode(frames[-1]["data"])))
+    assert image.format == "JPEG" and image.size == (320, 240) and frames[-1]["format"] == "jpeg"
+    camera.unsubscribe()
+    assert wait_for(lambda: "head" not in sim.bridge.robot._streams, timeout=5)
+    count = len(frames)
+    time.sleep(0.5)
+    assert len(frames) <= count + 1
+
+
+def test_nan_and_unreachable_goals_get_status_errors(sim: SimFixture) -> None:
+    with connect(sim.url, open_timeout=5) as ws:
+        ws.send(json.dumps(grant("control")))
+        ws.send(json.dumps({"op": "advertise", "topic": "/l_arm_pose_goal", "type": "geometry_msgs/PoseStamped"}))
+        bad = [
+            ({"header": {"frame_id": "base_link"}, "pose": {"position": {"x": float("nan"), "y": 0, "z": 1},
+                                                            "orientation": {"x": 0, "y": 0, "z": 0, "w": 1}}}, "NaN"),
+            ({"header": {"frame_id": "base_link"}, "pose": {"position": {"x": 3.0, "y": 0, "z": 1},
+                                                            "orientation": {"x": 0, "y": 0, "z": 0, "w": 1}}}, "unreachable"),
+            ({"header": {"frame_id": "moon"}, "pose": {"position": {"x": 0.5, "y": 0, "z": 1},
+                                                       "orientation": {"x": 0, "y": 0, "z": 0, "w": 1}}}, "unknown frame"),
+            ({"pose": {"position": {"x": 0.5}}}, "PoseStamped"),
+        ]
+        for n, (msg, text) in enumerate(bad):
+            # json.dumps writes NaN, which is not JSON: that case must still be answered, not crash the server
+            ws.send(json.dumps({"op": "publish", "id": f"bad{n}", "topic": "/l_arm_pose_goal", "msg": msg}))
+            status = recv_until(ws, lambda m: m.get("op") == "status" and m.get("id") == f"bad{n}", timeout=10)
+            assert text in status["msg"], status
+        ws.send(json.dumps({"op": "subscribe", "id": "js", "topic": "/joint_states"}))
+        state = recv_until(ws, lambda m: m.get("topic") == "/joint_states", timeout=5)
+        assert "l_shoulder_pan_joint" in state["msg"]["name"] and "l_gripper_joint" in state["msg"]["name"]
+
+
+class Driver:
+    """Teleoperates the robot through roslibpy the way the UI does."""
+
+    def __init__(self, sim: SimFixture, ros: roslibpy.Ros, side: str) -> None:
+        self.sim, self.side = sim, side
+        self.goal = roslibpy.Topic(ros, f"/{side}_arm_pose_goal", "geometry_msgs/PoseStamped")
+        self.gripper = roslibpy.Topic(ros, f"/{side}_gripper_controller/command", "pr2_controllers_msgs/Pr2GripperCommand")
+
+    def move(self, x: float, y: float, z: float, yaw: float = 0.0, timeout: float = 12.0) -> None:
+        """Top-down pose of the tool frame, in base_link."""
+        q = p.getQuaternionFromEuler([0, math.pi / 2, yaw])
+        self.goal.publish(roslibpy.Message({
+            "header": {"frame_id": "base_link"},
+            "pose": {"position": {"x": x, "y": y, "z": z}, "orientation": dict(zip("xyzw", q))}}))
+        target = np.array([x, y, z + BASE_LINK_Z])
+        reached = wait_for(lambda: np.linalg.norm(self.sim.link_position(f"{self.side}_gripper_tool_frame") - target) < 0.012
+                           and not np.any(self.sim.world.arms[self.side].goal is not None), timeout=timeout)
+        assert reached, f"arm did not reach {target}: at {self.sim.link_position(f'{self.side}_gripper_tool_frame')}"
+
+    def grip(self, gap: float) -> None:
+        self.gripper.publish(roslibpy.Message({"position": gap, "max_effort": 50.0}))
+
+
+def test_grasp_lift_label_and_place(sim: SimFixture, ros: roslibpy.Ros) -> None:
+    world = sim.world
+    names = world.spec.object_names
+    compact = [i for i, n in enumerate(names) if n in ("plastic_orange", "plastic_apple", "plastic_lemon", "plastic_peach")]
+    index = min(compact, key=lambda i: abs(world.latest.object_poses[i][0][0] - 0.48) + abs(abs(world.latest.object_poses[i][0][1]) - 0.1))
+    low, high = p.getAABB(world.scene.objects[index], physicsClientId=world.client)
+    x, y = (low[0] + high[0]) / 2, (low[1] + high[1]) / 2
+    height = high[2] - TABLE_TOP_Z
+    side = "l" if y > 0 else "r"
+    events: list[dict[str, Any]] = []
+    roslibpy.Topic(ros, "/crowdgrasp/grasp_events", "std_msgs/String").subscribe(lambda m: events.append(json.loads(m["data"])))
+    driver = Driver(sim, ros, side)
+    table_z = TABLE_TOP_Z - BASE_LINK_Z
+    driver.grip(0.09)
+    driver.move(x, y, table_z + height + 0.12)
+    driver.move(x, y, table_z + max(0.015, height * 0.5))
+    driver.grip(0.0)
+    assert wait_for(lambda: any(e["type"] == "grasped" for e in events), timeout=5)
+    driver.move(x, y, table_z + height + 0.15)
+    assert wait_for(lambda: any(e["type"] == "captured" for e in events), timeout=10), events
+    captured = next(e for e in events if e["type"] == "captured")
+    assert captured["success"] and captured["points"] > 100
+
+    label = roslibpy.Service(ros, "/crowdgrasp/label_grasp", "crowdgrasp/LabelGrasp")
+    answer = label.call(roslibpy.ServiceRequest({"label": "orange ball"}), timeout=5)
+    section = answer["highlighted_section"]
+    assert 1 <= section <= 6 and answer["grasp_id"] == captured["grasp_id"]
+    assert wait_for(lambda: len(sim.backend.records) == 1, timeout=10)
+    record = next(iter(sim.backend.records.values()))
+    assert record["key"] == captured["grasp_id"] and record["metadata"]["raw_label"] == "orange ball"
+    assert record["metadata"]["gripper_pose"]["frame"] == "base_link" and record["metadata"]["arm"] in ("left", "right")
+    assert len(record["metadata"]["finger_forces"]["left"]) > 10
+    points, colours = read_pcd(record["cloud"])
+    held = np.asarray(world.latest.object_poses[index][0]) - [0, 0, BASE_LINK_Z]
+    assert len(points) > 100 and np.linalg.norm(points.mean(axis=0) - held) < 0.05  # the object, in base_link
+
+    # put it down inside the highlighted section, at the point of it nearest this arm's shoulder
+    target = table_sections()[section - 1]
+    shoulder_y = 0.188 if side == "l" else -0.188
+    px = float(np.clip(0.45, target.x_range[0] + 0.05, target.x_range[1] - 0.05))
+    py = float(np.clip(shoulder_y, target.y_range[0] + 0.06, target.y_range[1] - 0.06))
+    driver.move(px, py, table_z + height + 0.15, timeout=15)
+    driver.move(px, py, table_z + height * 0.5 + 0.01)
+    driver.grip(0.09)
+    time.sleep(0.8)
+    driver.move(px, py, table_z + height + 0.2)
+    assert wait_for(lambda: any(e["type"] == "placed" for e in events), timeout=15), events
+    placed = next(e for e in events if e["type"] == "placed")
+    assert placed["section"] == section and placed["hit"] is True
+    assert wait_for(lambda: record["metadata"]["placement_hit"] is True, timeout=10)
+    assert record["metadata"]["placement_section"] == section
+    assert wait_for(lambda: sim.bridge.uploader is not None and sim.bridge.uploader.pending() == [], timeout=10)
