@@ -104,6 +104,8 @@ def gripper_filter_boxes(side: str, gap: float) -> tuple[list[SelfFilterBox], li
 
 
 def _inside(points: np.ndarray, box: SelfFilterBox, link_poses: dict[str, tuple[np.ndarray, np.ndarray]]) -> np.ndarray:
+    if box.link not in link_poses:  # no transform for that link: nothing to filter
+        return np.zeros(len(points), dtype=bool)
     position, orientation = link_poses[box.link]
     rotation = Rotation.from_quat(orientation).as_matrix()
     local = (points - np.asarray(position)) @ rotation - np.asarray(box.centre)

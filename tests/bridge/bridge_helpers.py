@@ -11,10 +11,17 @@ from collections.abc import Callable, Coroutine
 from concurrent.futures import Future
 from typing import Any
 
+import math
+
+import numpy as np
+import pybullet as p
+import roslibpy
+
 from robot_bridge.auth import compute_mac
 
 SECRET = "abcdefghijklmnop"
 ROBOT_ID = "pr2-test"
+BASE_LINK_Z = 0.051  # base_link above base_footprint (the sim's world frame)
 
 
 def grant(level: str = "control", *, end_in: float = 600, t_offset: float = 0, secret: str = SECRET,
@@ -74,3 +81,29 @@ def wait_for(predicate: Callable[[], bool], timeout: float = 5.0, interval: floa
             return True
         time.sleep(interval)
     return predicate()
+
+
+class Driver:
+    """Teleoperates the robot through roslibpy the way the UI does."""
+
+    def __init__(self, world: Any, ros: Any, side: str) -> None:
+        self.world, self.side = world, side
+        self.goal = roslibpy.Topic(ros, f"/{side}_arm_pose_goal", "geometry_msgs/PoseStamped")
+        self.gripper = roslibpy.Topic(ros, f"/{side}_gripper_controller/command", "pr2_controllers_msgs/Pr2GripperCommand")
+
+    def move(self, x: float, y: float, z: float, yaw: float = 0.0, timeout: float = 12.0) -> None:
+        """Top-down pose of the tool frame, in base_link."""
+        q = p.getQuaternionFromEuler([0, math.pi / 2, yaw])
+        self.goal.publish(roslibpy.Message({
+            "header": {"frame_id": "base_link"},
+            "pose": {"position": {"x": x, "y": y, "z": z}, "orientation": dict(zip("xyzw", q))}}))
+        target = np.array([x, y, z + BASE_LINK_Z])
+        reached = wait_for(lambda: np.linalg.norm(self.tool_position() - target) < 0.012
+                           and self.world.arms[self.side].goal is None, timeout=timeout)
+        assert reached, f"arm did not reach {target}: at {self.tool_position()}"
+
+    def tool_position(self) -> np.ndarray:
+        return np.asarray(self.world.latest.link_poses[self.world.scene.links[f"{self.side}_gripper_tool_frame"]][0])
+
+    def grip(self, gap: float) -> None:
+        self.gripper.publish(roslibpy.Message({"position": gap, "max_effort": 50.0}))

@@ -19,14 +19,13 @@ from PIL import Image
 from websockets.sync.client import connect
 
 from bridge_fake_backend import TOKEN, FakeBackend
-from bridge_helpers import ROBOT_ID, SECRET, LoopThread, grant, recv_until, wait_for
+from bridge_helpers import BASE_LINK_Z, ROBOT_ID, SECRET, Driver, LoopThread, grant, recv_until, wait_for
 from robot_bridge.app import Bridge
 from robot_bridge.config import BridgeConfig
 from robot_bridge.pcd import read_pcd
 from robot_bridge.sim.scene import TABLE_TOP_Z, table_sections
 
 pytestmark = [pytest.mark.timeout(240), pytest.mark.slow]
-BASE_LINK_Z = 0.051
 
 
 class SimFixture:
@@ -106,29 +105,6 @@ def test_nan_and_unreachable_goals_get_status_errors(sim: SimFixture) -> None:
         assert "l_shoulder_pan_joint" in state["msg"]["name"] and "l_gripper_joint" in state["msg"]["name"]
 
 
-class Driver:
-    """Teleoperates the robot through roslibpy the way the UI does."""
-
-    def __init__(self, sim: SimFixture, ros: roslibpy.Ros, side: str) -> None:
-        self.sim, self.side = sim, side
-        self.goal = roslibpy.Topic(ros, f"/{side}_arm_pose_goal", "geometry_msgs/PoseStamped")
-        self.gripper = roslibpy.Topic(ros, f"/{side}_gripper_controller/command", "pr2_controllers_msgs/Pr2GripperCommand")
-
-    def move(self, x: float, y: float, z: float, yaw: float = 0.0, timeout: float = 12.0) -> None:
-        """Top-down pose of the tool frame, in base_link."""
-        q = p.getQuaternionFromEuler([0, math.pi / 2, yaw])
-        self.goal.publish(roslibpy.Message({
-            "header": {"frame_id": "base_link"},
-            "pose": {"position": {"x": x, "y": y, "z": z}, "orientation": dict(zip("xyzw", q))}}))
-        target = np.array([x, y, z + BASE_LINK_Z])
-        reached = wait_for(lambda: np.linalg.norm(self.sim.link_position(f"{self.side}_gripper_tool_frame") - target) < 0.012
-                           and not np.any(self.sim.world.arms[self.side].goal is not None), timeout=timeout)
-        assert reached, f"arm did not reach {target}: at {self.sim.link_position(f'{self.side}_gripper_tool_frame')}"
-
-    def grip(self, gap: float) -> None:
-        self.gripper.publish(roslibpy.Message({"position": gap, "max_effort": 50.0}))
-
-
 def test_grasp_lift_label_and_place(sim: SimFixture, ros: roslibpy.Ros) -> None:
     world = sim.world
     names = world.spec.object_names
@@ -140,7 +116,7 @@ def test_grasp_lift_label_and_place(sim: SimFixture, ros: roslibpy.Ros) -> None:
     side = "l" if y > 0 else "r"
     events: list[dict[str, Any]] = []
     roslibpy.Topic(ros, "/crowdgrasp/grasp_events", "std_msgs/String").subscribe(lambda m: events.append(json.loads(m["data"])))
-    driver = Driver(sim, ros, side)
+    driver = Driver(sim.world, ros, side)
     table_z = TABLE_TOP_Z - BASE_LINK_Z
     driver.grip(0.09)
     driver.move(x, y, table_z + height + 0.12)
