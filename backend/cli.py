@@ -69,10 +69,10 @@ def users_create(email: str, password: str, role: str, data_dir: Path | None) ->
     try:
         with session_scope(settings.sqlalchemy_url) as session:
             user = accounts.create_user(session, email, password, Role(role))
-            user_id = user.id
+            user_id, stored_email = user.id, user.email
     except accounts.AccountError as exc:
         raise click.ClickException(exc.detail) from exc
-    click.echo(f"created {role} {email} (id {user_id})")
+    click.echo(f"created {role} {stored_email} (id {user_id})")
 
 
 def seed(settings: Settings, sim_bridge_url: str) -> tuple[str, str | None, int, str, str]:
@@ -176,14 +176,50 @@ def worker(concurrency: int, queues: str, loglevel: str) -> None:
 
 @click.command("import")
 @click.argument("directory", type=click.Path(exists=True, file_okay=False, path_type=Path))
-def dataset_import(directory: Path) -> None:
-    """Import a dataset folder (manifest.csv + clouds) as grasp records."""
-    raise click.ClickException("dataset import is not available yet in this version")
+@click.option("--study", "study_id", type=int, default=None, help="Attach the records to this study.")
+@click.option("--data-dir", type=click.Path(path_type=Path), default=None)
+def dataset_import(directory: Path, study_id: int | None, data_dir: Path | None) -> None:
+    """Import a dataset folder (manifest.csv with cloud,label + clouds) as grasp records.
+
+    Every row is checked first; if any is bad, nothing is imported and every problem is listed.
+    Re-importing the same folder adds nothing twice."""
+    from backend.core.blobstore import BlobStore
+    from backend.services import datasets
+    from backend.services.errors import ServiceError
+
+    settings = _settings(data_dir)
+    settings.data_dir.mkdir(parents=True, exist_ok=True)
+    upgrade(settings.sqlalchemy_url)
+    try:
+        with session_scope(settings.sqlalchemy_url) as session:
+            report = datasets.import_folder(session, BlobStore(settings.blob_root), directory, settings, study_id)
+            if report.problems:
+                session.rollback()
+    except ServiceError as exc:
+        raise click.ClickException(exc.detail) from exc
+    if report.problems:
+        for problem in report.problems:
+            click.echo(f"error: {problem}", err=True)
+        raise click.ClickException(f"nothing imported: {len(report.problems)} problem(s) in {directory}")
+    click.echo(f"imported {report.imported} clouds from {directory}"
+               + (f" ({report.already_present} were already imported)" if report.already_present else ""))
 
 
 @click.command("export")
 @click.argument("directory", type=click.Path(file_okay=False, path_type=Path))
 @click.option("--study", "study_id", type=int, required=True)
-def dataset_export(directory: Path, study_id: int) -> None:
-    """Export a study's grasp records as a dataset folder."""
-    raise click.ClickException("dataset export is not available yet in this version")
+@click.option("--data-dir", type=click.Path(path_type=Path), default=None)
+def dataset_export(directory: Path, study_id: int, data_dir: Path | None) -> None:
+    """Export a study's labelled, successful grasps as a dataset folder (manifest.csv + PCD clouds)."""
+    from backend.core.blobstore import BlobStore
+    from backend.services import datasets
+    from backend.services.errors import ServiceError
+
+    settings = _settings(data_dir)
+    upgrade(settings.sqlalchemy_url)
+    try:
+        with session_scope(settings.sqlalchemy_url) as session:
+            count = datasets.export_to_folder(session, BlobStore(settings.blob_root), study_id, directory)
+    except ServiceError as exc:
+        raise click.ClickException(exc.detail) from exc
+    click.echo(f"exported {count} clouds of study {study_id} to {directory}")

@@ -1,4 +1,4 @@
-"""Study exports: session logs as CSV (RMS's log export)."""
+"""Study exports: session logs as CSV (RMS's log export) and the grasp dataset as a zip."""
 
 from __future__ import annotations
 
@@ -8,8 +8,9 @@ import io
 from fastapi import APIRouter, Response
 from sqlalchemy import select
 
-from backend.api.deps import ItemId, ResearcherUser, SessionDep, get_or_404
+from backend.api.deps import BlobsDep, ItemId, ResearcherUser, SessionDep, get_or_404
 from backend.models import Condition, RobotSession, SessionLog, Study
+from backend.services import datasets
 
 router = APIRouter(tags=["exports"])
 
@@ -39,3 +40,13 @@ def export_logs(study_id: ItemId, _: ResearcherUser, db: SessionDep) -> Response
             writer.writerow(head + [entry.id, entry.created_at.isoformat(), entry.type.value, entry.label, entry.entry])
     return Response(out.getvalue(), media_type="text/csv",
                     headers={"Content-Disposition": f'attachment; filename="study-{study.id}-logs.csv"'})
+
+
+@router.get("/studies/{study_id}/dataset.zip", response_class=Response,
+            responses={200: {"content": {"application/zip": {}}, "description": "The dataset folder, zipped"}})
+def export_dataset(study_id: ItemId, _: ResearcherUser, db: SessionDep, blobs: BlobsDep) -> Response:
+    """The study's labelled, successful grasps in the dataset folder format (manifest.csv with
+    cloud,label,… and PCD clouds), as a zip. Researcher only."""
+    data = datasets.export_zip(db, blobs, study_id)
+    return Response(data, media_type="application/zip",
+                    headers={"Content-Disposition": f'attachment; filename="study-{study_id}-dataset.zip"'})
