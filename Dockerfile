@@ -1,0 +1,25 @@
+# One image for the backend, the Celery workers and the simulated robot bridge.
+FROM node:20-bookworm-slim AS frontend
+WORKDIR /src/frontend
+COPY frontend/package.json frontend/package-lock.json ./
+RUN npm ci --no-audit --no-fund
+COPY frontend/ ./
+RUN npm run build
+
+FROM python:3.11-slim-bookworm
+RUN apt-get update && apt-get install -y --no-install-recommends libusb-1.0-0 libgomp1 \
+    && rm -rf /var/lib/apt/lists/*
+WORKDIR /app
+COPY pyproject.toml README.md alembic.ini ./
+COPY backend backend
+COPY worker worker
+COPY robot_bridge robot_bridge
+COPY crowdgrasp crowdgrasp
+COPY migrations migrations
+RUN pip install --no-cache-dir -e .
+COPY --from=frontend /src/frontend/dist frontend/dist
+RUN useradd --create-home crowdgrasp && mkdir -p /data && chown crowdgrasp /data
+USER crowdgrasp
+ENV CROWDGRASP_DATA_DIR=/data
+EXPOSE 8000 9090
+CMD ["uvicorn", "backend.asgi:app", "--host", "0.0.0.0", "--port", "8000", "--workers", "4"]
