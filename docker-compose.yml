@@ -12,8 +12,6 @@ x-crowdgrasp: &crowdgrasp
     CROWDGRASP_RESULT_BACKEND: redis://redis:6379/1
     CROWDGRASP_DATA_DIR: /data
     CROWDGRASP_BLOB_DIR: /data/blobs
-    CROWDGRASP_SECRET_KEY: ${CROWDGRASP_SECRET_KEY:?set a long random CROWDGRASP_SECRET_KEY in .env}
-    CROWDGRASP_PUBLIC_URL: ${CROWDGRASP_PUBLIC_URL:-http://localhost:8000}
     CROWDGRASP_COOKIE_SECURE: ${CROWDGRASP_COOKIE_SECURE:-false}
   volumes:
     - blobs:/data

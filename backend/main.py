@@ -78,7 +78,6 @@ def api_router() -> APIRouter:
 def create_app(settings: Settings | None = None, *, run_reaper: bool = True) -> FastAPI:
     settings = settings or get_settings()
     settings.data_dir.mkdir(parents=True, exist_ok=True)
-    settings.signing_key()
     make_session = sessionmaker_for(settings.sqlalchemy_url)
 
     @asynccontextmanager

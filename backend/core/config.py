@@ -7,7 +7,6 @@ install (server, worker, bridge, CLI) sees the same database, blobs and embedded
 
 from __future__ import annotations
 
-import secrets
 from functools import lru_cache
 from pathlib import Path
 
@@ -23,34 +22,32 @@ class Settings(BaseSettings):
     broker_url: str | None = Field(None, description="Celery broker; default kombu's SQLite transport in data_dir.")
     result_backend: str | None = Field(None, description="Celery result backend; default SQLite in data_dir.")
     blob_dir: Path | None = Field(None, description="Content-addressed point-cloud store; default data_dir/blobs.")
-    secret_key: str | None = Field(None, description="Signs session tokens; generated once into data_dir when unset.")
 
-    api_prefix: str = "/api/v1"
-    public_url: str = "http://127.0.0.1:8000"
-    frontend_dist: Path = Field(Path(__file__).resolve().parents[2] / "frontend" / "dist")
+    api_prefix: str = Field("/api/v1", description="Where the REST API is mounted.")
+    frontend_dist: Path = Field(Path(__file__).resolve().parents[2] / "frontend" / "dist",
+                                description="The built frontend served at /.")
 
-    session_cookie_name: str = "crowdgrasp_session"
-    cookie_secure: bool = False
-    auth_token_ttl_minutes: int = 60 * 24 * 7
+    session_cookie_name: str = Field("crowdgrasp_session", description="Name of the HttpOnly login cookie.")
+    cookie_secure: bool = Field(False, description="Mark the cookie Secure (set true behind HTTPS).")
+    auth_token_ttl_minutes: int = Field(60 * 24 * 7, description="Lifetime of a login (cookie and bearer token).")
 
-    login_max_failures_per_account: int = 5
-    login_max_attempts_per_ip: int = 30
-    login_window_seconds: int = 300
+    login_max_failures_per_account: int = Field(5, description="Failed logins per account within the window before 429.")
+    login_max_attempts_per_ip: int = Field(30, description="Login attempts per client address within the window before 429.")
+    login_window_seconds: int = Field(300, description="The login rate-limit window.")
 
-    max_upload_bytes: int = 32 * 1024 * 1024
-    max_cloud_points: int = 2_000_000
-
-    min_cloud_points: int = 10
-    max_cloud_extent_m: float = 5.0
+    max_upload_bytes: int = Field(32 * 1024 * 1024, description="Largest accepted cloud upload (413 above).")
+    max_cloud_points: int = Field(2_000_000, description="Most points accepted in one cloud.")
+    min_cloud_points: int = Field(10, description="Fewest points accepted in one cloud.")
+    max_cloud_extent_m: float = Field(5.0, description="Widest accepted cloud, in metres (catches millimetres).")
 
     queue_offer_seconds: int = Field(90, description="How long a participant at the head of the queue has to begin.")
     unlimited_session_default_minutes: int = Field(10, description="Wait estimate for studies with unlimited sessions.")
     unlimited_session_mac_minutes: int = Field(60, description="Robot access per MAC when a session has no end; re-issued on begin.")
-    session_reaper_interval_seconds: float = 1.0
-    capture_clock_skew_seconds: int = 5
+    session_reaper_interval_seconds: float = Field(1.0, description="How often the server ends sessions whose time is up.")
+    capture_clock_skew_seconds: int = Field(5, description="Tolerance between a robot's and the server's clocks.")
 
-    points_per_grasp: int = 10
-    points_per_placement_hit: int = 5
+    points_per_grasp: int = Field(10, description="Score for each successful pickup.")
+    points_per_placement_hit: int = Field(5, description="Score for placing the object in the highlighted section.")
 
     @computed_field  # type: ignore[prop-decorator]
     @property
@@ -71,19 +68,6 @@ class Settings(BaseSettings):
     @property
     def blob_root(self) -> Path:
         return (self.blob_dir or self.data_dir / "blobs").resolve()
-
-    def signing_key(self) -> str:
-        """The token-signing secret: configured, or created once and kept in data_dir."""
-        if self.secret_key:
-            return self.secret_key
-        path = self.data_dir / "secret_key"
-        if not path.exists():
-            self.data_dir.mkdir(parents=True, exist_ok=True)
-            tmp = path.with_suffix(".tmp")
-            tmp.write_text(secrets.token_urlsafe(48))
-            tmp.replace(path)
-        self.secret_key = path.read_text().strip()
-        return self.secret_key
 
 
 @lru_cache

@@ -94,7 +94,7 @@ def _auth(token: str | None, kw: dict) -> dict:
 
 
 def make_settings(database_url: str, data_dir: Path, **overrides: object) -> Settings:
-    return Settings(data_dir=data_dir, database_url=database_url, secret_key="test-secret",
+    return Settings(data_dir=data_dir, database_url=database_url,
                     frontend_dist=data_dir / "no-frontend", **overrides)
 
 
