@@ -14,7 +14,7 @@ from backend.core.db import session_scope
 from backend.models import Grasp, Study
 from crowdgrasp.cli import main
 from tests.backend.conftest import now
-from tests.backend.test_grasps import REALDATA
+from tests.conftest import REALDATA
 
 MOSD = REALDATA / "mosd_dev"
 

@@ -11,7 +11,7 @@ import pytest
 
 from backend.core.blobstore import BlobCorrupt, BlobStore
 from backend.core.cloudfile import Cloud, CloudFormatError, read_cloud, write_pcd, write_ply
-from tests.backend.test_grasps import REALDATA
+from tests.conftest import REALDATA
 
 
 @pytest.mark.parametrize("name", ["milk_color.pcd", "milk_cartoon_all_small_clorox.pcd", "bun0.pcd",

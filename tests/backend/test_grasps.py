@@ -13,10 +13,8 @@ from fastapi.testclient import TestClient
 from backend.core.cloudfile import Cloud, read_cloud, write_pcd, write_ply
 from backend.main import create_app
 from tests.backend.conftest import Api, live_slot, make_settings, make_world, now, register, table_counts
+from tests.conftest import REALDATA
 
-REALDATA = Path(__file__).resolve().parents[3] / "shared" / "realdata"
-if not REALDATA.exists():
-    REALDATA = Path(__file__).resolve().parents[2].parent / "shared" / "realdata"
 
 
 def small_cloud(n: int = 200, scale: float = 0.05, seed: int = 0) -> Cloud:
