@@ -111,7 +111,10 @@ class Bridge:
             return {"success": True, "message": "labelled", **result}
 
         async def state(args: dict[str, Any], client: ClientConnection) -> dict[str, Any]:
-            return {"state": json.dumps(recorder.state())}
+            summary = recorder.state()
+            if self.world is not None:
+                summary["sim_time"] = self.world.sim_time
+            return {"state": json.dumps(summary)}
 
         topics = self.config.topics
         self.graph.add_service(topics.label_service, "crowdgrasp/LabelGrasp", label, request_fields=("label", "grasp_id"))

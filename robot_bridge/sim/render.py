@@ -33,7 +33,7 @@ def _serve(spec: SceneSpec, connection: multiprocessing.connection.Connection) -
     from robot_bridge.sim.scene import build_scene, set_highlight
 
     client = p.connect(p.DIRECT)
-    scene = build_scene(client, spec)
+    scene = build_scene(client, spec, with_floor=False)
     movable = [j for j in range(p.getNumJoints(scene.robot, physicsClientId=client))
                if p.getJointInfo(scene.robot, j, physicsClientId=client)[2] != p.JOINT_FIXED]
     highlighted: list[int | None] = [None]

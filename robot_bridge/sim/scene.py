@@ -78,12 +78,16 @@ class Scene:
     joints: dict[str, int] = field(default_factory=dict)
 
 
-def build_scene(client: int, spec: SceneSpec) -> Scene:
-    """Load robot, table, section plates and objects into ``client``; objects at the origin."""
+def build_scene(client: int, spec: SceneSpec, with_floor: bool = True) -> Scene:
+    """Load robot, table, section plates and objects into ``client``; objects at the origin.
+
+    The render process builds it without the floor: TinyRenderer draws a visual-less body's
+    collision shape, and a floor that large costs more than everything else in the frame.
+    """
     p.setGravity(0, 0, -9.81, physicsClientId=client)
-    ground = p.createCollisionShape(p.GEOM_PLANE, physicsClientId=client)
-    ground_visual = p.createVisualShape(p.GEOM_BOX, halfExtents=[5, 5, 0.001], rgbaColor=[0.6, 0.6, 0.62, 1], physicsClientId=client)
-    p.createMultiBody(0, ground, ground_visual, [0, 0, 0], physicsClientId=client)
+    if with_floor:
+        ground = p.createCollisionShape(p.GEOM_BOX, halfExtents=[10, 10, 0.01], physicsClientId=client)
+        p.createMultiBody(0, ground, -1, [0, 0, -0.01], physicsClientId=client)
     robot = p.loadURDF(str(spec.robot_urdf), [0, 0, 0], useFixedBase=True, flags=p.URDF_USE_INERTIA_FROM_FILE, physicsClientId=client)
     links = {"base_footprint": -1}
     joints = {}
