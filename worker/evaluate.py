@@ -19,7 +19,7 @@ from .perception.builder import BuildConfig, ViewItem, build_models
 from .perception.classifier import MergeClassifier
 from .perception.cloud import Cloud, validate
 from .perception.errors import CloudError
-from .perception.recognition import DEFAULT_MIN_SCORE, DEFAULT_RANSAC_ITERATIONS, DEFAULT_SHORTLIST, UNKNOWN, build_index, recognize
+from .perception.recognition import DEFAULT_MARGIN, DEFAULT_MIN_SCORE, DEFAULT_RANSAC_ITERATIONS, DEFAULT_SHORTLIST, UNKNOWN, build_index, recognize
 
 log = logging.getLogger(__name__)
 
@@ -32,6 +32,7 @@ class EvalConfig:
     baseline: bool = False  # every training view its own model, no shortlist
     alpha: float = 0.5
     shortlist: int = DEFAULT_SHORTLIST
+    margin: float = DEFAULT_MARGIN
     min_score: float = DEFAULT_MIN_SCORE
     voxel: float = 0.004
     ransac_iterations: int = DEFAULT_RANSAC_ITERATIONS
@@ -67,7 +68,7 @@ def evaluate(items: list[tuple[str, str, Cloud]], config: EvalConfig | None = No
     labels_all = sorted({lab for _, lab, _ in clean})
     pos = {lab: i for i, lab in enumerate(labels_all + [UNKNOWN])}
     confusion = np.zeros((len(labels_all), len(labels_all) + 1), dtype=int)
-    iterations, build_s, latencies, models_per_object = [], [], [], []
+    iterations, build_s, latencies, models_per_object, queries = [], [], [], [], []
     bar_total = cfg.iterations
     outer = tqdm(range(cfg.iterations), desc="evaluate", unit="iter", disable=not progress, total=bar_total)
     for it in outer:
@@ -86,9 +87,13 @@ def evaluate(items: list[tuple[str, str, Cloud]], config: EvalConfig | None = No
         for i in tqdm(test, desc=f"recognise {it + 1}/{cfg.iterations}", unit="view", leave=False, disable=not progress):
             vid, lab, c = clean[i]
             r = recognize(c, index, alpha=cfg.alpha, shortlist_size=0 if cfg.baseline else cfg.shortlist,
+                          margin=float("inf") if cfg.baseline else cfg.margin,
                           min_score=cfg.min_score, seed=cfg.seed, validated=True,
                           ransac_iterations=cfg.ransac_iterations)
             latencies.append(r.seconds * 1000)
+            queries.append({"iteration": it, "view": vid, "label": lab, "predicted": r.label,
+                            "best_label": r.meta.get("best_label"), "score": r.score, "ms": r.seconds * 1000,
+                            "registrations": len(r.candidates)})
             it_conf[pos[lab], pos[r.label]] += 1
             correct += r.label == lab
         confusion += it_conf
@@ -115,5 +120,6 @@ def evaluate(items: list[tuple[str, str, Cloud]], config: EvalConfig | None = No
         "timing": {"build_s": float(np.mean(build_s)), "recognize_ms_p50": float(np.percentile(lat, 50)),
                    "recognize_ms_p95": float(np.percentile(lat, 95)), "queries": int(len(latencies))},
         "config": {k: getattr(cfg, k) for k in cfg.__dataclass_fields__},
+        "queries": queries,
         "views": len(clean), "objects": len(labels_all), "skipped": skipped,
     }

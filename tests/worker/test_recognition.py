@@ -53,11 +53,16 @@ def test_tabletop_segments(milk_world):
 def test_milk_carton_recognised_in_the_cluttered_scene(milk_world):
     index, scene, grasp_scene = milk_world
     segments = segment_tabletop(scene).segments
-    answers = [recognize(s.cloud, index) for s in segments[:4]]
-    milk = [a for a in answers if a.label == "milk"]
-    assert len(milk) == 1, [a.label for a in answers]
-    answer = milk[0]
-    assert answer.score > 0.5
+    # the carton's segment: the one nearest the grasp recorded on its top
+    carton = min(segments, key=lambda s: np.linalg.norm(s.centroid - grasp_scene[:3, 3]))
+    answer = recognize(carton.cloud, index)
+    assert answer.label == "milk"
+    assert answer.score > 0.8
+    # the other objects of the scene are not in the database: whatever they resemble, they score
+    # far below the carton
+    for s in segments[:4]:
+        if s is not carton:
+            assert recognize(s.cloud, index).score < answer.score - 0.3
     # the grasps come back in the scene's frame, best success rate first
     assert [g.grasp_id for g in answer.grasps] == ["top", "side"]
     assert np.linalg.norm(answer.grasps[0].pose[:3, 3] - grasp_scene[:3, 3]) < 0.01

@@ -22,7 +22,7 @@ import numpy as np
 
 from .classifier import MergeClassifier
 from .cloud import Cloud, concatenate, validate
-from .descriptor import Descriptor, describe
+from .descriptor import Descriptor, describe, descriptor_distance
 from .errors import CloudError
 from .grasps import Grasp
 from .metrics import DELTA_FACTOR, MergeMetrics, merge_metrics
@@ -94,6 +94,9 @@ class BuildConfig:
     order: str = "best"  # "best": highest-probability edge first; "random": as the paper
     merge: bool = True  # False: the plain baseline, every view its own model
     ransac_iterations: int = RANSAC_MAX_ITERATIONS
+    #: Pairs whose global descriptors differ by more than this are rejected without registering
+    #: them (None: test every pair, as the paper). Chosen on the tuning objects' pair tests.
+    prefilter: float | None = None
 
 
 @dataclass
@@ -138,7 +141,14 @@ def evaluate_pair(target: Prepared, base: Prepared, classifier: MergeClassifier 
     return r, m, p
 
 
-def _test(nodes: dict[int, _Node], a: int, b: int, classifier: MergeClassifier, cfg: BuildConfig) -> PairDecision:
+def _descriptor_gap(x: _Node, y: _Node) -> float:
+    return min(descriptor_distance(p.descriptor, q.descriptor) for p in x.views for q in y.views
+               if p.descriptor is not None and q.descriptor is not None)
+
+
+def _test(nodes: dict[int, _Node], a: int, b: int, classifier: MergeClassifier, cfg: BuildConfig) -> PairDecision | None:
+    if cfg.prefilter is not None and _descriptor_gap(nodes[a], nodes[b]) > cfg.prefilter:
+        return None
     # the base is the larger node, as the metrics are taken over the base's points
     base, target = (a, b) if len(nodes[a].prepared) >= len(nodes[b].prepared) else (b, a)
     r, m, p = evaluate_pair(nodes[target].prepared, nodes[base].prepared, classifier,
@@ -168,16 +178,19 @@ def graph_merge(nodes: list[_Node], classifier: MergeClassifier, cfg: BuildConfi
         if decisions is not None:
             decisions.append({"base": live[d.base].views[0].view_id, "target": live[d.target].views[0].view_id,
                               "metrics": d.metrics.to_dict(), "p_success": d.p_success, "accepted": d.accepted,
-                              "fitness": d.registration.fitness})
+                              "fitness": d.registration.fitness,
+                              "descriptor_gap": _descriptor_gap(live[d.base], live[d.target])})
 
     keys = list(live)
     for i, a in enumerate(keys):  # lines 4-8
         for b in keys[i + 1:]:
             d = _test(live, a, b, classifier, cfg)
-            tested += 1
-            record(d)
             if progress:
                 progress(1)
+            if d is None:
+                continue
+            tested += 1
+            record(d)
             if d.accepted:
                 edges.append(d)
     merges = 0
@@ -198,6 +211,8 @@ def graph_merge(nodes: list[_Node], classifier: MergeClassifier, cfg: BuildConfi
             if other == nid:
                 continue
             d = _test(live, nid, other, classifier, cfg)
+            if d is None:
+                continue
             tested += 1
             record(d)
             if d.accepted:

@@ -88,6 +88,20 @@ def fpfh(pcd: o3d.geometry.PointCloud, voxel: float) -> o3d.pipelines.registrati
     )
 
 
+def adaptive_voxel(cloud: Cloud, voxel: float, max_points: int) -> float:
+    """The smallest voxel ``voxel · 1.25^k`` (k ≥ 0) that leaves at most ``max_points`` points.
+
+    Keeps registration time bounded for large objects and full-density clouds; the same ladder
+    for every cloud means two clouds of similar size land on the same voxel.
+    """
+    v = voxel
+    for _ in range(20):
+        if len(to_o3d(Cloud(cloud.points)).voxel_down_sample(v).points) <= max_points:
+            return v
+        v *= 1.25
+    return v
+
+
 def prepare(cloud: Cloud, voxel: float = DEFAULT_VOXEL, viewpoint: np.ndarray | None = None,
             outliers: bool = True) -> Prepared:
     """Downsample to ``voxel``, drop outliers, and compute normals (if absent) and FPFH.

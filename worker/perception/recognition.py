@@ -2,8 +2,9 @@
 
 For a query cloud Q the recogniser (1) ranks the models by the global descriptor of
 :mod:`.descriptor` (the distance to a model is the smallest distance to any of its source views)
-and keeps a shortlist of the ``shortlist`` nearest models; (2) registers Q onto each shortlisted
-model with the model-building pipeline; (3) scores each registration by
+and keeps a shortlist: the models whose descriptor distance is within ``margin`` of the nearest,
+at most ``shortlist`` of them; (2) registers Q onto each shortlisted model with the
+model-building pipeline; (3) scores each registration by
 
     s_err = α · norm(d_err) + (1 − α) · norm(c_err)                      (paper, eq. 8)
 
@@ -13,6 +14,13 @@ query point against its nearest model point), ``norm(d_err) = min(d_err / (D_SCA
 candidate set. The lowest ``s_err`` wins; ``score = 1 − s_err`` and below ``min_score`` the
 answer is ``"unknown"``. The winning model's grasps are returned in the query cloud's frame,
 best success rate first.
+
+Why the shortlist is narrow: on the tuning objects (rendered Kinect views at ~1.3 m, depth noise
+≈ 3 mm), choosing by ``s_err`` among the ten descriptor-nearest models was right 92–93% of the
+time, the descriptor's nearest model 96–97%, and ``s_err`` among the models within 0.02 of the
+nearest 96–97.5%. So the descriptor decides clear cases, ``s_err`` decides near-ties, and the
+registration gives the pose (for the grasps) and the confidence. ``margin=float("inf")`` with
+``shortlist_size=0`` is the paper's exhaustive rule.
 """
 
 from __future__ import annotations
@@ -29,7 +37,7 @@ from .cloud import Cloud, validate
 from .descriptor import Descriptor, describe, descriptor_distance
 from .grasps import Grasp, rank_grasps
 from .metrics import DELTA_FACTOR
-from .preprocess import DEFAULT_VOXEL, Prepared, prepare
+from .preprocess import DEFAULT_VOXEL, Prepared, adaptive_voxel, prepare, remove_outliers, voxel_downsample
 from .registration import register
 
 log = logging.getLogger(__name__)
@@ -37,9 +45,13 @@ log = logging.getLogger(__name__)
 UNKNOWN = "unknown"
 D_SCALE = 5.0  # norm(d_err) reaches 1 at 5 v
 C_SCALE = 0.3  # norm(c_err) reaches 1 at an RGB distance of 0.3
-DEFAULT_MIN_SCORE = 0.35
-DEFAULT_SHORTLIST = 5
-DEFAULT_RANSAC_ITERATIONS = 5000
+DEFAULT_MIN_SCORE = 0.25
+DEFAULT_SHORTLIST = 3
+DEFAULT_MARGIN = 0.02
+#: Models (and, against them, queries) are registered at the voxel ``v_m = v · 1.25^k`` that
+#: leaves at most this many model points (``norm(d_err)`` then uses ``v_m``); descriptors stay at ``v``.
+MAX_REGISTRATION_POINTS = 1500
+DEFAULT_RANSAC_ITERATIONS = 20000
 
 
 @dataclass
@@ -67,8 +79,9 @@ def build_index(models: list[ObjectModel], voxel: float | None = None) -> ModelI
     out = []
     v = voxel or (models[0].voxel if models else DEFAULT_VOXEL)
     for m in models:
-        prep = prepare(m.cloud, v, outliers=False)
-        descs = [d.descriptor for d in m.views if d.descriptor is not None] or [describe(prep.cloud)]
+        vm = adaptive_voxel(m.cloud, v, MAX_REGISTRATION_POINTS)
+        prep = prepare(m.cloud, vm, outliers=False)
+        descs = [d.descriptor for d in m.views if d.descriptor is not None] or [describe(prepare(m.cloud, v).cloud)]
         out.append(IndexedModel(m, prep, cKDTree(prep.cloud.points), descs))
     return ModelIndex(out, v)
 
@@ -116,16 +129,19 @@ def s_err(d_err: float, c_err: float, voxel: float, alpha: float = 0.5) -> float
     return float(alpha * nd + (1.0 - alpha) * nc)
 
 
-def shortlist(query: Descriptor, index: ModelIndex, k: int) -> list[tuple[float, IndexedModel]]:
-    """The ``k`` models nearest to ``query`` by global descriptor (all if ``k`` ≤ 0)."""
+def shortlist(query: Descriptor, index: ModelIndex, k: int, margin: float = float("inf")) -> list[tuple[float, IndexedModel]]:
+    """Models by descriptor distance: those within ``margin`` of the nearest, at most ``k`` (all if ``k`` ≤ 0)."""
     ranked = sorted(((min(descriptor_distance(query, d) for d in m.descriptors), m) for m in index.models),
                     key=lambda t: t[0])
+    if ranked:
+        ranked = [t for t in ranked if t[0] <= ranked[0][0] + margin]
     return ranked if k <= 0 else ranked[:k]
 
 
 def score_candidate(query: Prepared, im: IndexedModel, alpha: float, seed: int = 0,
-                    method: str = "ransac", ransac_iterations: int = DEFAULT_RANSAC_ITERATIONS) -> Candidate:
-    """Register the query onto one model and score it by eq. 8."""
+                    method: str = "ransac", ransac_iterations: int = DEFAULT_RANSAC_ITERATIONS,
+                    norm_voxel: float | None = None) -> Candidate:
+    """Register the query (prepared at the model's voxel) onto one model and score it by eq. 8."""
     v = query.voxel
     r = register(query, im.prepared, method=method, seed=seed, max_iterations=ransac_iterations)
     q = query.cloud.transformed(r.transformation)
@@ -136,25 +152,33 @@ def score_candidate(query: Prepared, im: IndexedModel, alpha: float, seed: int =
         c_err = float(np.linalg.norm(q.colors[close] - im.prepared.cloud.colors[idx[close]], axis=1).mean())
     else:
         c_err = float("nan")
-    return Candidate(im.model.label, im.model.model_id, s_err(d_err, c_err, v, alpha), d_err, c_err,
+    return Candidate(im.model.label, im.model.model_id, s_err(d_err, c_err, norm_voxel or v, alpha), d_err, c_err,
                      float(close.mean()), float("nan"), r.transformation)
 
 
 def recognize(cloud: Cloud, index: ModelIndex, *, alpha: float = 0.5, shortlist_size: int = DEFAULT_SHORTLIST,
+              margin: float = DEFAULT_MARGIN,
               min_score: float = DEFAULT_MIN_SCORE, viewpoint: np.ndarray | None = None, seed: int = 0,
               method: str = "ransac", validated: bool = False,
               ransac_iterations: int = DEFAULT_RANSAC_ITERATIONS) -> Recognition:
-    """Recognise one segmented cloud; ``shortlist_size`` ≤ 0 registers against every model."""
+    """Recognise one segmented cloud.
+
+    ``shortlist_size`` ≤ 0 with ``margin=inf`` registers against every model (brute force).
+    """
     t0 = time.perf_counter()
     if not validated:
         cloud = validate(cloud, name="query")
     if not index.models:
         return Recognition(UNKNOWN, None, 0.0, [], [], None, time.perf_counter() - t0, {"reason": "no models"})
-    q = prepare(cloud, index.voxel, viewpoint=viewpoint)
-    short = shortlist(describe(q.cloud), index, shortlist_size)
+    small = remove_outliers(voxel_downsample(Cloud(cloud.points, cloud.colors), index.voxel))
+    short = shortlist(describe(small), index, shortlist_size, margin)
     cands = []
+    at_voxel: dict[float, Prepared] = {}
     for dist, im in short:
-        c = score_candidate(q, im, alpha, seed, method, ransac_iterations)
+        vm = im.prepared.voxel
+        if vm not in at_voxel:
+            at_voxel[vm] = prepare(cloud, vm, viewpoint=viewpoint)
+        c = score_candidate(at_voxel[vm], im, alpha, seed, method, ransac_iterations)
         c.shortlist_distance = float(dist)
         cands.append(c)
     cands.sort(key=lambda c: c.s_err)
