@@ -66,6 +66,7 @@ def api_router() -> APIRouter:
     router = APIRouter()
     for module in (auth, users, robots, studies, appointments, queue, sessions, grasps, objects, exports):
         router.include_router(module.router)
+    router.include_router(objects.wanted_router)
 
     @router.get("/health", tags=["meta"])
     def health() -> dict[str, str]:

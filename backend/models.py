@@ -279,6 +279,8 @@ class Grasp(Base):
     lift_height: Mapped[float | None] = mapped_column(Float)
     placement_section: Mapped[int | None] = mapped_column(Integer)
     placement_hit: Mapped[bool | None] = mapped_column(Boolean)
+    # Awarded once, when the grasp's object was among the study's most wanted at labelling time.
+    bonus_points: Mapped[int] = mapped_column(Integer, default=0, server_default="0")
     extra: Mapped[dict[str, Any]] = mapped_column(JSON, default=dict)
 
     canonical_object: Mapped[CanonicalObject | None] = relationship()

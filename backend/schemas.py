@@ -248,6 +248,7 @@ class GraspSummary(ORMModel):
     success: bool
     placement_section: int | None
     placement_hit: bool | None
+    bonus_points: int
     captured_at: datetime
 
 
@@ -332,6 +333,7 @@ class GraspOut(ORMModel):
     lift_height: float | None
     placement_section: int | None
     placement_hit: bool | None
+    bonus_points: int
 
 
 class GraspUpdate(BaseModel):
@@ -365,3 +367,10 @@ class ObjectOut(ORMModel):
     description: str
     aliases: list[str]
     created_at: datetime
+
+
+class WantedOut(BaseModel):
+    object_id: int
+    name: str
+    views: int = Field(description="Successful pickups of this object in the study so far.")
+    bonus_points: int

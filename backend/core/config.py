@@ -48,6 +48,8 @@ class Settings(BaseSettings):
 
     points_per_grasp: int = Field(10, description="Score for each successful pickup.")
     points_per_placement_hit: int = Field(5, description="Score for placing the object in the highlighted section.")
+    points_wanted_bonus: int = Field(5, description="Bonus for a pickup of an object the database needs most.")
+    wanted_objects_max: int = Field(3, description="How many objects are marked wanted at a time.")
 
     @computed_field  # type: ignore[prop-decorator]
     @property

@@ -15,6 +15,7 @@ from backend.core.config import Settings
 from backend.models import CanonicalObject, Grasp, Robot, RobotSession
 from backend.schemas import GraspMetadata
 from backend.services.errors import ServiceError, conflict
+from backend.services.wanted import award_bonus
 
 log = logging.getLogger(__name__)
 
@@ -90,6 +91,7 @@ def store_grasp(db: Session, blobs: BlobStore, robot: Robot, metadata: GraspMeta
     )
     db.add(grasp)
     db.flush()
+    award_bonus(db, grasp, settings)
     log.info("stored grasp %d from robot %d (session %d, %d points, label %r)", grasp.id, robot.id, session.id,
              len(cloud), metadata.raw_label)
     return grasp, True

@@ -109,14 +109,16 @@ def end_if_time_up(db: Session, session: RobotSession, settings: Settings) -> bo
 
 
 def score(db: Session, session: RobotSession, settings: Settings) -> float:
-    """Points: each successful pickup, each placement in the highlighted section, plus `score` log entries."""
+    """Points: each successful pickup, each placement in the highlighted section, bonuses for wanted
+    objects, plus `score` log entries."""
     grasps = db.scalar(select(func.count()).select_from(Grasp).where(Grasp.session_id == session.id,
                                                                       Grasp.success.is_(True))) or 0
     hits = db.scalar(select(func.count()).select_from(Grasp).where(Grasp.session_id == session.id,
                                                                     Grasp.placement_hit.is_(True))) or 0
+    bonus = db.scalar(select(func.coalesce(func.sum(Grasp.bonus_points), 0)).where(Grasp.session_id == session.id)) or 0
     logged = sum(float(e) for e in db.scalars(select(SessionLog.entry).where(
         SessionLog.session_id == session.id, SessionLog.type == LogType.score)))
-    return grasps * settings.points_per_grasp + hits * settings.points_per_placement_hit + logged
+    return grasps * settings.points_per_grasp + hits * settings.points_per_placement_hit + bonus + logged
 
 
 def add_log(db: Session, session: RobotSession, log_type: LogType, label: str, entry: object) -> SessionLog:

@@ -214,3 +214,23 @@ def test_listing_filters_and_visibility(api: Api) -> None:
     assert api.get("/grasps", p).json()["total"] == 3  # their own
     assert api.get("/grasps", register(api, "someone@example.org")).json()["total"] == 0
     assert api.get("/grasps").status_code == 401
+
+
+def test_wanted_objects_and_bonus_points(api: Api) -> None:
+    w, p, session_id = live_world(api)
+    assert api.get(f"/studies/{w.study['id']}/wanted", p).json() == []
+    for name in ("banana", "cup", "drill", "mug"):
+        api.post("/objects", w.researcher, json={"name": name})
+    wanted = api.get(f"/studies/{w.study['id']}/wanted", p).json()
+    assert [o["name"] for o in wanted] == ["banana", "cup", "drill"]  # all at zero views: the first three
+    first = upload(api, w.robot["token"], write_pcd(small_cloud()), metadata(raw_label="cup")).json()
+    assert first["bonus_points"] == api.settings.points_wanted_bonus
+    wanted = api.get(f"/studies/{w.study['id']}/wanted", p).json()
+    assert "cup" not in [o["name"] for o in wanted] and wanted[0]["views"] == 0
+    second = upload(api, w.robot["token"], write_pcd(small_cloud(seed=2)), metadata(raw_label="cup")).json()
+    assert second["bonus_points"] == 0  # cup is the best covered now
+    labelled_later = upload(api, w.robot["token"], write_pcd(small_cloud(seed=3)), metadata()).json()
+    assert api.patch(f"/grasps/{labelled_later['id']}", p, json={"raw_label": "mug"}).json()["bonus_points"] == 5
+    score = api.get(f"/sessions/{session_id}", p).json()["score"]
+    assert score == 3 * api.settings.points_per_grasp + 2 * api.settings.points_wanted_bonus
+    assert api.get("/studies/9999/wanted", p).status_code == 404

@@ -27,6 +27,7 @@ from backend.schemas import GraspMetadata, GraspOut, GraspPage, GraspUpdate
 from backend.services import grasps as grasp_service
 from backend.services import sessions
 from backend.services.errors import ServiceError, forbidden
+from backend.services.wanted import award_bonus
 
 router = APIRouter(prefix="/grasps", tags=["grasps"])
 
@@ -192,5 +193,6 @@ def update_grasp(grasp_id: ItemId, body: GraspUpdate, db: SessionDep, settings: 
         setattr(grasp, key, value)
     if "raw_label" in changes and "object_id" not in changes and grasp.object_id is None:
         grasp.object_id = grasp_service.object_for_label(db, grasp.raw_label)
+    award_bonus(db, grasp, settings)
     db.commit()
     return grasp

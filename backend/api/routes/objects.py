@@ -5,9 +5,10 @@ from __future__ import annotations
 from fastapi import APIRouter, status
 from sqlalchemy import select, update
 
-from backend.api.deps import CurrentUser, ItemId, ResearcherUser, SessionDep, get_or_404
-from backend.models import CanonicalObject, Grasp
-from backend.schemas import ObjectIn, ObjectOut
+from backend.api.deps import CurrentUser, ItemId, ResearcherUser, SessionDep, SettingsDep, get_or_404
+from backend.models import CanonicalObject, Grasp, Study
+from backend.schemas import ObjectIn, ObjectOut, WantedOut
+from backend.services.wanted import wanted_objects
 from backend.services.errors import conflict
 
 router = APIRouter(prefix="/objects", tags=["objects"])
@@ -59,3 +60,14 @@ def replace_object(object_id: ItemId, body: ObjectIn, _: ResearcherUser, db: Ses
     _apply_aliases(db, obj)
     db.commit()
     return obj
+
+
+wanted_router = APIRouter(tags=["objects"])
+
+
+@wanted_router.get("/studies/{study_id}/wanted", response_model=list[WantedOut])
+def study_wanted(study_id: ItemId, _: CurrentUser, db: SessionDep, settings: SettingsDep) -> list[WantedOut]:
+    """The objects this study's database needs most (fewest views so far): a pickup of one earns
+    `bonus_points` on top of the usual points. Empty until researchers define canonical objects."""
+    get_or_404(db, Study, study_id, "study")
+    return [WantedOut(**w.__dict__) for w in wanted_objects(db, study_id, settings)]
