@@ -315,3 +315,29 @@ def test_join_refused_outside_study_dates(api: Api) -> None:
               json={"start_date": iso(now() + timedelta(days=1)), "end_date": iso(now() + timedelta(days=2))})
     response = api.post(f"/studies/{w.study['id']}/join", register(api))
     assert response.status_code == 409 and "not started" in response.json()["detail"]
+
+
+def test_queue_events_push_the_call_over_sse(api: Api) -> None:
+    import json as jsonlib
+
+    w = make_world(api, on_the_fly_allowed=True)
+    first, second = register(api, "first@example.org"), register(api, "second@example.org")
+    offered = api.post(f"/studies/{w.study['id']}/join", first).json()
+    session_id = api.post(f"/appointments/{offered['appointment']['id']}/begin", first).json()["session_id"]
+    api.post(f"/studies/{w.study['id']}/join", second)
+    events = []
+    with api.client.stream("GET", f"/api/v1/studies/{w.study['id']}/queue/events",
+                           headers={"Authorization": f"Bearer {second}"}) as stream:
+        assert stream.headers["content-type"].startswith("text/event-stream")
+        for line in stream.iter_lines():
+            if line.startswith("data: "):
+                events.append(jsonlib.loads(line[6:]))
+                if len(events) == 1:
+                    assert events[0]["status"] == "waiting" and events[0]["position"] == 1
+                    api.post(f"/sessions/{session_id}/end", first)
+                elif events[-1]["status"] == "ready":
+                    break
+            assert len(events) < 10
+    assert events[-1]["appointment"]["slot"]["on_the_fly"]
+    never_joined = register(api, "third@example.org")
+    assert api.get(f"/studies/{w.study['id']}/queue/events", never_joined).status_code == 404
