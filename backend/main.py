@@ -6,13 +6,14 @@ import logging
 from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
 
-from fastapi import APIRouter, FastAPI
+from fastapi import APIRouter, FastAPI, Request
 from fastapi.responses import FileResponse, HTMLResponse, JSONResponse, Response
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from backend.api.errors import install_error_handlers
 from backend.api.routes import appointments, auth, exports, grasps, objects, queue, robots, sessions, studies, users
 from backend.core.blobstore import BlobStore
+from backend.core.celery_app import QUEUE_BUILDS
 from backend.core.config import Settings, get_settings
 from backend.core.db import sessionmaker_for
 from backend.services.sessions import SessionReaper
@@ -69,9 +70,19 @@ def api_router() -> APIRouter:
     router.include_router(objects.wanted_router)
 
     @router.get("/health", tags=["meta"])
-    def health() -> dict[str, str]:
-        """Liveness probe."""
-        return {"status": "ok"}
+    def health(request: Request, workers: bool = False) -> dict[str, object]:
+        """Liveness probe. With `workers=true`, also asks a Celery worker to answer within 5 s
+        (`workers: "ok"` with who answered, or `"unreachable"`)."""
+        if not workers:
+            return {"status": "ok"}
+        from backend.core.celery_app import get_celery
+
+        try:
+            answer = get_celery(request.app.state.settings).send_task("worker.tasks.ping", queue=QUEUE_BUILDS).get(timeout=5)
+        except Exception as exc:  # broker down, no worker, timeout: all mean "not reachable" here
+            log.warning("worker health check failed: %s", exc)
+            return {"status": "ok", "workers": "unreachable"}
+        return {"status": "ok", "workers": "ok", "answered_by": answer}
 
     return router
 

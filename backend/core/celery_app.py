@@ -47,5 +47,11 @@ def make_celery(settings: Settings | None = None) -> Celery:
 
 
 @lru_cache
-def get_celery() -> Celery:
-    return make_celery()
+def _celery_for(broker_url: str, result_backend: str, data_dir: str) -> Celery:
+    return make_celery(Settings(broker_url=broker_url, result_backend=result_backend, data_dir=data_dir))
+
+
+def get_celery(settings: Settings | None = None) -> Celery:
+    """The Celery app for these settings (the process-wide ones by default), made once."""
+    settings = settings or get_settings()
+    return _celery_for(settings.celery_broker_url, settings.celery_result_backend, str(settings.data_dir))
