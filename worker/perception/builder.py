@@ -93,7 +93,7 @@ class BuildConfig:
     seed: int = 0
     order: str = "best"  # "best": highest-probability edge first; "random": as the paper
     merge: bool = True  # False: the plain baseline, every view its own model
-    ransac_iterations: int = RANSAC_MAX_ITERATIONS
+    ransac_iterations: int = 10_000  # pair tests are many and mostly rejected: half the default budget
     #: Pairs whose global descriptors differ by more than this are rejected without registering
     #: them (None: test every pair, as the paper). Chosen on the tuning objects' pair tests.
     prefilter: float | None = None

@@ -12,7 +12,7 @@ where ``d_err`` and ``c_err`` are eqs. 2 and 3 taken over the query's points (ea
 query point against its nearest model point), ``norm(d_err) = min(d_err / (D_SCALE·v), 1)`` and
 ``norm(c_err) = min(c_err / C_SCALE, 1)``: fixed scales, so a score means the same whatever the
 candidate set. The lowest ``s_err`` wins; ``score = 1 − s_err`` and below ``min_score`` the
-answer is ``"unknown"``. The winning model's grasps are returned in the query cloud's frame,
+answer is ``"unknown"`` (after a retry: see :func:`recognize`). The winning model's grasps are returned in the query cloud's frame,
 best success rate first.
 
 Why the shortlist is narrow: on the tuning objects (rendered Kinect views at ~1.3 m, depth noise
@@ -160,10 +160,12 @@ def recognize(cloud: Cloud, index: ModelIndex, *, alpha: float = 0.5, shortlist_
               margin: float = DEFAULT_MARGIN,
               min_score: float = DEFAULT_MIN_SCORE, viewpoint: np.ndarray | None = None, seed: int = 0,
               method: str = "ransac", validated: bool = False,
-              ransac_iterations: int = DEFAULT_RANSAC_ITERATIONS) -> Recognition:
+              ransac_iterations: int = DEFAULT_RANSAC_ITERATIONS, fallback: int = 2) -> Recognition:
     """Recognise one segmented cloud.
 
     ``shortlist_size`` ≤ 0 with ``margin=inf`` registers against every model (brute force).
+    When the best score is below ``min_score``, the nearest model is registered again with
+    another RANSAC seed and ``fallback`` more models are tried before answering "unknown".
     """
     t0 = time.perf_counter()
     if not validated:
@@ -171,17 +173,30 @@ def recognize(cloud: Cloud, index: ModelIndex, *, alpha: float = 0.5, shortlist_
     if not index.models:
         return Recognition(UNKNOWN, None, 0.0, [], [], None, time.perf_counter() - t0, {"reason": "no models"})
     small = remove_outliers(voxel_downsample(Cloud(cloud.points, cloud.colors), index.voxel))
-    short = shortlist(describe(small), index, shortlist_size, margin)
+    desc = describe(small)
+    short = shortlist(desc, index, shortlist_size, margin)
     cands = []
     at_voxel: dict[float, Prepared] = {}
-    for dist, im in short:
+
+    def score(dist: float, im: IndexedModel, s: int) -> None:
         vm = im.prepared.voxel
         if vm not in at_voxel:
             at_voxel[vm] = prepare(cloud, vm, viewpoint=viewpoint)
-        c = score_candidate(at_voxel[vm], im, alpha, seed, method, ransac_iterations)
+        c = score_candidate(at_voxel[vm], im, alpha, s, method, ransac_iterations)
         c.shortlist_distance = float(dist)
         cands.append(c)
+
+    for dist, im in short:
+        score(dist, im, seed)
     cands.sort(key=lambda c: c.s_err)
+    if 1.0 - cands[0].s_err < min_score and fallback > 0:
+        # a low score is often a failed registration rather than a stranger: retry the nearest
+        # models with a fresh RANSAC seed before answering "unknown"
+        tried = {c.model_id for c in cands}
+        more = [t for t in shortlist(desc, index, len(tried) + fallback) if t[1].model.model_id not in tried]
+        for dist, im in [short[0]] + more[:fallback]:
+            score(dist, im, seed + 1)
+        cands.sort(key=lambda c: c.s_err)
     best = cands[0]
     score = 1.0 - best.s_err
     label = best.label if score >= min_score else UNKNOWN

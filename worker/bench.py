@@ -1,0 +1,190 @@
+"""The perception benchmark (``make bench``): the paper's protocol on rendered and real data.
+
+    .venv/bin/python -m worker.bench [--out DIR] [--data DIR] [--iterations 5] [--quick]
+
+1. Renders (once, cached in ``--data``) 20 views of each of the 30 scanned objects.
+2. Runs the protocol — 5 iterations of random sub-sampling, half of each object's views for
+   training — with Algorithm 1 models and the shortlist recogniser, on
+   - the 10-object set :data:`worker.datasets.EVAL10_OBJECTS` (none of them used for tuning),
+   - all 30 objects (accuracy also reported on the 20 untuned ones),
+   - the real Kinect views of ``shared/realdata/mosd_dev`` (never used for tuning);
+3. runs the paper's plain baseline in the same run (every training view its own model,
+   brute-force registration against all of them; on a random subset of queries, as it is slow);
+4. measures the shipped merge classifier on labelled pairs of the untuned objects;
+5. prints accuracy mean ± std, the confusion matrices (also written as PNG heatmaps), merge
+   classifier accuracy and false-positive rate, models per object, build time, recognition
+   latency p50/p95 and the speed-up over the baseline; writes everything to ``bench.json``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import platform
+import time
+from pathlib import Path
+
+import numpy as np
+
+from .datasets import EVAL10_OBJECTS, TUNING_OBJECTS, load_dataset
+from .evaluate import EvalConfig, evaluate
+from .perception.classifier import load_default
+from .render import list_objects, render_dataset
+
+log = logging.getLogger(__name__)
+
+REALDATA = Path(__file__).resolve().parents[1].parent / "shared" / "realdata"
+if not REALDATA.exists():
+    REALDATA = Path("/work/shared/realdata")
+
+
+def heatmap(result: dict, path: Path, title: str) -> None:
+    """Write the confusion matrix of an evaluation result as a PNG heatmap."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    c = result["confusion"]
+    m = np.asarray(c["matrix"], dtype=float)
+    rows = m / np.maximum(m.sum(axis=1, keepdims=True), 1)
+    n = len(c["labels"])
+    fig, ax = plt.subplots(figsize=(2 + 0.32 * len(c["predicted"]), 1.5 + 0.3 * n))
+    ax.imshow(rows, cmap="Blues", vmin=0, vmax=1)
+    ax.set_xticks(range(len(c["predicted"])), c["predicted"], rotation=90, fontsize=7)
+    ax.set_yticks(range(n), c["labels"], fontsize=7)
+    for i in range(n):
+        for j in range(len(c["predicted"])):
+            if m[i, j]:
+                ax.text(j, i, int(m[i, j]), ha="center", va="center", fontsize=6,
+                        color="white" if rows[i, j] > 0.5 else "black")
+    ax.set_xlabel("recognised as")
+    ax.set_ylabel("actual object")
+    ax.set_title(f"{title}: {100 * result['accuracy_mean']:.1f}% ± {100 * result['accuracy_std']:.1f}%", fontsize=9)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def _items(directory: Path, labels: set[str] | None = None) -> list:
+    data, bad = load_dataset(directory, labels)
+    for p, r in bad:
+        log.warning("unreadable %s: %s", p, r)
+    return [(e.path.name, e.label, c) for e, c in data]
+
+
+def _accuracy_on(result: dict, labels: set[str]) -> dict:
+    per_it = {}
+    for q in result["queries"]:
+        if q["label"] in labels:
+            per_it.setdefault(q["iteration"], []).append(q["predicted"] == q["label"])
+    accs = np.array([np.mean(v) for v in per_it.values()])
+    return {"accuracy_mean": float(accs.mean()), "accuracy_std": float(accs.std()), "objects": len(labels)}
+
+
+def classifier_on_untuned(data_dir: Path, objects: tuple[str, ...], pairs_per_object: int, seed: int) -> dict:
+    """Accuracy / FPR of the shipped merge classifier on labelled pairs of objects it never saw."""
+    from .training import labelled_pairs, views_from_dataset
+
+    clf = load_default()
+    views = views_from_dataset(data_dir, objects)
+    x, y, _ = labelled_pairs(views, pairs_per_object=pairs_per_object, seed=seed, progress=True)
+    pred = clf.predict(x)
+    neg, pos = y == 0, y == 1
+    return {"pairs": int(len(y)), "successful": int(pos.sum()), "accuracy": float((pred == y).mean()),
+            "fpr": float(pred[neg].mean()) if neg.any() else 0.0, "tpr": float(pred[pos].mean()) if pos.any() else 0.0,
+            "always_reject_accuracy": float(neg.mean()), "objects": list(objects)}
+
+
+def summary_line(name: str, r: dict) -> str:
+    t = r["timing"]
+    return (f"{name:<28} {100 * r['accuracy_mean']:5.1f}% ± {100 * r['accuracy_std']:4.1f}%  "
+            f"models/object {r['models_per_object']:5.2f}  build {t['build_s']:6.1f} s  "
+            f"p50 {t['recognize_ms_p50']:7.1f} ms  p95 {t['recognize_ms_p95']:7.1f} ms  ({t['queries']} queries)")
+
+
+def main(argv: list[str] | None = None) -> dict:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--out", default="bench_results", help="folder for bench.json and the heatmaps")
+    ap.add_argument("--data", default="/tmp/crowdgrasp-bench", help="cache folder for the rendered dataset")
+    ap.add_argument("--iterations", type=int, default=5)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--baseline-queries", type=int, default=30,
+                    help="queries per baseline iteration (half that on the 30-object set)")
+    ap.add_argument("--baseline-iterations", type=int, default=1)
+    ap.add_argument("--quick", action="store_true", help="2 iterations, fewer baseline queries and pairs")
+    ap.add_argument("--skip", default="", help="comma-separated parts to skip: sim10,sim30,mosd,baseline,classifier")
+    args = ap.parse_args(argv)
+    logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
+    import open3d as o3d
+    o3d.utility.set_verbosity_level(o3d.utility.VerbosityLevel.Error)
+    if args.quick:
+        args.iterations, args.baseline_queries = 2, 15
+    skip = set(filter(None, args.skip.split(",")))
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    data = Path(args.data) / "sim30"
+    if not (data / "manifest.csv").exists():
+        print(f"rendering 30 objects × 20 views into {data} ...", flush=True)
+        render_dataset(data, list_objects(), 20, seed=1)
+    clf = load_default()
+    res: dict = {"machine": {"platform": platform.platform(), "python": platform.python_version(),
+                             "cpus": __import__("os").cpu_count()},
+                 "started": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+                 "args": vars(args), "classifier_cv": clf.cv, "runs": {}}
+    untuned = set(list_objects()) - set(TUNING_OBJECTS)
+    sets = []
+    if "sim10" not in skip:
+        sets.append(("sim10", data, set(EVAL10_OBJECTS)))
+    if "sim30" not in skip:
+        sets.append(("sim30", data, None))
+    if "mosd" not in skip and (REALDATA / "mosd_dev" / "manifest.csv").exists():
+        sets.append(("mosd_dev", REALDATA / "mosd_dev", None))
+    for name, directory, labels in sets:
+        items = _items(directory, labels)
+        print(f"\n== {name}: {len(items)} views of {len({i[1] for i in items})} objects", flush=True)
+        r = evaluate(items, EvalConfig(iterations=args.iterations, seed=args.seed), clf)
+        heatmap(r, out / f"confusion_{name}.png", name)
+        entry = {"graph": r}
+        if name == "sim30":
+            entry["untuned20"] = _accuracy_on(r, untuned)
+        if "baseline" not in skip:
+            b = evaluate(items, EvalConfig(iterations=args.baseline_iterations, seed=args.seed, baseline=True,
+                                           max_queries=args.baseline_queries // (2 if name == "sim30" else 1)), clf)
+            heatmap(b, out / f"confusion_{name}_baseline.png", f"{name} baseline")
+            entry["baseline"] = b
+            entry["speedup_p50"] = b["timing"]["recognize_ms_p50"] / max(r["timing"]["recognize_ms_p50"], 1e-9)
+        res["runs"][name] = entry
+        print(summary_line(name, r), flush=True)
+        if "baseline" in entry:
+            print(summary_line(name + " baseline", entry["baseline"]), flush=True)
+            print(f"{'':<28} speed-up over the baseline (p50): {entry['speedup_p50']:.1f}×", flush=True)
+        if "untuned20" in entry:
+            u = entry["untuned20"]
+            print(f"{'':<28} on the 20 untuned objects: {100 * u['accuracy_mean']:.1f}% ± {100 * u['accuracy_std']:.1f}%")
+        (out / "bench.json").write_text(json.dumps(res, indent=1, default=float))
+    if "classifier" not in skip:
+        print("\n== merge classifier on pairs of the 10 untuned objects", flush=True)
+        res["classifier_untuned"] = classifier_on_untuned(data, EVAL10_OBJECTS, 12 if args.quick else 30, args.seed)
+    res["finished"] = time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())
+    (out / "bench.json").write_text(json.dumps(res, indent=1, default=float))
+    print("\n== summary")
+    for name, entry in res["runs"].items():
+        print(summary_line(name, entry["graph"]))
+        c = entry["graph"]["confusion"]
+        from .cli import format_confusion
+        print(format_confusion(c["labels"], c["predicted"], c["matrix"]))
+    cv = res["classifier_cv"]
+    print(f"merge classifier (cross-validated on the tuning objects' {cv['n']} pairs): accuracy "
+          f"{100 * cv['accuracy']:.1f}%, false positives {100 * cv['fpr']:.1f}%")
+    if "classifier_untuned" in res:
+        cu = res["classifier_untuned"]
+        print(f"merge classifier on {cu['pairs']} pairs of untuned objects: accuracy {100 * cu['accuracy']:.1f}%, "
+              f"false positives {100 * cu['fpr']:.1f}%, true positives {100 * cu['tpr']:.1f}% "
+              f"(always-reject would score {100 * cu['always_reject_accuracy']:.1f}%)")
+    print(f"\nwrote {out / 'bench.json'} and the confusion heatmaps")
+    return res
+
+
+if __name__ == "__main__":
+    main()
