@@ -76,8 +76,10 @@ def evaluate(items: list[tuple[str, str, Cloud]], config: EvalConfig | None = No
         if cfg.max_queries is not None and len(test) > cfg.max_queries:
             test = sorted(rng.choice(test, cfg.max_queries, replace=False).tolist())
         t0 = time.perf_counter()
-        report = build_models([ViewItem(clean[i][2], clean[i][1], (), clean[i][0]) for i in train], classifier,
-                              BuildConfig(voxel=cfg.voxel, seed=cfg.seed + it, merge=not cfg.baseline))
+        with tqdm(desc=f"build {it + 1}/{cfg.iterations}", unit="pair", leave=False, disable=not progress) as bar:
+            report = build_models([ViewItem(clean[i][2], clean[i][1], (), clean[i][0]) for i in train], classifier,
+                                  BuildConfig(voxel=cfg.voxel, seed=cfg.seed + it, merge=not cfg.baseline),
+                                  progress=bar.update)
         index = build_index(report.models, cfg.voxel)
         build_s.append(time.perf_counter() - t0)
         per_obj = {lab: sum(m.label == lab for m in report.models) for lab in labels_all}

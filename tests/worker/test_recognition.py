@@ -74,3 +74,23 @@ def test_no_models_answers_unknown(milk_world):
     from worker.perception.recognition import ModelIndex
     seg = segment_tabletop(scene).segments[0]
     assert recognize(seg.cloud, ModelIndex([], 0.004)).label == UNKNOWN
+
+
+def test_whole_scene_answers_per_object(milk_world):
+    from worker.perception.recognition import recognize_scene
+    index, scene, grasp_scene = milk_world
+    answers = recognize_scene(scene, index, max_objects=3)
+    assert len(answers) == 3
+    best = max(answers, key=lambda a: a["score"])
+    assert best["label"] == "milk"
+    assert np.linalg.norm(np.asarray(best["centroid"]) - grasp_scene[:3, 3]) < 0.2
+    assert all(set(a) >= {"label", "score", "centroid", "bbox_min", "bbox_max", "grasps"} for a in answers)
+
+
+def test_candidate_merge_for_researchers(milk_world):
+    from tests.worker.conftest import REALDATA
+    from worker.perception.builder import candidate_merge
+    milk = read_cloud(REALDATA / "milk_color.pcd")
+    out = candidate_merge(milk, milk.transformed(_turn(20)))
+    assert set(out["metrics"]) == {"overlap", "d_err", "c_err", "c_avg", "c_dev", "size", "spread"}
+    assert out["metrics"]["overlap"] > 0.9 and out["fitness"] > 0.9

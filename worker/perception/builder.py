@@ -272,3 +272,21 @@ def build_models(items: Iterable[ViewItem], classifier: MergeClassifier | None =
     log.info("built %d models from %d labels in %.1f s (%d pair tests, %d merges, %d views skipped)",
              len(models), len(by_label), dt, tested, merges, len(skipped))
     return BuildReport(models, skipped, tested, merges, dt, decisions or [])
+
+
+def candidate_merge(base: Cloud, target: Cloud, voxel: float = DEFAULT_VOXEL,
+                    classifier: MergeClassifier | None = None, seed: int = 0) -> dict:
+    """Register ``target`` onto ``base`` and describe the candidate merge for a researcher to judge.
+
+    Returns the transformation (target frame → base frame), fitness, inlier RMSE, the seven
+    metrics, the classifier's P(success) and verdict. The metrics row is what
+    :func:`worker.perception.classifier.retrain` takes with the researcher's verdict.
+    """
+    if classifier is None:
+        from .classifier import load_default
+        classifier = load_default()
+    b = prepare(validate(base, name="base"), voxel)
+    t = prepare(validate(target, name="target"), voxel)
+    r, m, p = evaluate_pair(t, b, classifier, DELTA_FACTOR * voxel, seed=seed)
+    return {"transformation": r.transformation.tolist(), "fitness": r.fitness, "inlier_rmse": r.inlier_rmse,
+            "metrics": m.to_dict(), "p_success": p, "accepted": p >= classifier.accept_threshold}

@@ -205,3 +205,19 @@ def recognize(cloud: Cloud, index: ModelIndex, *, alpha: float = 0.5, shortlist_
     grasps = rank_grasps([g.transformed(to_query) for g in model.grasps]) if label != UNKNOWN else []
     return Recognition(label, best.model_id if label != UNKNOWN else None, float(score), cands, grasps,
                        to_query, time.perf_counter() - t0, {"best_label": best.label})
+
+
+def recognize_scene(scene: Cloud, index: ModelIndex, *, viewpoint: np.ndarray | None = None,
+                    max_objects: int = 10, **kwargs: object) -> list[dict]:
+    """Segment a whole tabletop scene and recognise each object.
+
+    Returns one dict per segment (largest first): the :meth:`Recognition.to_dict` fields plus
+    ``centroid``, ``bbox_min``, ``bbox_max`` and ``points`` of the segment, in the scene's frame.
+    """
+    from .segmentation import segment_tabletop
+
+    out = []
+    for seg in segment_tabletop(scene, viewpoint=viewpoint).segments[:max_objects]:
+        r = recognize(seg.cloud, index, viewpoint=viewpoint, **kwargs)  # type: ignore[arg-type]
+        out.append({**r.to_dict(), **seg.to_dict()})
+    return out
