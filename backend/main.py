@@ -11,7 +11,19 @@ from fastapi.responses import FileResponse, HTMLResponse, JSONResponse, Response
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from backend.api.errors import install_error_handlers
-from backend.api.routes import appointments, auth, exports, grasps, objects, queue, robots, sessions, studies, users
+from backend.api.routes import (
+    appointments,
+    auth,
+    exports,
+    grasps,
+    objects,
+    perception,
+    queue,
+    robots,
+    sessions,
+    studies,
+    users,
+)
 from backend.core.blobstore import BlobStore
 from backend.core.celery_app import QUEUE_BUILDS
 from backend.core.config import Settings, get_settings
@@ -65,7 +77,7 @@ class _TooLarge(Exception):
 
 def api_router() -> APIRouter:
     router = APIRouter()
-    for module in (auth, users, robots, studies, appointments, queue, sessions, grasps, objects, exports):
+    for module in (auth, users, robots, studies, appointments, queue, sessions, grasps, objects, perception, exports):
         router.include_router(module.router)
     router.include_router(objects.wanted_router)
 

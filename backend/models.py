@@ -284,3 +284,54 @@ class Grasp(Base):
     extra: Mapped[dict[str, Any]] = mapped_column(JSON, default=dict)
 
     canonical_object: Mapped[CanonicalObject | None] = relationship()
+
+
+class JobKind(str, enum.Enum):
+    model_build = "model_build"
+    evaluation = "evaluation"
+
+
+class JobStatus(str, enum.Enum):
+    queued = "queued"
+    running = "running"
+    succeeded = "succeeded"
+    failed = "failed"
+
+
+class Job(Base):
+    """A long-running worker task: its state and progress as users see them."""
+
+    __tablename__ = "jobs"
+
+    id: Mapped[int] = mapped_column(primary_key=True)
+    kind: Mapped[JobKind] = mapped_column(_enum(JobKind, "job_kind"))
+    status: Mapped[JobStatus] = mapped_column(_enum(JobStatus, "job_status"), default=JobStatus.queued)
+    progress: Mapped[float] = mapped_column(Float, default=0.0)  # 0..1
+    message: Mapped[str] = mapped_column(Text, default="")
+    params: Mapped[dict[str, Any]] = mapped_column(JSON, default=dict)
+    result: Mapped[dict[str, Any] | None] = mapped_column(JSON)
+    error: Mapped[str | None] = mapped_column(Text)
+    celery_id: Mapped[str | None] = mapped_column(String(64))
+    created_by: Mapped[int | None] = mapped_column(ForeignKey("users.id", ondelete="SET NULL"))
+    created_at: Mapped[datetime] = mapped_column(UTCDateTime, default=utcnow)
+    started_at: Mapped[datetime | None] = mapped_column(UTCDateTime)
+    finished_at: Mapped[datetime | None] = mapped_column(UTCDateTime)
+
+
+class ObjectModelRow(Base):
+    """A merged 3D model of one object, built by a model-build job. Only active models recognise."""
+
+    __tablename__ = "object_models"
+    __table_args__ = (Index("ix_object_models_active_label", "active", "label"),)
+
+    id: Mapped[int] = mapped_column(primary_key=True)
+    job_id: Mapped[int | None] = mapped_column(ForeignKey("jobs.id", ondelete="SET NULL"), index=True)
+    study_id: Mapped[int | None] = mapped_column(ForeignKey("studies.id", ondelete="SET NULL"))
+    label: Mapped[str] = mapped_column(String(200))
+    object_id: Mapped[int | None] = mapped_column(ForeignKey("objects.id", ondelete="SET NULL"))
+    blob_sha256: Mapped[str] = mapped_column(String(64))  # the model (.npz) in the blob store
+    points: Mapped[int] = mapped_column(Integer)
+    views: Mapped[list[dict[str, Any]]] = mapped_column(JSON, default=list)  # grasp id + view→model transform
+    grasps: Mapped[list[dict[str, Any]]] = mapped_column(JSON, default=list)  # in the model frame
+    active: Mapped[bool] = mapped_column(Boolean, default=True)
+    created_at: Mapped[datetime] = mapped_column(UTCDateTime, default=utcnow)

@@ -374,3 +374,64 @@ class WantedOut(BaseModel):
     name: str
     views: int = Field(description="Successful pickups of this object in the study so far.")
     bonus_points: int
+
+
+# --- perception jobs, models, recognition -------------------------------------------------------
+
+class JobOut(ORMModel):
+    id: int
+    kind: str
+    status: str = Field(description="queued, running, succeeded or failed")
+    progress: float = Field(description="0 to 1")
+    message: str
+    params: dict[str, Any]
+    result: dict[str, Any] | None
+    error: str | None
+    created_at: datetime
+    started_at: datetime | None
+    finished_at: datetime | None
+
+
+class ModelBuildIn(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    study_id: DbInt | None = Field(None, description="Build from this study's grasps; omit for every grasp (the global models).")
+    object_ids: list[DbInt] | None = Field(None, max_length=1000, description="Only these canonical objects.")
+    mode: Literal["incremental", "full"] = Field(
+        "incremental", description="`incremental`: new views merge into the active models (Algorithm 1); `full`: rebuild.")
+
+
+class ModelOut(ORMModel):
+    id: int
+    job_id: int | None
+    study_id: int | None
+    label: str
+    object_id: int | None
+    points: int
+    active: bool
+    created_at: datetime
+    views: list[dict[str, Any]] = Field(description="Source views: `view_id` (the grasp id) and the view→model transform.")
+    grasps: list[dict[str, Any]] = Field(description="Grasps in the model frame, with attempts and successes.")
+
+
+class EvaluationIn(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    study_id: DbInt
+    iterations: int = Field(5, ge=1, le=50)
+    train_fraction: float = Field(0.5, gt=0, lt=1)
+    seed: int = Field(0, ge=0, le=2**31 - 1)
+
+
+class RecognitionOut(BaseModel):
+    model_config = ConfigDict(extra="allow")
+
+    label: str | None = Field(None, description='The object, or "unknown" below the confidence bar.')
+    object_id: int | None = None
+    model_id: int | None = None
+    score: float | None = None
+    candidates: list[dict[str, Any]] = []
+    grasps: list[dict[str, Any]] = Field([], description="The model's grasps in the query cloud's frame, best success rate first.")
+    model_to_query: list[list[float]] | None = None
+    objects: list[dict[str, Any]] | None = Field(None, description="With `segment=true`: one answer per object in the scene.")
+    ms: float = Field(description="Worker time for this recognition, in milliseconds.")

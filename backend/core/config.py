@@ -46,6 +46,8 @@ class Settings(BaseSettings):
     session_reaper_interval_seconds: float = Field(1.0, description="How often the server ends sessions whose time is up.")
     capture_clock_skew_seconds: int = Field(5, description="Tolerance between a robot's and the server's clocks.")
 
+    recognition_timeout_seconds: float = Field(30.0, description="How long POST /recognitions waits for a worker.")
+
     points_per_grasp: int = Field(10, description="Score for each successful pickup.")
     points_per_placement_hit: int = Field(5, description="Score for placing the object in the highlighted section.")
     points_wanted_bonus: int = Field(5, description="Bonus for a pickup of an object the database needs most.")

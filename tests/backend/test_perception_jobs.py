@@ -1,0 +1,140 @@
+"""Model builds, recognition and evaluation through the REST API, run by a real Celery worker on Redis."""
+
+from __future__ import annotations
+
+import csv
+import os
+import shutil
+import subprocess
+import sys
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+
+from backend.core.blobstore import BlobStore
+from backend.core.cloudfile import read_cloud
+from backend.services import datasets
+from tests.backend.conftest import Api, make_world
+from tests.conftest import REALDATA, REDIS_URL
+
+pytestmark = pytest.mark.slow
+ROOT = Path(__file__).resolve().parents[2]
+MOSD = REALDATA / "mosd_dev"
+OBJECTS = ("cookie_tin", "pringles_can", "white_bowl")
+
+
+@pytest.fixture
+def worker_api(api: Api, database_url: str) -> Iterator[Api]:
+    api.settings.broker_url = REDIS_URL
+    api.settings.result_backend = REDIS_URL
+    env = {**os.environ, "CROWDGRASP_DATA_DIR": str(api.settings.data_dir), "CROWDGRASP_DATABASE_URL": database_url,
+           "CROWDGRASP_BROKER_URL": REDIS_URL, "CROWDGRASP_RESULT_BACKEND": REDIS_URL}
+    worker = subprocess.Popen([sys.executable, "-m", "crowdgrasp.cli", "worker", "--concurrency", "1",
+                               "--loglevel", "WARNING"], cwd=ROOT, env=env, stdout=subprocess.DEVNULL,
+                              stderr=subprocess.PIPE)
+    try:
+        deadline = time.time() + 60
+        while api.get("/health?workers=true").json().get("workers") != "ok":
+            assert time.time() < deadline and worker.poll() is None, worker.stderr.read().decode()[-3000:]
+        yield api
+    finally:
+        worker.terminate()
+        worker.wait(timeout=30)
+
+
+def _split(tmp_path: Path) -> tuple[Path, dict[str, Path]]:
+    """The chosen objects' views minus one held out per object, as a dataset folder."""
+    rows = list(csv.DictReader((MOSD / "manifest.csv").open()))
+    train_dir = tmp_path / "train"
+    (train_dir / "clouds").mkdir(parents=True)
+    held_out: dict[str, Path] = {}
+    kept = []
+    for row in rows:
+        if row["label"] not in OBJECTS:
+            continue
+        if row["label"] not in held_out:
+            held_out[row["label"]] = MOSD / row["cloud"]
+            continue
+        shutil.copy(MOSD / row["cloud"], train_dir / row["cloud"])
+        kept.append(row)
+    with (train_dir / "manifest.csv").open("w", newline="") as handle:
+        writer = csv.DictWriter(handle, fieldnames=["cloud", "label"])
+        writer.writeheader()
+        writer.writerows({"cloud": r["cloud"], "label": r["label"]} for r in kept)
+    return train_dir, held_out
+
+
+def _wait(api: Api, token: str, job_id: int, limit_s: float = 240) -> dict:
+    deadline = time.time() + limit_s
+    seen_progress = set()
+    while time.time() < deadline:
+        job = api.get(f"/jobs/{job_id}", token).json()
+        seen_progress.add(round(job["progress"], 2))
+        if job["status"] in ("succeeded", "failed"):
+            job["seen_progress"] = sorted(seen_progress)
+            return job
+        time.sleep(0.5)
+    raise AssertionError(f"job {job_id} still {job['status']} after {limit_s} s: {job}")
+
+
+@pytest.mark.parametrize("database_url", ["postgres"], indirect=True)
+def test_build_models_then_recognise_held_out_views(worker_api: Api, tmp_path: Path) -> None:
+    api = worker_api
+    w = make_world(api)
+    train_dir, held_out = _split(tmp_path)
+    with api.session() as db:
+        report = datasets.import_folder(db, BlobStore(api.settings.blob_root), train_dir, api.settings, w.study["id"])
+        db.commit()
+    assert report.imported > 10 and not report.problems
+
+    no_models = api.client.post("/api/v1/recognitions", headers={"Authorization": f"Bearer {w.researcher}"},
+                                files={"cloud": ("q.pcd", held_out["cookie_tin"].read_bytes())})
+    assert no_models.status_code == 409 and "no models" in no_models.json()["detail"]
+
+    started = api.post("/model-builds", w.researcher, json={"study_id": w.study["id"], "mode": "full"})
+    assert started.status_code == 202, started.text
+    job = _wait(api, w.researcher, started.json()["id"])
+    assert job["status"] == "succeeded", job
+    assert job["result"]["objects"] == 3 and job["result"]["new_views"] == report.imported
+    models = api.get(f"/models?study_id={w.study['id']}", w.researcher).json()
+    assert {m["label"] for m in models} == set(OBJECTS)
+    assert sum(len(m["views"]) for m in models) == report.imported
+    ply = read_cloud(api.get(f"/models/{models[0]['id']}/cloud.ply", w.researcher).content)
+    assert len(ply) == models[0]["points"] and ply.colors is not None
+
+    for label, path in held_out.items():
+        response = api.client.post("/api/v1/recognitions", headers={"Authorization": f"Bearer {w.researcher}"},
+                                   files={"cloud": (path.name, path.read_bytes())},
+                                   data={"study_id": str(w.study["id"])})
+        assert response.status_code == 200, response.text
+        answer = response.json()
+        assert answer["label"] == label, (label, answer["label"], answer["candidates"][:3])
+        assert answer["model_id"] in {m["id"] for m in models} and answer["ms"] > 0
+
+    garbage = api.client.post("/api/v1/recognitions", headers={"Authorization": f"Bearer {w.researcher}"},
+                              files={"cloud": ("q.pcd", b"VERSION 0.7\nFIELDS x y z\n")})
+    assert garbage.status_code == 422 and garbage.json()["detail"].startswith("cloud:")
+
+    # a second build retires the first models in the same transaction that adds the new ones
+    again = _wait(api, w.researcher, api.post("/model-builds", w.researcher,
+                                              json={"study_id": w.study["id"], "mode": "full"}).json()["id"])
+    assert again["status"] == "succeeded"
+    active = api.get(f"/models?study_id={w.study['id']}", w.researcher).json()
+    retired = api.get(f"/models?study_id={w.study['id']}&include_retired=true", w.researcher).json()
+    assert {m["id"] for m in active}.isdisjoint({m["id"] for m in models})
+    assert len(retired) == len(active) + len(models)
+
+
+def test_jobs_are_researcher_only_and_validated(api: Api) -> None:
+    w = make_world(api)
+    from tests.backend.conftest import register
+
+    p = register(api)
+    assert api.post("/model-builds", p, json={}).status_code == 403
+    assert api.post("/model-builds", w.researcher, json={"study_id": 424242}).status_code == 404
+    assert api.post("/model-builds", w.researcher, json={"mode": "sometimes"}).status_code == 422
+    assert api.post("/evaluations", w.researcher, json={"study_id": w.study["id"], "iterations": 0}).status_code == 422
+    assert api.get("/jobs/77", w.researcher).status_code == 404
+    assert api.get("/models", p).json() == []
