@@ -6,6 +6,7 @@ export interface User {
   display_name: string;
   role: "participant" | "researcher" | "admin";
   is_anonymous: boolean;
+  tutorial_done: boolean;
 }
 
 export interface Study {
@@ -45,12 +46,56 @@ export interface QueueState {
   note: string;
 }
 
+/** The rosbridge `auth` op's fields (rosauth MAC), as `POST /appointments/{id}/begin` hands them out. */
+export interface RobotAuth {
+  mac: string;
+  client: string;
+  dest: string;
+  rand: string;
+  t: number;
+  level: string;
+  end: number;
+}
+
 export interface SessionStart {
   session_id: number;
   robot_url: string;
+  robot_id: number;
   interface: string;
   ends_at: string | null;
-  auth: Record<string, string | number>;
+  auth: RobotAuth;
+}
+
+export interface GraspSummary {
+  id: number;
+  raw_label: string | null;
+  object_id: number | null;
+  success: boolean;
+  placement_section: number | null;
+  placement_hit: boolean | null;
+  bonus_points?: number;
+  captured_at: string;
+}
+
+export interface Session {
+  id: number;
+  appointment_id: number;
+  study_id: number;
+  status: "live" | "ended";
+  started_at: string;
+  ends_at: string | null;
+  ended_at: string | null;
+  end_reason: string | null;
+  score: number;
+  grasps: GraspSummary[];
+}
+
+/** An object the database needs most (`GET /studies/{id}/wanted`). */
+export interface WantedObject {
+  object_id: number;
+  name: string;
+  views: number;
+  bonus_points: number;
 }
 
 export class ApiError extends Error {
@@ -67,7 +112,12 @@ async function request<T>(method: string, path: string, body?: unknown): Promise
     body: body === undefined ? undefined : JSON.stringify(body),
   });
   const text = await response.text();
-  const data = text ? JSON.parse(text) : null;
+  let data: { detail?: unknown } | null = null;
+  try {
+    data = text ? JSON.parse(text) : null;
+  } catch {
+    data = { detail: response.statusText };
+  }
   if (!response.ok) {
     const detail = data?.detail;
     const message = Array.isArray(detail)
@@ -80,6 +130,7 @@ async function request<T>(method: string, path: string, body?: unknown): Promise
 
 export const api = {
   me: () => request<User>("GET", "/users/me"),
+  updateMe: (fields: { display_name?: string; tutorial_done?: boolean }) => request<User>("PATCH", "/users/me", fields),
   login: (email: string, password: string) => request<{ user: User }>("POST", "/auth/login", { email, password }),
   register: (email: string, password: string, display_name: string) =>
     request<{ user: User }>("POST", "/auth/register", { email, password, display_name }),
@@ -88,11 +139,15 @@ export const api = {
   studies: () => request<Study[]>("GET", "/studies"),
   study: (id: number) => request<Study>("GET", `/studies/${id}`),
   slots: (id: number) => request<Slot[]>("GET", `/studies/${id}/slots?upcoming_only=true`),
+  wanted: (studyId: number) => request<WantedObject[]>("GET", `/studies/${studyId}/wanted`),
   book: (slotId: number) => request<Appointment>("POST", `/slots/${slotId}/book`),
   appointments: () => request<Appointment[]>("GET", "/appointments"),
   cancel: (id: number) => request("DELETE", `/appointments/${id}`),
   join: (studyId: number) => request<QueueState>("POST", `/studies/${studyId}/join`),
   leave: (studyId: number) => request("DELETE", `/studies/${studyId}/queue/me`),
   begin: (appointmentId: number) => request<SessionStart>("POST", `/appointments/${appointmentId}/begin`),
+  session: (sessionId: number) => request<Session>("GET", `/sessions/${sessionId}`),
   endSession: (sessionId: number) => request("POST", `/sessions/${sessionId}/end`),
+  log: (sessionId: number, type: "string" | "numeric" | "json", label: string, entry: unknown) =>
+    request("POST", `/sessions/${sessionId}/logs`, { type, label, entry }),
 };

@@ -9,6 +9,7 @@ import pytest
 from playwright.sync_api import expect
 
 from tests.e2e.conftest import LiveServer, screenshot
+from tests.e2e.participant import pass_tutorial
 
 pytestmark = pytest.mark.slow
 
@@ -40,13 +41,20 @@ def test_participant_signs_up_joins_and_begins(live_server: LiveServer, page) ->
 
     page.get_by_test_id("studies").get_by_role("link").first.click()
     page.get_by_test_id("join").click()
+    screenshot(page, "03-tutorial")
+    pass_tutorial(page)  # first session: the tutorial comes before the queue
     expect(page.get_by_test_id("queue-ready")).to_be_visible()
     screenshot(page, "03-your-turn")
     page.get_by_test_id("begin").click()
     expect(page.get_by_test_id("session")).to_be_visible()
     expect(page.get_by_test_id("session")).to_contain_text(re.compile(r"Robot: ws://"))
-    screenshot(page, "04-session")
+    # this server runs no robot: the page says so plainly and keeps trying
+    expect(page.get_by_test_id("link-banner")).to_contain_text("Lost the link to the robot")
+    screenshot(page, "04-session-no-robot")
     page.get_by_test_id("end-session").click()
+    expect(page.get_by_test_id("summary")).to_contain_text("Thank you")
+    screenshot(page, "04-summary")
+    page.get_by_test_id("back-to-studies").click()
     expect(page.get_by_test_id("studies")).to_be_visible()
 
 
@@ -63,9 +71,11 @@ def test_second_participant_waits_in_the_live_queue(live_server: LiveServer, bro
             expect(p.get_by_test_id("studies")).to_be_visible()
             p.get_by_test_id("studies").get_by_role("link").first.click()
         p1.get_by_test_id("join").click()
+        pass_tutorial(p1)
         p1.get_by_test_id("begin").click()
         expect(p1.get_by_test_id("session")).to_be_visible()
         p2.get_by_test_id("join").click()
+        pass_tutorial(p2)
         expect(p2.get_by_test_id("queue-waiting")).to_contain_text("number 1 in line")
         expect(p2.get_by_test_id("queue-waiting")).to_contain_text("Estimated wait")
         screenshot(p2, "05-queue-waiting")

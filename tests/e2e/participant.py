@@ -1,0 +1,130 @@
+"""A scripted participant for the browser tests: the gestures a person makes on CrowdGrasp's pages."""
+
+from __future__ import annotations
+
+import base64
+import io
+import time
+from collections.abc import Callable
+
+import numpy as np
+from playwright.sync_api import Page, expect
+
+
+def sign_up(page: Page, url: str, email: str, name: str = "") -> None:
+    page.goto(f"{url}/#/register")
+    if name:
+        page.get_by_test_id("name").fill(name)
+    page.get_by_test_id("email").fill(email)
+    page.get_by_test_id("password").fill("a-good-password")
+    page.get_by_test_id("submit").click()
+    expect(page.get_by_test_id("studies")).to_be_visible()
+
+
+def pass_tutorial(page: Page) -> None:
+    """Do each practice task of the first-session tutorial the way it asks (click, key, button, typing)."""
+    expect(page.get_by_test_id("tutorial-step-1")).to_be_visible()
+    page.get_by_test_id("tutorial-orange").click()
+    page.get_by_test_id("tutorial-next").click()
+    expect(page.get_by_test_id("tutorial-step-2")).to_be_visible()
+    for _ in range(4):
+        page.keyboard.press("f")
+    page.get_by_test_id("tutorial-next").click()
+    expect(page.get_by_test_id("tutorial-step-3")).to_be_visible()
+    page.get_by_test_id("tutorial-close").click()
+    page.get_by_test_id("tutorial-next").click()
+    expect(page.get_by_test_id("tutorial-step-4")).to_be_visible()
+    page.get_by_test_id("tutorial-label").fill("orange")
+    page.get_by_test_id("tutorial-next").click()
+
+
+def join_and_begin(page: Page, study_link: int = 0, tutorial: bool = True) -> None:
+    page.get_by_test_id("studies").get_by_role("link").nth(study_link).click()
+    page.get_by_test_id("join").click()
+    if tutorial:
+        pass_tutorial(page)
+    page.get_by_test_id("begin").click()
+    expect(page.get_by_test_id("session")).to_be_visible()
+
+
+def wait_until(check: Callable[[], object], timeout: float, what: str, every: float = 0.2) -> object:
+    deadline = time.time() + timeout
+    while time.time() < deadline:
+        value = check()
+        if value:
+            return value
+        time.sleep(every)
+    raise AssertionError(f"timed out after {timeout} s waiting for {what}")
+
+
+def wait_for_frames(page: Page, at_least: int = 1, timeout: float = 20) -> None:
+    page.wait_for_function(f"Number(document.querySelector('[data-testid=view-panel]')?.dataset.frames ?? 0) >= {at_least}",
+                           timeout=timeout * 1000)
+
+
+def frames(page: Page) -> int:
+    return int(page.get_by_test_id("view-panel").get_attribute("data-frames") or 0)
+
+
+def camera_image(page: Page) -> np.ndarray:
+    """The picture on screen, as the participant sees it (RGB array)."""
+    from PIL import Image
+
+    src = page.get_by_test_id("camera-image").get_attribute("src") or ""
+    data = base64.b64decode(src.split(",", 1)[1])
+    return np.asarray(Image.open(io.BytesIO(data)).convert("RGB"))
+
+
+def find_round_fruit(image: np.ndarray) -> tuple[float, float, float]:
+    """Where a person would click: the centre of a compact, strongly coloured (red/orange/yellow) blob on
+    the table. Returns (u, v, area) in image pixels."""
+    from scipy import ndimage
+
+    rgb = image.astype(float) / 255
+    top, low = rgb.max(axis=2), rgb.min(axis=2)
+    saturation = (top - low) / np.maximum(top, 1e-6)
+    red, green, blue = rgb[..., 0], rgb[..., 1], rgb[..., 2]
+    warm = (saturation > 0.5) & (red > 0.45) & (blue < 0.45) & (red >= green)
+    labels, count = ndimage.label(warm)
+    best: tuple[float, float, float, float] | None = None
+    height, width = warm.shape
+    for index in range(1, count + 1):
+        vs, us = np.nonzero(labels == index)
+        area = len(us)
+        if area < 25:
+            continue
+        extent_u, extent_v = us.max() - us.min() + 1, vs.max() - vs.min() + 1
+        if max(extent_u, extent_v) > 2.2 * min(extent_u, extent_v):
+            continue  # elongated: a banana or a marker is harder to grip
+        u, v = float(us.mean()), float(vs.mean())
+        # prefer the one nearest the robot (lower in the picture) and near the middle
+        cost = -v + 0.6 * abs(u - width / 2)
+        if best is None or cost < best[0]:
+            best = (cost, u, v, float(area))
+    assert best is not None, "no round fruit on the table in the head camera picture"
+    return best[1], best[2], best[3]
+
+
+def click_in_image(page: Page, u: float, v: float) -> None:
+    """Click image pixel (u, v) of the camera picture, whatever size it is shown at."""
+    box = page.get_by_test_id("camera-image").bounding_box()
+    assert box is not None
+    natural = page.evaluate("(() => { const i = document.querySelector('[data-testid=camera-image]'); return [i.naturalWidth, i.naturalHeight]; })()")
+    page.mouse.click(box["x"] + (u + 0.5) * box["width"] / natural[0], box["y"] + (v + 0.5) * box["height"] / natural[1])
+
+
+def tool_position(page: Page, arm: str) -> np.ndarray | None:
+    value = page.evaluate(f"window.crowdgraspTeleop?.toolPosition('{arm}')")
+    return None if value is None else np.asarray(value)
+
+
+def drag_marker(page: Page, arm: str, handle: str, dx: float, dy: float, steps: int = 8) -> None:
+    """Press on one of the marker's handles in the 3D view and drag it by (dx, dy) screen pixels."""
+    point = page.evaluate(f"window.crowdgraspTeleop.handle('{arm}', '{handle}')")
+    box = page.get_by_test_id("scene").bounding_box()
+    assert point is not None and box is not None
+    x, y = box["x"] + point[0], box["y"] + point[1]
+    page.mouse.move(x, y)
+    page.mouse.down()
+    page.mouse.move(x + dx, y + dy, steps=steps)
+    page.mouse.up()
