@@ -42,8 +42,6 @@ def make_celery(settings: Settings | None = None) -> Celery:
             "worker.tasks.recognize": {"queue": QUEUE_RECOGNITION},
         },
         broker_connection_retry_on_startup=True,
-        # The embedded SQLite transport polls; keep recognition round trips short.
-        broker_transport_options={"polling_interval": 0.05} if settings.celery_broker_url.startswith("sqla+") else {},
     )
     return app
 

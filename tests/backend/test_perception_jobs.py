@@ -126,6 +126,13 @@ def test_build_models_then_recognise_held_out_views(worker_api: Api, tmp_path: P
     assert {m["id"] for m in active}.isdisjoint({m["id"] for m in models})
     assert len(retired) == len(active) + len(models)
 
+    # a build that fails half-way (an active model's blob is damaged) changes no model
+    _corrupt_a_model_blob(api, active[0])
+    failed = _wait(api, w.researcher, api.post("/model-builds", w.researcher,
+                                               json={"study_id": w.study["id"]}).json()["id"])
+    assert failed["status"] == "failed" and "corrupt" in failed["error"]
+    assert api.get(f"/models?study_id={w.study['id']}", w.researcher).json() == active
+
 
 def test_jobs_are_researcher_only_and_validated(api: Api) -> None:
     w = make_world(api)
@@ -138,3 +145,11 @@ def test_jobs_are_researcher_only_and_validated(api: Api) -> None:
     assert api.post("/evaluations", w.researcher, json={"study_id": w.study["id"], "iterations": 0}).status_code == 422
     assert api.get("/jobs/77", w.researcher).status_code == 404
     assert api.get("/models", p).json() == []
+
+
+def _corrupt_a_model_blob(api: Api, model: dict) -> None:
+    from backend.models import ObjectModelRow
+
+    with api.session() as db:
+        sha = db.get(ObjectModelRow, model["id"]).blob_sha256
+    BlobStore(api.settings.blob_root).path_for(sha).write_bytes(b"not a model any more")

@@ -43,8 +43,8 @@ lazy = schemathesis.pytest.from_fixture("api_schema")
 @lazy.parametrize()
 @settings(max_examples=15, deadline=None, suppress_health_check=list(HealthCheck))
 def test_no_server_errors(case: schemathesis.Case, seeded: Api) -> None:
-    if case.path.endswith("/queue/events"):
-        return  # an endless stream; covered by test_queue_events
+    if case.path.endswith("/queue/events") or case.path.endswith("/health"):
+        return  # an endless stream, and a probe that waits for workers: both have their own tests
     with seeded.session() as db:
         admin = db.query(User).filter(User.role == "admin").first()
         token, _ = accounts.issue_login_token(db, admin, seeded.settings)  # fresh: a fuzzed logout may revoke one
