@@ -23,6 +23,7 @@ pytestmark = pytest.mark.slow
 ROOT = Path(__file__).resolve().parents[2]
 MOSD = REALDATA / "mosd_dev"
 OBJECTS = ("cookie_tin", "pringles_can", "white_bowl")
+TRAIN_VIEWS = 5  # per object: enough for merged models, small enough to build in seconds
 
 
 @pytest.fixture
@@ -57,6 +58,8 @@ def _split(tmp_path: Path) -> tuple[Path, dict[str, Path]]:
         if row["label"] not in held_out:
             held_out[row["label"]] = MOSD / row["cloud"]
             continue
+        if sum(r["label"] == row["label"] for r in kept) >= TRAIN_VIEWS:
+            continue
         shutil.copy(MOSD / row["cloud"], train_dir / row["cloud"])
         kept.append(row)
     with (train_dir / "manifest.csv").open("w", newline="") as handle:
@@ -87,7 +90,7 @@ def test_build_models_then_recognise_held_out_views(worker_api: Api, tmp_path: P
     with api.session() as db:
         report = datasets.import_folder(db, BlobStore(api.settings.blob_root), train_dir, api.settings, w.study["id"])
         db.commit()
-    assert report.imported > 10 and not report.problems
+    assert report.imported == len(OBJECTS) * TRAIN_VIEWS and not report.problems
 
     no_models = api.client.post("/api/v1/recognitions", headers={"Authorization": f"Bearer {w.researcher}"},
                                 files={"cloud": ("q.pcd", held_out["cookie_tin"].read_bytes())})
