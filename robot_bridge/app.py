@@ -67,7 +67,7 @@ class Bridge:
         self._add_recorder_services(self.recorder)
         self.recorder.start()
         self.server = RosbridgeServer(handler, config.robot_id, config.secret, config.clock_skew_s, config.default_queue_length,
-                                      config.max_message_bytes, config.send_timeout_s)
+                                      config.max_message_bytes, config.send_timeout_s, on_control_lost=self._control_lost)
         self.port = await self.server.start(config.host, config.port)
         return self.port
 
@@ -90,6 +90,12 @@ class Bridge:
         self.robot.start(loop)
         self.world.start()
         return self.robot
+
+    def _control_lost(self) -> None:
+        """Nobody is in control: the arms stop where they are (the grippers keep what they hold)."""
+        if self.world is not None:
+            for side in ("l", "r"):
+                self.world.stop_arm(side)
 
     def _publish_event(self, event: dict[str, Any]) -> None:
         log.info("grasp event: %s", event)

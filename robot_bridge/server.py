@@ -47,6 +47,7 @@ class RosbridgeServer:
         max_message_bytes: int = 8 * 1024 * 1024,
         send_timeout_s: float = 10.0,
         clock: Callable[[], float] = time.time,
+        on_control_lost: Callable[[], None] | None = None,
     ) -> None:
         self.handler = handler
         self.robot_id = robot_id
@@ -56,6 +57,7 @@ class RosbridgeServer:
         self.max_message_bytes = max_message_bytes
         self.send_timeout_s = send_timeout_s
         self.clock = clock
+        self.on_control_lost = on_control_lost  # e.g. stop the arms where they are
         self.clients: set[ClientConnection] = set()
         self.controller: ClientConnection | None = None
         self._server: Server | None = None
@@ -108,7 +110,7 @@ class RosbridgeServer:
                 expiry.cancel()
             self.clients.discard(client)
             if self.controller is client:
-                self.controller = None
+                self._lose_control()
             if client.grant is not None:
                 await self.handler.client_left(client)
             await client.stop()
@@ -172,8 +174,16 @@ class RosbridgeServer:
         ended = time.strftime("%H:%M:%S UTC", time.gmtime(client.grant.end))
         msg = f"session ended at {ended}: {client.grant.level} revoked"
         if self.controller is client:
-            self.controller = None
+            self._lose_control()
         await self._refuse(client, msg, None)
+
+    def _lose_control(self) -> None:
+        self.controller = None
+        if self.on_control_lost is not None:
+            try:
+                self.on_control_lost()
+            except Exception:  # noqa: BLE001 - losing a controller must not break the server
+                log.exception("on_control_lost failed")
 
     async def _dispatch(self, client: ClientConnection, message: dict[str, Any]) -> None:
         op = message["op"]

@@ -22,6 +22,7 @@ log = logging.getLogger(__name__)
 
 GRASPS_PATH = "/api/v1/grasps"
 RETRYABLE_4XX = (408, 429)
+IDLE_RECHECK_S = 30.0  # a pass over the spool at least this often, even without a wake-up
 
 
 def atomic_write(path: Path, data: bytes) -> None:
@@ -136,6 +137,7 @@ class GraspUploader:
         async with httpx.AsyncClient(base_url=self.backend_url, headers=headers, timeout=self.timeout_s,
                                      transport=self.transport) as http:
             while True:
+                self._wake.clear()  # before the pass: an update during the pass wakes the next one
                 try:
                     busy = await self._deliver_all(http)
                     delay = self.retry_initial_s
@@ -145,10 +147,9 @@ class GraspUploader:
                     delay = min(delay * 2, self.retry_max_s)
                     continue
                 if not busy:
-                    await self._sleep(None)
+                    await self._sleep(IDLE_RECHECK_S)
 
     async def _sleep(self, seconds: float | None) -> None:
-        self._wake.clear()
         try:
             await asyncio.wait_for(self._wake.wait(), seconds)
         except TimeoutError:

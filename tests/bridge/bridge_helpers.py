@@ -4,14 +4,13 @@ from __future__ import annotations
 
 import asyncio
 import json
+import math
 import secrets
 import threading
 import time
 from collections.abc import Callable, Coroutine
 from concurrent.futures import Future
 from typing import Any
-
-import math
 
 import numpy as np
 import pybullet as p
@@ -90,6 +89,8 @@ class Driver:
         self.world, self.side = world, side
         self.goal = roslibpy.Topic(ros, f"/{side}_arm_pose_goal", "geometry_msgs/PoseStamped")
         self.gripper = roslibpy.Topic(ros, f"/{side}_gripper_controller/command", "pr2_controllers_msgs/Pr2GripperCommand")
+        self.statuses: list[str] = []  # what the robot said about each goal, for failure messages
+        roslibpy.Topic(ros, "/crowdgrasp/goal_status", "std_msgs/String").subscribe(lambda m: self.statuses.append(m["data"]))
 
     def move(self, x: float, y: float, z: float, yaw: float = 0.0, timeout: float = 12.0) -> None:
         """Top-down pose of the tool frame, in base_link."""
@@ -100,10 +101,24 @@ class Driver:
         target = np.array([x, y, z + BASE_LINK_Z])
         reached = wait_for(lambda: np.linalg.norm(self.tool_position() - target) < 0.012
                            and self.world.arms[self.side].goal is None, timeout=timeout)
-        assert reached, f"arm did not reach {target}: at {self.tool_position()}"
+        assert reached, f"arm did not reach {target}: at {self.tool_position()}; goal status: {self.statuses[-3:]}"
 
     def tool_position(self) -> np.ndarray:
         return np.asarray(self.world.latest.link_poses[self.world.scene.links[f"{self.side}_gripper_tool_frame"]][0])
 
     def grip(self, gap: float) -> None:
         self.gripper.publish(roslibpy.Message({"position": gap, "max_effort": 50.0}))
+
+
+def roslibpy_client(port: int, auth: dict[str, Any], is_authenticated: Callable[[], bool]) -> roslibpy.Ros:
+    """A roslibpy client that has authenticated.
+
+    roslibpy 2.1.0's ``Ros.authenticate`` sends the auth op from a 'ready' handler that can run after
+    ops the caller sends as soon as ``run()`` returns, and the bridge refuses (and closes on) any op
+    before auth. So the auth op is sent first, explicitly, and the server is asked to confirm it.
+    """
+    client = roslibpy.Ros(host="127.0.0.1", port=port)
+    client.run(timeout=10)
+    client.send_on_ready(roslibpy.Message(auth))
+    assert wait_for(is_authenticated, timeout=10), "bridge did not accept the auth op"
+    return client

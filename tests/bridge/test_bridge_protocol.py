@@ -15,7 +15,7 @@ from websockets.sync.client import connect
 
 from robot_bridge.graph import LocalGraph, ServiceFailure
 from robot_bridge.server import RosbridgeServer
-from bridge_helpers import ROBOT_ID, SECRET, LoopThread, grant, recv_json, recv_until, wait_for
+from bridge_helpers import ROBOT_ID, SECRET, LoopThread, grant, recv_json, recv_until, roslibpy_client, wait_for
 
 pytestmark = pytest.mark.timeout(60)
 
@@ -59,10 +59,7 @@ def bridge() -> Iterator[Fixture]:
 
 @pytest.fixture()
 def ros_client(bridge: Fixture) -> Iterator[roslibpy.Ros]:
-    ros = roslibpy.Ros(host="127.0.0.1", port=bridge.port)
-    auth = grant("control")
-    ros.authenticate(auth["mac"], auth["client"], auth["dest"], auth["rand"], auth["t"], auth["level"], auth["end"])
-    ros.run(timeout=10)
+    ros = roslibpy_client(bridge.port, grant("control"), lambda: bridge.server.controller is not None)
     yield ros
     ros.close()
 
@@ -242,3 +239,20 @@ def test_throttle_rate_drops_messages(bridge: Fixture) -> None:
             stop.set()
             talker.join()
         assert 3 <= count <= 7
+
+
+def test_the_same_session_reconnecting_takes_over_control(bridge: Fixture) -> None:
+    auth = grant("control", rand="session-1")
+    first = connect(bridge.url, open_timeout=5)
+    first.send(json.dumps(auth))
+    assert wait_for(lambda: bridge.server.controller is not None)
+    with connect(bridge.url, open_timeout=5) as second:
+        second.send(json.dumps(auth))  # a browser reload: same MAC
+        assert "taken over" in recv_json(first)["msg"]
+        with pytest.raises(ConnectionClosed):
+            first.recv(timeout=5)
+        second.send(json.dumps({"op": "set_level", "level": "none"}))
+        second.send(json.dumps({"op": "fly", "id": "quiet"}))  # status suppressed at level none
+        second.send(json.dumps({"op": "call_service", "id": "x", "service": "/rosapi/services"}))
+        assert recv_json(second)["id"] == "x"
+    first.close()

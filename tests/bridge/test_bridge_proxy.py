@@ -13,7 +13,7 @@ import roslibpy
 from websockets.sync.client import connect
 
 from bridge_fake_backend import TOKEN, FakeBackend
-from bridge_helpers import BASE_LINK_Z, ROBOT_ID, SECRET, Driver, LoopThread, grant, recv_json, recv_until, wait_for
+from bridge_helpers import BASE_LINK_Z, ROBOT_ID, SECRET, Driver, LoopThread, grant, recv_json, recv_until, roslibpy_client, wait_for
 from robot_bridge.app import Bridge
 from robot_bridge.config import BridgeConfig
 from robot_bridge.pcd import read_pcd
@@ -51,10 +51,8 @@ def pair(tmp_path_factory: pytest.TempPathFactory) -> Iterator[ProxyFixture]:
 
 @pytest.fixture()
 def ros(pair: ProxyFixture) -> Iterator[roslibpy.Ros]:
-    client = roslibpy.Ros(host="127.0.0.1", port=pair.proxy.port)
-    auth = grant("control")
-    client.authenticate(auth["mac"], auth["client"], auth["dest"], auth["rand"], auth["t"], auth["level"], auth["end"])
-    client.run(timeout=10)
+    assert wait_for(lambda: pair.proxy.server is not None and pair.proxy.server.controller is None, timeout=10)
+    client = roslibpy_client(pair.proxy.port, grant("control"), lambda: pair.proxy.server.controller is not None)
     yield client
     client.close()
     wait_for(lambda: pair.proxy.server is not None and pair.proxy.server.controller is None)

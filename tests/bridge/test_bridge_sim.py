@@ -19,7 +19,7 @@ from PIL import Image
 from websockets.sync.client import connect
 
 from bridge_fake_backend import TOKEN, FakeBackend
-from bridge_helpers import BASE_LINK_Z, ROBOT_ID, SECRET, Driver, LoopThread, grant, recv_until, wait_for
+from bridge_helpers import BASE_LINK_Z, ROBOT_ID, SECRET, Driver, LoopThread, grant, recv_until, roslibpy_client, wait_for
 from robot_bridge.app import Bridge
 from robot_bridge.config import BridgeConfig
 from robot_bridge.pcd import read_pcd
@@ -54,10 +54,9 @@ def sim(tmp_path_factory: pytest.TempPathFactory) -> Iterator[SimFixture]:
 
 @pytest.fixture()
 def ros(sim: SimFixture) -> Iterator[roslibpy.Ros]:
-    client = roslibpy.Ros(host="127.0.0.1", port=sim.bridge.port)
-    auth = grant("control")
-    client.authenticate(auth["mac"], auth["client"], auth["dest"], auth["rand"], auth["t"], auth["level"], auth["end"])
-    client.run(timeout=10)
+    # an earlier test's controller may still be closing: a second controller would be refused
+    assert wait_for(lambda: sim.bridge.server is not None and sim.bridge.server.controller is None, timeout=10)
+    client = roslibpy_client(sim.bridge.port, grant("control"), lambda: sim.bridge.server.controller is not None)
     yield client
     client.close()
     wait_for(lambda: sim.bridge.server is not None and sim.bridge.server.controller is None)
@@ -157,3 +156,41 @@ def test_grasp_lift_label_and_place(sim: SimFixture, ros: roslibpy.Ros) -> None:
     assert wait_for(lambda: record["metadata"]["placement_hit"] is True, timeout=10)
     assert record["metadata"]["placement_section"] == section
     assert wait_for(lambda: sim.bridge.uploader is not None and sim.bridge.uploader.pending() == [], timeout=10)
+
+
+def test_arm_moves_smoothly_within_limits_and_holds_when_control_is_lost(sim: SimFixture) -> None:
+    from robot_bridge.sim.kinematics import ARM_JOINT_NAMES
+    from robot_bridge.sim.pr2_urdf import arm_limits
+    from robot_bridge.sim.physics import ARM_VELOCITY
+
+    world = sim.world
+    joints = world.arm_joints["l"]
+    samples: list[tuple[float, np.ndarray]] = []
+    with connect(sim.url, open_timeout=5) as ws:
+        ws.send(json.dumps(grant("control")))
+        ws.send(json.dumps({"op": "advertise", "topic": "/l_arm_pose_goal", "type": "geometry_msgs/PoseStamped"}))
+        goal = {"header": {"frame_id": "base_link"},
+                "pose": {"position": {"x": 0.5, "y": 0.45, "z": 0.85}, "orientation": {"x": 0, "y": 0, "z": 0, "w": 1}}}
+        ws.send(json.dumps({"op": "publish", "id": "g", "topic": "/l_arm_pose_goal", "msg": goal}))
+        deadline = time.monotonic() + 10
+        assert wait_for(lambda: world.arms["l"].goal is not None, timeout=5)
+        while time.monotonic() < deadline and world.arms["l"].goal is not None:
+            snapshot = world.latest
+            samples.append((snapshot.sim_time, np.array([snapshot.joint_positions[j] for j in joints])))
+            time.sleep(0.02)
+        assert world.arms["l"].goal is None, "move did not finish"
+        ws.send(json.dumps({"op": "publish", "id": "g2", "topic": "/l_arm_pose_goal",
+                            "msg": {**goal, "pose": {**goal["pose"], "position": {"x": 0.45, "y": 0.2, "z": 0.7}}}}))
+        assert wait_for(lambda: world.arms["l"].goal is not None, timeout=5)
+    # the controller is gone: the arm stops where it is
+    assert wait_for(lambda: world.arms["l"].goal is None, timeout=5)
+    for (t0, q0), (t1, q1) in zip(samples, samples[1:]):
+        if t1 - t0 > 1e-3:
+            velocity = np.abs(q1 - q0) / (t1 - t0)
+            limits = np.array([ARM_VELOCITY[n] for n in ARM_JOINT_NAMES])
+            assert np.all(velocity <= limits * 1.3 + 0.05), (velocity, limits)
+    for _, q in samples:
+        for value, name in zip(q, ARM_JOINT_NAMES):
+            bounds = arm_limits("l", name)
+            if bounds is not None:
+                assert bounds[0] - 0.02 <= value <= bounds[1] + 0.02, (name, value)
