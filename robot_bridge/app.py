@@ -21,7 +21,8 @@ log = logging.getLogger(__name__)
 class Bridge:
     """One running bridge. ``await start()`` returns the bound port; ``await stop()`` undoes it."""
 
-    def __init__(self, config: BridgeConfig) -> None:
+    def __init__(self, config: BridgeConfig, http_transport: Any = None) -> None:
+        """``http_transport``: an httpx transport for the uploader (e.g. ASGI, to test against the app)."""
         if config.kind not in ("sim", "ros"):
             raise ValueError(f"unknown robot kind {config.kind!r}")
         if config.kind == "ros" and not config.upstream_url:
@@ -36,6 +37,7 @@ class Bridge:
         self.robot: Any = None
         self.proxy: Any = None
         self.port: int | None = None
+        self.http_transport = http_transport
 
     async def start(self) -> int:
         config = self.config
@@ -56,7 +58,7 @@ class Bridge:
             await source.start()
             handler = self.proxy
         self.uploader = GraspUploader(config.spool_dir, config.backend_url, config.robot_token, config.upload_retry_initial_s,
-                                      config.upload_retry_max_s, config.upload_timeout_s)
+                                      config.upload_retry_max_s, config.upload_timeout_s, transport=self.http_transport)
         self.uploader.start()
         from robot_bridge.sim.scene import section_at, table_sections
 

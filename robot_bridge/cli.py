@@ -3,13 +3,14 @@
 from __future__ import annotations
 
 import asyncio
+import dataclasses
 import logging
 import signal
 from pathlib import Path
 
 import click
 
-from robot_bridge.config import BridgeConfig, default_objects_dir
+from robot_bridge.config import BridgeConfig, TopicNames, default_objects_dir
 
 log = logging.getLogger(__name__)
 
@@ -22,6 +23,18 @@ def _size(value: str) -> tuple[int, int]:
     if not (16 <= width <= 1920 and 16 <= height <= 1080):
         raise click.BadParameter("camera size out of range")
     return width, height
+
+
+def _topics(overrides: tuple[str, ...]) -> TopicNames:
+    known = {f.name for f in dataclasses.fields(TopicNames)}
+    values: dict[str, str] = {}
+    for item in overrides:
+        field, _, name = item.partition("=")
+        if field not in known or not name.startswith("/"):
+            raise click.BadParameter(f"{item!r}: expected FIELD=/name with FIELD one of {', '.join(sorted(known))}",
+                                     param_hint="--topic")
+        values[field] = name
+    return TopicNames(**values)
 
 
 @click.command("bridge")
@@ -39,9 +52,12 @@ def _size(value: str) -> tuple[int, int]:
 @click.option("--camera-size", default="320x240", show_default=True, help="Streamed camera resolution (sim).")
 @click.option("--camera-fps", type=float, default=15.0, show_default=True, help="Streamed camera frame rate (sim).")
 @click.option("--seed", type=int, help="Random seed for object placement and highlighted sections (sim).")
+@click.option("--topic", "topic_overrides", multiple=True, metavar="FIELD=NAME",
+              help="Override a topic or service name, e.g. head_points=/camera/depth/points (see TopicNames).")
 def bridge(robot_id: str, use_sim: bool, upstream: str | None, port: int, host: str, backend_url: str | None,
            robot_token: str | None, secret: str, spool_dir: Path | None, upstream_secret: str | None,
-           objects_dir: Path | None, camera_size: str, camera_fps: float, seed: int | None) -> None:
+           objects_dir: Path | None, camera_size: str, camera_fps: float, seed: int | None,
+           topic_overrides: tuple[str, ...]) -> None:
     """Serve a robot over rosbridge v2 to authenticated browsers, and post its grasp records."""
     if use_sim and upstream:
         raise click.UsageError("give either --sim or --upstream, not both")
@@ -54,7 +70,7 @@ def bridge(robot_id: str, use_sim: bool, upstream: str | None, port: int, host: 
         robot_id=robot_id, secret=secret, port=port, host=host, kind="ros" if upstream else "sim", upstream_url=upstream,
         upstream_secret=upstream_secret, backend_url=backend_url, robot_token=robot_token,
         spool_dir=spool_dir or Path("var") / f"bridge-{robot_id}", objects_dir=objects_dir or default_objects_dir(),
-        camera_width=width, camera_height=height, camera_fps=camera_fps, seed=seed,
+        camera_width=width, camera_height=height, camera_fps=camera_fps, seed=seed, topics=_topics(topic_overrides),
     )
     try:
         asyncio.run(_serve(config))

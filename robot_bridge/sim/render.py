@@ -23,6 +23,7 @@ from robot_bridge.sim.scene import SceneSpec
 from robot_bridge.sim.state import Snapshot
 
 log = logging.getLogger(__name__)
+RENDER_TIMEOUT_S = 20.0
 
 
 def _serve(spec: SceneSpec, connection: multiprocessing.connection.Connection) -> None:
@@ -105,8 +106,13 @@ class Renderer:
 
     def _request(self, request: tuple[Any, ...]) -> Any:
         with self._lock:
-            self._connection.send(request)
-            status, value = self._connection.recv()
+            try:
+                self._connection.send(request)
+                if not self._connection.poll(RENDER_TIMEOUT_S):
+                    raise RuntimeError(f"no frame within {RENDER_TIMEOUT_S:.0f} s")
+                status, value = self._connection.recv()
+            except (EOFError, OSError) as exc:
+                raise RuntimeError(f"render process is gone ({exc!r})") from exc
         if status != "ok":
             raise RuntimeError(f"render process: {value}")
         return value

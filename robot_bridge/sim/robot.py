@@ -228,8 +228,8 @@ class SimRobot:
             snapshot = self.world.latest
             try:
                 jpeg = await self.renderer.jpeg_async(camera, width, height, snapshot)
-            except RuntimeError:
-                log.exception("rendering %s failed", camera)
+            except RuntimeError as exc:
+                log.error("rendering %s failed: %s", camera, exc)
                 await asyncio.sleep(1.0)
                 continue
             self.graph.publish(topic, compressed_image(frame_id, jpeg, snapshot.wall_time))

@@ -27,6 +27,8 @@ def test_cli_rejects_conflicting_options() -> None:
     assert result.exit_code != 0 and "either --sim or --upstream" in result.output
     result = runner.invoke(bridge, ["--robot-id", "1", "--upstream", "http://x", "--secret", "s"])
     assert result.exit_code != 0 and "ws://" in result.output
+    result = runner.invoke(bridge, ["--robot-id", "1", "--secret", "s", "--topic", "nonsense=/x"])
+    assert result.exit_code != 0 and "FIELD=/name" in result.output
     result = runner.invoke(bridge, ["--robot-id", "1"], env={"CROWDGRASP_ROBOT_SECRET": ""})
     assert result.exit_code != 0 and "--secret" in result.output
 

@@ -194,3 +194,14 @@ def test_arm_moves_smoothly_within_limits_and_holds_when_control_is_lost(sim: Si
             bounds = arm_limits("l", name)
             if bounds is not None:
                 assert bounds[0] - 0.02 <= value <= bounds[1] + 0.02, (name, value)
+
+
+def test_head_pan_and_tilt(sim: SimFixture, ros: roslibpy.Ros) -> None:
+    world = sim.world
+    pan_joint, tilt_joint = world.head_joints
+    head = roslibpy.Topic(ros, "/head_traj_controller/command", "trajectory_msgs/JointTrajectory")
+    head.publish(roslibpy.Message({"joint_names": ["head_pan_joint", "head_tilt_joint"], "points": [{"positions": [0.4, 0.8]}]}))
+    assert wait_for(lambda: abs(world.latest.joint_positions[pan_joint] - 0.4) < 0.02
+                    and abs(world.latest.joint_positions[tilt_joint] - 0.8) < 0.02, timeout=5)
+    head.publish(roslibpy.Message({"joint_names": ["head_pan_joint", "head_tilt_joint"], "points": [{"positions": [0.0, 1.0]}]}))
+    assert wait_for(lambda: abs(world.latest.joint_positions[pan_joint]) < 0.02, timeout=5)
