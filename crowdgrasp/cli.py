@@ -42,8 +42,8 @@ class LazyGroup(click.Group):
         "worker": "backend.cli:worker",
         "db": "backend.cli:db",
         "dataset": "crowdgrasp.cli:dataset",
-        "models": "worker.cli:models",
-        "recognize": "worker.cli:recognize",
+        "models": "worker.platform_cli:models",
+        "recognize": "worker.platform_cli:recognize",
         "evaluate": "worker.cli:evaluate",
         "bridge": "robot_bridge.cli:bridge",
     },
@@ -56,6 +56,8 @@ def main(verbose: bool) -> None:
         format="%(asctime)s %(levelname)s %(name)s: %(message)s",
         stream=sys.stderr,
     )
+    if not verbose:  # every command brings its database up to date; say so only when asked
+        logging.getLogger("alembic").setLevel(logging.WARNING)
 
 
 @main.group(

@@ -13,6 +13,7 @@ import os
 import socket
 import time
 from dataclasses import dataclass
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
@@ -73,10 +74,12 @@ def pose_of(grasp: Grasp) -> np.ndarray | None:
 
 
 class JobProgress:
-    """Writes a job's progress at most every PROGRESS_EVERY_S, in its own short transaction."""
+    """Writes a job's progress at most every PROGRESS_EVERY_S, in its own short transaction, and
+    mirrors it into the Celery task state (from a task) or a callback (the CLI's progress bar)."""
 
-    def __init__(self, task: Task, job_id: int, url: str) -> None:
-        self.task, self.job_id, self.url = task, job_id, url
+    def __init__(self, task: Task | None, job_id: int, url: str,
+                 echo: Callable[[float, str], None] | None = None) -> None:
+        self.task, self.job_id, self.url, self.echo = task, job_id, url, echo
         self._last = 0.0
 
     def __call__(self, fraction: float, message: str, force: bool = False) -> None:
@@ -89,7 +92,9 @@ class JobProgress:
             job = db.get(Job, self.job_id)
             if job is not None:
                 job.progress, job.message = fraction, message
-        if self.task.request.id:
+        if self.echo is not None:
+            self.echo(fraction, message)
+        if self.task is not None and self.task.request.id:
             self.task.update_state(state="PROGRESS", meta={"job_id": self.job_id, "progress": fraction,
                                                            "message": message})
 
@@ -165,7 +170,7 @@ def build_models(self: Task, job_id: int) -> dict[str, Any]:
     url = settings.sqlalchemy_url
     try:
         params = _start(job_id, url)
-        return _build(self, job_id, params, settings)
+        return run_build(job_id, params, settings, JobProgress(self, job_id, url))
     except TRANSIENT:
         raise
     except Exception as exc:
@@ -180,20 +185,25 @@ def _active_models(db, study_id: int | None):  # noqa: ANN001, ANN202
     return list(db.scalars(query))
 
 
-def _build(task: Task, job_id: int, params: dict[str, Any], settings: Settings) -> dict[str, Any]:
+def run_build(job_id: int, params: dict[str, Any], settings: Settings, progress: JobProgress,
+              dataset_views: CollectedViews | None = None) -> dict[str, Any]:
+    """Build models for a running job and store them (the task and ``crowdgrasp models build``).
+
+    The views come from the grasp records in scope, or, for a dataset folder, from ``dataset_views``
+    (which then replace the global models).
+    """
     from worker.perception.builder import build_models as build
     from worker.perception.store import model_from_bytes, model_to_bytes, model_to_dict
 
     url = settings.sqlalchemy_url
     blobs = BlobStore(settings.blob_root)
-    progress = JobProgress(task, job_id, url)
     study_id = params.get("study_id")
-    incremental = params.get("mode", "incremental") == "incremental"
+    incremental = params.get("mode", "incremental") == "incremental" and dataset_views is None
     with session_scope(url) as db:
         old_rows = _active_models(db, study_id) if incremental else []
         existing = [model_from_bytes(blobs.get(r.blob_sha256)) for r in old_rows]
         already = {v["view_id"] for r in old_rows for v in r.views}
-        views = collect_views(db, blobs, params, exclude_view_ids=already)
+        views = dataset_views or collect_views(db, blobs, params, exclude_view_ids=already)
     if params.get("object_ids"):
         existing = [m for m in existing if m.label in views.labels]
     by_label: dict[str, int] = {}
@@ -207,6 +217,7 @@ def _build(task: Task, job_id: int, params: dict[str, Any], settings: Settings) 
                    progress=lambda done: progress(0.05 + 0.9 * min(done / pair_budget, 1.0),
                                                   f"{done} pairwise registrations tested"))
     skipped = views.skipped + list(report.skipped)
+    progress(0.97, "storing the models", force=True)
     with session_scope(url) as db:
         objects_by_name = {o.name: o.id for o in db.scalars(select(CanonicalObject))}
         built_labels = {m.label for m in report.models}
@@ -231,6 +242,7 @@ def _build(task: Task, job_id: int, params: dict[str, Any], settings: Settings) 
         job.status, job.progress, job.finished_at, job.result = JobStatus.succeeded, 1.0, utcnow(), result
         job.message = (f"built {len(report.models)} models of {len(built_labels)} objects"
                        + (f"; skipped {len(skipped)} views" if skipped else ""))
+    progress(1.0, job.message, force=True)
     log.info("model build job %d: %s", job_id, result)
     return {"job_id": job_id, "status": "succeeded", **result}
 
