@@ -97,3 +97,132 @@ def screenshot(page, name: str) -> Path:  # noqa: ANN001
     path = ARTIFACTS / f"{name}.png"
     page.screenshot(path=str(path), full_page=True)
     return path
+
+
+# --- the platform with a simulated robot the tests can restart (teleoperation tests) ---------------
+
+GL_ARGS = [*CHROMIUM_ARGS, "--use-angle=swiftshader", "--enable-unsafe-swiftshader"]  # WebGL without a GPU
+ADMIN_EMAIL, ADMIN_PASSWORD = "admin@e2e.test", "an-admin-password"
+
+
+def _wait_for(check, timeout: float, what: str) -> None:  # noqa: ANN001
+    deadline = time.time() + timeout
+    while time.time() < deadline:
+        if check():
+            return
+        time.sleep(0.3)
+    raise RuntimeError(f"{what} within {timeout:.0f} s")
+
+
+@dataclass
+class RobotPlatform:
+    """``crowdgrasp serve`` without its own bridge, plus a ``crowdgrasp bridge --sim`` the tests own."""
+
+    url: str
+    data_dir: Path
+    bridge_port: int
+    robot_id: int
+    robot_token: str
+    robot_secret: str
+    bridge: subprocess.Popen[bytes] | None = None
+
+    def researcher(self) -> httpx.Client:
+        email, password = (self.data_dir / "researcher-login.txt").read_text().split()
+        login = httpx.post(f"{self.url}/api/v1/auth/login", json={"email": email, "password": password}, timeout=10)
+        token = login.raise_for_status().json()["access_token"]
+        return httpx.Client(base_url=f"{self.url}/api/v1", timeout=10, headers={"Authorization": f"Bearer {token}"})
+
+    def start_bridge(self) -> None:
+        log = open(self.data_dir / "bridge.log", "ab")
+        self.bridge = subprocess.Popen(
+            [sys.executable, "-m", "crowdgrasp.cli", "bridge", "--robot-id", str(self.robot_id), "--sim", "--host", "127.0.0.1",
+             "--port", str(self.bridge_port), "--backend-url", self.url, "--spool-dir", str(self.data_dir / "bridge-spool"),
+             "--seed", "5"],
+            stdout=log, stderr=subprocess.STDOUT, cwd=ROOT,
+            env={**os.environ, "CROWDGRASP_ROBOT_TOKEN": self.robot_token, "CROWDGRASP_ROBOT_SECRET": self.robot_secret})
+
+        def ready() -> bool:
+            if self.bridge is not None and self.bridge.poll() is not None:
+                raise RuntimeError(f"bridge exited: {(self.data_dir / 'bridge.log').read_text()[-3000:]}")
+            try:
+                with socket.create_connection(("127.0.0.1", self.bridge_port), timeout=0.5):
+                    return True
+            except OSError:
+                return False
+
+        _wait_for(ready, 90, "the simulated robot did not come up")
+
+    def stop_bridge(self) -> None:
+        if self.bridge is None:
+            return
+        self.bridge.terminate()
+        try:
+            self.bridge.wait(timeout=20)
+        except subprocess.TimeoutExpired:
+            self.bridge.kill()
+            self.bridge.wait(timeout=10)
+        self.bridge = None
+
+
+@pytest.fixture(scope="module")
+def robot_platform(tmp_path_factory: pytest.TempPathFactory) -> Iterator[RobotPlatform]:
+    data_dir = tmp_path_factory.mktemp("robot-platform")
+    port, bridge_port = free_port(), free_port()
+    log = open(data_dir / "serve.log", "wb")
+    env = {**os.environ, "CROWDGRASP_SESSION_REAPER_INTERVAL_SECONDS": "0.5"}
+    server = subprocess.Popen(
+        [sys.executable, "-m", "crowdgrasp.cli", "serve", "--port", str(port), "--data-dir", str(data_dir),
+         "--bridge-port", str(bridge_port), "--no-bridge", "--no-worker"], stdout=log, stderr=subprocess.STDOUT, cwd=ROOT, env=env)
+    url = f"http://127.0.0.1:{port}"
+    platform: RobotPlatform | None = None
+    try:
+        def healthy() -> bool:
+            if server.poll() is not None:
+                raise RuntimeError(f"crowdgrasp serve exited: {(data_dir / 'serve.log').read_text()[-3000:]}")
+            try:
+                return httpx.get(f"{url}/api/v1/health", timeout=1).status_code == 200
+            except httpx.HTTPError:
+                return False
+
+        _wait_for(healthy, 60, "crowdgrasp serve did not come up")
+        subprocess.run([sys.executable, "-m", "crowdgrasp.cli", "users", "create", "--email", ADMIN_EMAIL, "--password",
+                        ADMIN_PASSWORD, "--role", "admin", "--data-dir", str(data_dir)], check=True, cwd=ROOT, env=env,
+                       capture_output=True)
+        with httpx.Client(base_url=f"{url}/api/v1", timeout=10) as admin:
+            admin.post("/auth/login", json={"email": ADMIN_EMAIL, "password": ADMIN_PASSWORD}).raise_for_status()
+            robot = next(r for r in admin.get("/robots").raise_for_status().json() if r["kind"] == "sim")
+            credentials = admin.post(f"/robots/{robot['id']}/credentials").raise_for_status().json()
+        platform = RobotPlatform(url, data_dir, bridge_port, robot["id"], credentials["token"], credentials["secret"])
+        platform.start_bridge()
+        yield platform
+    finally:
+        if platform is not None:
+            platform.stop_bridge()
+        server.terminate()
+        try:
+            server.wait(timeout=15)
+        except subprocess.TimeoutExpired:
+            server.kill()
+        log.close()
+
+
+@pytest.fixture(scope="module")
+def gl_browser() -> Iterator[object]:
+    """Chromium with software WebGL (SwiftShader), for the teleoperation page's 3D view."""
+    from playwright.sync_api import sync_playwright
+
+    if not Path(CHROMIUM).exists():
+        pytest.fail(f"{CHROMIUM} is missing: `make test` installs Debian's chromium package")
+    with sync_playwright() as playwright:
+        instance = playwright.chromium.launch(executable_path=CHROMIUM, args=GL_ARGS, headless=True)
+        yield instance
+        instance.close()
+
+
+@pytest.fixture
+def gl_page(gl_browser):  # noqa: ANN001, ANN201
+    context = gl_browser.new_context(viewport={"width": 1280, "height": 860})
+    page = context.new_page()
+    page.set_default_timeout(15_000)
+    yield page
+    context.close()

@@ -51,7 +51,7 @@ def wait_until(check: Callable[[], object], timeout: float, what: str, every: fl
     deadline = time.time() + timeout
     while time.time() < deadline:
         value = check()
-        if value:
+        if value is not None and value is not False:
             return value
         time.sleep(every)
     raise AssertionError(f"timed out after {timeout} s waiting for {what}")

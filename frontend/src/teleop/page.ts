@@ -65,6 +65,7 @@ export async function teleopPage(app: HTMLElement, sessionId: number): Promise<(
   let arm: Arm = "l";
   let highlighted = 0;
   let wanted: WantedObject[] | null = null;
+  const holding: Record<Arm, boolean> = { l: false, r: false };
 
   const grant = async (attempt: number): Promise<SessionStart> => {
     const recalled = attempt === 1 ? recalledStart(sessionId) : null;
@@ -208,15 +209,21 @@ export async function teleopPage(app: HTMLElement, sessionId: number): Promise<(
     if (!target || target.x < TABLE.xNear - 0.05 || target.x > TABLE.xNear + TABLE.depth + 0.05 || Math.abs(target.y - TABLE.centreY) > TABLE.width / 2 + 0.05) {
       return board.say("That's not on the table. Click an object lying on the table.", "bad");
     }
-    // the arm on the object's side reaches it best: suggest it rather than silently switching
+    // the gripper is left as it is: closing and opening stay the participant's own moves
     const goal = new Vector3(target.x, target.y, TABLE.topZ + ASSIST_HEIGHT);
-    commands.gripper(arm, GRIPPER_OPEN);
     commands.goal(arm, goal, POINTING_DOWN);
     scene.placeMarkers(arm);
-    board.setStep("grip");
-    const otherSide = (arm === "l" && target.y < -0.25) || (arm === "r" && target.y > 0.25);
-    board.say(`Moving the ${ARM_NAMES[arm]} gripper above it. Now lower it with F (or drag the blue arrow down) until the fingers are around the object, then close with C.`
-      + (otherSide ? ` Tip: the ${arm === "l" ? "right" : "left"} arm (${arm === "l" ? "2" : "1"}) is closer to that one.` : ""));
+    if (holding[arm]) {
+      board.say("Carrying it there. Lower it with F until it almost touches the table, then open the gripper (O).");
+    } else {
+      board.setStep("grip");
+      const closed = (joints.get(`${arm}_gripper_joint`) ?? GRIPPER_OPEN) < 0.06;
+      // the arm on the object's side reaches it best: suggest it rather than switching by surprise
+      const otherSide = (arm === "l" && target.y < -0.25) || (arm === "r" && target.y > 0.25);
+      board.say(`Moving the ${ARM_NAMES[arm]} gripper above it. ` + (closed ? "Open the gripper first (O). " : "")
+        + "Then lower it with F (or drag the blue arrow down) until the fingers are around the object, and close with C."
+        + (otherSide ? ` Tip: the ${arm === "l" ? "right" : "left"} arm (${arm === "l" ? "2" : "1"}) is closer to that one.` : ""));
+    }
     void api.log(sessionId, "json", "assist", { arm, x: target.x, y: target.y }).catch(() => undefined);
   }
 
@@ -251,14 +258,22 @@ export async function teleopPage(app: HTMLElement, sessionId: number): Promise<(
   void loadWanted();
 
   function onGraspEvent(e: GraspEvent): void {
+    const eventArm: Arm | null = e.arm === "left" ? "l" : e.arm === "right" ? "r" : null;
+    if (eventArm && e.type === "grasped") holding[eventArm] = true;
+    if (eventArm && e.type === "dropped") holding[eventArm] = false;
+    if (e.type === "placed") holding.l = holding.r = false;
     switch (e.type) {
       case "grasped":
         board.setStep("lift");
         board.say("You've got it! Now lift it a little: press R or drag the blue arrow up.", "good");
         break;
       case "dropped":
-        board.setStep("grip");
-        board.say("Oops, it slipped. No problem: open (O), line up again and close (C).", "bad");
+        if (board.steps.dataset.step === "place" || board.steps.dataset.step === "label") {
+          board.say("Let go: checking where it landed… Lift the gripper clear (R) so the robot can see.");
+        } else {
+          board.setStep("grip");
+          board.say("Oops, it slipped. No problem: open (O), line up again and close (C).", "bad");
+        }
         break;
       case "captured":
         if (e.success && e.grasp_id) {

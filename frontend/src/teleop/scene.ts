@@ -129,6 +129,19 @@ export class ControlScene {
     const loader = new URDFLoader();
     loader.parseCollision = false;
     this.robot = loader.parse(urdf);
+    // the head and torso stand between this viewpoint and the table: draw them see-through
+    this.robot.traverse((o: Object3D) => {
+      const mesh = o as Mesh;
+      if (!mesh.isMesh) return;
+      let owner: Object3D | null = o.parent;
+      while (owner && !(owner as { isURDFLink?: boolean }).isURDFLink) owner = owner.parent;
+      if (!owner || !/^(head|torso|base)/.test(owner.name)) return;
+      const material = (mesh.material as MeshLambertMaterial).clone();
+      material.transparent = true;
+      material.opacity = 0.25;
+      material.depthWrite = false;
+      mesh.material = material;
+    });
     this.scene.add(this.robot);
     this.invalidate();
   }
