@@ -103,6 +103,41 @@ def summary_line(name: str, r: dict) -> str:
             f"p50 {t['recognize_ms_p50']:7.1f} ms  p95 {t['recognize_ms_p95']:7.1f} ms  ({t['queries']} queries)")
 
 
+def markdown(res: dict) -> str:
+    """The benchmark's figures as a Markdown table (what docs/perception.md shows)."""
+    names = {"sim10": "10 rendered objects (none tuned on)", "sim30": "30 rendered objects",
+             "mosd_dev": "mosd_dev: 62 real Kinect views, 7 objects"}
+    lines = ["| set | method | accuracy (mean ± std) | models / object | build (s) | recognition p50 / p95 (ms) | queries |",
+             "|---|---|---|---|---|---|---|"]
+    for name, entry in res["runs"].items():
+        for method in ("graph", "baseline"):
+            if method not in entry:
+                continue
+            r = entry[method]
+            t = r["timing"]
+            label = "Algorithm 1 + shortlist" if method == "graph" else "paper's plain baseline"
+            its = len(r["iterations"])
+            lines.append(f"| {names.get(name, name)} | {label} ({its} it.) | {100 * r['accuracy_mean']:.1f}% ± "
+                         f"{100 * r['accuracy_std']:.1f}% | {r['models_per_object']:.2f} | {t['build_s']:.1f} | "
+                         f"{t['recognize_ms_p50']:.0f} / {t['recognize_ms_p95']:.0f} | {t['queries']} |")
+        if "untuned20" in entry:
+            u = entry["untuned20"]
+            lines.append(f"| — of which the 20 untuned objects | Algorithm 1 + shortlist | {100 * u['accuracy_mean']:.1f}% ± "
+                         f"{100 * u['accuracy_std']:.1f}% | | | | |")
+        if "speedup_p50" in entry:
+            lines.append(f"| — speed-up over the baseline (p50) | | {entry['speedup_p50']:.0f}× | | | | |")
+    cv = res["classifier_cv"]
+    lines += ["", "| merge classifier | pairs | accuracy | false positives | true positives |", "|---|---|---|---|---|",
+              f"| 5-fold CV, tuning objects | {cv['n']} | {100 * cv['accuracy']:.1f}% | {100 * cv['fpr']:.1f}% | "
+              f"{100 * cv.get('tpr', float('nan')):.1f}% |"]
+    if "classifier_untuned" in res:
+        cu = res["classifier_untuned"]
+        lines.append(f"| shipped tree on the 10 untuned objects' pairs | {cu['pairs']} | {100 * cu['accuracy']:.1f}% "
+                     f"(always-reject: {100 * cu['always_reject_accuracy']:.1f}%) | {100 * cu['fpr']:.1f}% | "
+                     f"{100 * cu['tpr']:.1f}% |")
+    return "\n".join(lines)
+
+
 def main(argv: list[str] | None = None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--out", default="bench_results", help="folder for bench.json and the heatmaps")
@@ -182,7 +217,9 @@ def main(argv: list[str] | None = None) -> dict:
         print(f"merge classifier on {cu['pairs']} pairs of untuned objects: accuracy {100 * cu['accuracy']:.1f}%, "
               f"false positives {100 * cu['fpr']:.1f}%, true positives {100 * cu['tpr']:.1f}% "
               f"(always-reject would score {100 * cu['always_reject_accuracy']:.1f}%)")
-    print(f"\nwrote {out / 'bench.json'} and the confusion heatmaps")
+    (out / "bench.md").write_text(markdown(res) + "\n")
+    print("\n" + markdown(res))
+    print(f"\nwrote {out / 'bench.json'}, {out / 'bench.md'} and the confusion heatmaps")
     return res
 
 
