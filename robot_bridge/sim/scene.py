@@ -111,7 +111,7 @@ def _table(client: int) -> int:
     top_z = TABLE_TOP_Z - TABLE_THICKNESS / 2
     leg_length = TABLE_TOP_Z - TABLE_THICKNESS
     collision = p.createCollisionShape(p.GEOM_BOX, halfExtents=half_top, physicsClientId=client)
-    visual = p.createVisualShape(p.GEOM_BOX, halfExtents=half_top, rgbaColor=TABLE_COLOUR, physicsClientId=client)
+    visual = _boundary_lines(client)
     leg_collision = p.createCollisionShape(p.GEOM_CYLINDER, radius=0.02, height=leg_length, physicsClientId=client)
     leg_visual = p.createVisualShape(p.GEOM_CYLINDER, radius=0.02, length=leg_length, rgbaColor=TABLE_COLOUR, physicsClientId=client)
     dx, dy = TABLE_SIZE[0] / 2 - 0.04, TABLE_SIZE[1] / 2 - 0.04
@@ -124,7 +124,28 @@ def _table(client: int) -> int:
         linkJointAxis=[[0, 0, 1]] * 4, physicsClientId=client,
     )
     p.changeDynamics(table, -1, lateralFriction=0.8, physicsClientId=client)
+    p.changeVisualShape(table, -1, rgbaColor=TABLE_COLOUR, physicsClientId=client)
     return table
+
+
+def _boundary_lines(client: int) -> int:
+    """The table top's visual is only its boundary lines (and edges): the section plates fill the
+    rest, so TinyRenderer never draws the top twice (a third of a 640x480 frame's time)."""
+    depth, width = TABLE_SIZE
+    height = TABLE_THICKNESS + 0.0006
+    z = 0.0003  # top flush with the section plates
+    boxes: list[tuple[list[float], list[float]]] = []
+    for column in range(SECTION_COLUMNS + 1):  # lines running away from the robot
+        y = width / 2 - column * width / SECTION_COLUMNS
+        boxes.append(([0.0, y, z], [depth / 2 + LINE_WIDTH / 2, LINE_WIDTH / 2, height / 2]))
+    for row in range(SECTION_ROWS + 1):  # lines across
+        x = -depth / 2 + row * depth / SECTION_ROWS
+        boxes.append(([x, 0.0, z], [LINE_WIDTH / 2, width / 2 + LINE_WIDTH / 2, height / 2]))
+    visual = p.createVisualShapeArray(
+        shapeTypes=[p.GEOM_BOX] * len(boxes), halfExtents=[half for _, half in boxes],
+        visualFramePositions=[centre for centre, _ in boxes], physicsClientId=client,
+    )
+    return visual
 
 
 def set_highlight(scene: Scene, section: int | None) -> None:
