@@ -1,0 +1,176 @@
+"""The simulated PR2's bridge against the real backend: a participant's session begins over REST,
+roslibpy authenticates with the MAC the backend issued, grasps, lifts and labels an object, and the
+grasp record with its cloud lands in the backend's database. Also: a forged MAC, a session that has
+ended, and a backend outage that loses nothing."""
+
+from __future__ import annotations
+
+import json
+import socket
+import sys
+import threading
+import time
+from collections.abc import Iterator
+from datetime import timedelta
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pybullet as p
+import pytest
+import roslibpy
+import uvicorn
+
+from backend.core.cloudfile import read_cloud
+from backend.main import create_app
+from tests.backend.conftest import Api, _truncate, make_settings, make_world, register
+from tests.backend.conftest import live_slot
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "bridge"))
+from bridge_helpers import BASE_LINK_Z, Driver, LoopThread, roslibpy_client, wait_for  # noqa: E402
+
+from robot_bridge.app import Bridge  # noqa: E402
+from robot_bridge.config import BridgeConfig  # noqa: E402
+from robot_bridge.sim.scene import TABLE_TOP_Z  # noqa: E402
+
+pytestmark = [pytest.mark.slow, pytest.mark.timeout(300)]
+
+
+def _free_port() -> int:
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        return sock.getsockname()[1]
+
+
+class LiveBackend:
+    """The real app under uvicorn in a thread, stoppable and restartable on the same port."""
+
+    def __init__(self, app: Any) -> None:
+        self.app, self.port = app, _free_port()
+        self.url = f"http://127.0.0.1:{self.port}"
+        self.server: uvicorn.Server | None = None
+        self.thread: threading.Thread | None = None
+
+    def start(self) -> None:
+        self.server = uvicorn.Server(uvicorn.Config(self.app, host="127.0.0.1", port=self.port, log_level="warning",
+                                                    lifespan="off"))
+        self.thread = threading.Thread(target=self.server.run, daemon=True)
+        self.thread.start()
+        assert wait_for(lambda: self.server is not None and self.server.started, timeout=20)
+
+    def stop(self) -> None:
+        assert self.server is not None and self.thread is not None
+        self.server.should_exit = True
+        self.thread.join(10)
+
+
+@pytest.fixture
+def stack(database_url: str, tmp_path: Path) -> Iterator[tuple[Api, LiveBackend, Any]]:
+    from fastapi.testclient import TestClient
+
+    _truncate(database_url)
+    settings = make_settings(database_url, tmp_path)
+    app = create_app(settings, run_reaper=False)
+    live = LiveBackend(app)
+    live.start()
+    with TestClient(app) as client:
+        client.cookies.clear()
+        yield Api(client, settings, app), live, None
+    if live.server is not None and not live.server.should_exit:
+        live.stop()
+
+
+def _bridge(robot: dict, backend_url: str, spool: Path) -> tuple[LoopThread, Bridge]:
+    loop = LoopThread()
+    config = BridgeConfig(robot_id=str(robot["id"]), secret=robot["secret"], port=0, backend_url=backend_url,
+                          robot_token=robot["token"], spool_dir=spool, seed=3, upload_retry_initial_s=0.2)
+    bridge = Bridge(config)
+    loop.run(bridge.start(), timeout=90)
+    return loop, bridge
+
+
+def _auth_op(fields: dict) -> dict:
+    return {"op": "auth", **fields}
+
+
+def _pick_up(bridge: Bridge, ros: roslibpy.Ros) -> dict:
+    """Grasp and lift the fruit nearest the robot's reach; returns the 'captured' grasp event."""
+    world = bridge.world
+    names = world.spec.object_names
+    fruit = [i for i, n in enumerate(names) if n in ("plastic_orange", "plastic_apple", "plastic_lemon", "plastic_peach")]
+    index = min(fruit, key=lambda i: abs(world.latest.object_poses[i][0][0] - 0.48)
+                + abs(abs(world.latest.object_poses[i][0][1]) - 0.1))
+    low, high = p.getAABB(world.scene.objects[index], physicsClientId=world.client)
+    x, y = (low[0] + high[0]) / 2, (low[1] + high[1]) / 2
+    height = high[2] - TABLE_TOP_Z
+    events: list[dict] = []
+    roslibpy.Topic(ros, "/crowdgrasp/grasp_events", "std_msgs/String").subscribe(lambda m: events.append(json.loads(m["data"])))
+    driver = Driver(world, ros, "l" if y > 0 else "r")
+    table_z = TABLE_TOP_Z - BASE_LINK_Z
+    driver.grip(0.09)
+    driver.move(x, y, table_z + height + 0.12)
+    driver.move(x, y, table_z + max(0.015, height * 0.5))
+    driver.grip(0.0)
+    assert wait_for(lambda: any(e["type"] == "grasped" for e in events), timeout=5), events
+    driver.move(x, y, table_z + height + 0.15)
+    assert wait_for(lambda: any(e["type"] == "captured" for e in events), timeout=10), events
+    return next(e for e in events if e["type"] == "captured")
+
+
+@pytest.mark.parametrize("database_url", ["sqlite"], indirect=True)
+def test_grasp_reaches_the_backend_and_survives_an_outage(stack, tmp_path: Path) -> None:  # noqa: ANN001
+    api, live, _ = stack
+    w = make_world(api)
+    w.robot["bridge_url"] = "unused"
+    participant = register(api)
+    appointment = live_slot(api, w, participant, seconds_left=600)
+    started = api.post(f"/appointments/{appointment}/begin", participant).json()
+    loop, bridge = _bridge(w.robot, live.url, tmp_path / "spool")
+    try:
+        # a forged MAC is refused before anything else happens
+        forged = dict(started["auth"], mac="0" * 128)
+        from websockets.sync.client import connect
+
+        with connect(f"ws://127.0.0.1:{bridge.port}") as ws:
+            ws.send(json.dumps(_auth_op(forged)))
+            status = json.loads(ws.recv(timeout=5))
+            assert status["op"] == "status" and status["level"] == "error"
+
+        ros = roslibpy_client(bridge.port, _auth_op(started["auth"]), lambda: bridge.server.controller is not None)
+        try:
+            topics = ros.get_topics()
+            assert "/joint_states" in topics and "/head_mount_kinect/rgb/image_raw/compressed" in topics
+            captured = _pick_up(bridge, ros)
+            # the backend goes away just as the participant labels the grasp: the record is spooled,
+            # then delivered once, when the backend is back
+            live.stop()
+            label = roslibpy.Service(ros, "/crowdgrasp/label_grasp", "crowdgrasp/LabelGrasp")
+            label.call(roslibpy.ServiceRequest({"label": "orange"}), timeout=5)
+            time.sleep(1.0)
+            assert bridge.uploader is not None and bridge.uploader.pending()
+            assert api.get("/grasps", w.researcher).json()["total"] == 0
+            live.start()
+            assert wait_for(lambda: api.get("/grasps", w.researcher).json()["total"] == 1, timeout=30)
+            time.sleep(1.5)  # the record stays spooled until its placement is known; it is not sent again
+            assert api.get("/grasps", w.researcher).json()["total"] == 1
+
+            grasp = api.get("/grasps", w.researcher).json()["items"][0]
+            assert grasp["session_id"] == started["session_id"] and grasp["raw_label"] == "orange"
+            assert grasp["gripper_pose"]["frame"] == "base_link" and len(grasp["finger_forces"]["left"]) > 10
+            cloud = read_cloud(api.get(f"/grasps/{grasp['id']}/cloud.pcd", w.researcher).content)
+            assert len(cloud) == grasp["cloud_points"] == captured["points"] and cloud.colors is not None
+            assert api.get(f"/sessions/{started['session_id']}", participant).json()["score"] >= 10
+        finally:
+            ros.close()
+
+        # a session whose time is up: its (genuine) MAC no longer opens the robot
+        api.post(f"/sessions/{started['session_id']}/end", participant)
+        short = api.post(f"/appointments/{live_slot(api, w, participant, seconds_left=2)}/begin", participant).json()
+        time.sleep(2.5)
+        with connect(f"ws://127.0.0.1:{bridge.port}") as ws:
+            ws.send(json.dumps(_auth_op(short["auth"])))
+            refused = json.loads(ws.recv(timeout=5))
+            assert refused["op"] == "status" and refused["level"] == "error" and "end" in refused["msg"], refused
+    finally:
+        loop.run(bridge.stop(), timeout=30)
+        loop.close()
