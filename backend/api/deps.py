@@ -54,11 +54,17 @@ def _login_token(db: Session, token: str | None) -> AuthToken | None:
     return row
 
 
+NOT_LOGGED_IN = "not logged in: log in or send a valid bearer token"
+
+
+def not_logged_in() -> HTTPException:
+    return HTTPException(status.HTTP_401_UNAUTHORIZED, NOT_LOGGED_IN, headers={"WWW-Authenticate": "Bearer"})
+
+
 def get_current_token(db: SessionDep, token: Annotated[str | None, Depends(bearer_or_cookie)]) -> AuthToken:
     row = _login_token(db, token)
     if row is None:
-        raise HTTPException(status.HTTP_401_UNAUTHORIZED, "not logged in: log in or send a valid bearer token",
-                            headers={"WWW-Authenticate": "Bearer"})
+        raise not_logged_in()
     if not row.user.is_active:
         raise HTTPException(status.HTTP_403_FORBIDDEN, "this account is deactivated")
     return row

@@ -19,6 +19,7 @@ from backend.api.deps import (
     SettingsDep,
     get_or_404,
     is_staff,
+    not_logged_in,
 )
 from backend.core.blobstore import BlobCorrupt
 from backend.core.cloudfile import read_cloud, write_pcd, write_ply
@@ -32,15 +33,10 @@ from backend.services.wanted import award_bonus
 router = APIRouter(prefix="/grasps", tags=["grasps"])
 
 
-def _caller(user: User | None, robot: object | None) -> None:
-    if user is None and robot is None:
-        raise ServiceError(401, "not logged in: log in or send a valid bearer token")
-
-
 def _visible_grasp(db: SessionDep, grasp_id: int, user: User | None) -> Grasp:
     grasp: Grasp = get_or_404(db, Grasp, grasp_id, "grasp")
     if user is None:
-        raise ServiceError(401, "not logged in: log in or send a valid bearer token")
+        raise not_logged_in()
     if not is_staff(user):
         owner = db.scalar(select(RobotSession.user_id).where(RobotSession.id == grasp.session_id))
         if owner != user.id:
@@ -97,7 +93,7 @@ def list_grasps(
 ) -> GraspPage:
     """Grasp records, newest first, filtered. Participants see their own; researchers see all."""
     if user is None:
-        raise ServiceError(401, "not logged in: log in or send a valid bearer token")
+        raise not_logged_in()
     query = select(Grasp)
     if not is_staff(user):
         query = query.join(RobotSession, RobotSession.id == Grasp.session_id).where(RobotSession.user_id == user.id)
@@ -163,7 +159,8 @@ def update_grasp(grasp_id: ItemId, body: GraspUpdate, db: SessionDep, settings: 
     - the robot that recorded it: `raw_label`, `placement_section`, `placement_hit`;
     - a researcher: any field, including `object_id` (the canonical object).
     """
-    _caller(user, robot)
+    if user is None and robot is None:
+        raise not_logged_in()
     grasp: Grasp = get_or_404(db, Grasp, grasp_id, "grasp")
     changes = body.model_dump(exclude_unset=True)
     if robot is not None and user is None:
@@ -187,9 +184,9 @@ def update_grasp(grasp_id: ItemId, body: GraspUpdate, db: SessionDep, settings: 
         raise forbidden(f"you may not change {', '.join(sorted(refused))} of grasp {grasp_id}")
     if "object_id" in changes and changes["object_id"] is not None:
         get_or_404(db, CanonicalObject, changes["object_id"], "object")
+    if "success" in changes and changes["success"] is None:
+        raise ServiceError(422, "success cannot be null")
     for key, value in changes.items():
-        if value is None and key in ("success",):
-            raise ServiceError(422, f"{key} cannot be null")
         setattr(grasp, key, value)
     if "raw_label" in changes and "object_id" not in changes and grasp.object_id is None:
         grasp.object_id = grasp_service.object_for_label(db, grasp.raw_label)
