@@ -116,18 +116,48 @@ async def _count_frames(socket: ClientConnection, seconds: float) -> int:
     return frames
 
 
-async def measure_stream(url: str, seconds: float) -> tuple[float, float]:
-    """(camera frames per second received, simulated seconds per wall second) with one feed watched."""
+def cpu_seconds(pid: int) -> float:
+    """User + system CPU time of a process, from /proc (Linux)."""
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def children(pid: int) -> list[int]:
+    """Child processes started by any thread of ``pid`` (the render process is started from a worker thread)."""
+    found: list[int] = []
+    for task in Path(f"/proc/{pid}/task").iterdir():
+        try:
+            found.extend(int(c) for c in (task / "children").read_text().split())
+        except OSError:
+            continue
+    return found
+
+
+@dataclass
+class StreamFigures:
+    fps: float
+    real_time_factor: float
+    render_ms_cpu_per_frame: float  # CPU time the render process spent per frame delivered
+    bridge_cores: float  # CPU cores used by the bridge process itself (physics thread, server)
+
+
+async def measure_stream(url: str, seconds: float, pid: int) -> StreamFigures:
+    """Frames per second received with one feed watched, the simulation's speed, and CPU costs."""
     controller = await _client(url, "control", "bench-control")
     watcher = await _client(url, "watch", "bench-watch")
     await watcher.send(json.dumps({"op": "subscribe", "id": "cam", "topic": HEAD_CAMERA, "queue_length": 1}))
     await _count_frames(watcher, 1.5)  # warm up: first renders, JPEG encoder
+    render_pids = children(pid)
+    cpu_start = [cpu_seconds(pid), sum(cpu_seconds(c) for c in render_pids)]
     sim_start, wall_start = await _sim_time(controller), time.monotonic()
     frames = await _count_frames(watcher, seconds)
     sim_end, wall_end = await _sim_time(controller), time.monotonic()
+    cpu_end = [cpu_seconds(pid), sum(cpu_seconds(c) for c in render_pids)]
     await watcher.close()
     await controller.close()
-    return frames / seconds, (sim_end - sim_start) / (wall_end - wall_start)
+    wall = wall_end - wall_start
+    return StreamFigures(frames / seconds, (sim_end - sim_start) / wall,
+                         (cpu_end[1] - cpu_start[1]) * 1000 / max(frames, 1), (cpu_end[0] - cpu_start[0]) / wall)
 
 
 @dataclass
@@ -267,7 +297,7 @@ def main(seconds: float, samples: int, watchers: int) -> None:
         log.info("320x240 stream, real-time factor and latency")
         bridge = BridgeProcess(320, 240, 30.0, Path(spool) / "a")
         try:
-            fps_small, rtf = asyncio.run(measure_stream(bridge.url, seconds))
+            small = asyncio.run(measure_stream(bridge.url, seconds, bridge.process.pid))
             alone = asyncio.run(measure_goal_latency(bridge.url, samples, 0))
             crowded = asyncio.run(measure_goal_latency(bridge.url, samples, watchers))
         finally:
@@ -275,15 +305,19 @@ def main(seconds: float, samples: int, watchers: int) -> None:
         log.info("640x480 stream")
         bridge = BridgeProcess(640, 480, 30.0, Path(spool) / "b")
         try:
-            fps_large, rtf_large = asyncio.run(measure_stream(bridge.url, seconds))
+            large = asyncio.run(measure_stream(bridge.url, seconds, bridge.process.pid))
         finally:
             bridge.stop()
     log.info("Kinect grasp capture")
     capture_s, capture_points = measure_capture(3)
-    rows.append(("simulation speed, one 320x240 camera watched", f"{rtf:.2f}x real time", ">= 1.0x", rtf >= 0.98))
-    rows.append(("simulation speed, one 640x480 camera watched", f"{rtf_large:.2f}x real time", ">= 1.0x", rtf_large >= 0.98))
-    rows.append(("watched camera feed 320x240", f"{fps_small:.1f} fps", ">= 15 fps", fps_small >= 15))
-    rows.append(("watched camera feed 640x480", f"{fps_large:.1f} fps", ">= 6 fps", fps_large >= 6))
+    for size, figures, target in (("320x240", small, 15), ("640x480", large, 6)):
+        rows.append((f"simulation speed, one {size} camera watched", f"{figures.real_time_factor:.2f}x real time",
+                     ">= 1.0x", figures.real_time_factor >= 0.98))
+        rows.append((f"watched camera feed {size}", f"{figures.fps:.1f} fps", f">= {target} fps", figures.fps >= target))
+        dedicated = 1000 / figures.render_ms_cpu_per_frame if figures.render_ms_cpu_per_frame > 0 else 0.0
+        rows.append((f"  render CPU per {size} frame", f"{figures.render_ms_cpu_per_frame:.0f} ms (= {dedicated:.1f} fps on a free core)",
+                     "", True))
+        rows.append((f"  bridge process (physics, server) with {size}", f"{figures.bridge_cores:.2f} cores", "", True))
     rows.append(("pose goal -> first joint-state change", f"p50 {alone.p50:.0f} ms, p95 {alone.p95:.0f} ms", "p95 <= 50 ms",
                  alone.p95 <= 50))
     rows.append((f"same, {watchers} clients watching camera + joint states", f"p50 {crowded.p50:.0f} ms, p95 {crowded.p95:.0f} ms",
@@ -291,9 +325,9 @@ def main(seconds: float, samples: int, watchers: int) -> None:
     rows.append(("Kinect capture 640x480 + segmentation", f"{capture_s * 1000:.0f} ms ({capture_points} object points)",
                  "full 640x480", True))
     width = max(len(r[0]) for r in rows)
-    click.echo(f"{'measure'.ljust(width)}  {'result':38}  {'target':14}  ok")
+    click.echo(f"{'measure'.ljust(width)}  {'result':42}  {'target':14}  ok")
     for name, result, target, ok in rows:
-        click.echo(f"{name.ljust(width)}  {result:38}  {target:14}  {'yes' if ok else 'NO'}")
+        click.echo(f"{name.ljust(width)}  {result:42}  {target:14}  {('yes' if ok else 'NO') if target else ''}")
     click.echo(f"(cores: {os.cpu_count()}, load average: {', '.join(f'{v:.1f}' for v in os.getloadavg())})")
 
 

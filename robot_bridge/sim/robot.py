@@ -251,8 +251,9 @@ class SimRobot:
         snapshot = self.world.latest
         width, height = self.config.kinect_width, self.config.kinect_height
         rgb, depth = await self.renderer.rgbd_async("head", width, height, snapshot)
-        rng = np.random.default_rng()
-        points = depth_to_points(kinect_depth_noise(depth, rng), CAMERAS["head"])
+        # 300k points of numpy work: off the event loop, so control stays responsive during captures
+        noisy = await asyncio.to_thread(kinect_depth_noise, depth, np.random.default_rng())
+        points = await asyncio.to_thread(depth_to_points, noisy, CAMERAS["head"])
         colours = rgb.reshape(-1, 3)
         base = snapshot.link_poses[self.world.scene.links["base_link"]]
         inverse = p.invertTransform(*base)
@@ -264,7 +265,7 @@ class SimRobot:
             links[name] = tuple(np.asarray(v) for v in p.multiplyTransforms(inverse[0], inverse[1],
                                                                              *snapshot.link_poses[self.world.scene.links[name]]))
         if in_base:
-            points = transform_points(points, np.asarray(camera_position), np.asarray(camera_orientation))
+            points = await asyncio.to_thread(transform_points, points, np.asarray(camera_position), np.asarray(camera_orientation))
         return Capture(points, colours, CAMERAS["head"].optical_frame, np.asarray(camera_position),
                        np.asarray(camera_orientation), links, snapshot.wall_time)
 
