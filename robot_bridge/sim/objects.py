@@ -7,8 +7,10 @@ density gives the mass. A fresh URDF with those values (principal axes) is writt
 
 from __future__ import annotations
 
+import hashlib
 import logging
 import math
+import os
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -104,7 +106,7 @@ def prepare_object(source_dir: Path, cache_dir: Path) -> ObjectModel:
         f'<inertial><origin xyz="{com[0]:.6f} {com[1]:.6f} {com[2]:.6f}" rpy="{rpy[0]:.6f} {rpy[1]:.6f} {rpy[2]:.6f}"/>',
         f'<mass value="{properties.mass:.5f}"/>',
         f'<inertia ixx="{max(eigenvalues[0], 1e-7):.4e}" ixy="0" ixz="0" iyy="{max(eigenvalues[1], 1e-7):.4e}" iyz="0" izz="{max(eigenvalues[2], 1e-7):.4e}"/></inertial>',
-        f'<visual><geometry><mesh filename="{_render_mesh(source_dir, cache_dir / name)}"/></geometry></visual>',
+        f'<visual><geometry><mesh filename="{_render_mesh(source_dir)}"/></geometry></visual>',
         f'<collision><geometry><mesh filename="{(source_dir / "collision.obj").resolve()}"/></geometry></collision>',
         "</link>",
         "</robot>",
@@ -116,16 +118,34 @@ def prepare_object(source_dir: Path, cache_dir: Path) -> ObjectModel:
     return ObjectModel(name=name, urdf_path=path, mass=properties)
 
 
-def _render_mesh(source_dir: Path, target_dir: Path, face_budget: int = 2500) -> Path:
-    """A light copy of the textured mesh, with its material and texture beside it."""
+def mesh_cache_dir() -> Path:
+    """Where light meshes are kept between runs (``$XDG_CACHE_HOME/crowdgrasp/meshes``)."""
+    base = Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache")
+    return base / "crowdgrasp" / "meshes"
+
+
+def _render_mesh(source_dir: Path, face_budget: int = 2500) -> Path:
+    """A light copy of the textured mesh, with its material and texture beside it (cached)."""
+    source = source_dir / "textured.obj"
+    stat = source.stat()
+    key = hashlib.sha256(f"{source.resolve()}:{stat.st_size}:{stat.st_mtime_ns}:{face_budget}".encode()).hexdigest()[:16]
+    target_dir = mesh_cache_dir() / f"{source_dir.name}-{key}"
+    target = target_dir / "textured.obj"
+    if target.exists():
+        return target.resolve()
     target_dir.mkdir(parents=True, exist_ok=True)
     for extra in source_dir.iterdir():
-        if extra.suffix in (".mtl", ".png", ".jpg", ".jpeg") and not (target_dir / extra.name).exists():
-            (target_dir / extra.name).symlink_to(extra.resolve())
-    target = target_dir / "textured.obj"
+        link = target_dir / extra.name
+        if extra.suffix in (".mtl", ".png", ".jpg", ".jpeg") and not link.exists():
+            try:
+                link.symlink_to(extra.resolve())
+            except FileExistsError:  # another bridge starting at the same time
+                pass
+    temporary = target_dir / f".textured.{os.getpid()}.obj"
     for cells in (24, 16, 12):
-        if decimate_obj(source_dir / "textured.obj", target, cells) <= face_budget:
+        if decimate_obj(source, temporary, cells) <= face_budget:
             break
+    os.replace(temporary, target)  # atomic: concurrent starts never read a half-written mesh
     return target.resolve()
 
 

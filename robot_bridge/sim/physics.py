@@ -44,6 +44,7 @@ GRIPPER_DEFAULT_EFFORT = 50.0
 GRIPPER_MAX_EFFORT = 100.0
 SPAWN_AREA = ((0.45, 0.72), (-0.4, 0.4))  # x, y on the table where objects may be (re)placed
 CONTROL_DIVIDER = 2  # control at physics_hz / 2
+SAVE_EVERY_S = 30.0
 
 
 @dataclass
@@ -173,6 +174,12 @@ class SimWorld:
         temporary.write_text(json.dumps({"objects": entries}))
         temporary.replace(self.state_path)
 
+    def _save_quietly(self) -> None:
+        try:
+            self.save_objects()
+        except OSError as exc:
+            log.warning("could not save the table state: %s", exc)
+
     # -- thread ---------------------------------------------------------------------------
     def add_listener(self, listener: Callable[[Snapshot], None]) -> None:
         """``listener(snapshot)`` is called on the physics thread after each snapshot."""
@@ -198,7 +205,7 @@ class SimWorld:
         dt = 1.0 / self.physics_hz
         snapshot_every = max(int(round(self.physics_hz / self.snapshot_hz)), 1)
         started = time.perf_counter()
-        last_check = 0.0
+        last_check = last_save = 0.0
         try:
             while not self._stop.is_set():
                 self._drain_commands()
@@ -214,6 +221,9 @@ class SimWorld:
                 if self.sim_time - last_check > 1.0:
                     last_check = self.sim_time
                     self._rescue_fallen_objects()
+                    if self.sim_time - last_save > SAVE_EVERY_S:  # survive a crash, not only a clean stop
+                        last_save = self.sim_time
+                        self._save_quietly()
                 if self.realtime:
                     lag = started + self.sim_time - time.perf_counter()
                     if lag > 0:

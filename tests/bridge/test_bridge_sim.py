@@ -205,3 +205,24 @@ def test_head_pan_and_tilt(sim: SimFixture, ros: roslibpy.Ros) -> None:
                     and abs(world.latest.joint_positions[tilt_joint] - 0.8) < 0.02, timeout=5)
     head.publish(roslibpy.Message({"joint_names": ["head_pan_joint", "head_tilt_joint"], "points": [{"positions": [0.0, 1.0]}]}))
     assert wait_for(lambda: abs(world.latest.joint_positions[pan_joint]) < 0.02, timeout=5)
+
+
+def test_the_next_run_starts_where_the_last_left_the_objects(tmp_path: Path) -> None:
+    from robot_bridge.config import DEFAULT_OBJECTS, default_objects_dir
+    from robot_bridge.sim.physics import SimWorld
+
+    dirs = [default_objects_dir() / n for n in DEFAULT_OBJECTS[:3]]
+    first = SimWorld(dirs, seed=11, state_path=tmp_path / "table-state.json", realtime=False)
+    first.stop()
+    saved = first.latest.object_poses
+    second = SimWorld(dirs, seed=99, state_path=tmp_path / "table-state.json", realtime=False)
+    try:
+        for before, after in zip(saved, second.latest.object_poses):
+            assert np.linalg.norm(np.subtract(before[0], after[0])) < 0.01
+    finally:
+        second.stop()
+    third = SimWorld(dirs, seed=99, state_path=None, realtime=False)
+    try:
+        assert any(np.linalg.norm(np.subtract(a[0], b[0])) > 0.02 for a, b in zip(saved, third.latest.object_poses))
+    finally:
+        third.stop()
