@@ -143,8 +143,9 @@ def test_grasp_lift_label_and_place(sim: SimFixture, ros: roslibpy.Ros) -> None:
     # put it down inside the highlighted section, at the point of it nearest this arm's shoulder
     target = table_sections()[section - 1]
     shoulder_y = 0.188 if side == "l" else -0.188
-    px = float(np.clip(0.45, target.x_range[0] + 0.05, target.x_range[1] - 0.05))
-    py = float(np.clip(shoulder_y, target.y_range[0] + 0.06, target.y_range[1] - 0.06))
+    # well inside it: a round object rolls a little when let go
+    px = float(np.clip(0.45, target.x_range[0] + 0.1, target.x_range[1] - 0.1))
+    py = float(np.clip(shoulder_y, target.y_range[0] + 0.1, target.y_range[1] - 0.1))
     driver.move(px, py, table_z + height + 0.15, timeout=15)
     driver.move(px, py, table_z + height * 0.5 + 0.01)
     driver.grip(0.09)
