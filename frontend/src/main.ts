@@ -38,6 +38,8 @@ async function route(): Promise<void> {
   leavePage = null;
   stopQueueUpdates();
   const [, page, arg] = location.hash.split("/");
+  // fetch the teleop code while the login is checked: it is most of what the session page waits for
+  const teleop = page === "session" ? import("./teleop/page") : null;
   if (account.user === null) account.set(await api.me().catch(() => null));
   renderNav();
   document.body.classList.toggle("wide", page === "session");
@@ -49,7 +51,7 @@ async function route(): Promise<void> {
     if (page === "summary" && arg) return await summaryPage(app, Number(arg));
     if (page === "session" && arg) {
       app.replaceChildren(h("p", { class: "muted", "data-testid": "loading" }, "Connecting to the robot…"));
-      const { teleopPage } = await import("./teleop/page");
+      const { teleopPage } = await teleop!;
       leavePage = await teleopPage(app, Number(arg));
       return;
     }

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import os
 import socket
 import subprocess
@@ -164,9 +165,9 @@ class RobotPlatform:
         self.bridge = None
 
 
-@pytest.fixture(scope="module")
-def robot_platform(tmp_path_factory: pytest.TempPathFactory) -> Iterator[RobotPlatform]:
-    data_dir = tmp_path_factory.mktemp("robot-platform")
+@contextlib.contextmanager
+def running_robot_platform(data_dir: Path) -> Iterator[RobotPlatform]:
+    """Serve the platform from ``data_dir`` with a simulated robot the caller can stop and start."""
     port, bridge_port = free_port(), free_port()
     log = open(data_dir / "serve.log", "wb")
     env = {**os.environ, "CROWDGRASP_SESSION_REAPER_INTERVAL_SECONDS": "0.5"}
@@ -185,6 +186,7 @@ def robot_platform(tmp_path_factory: pytest.TempPathFactory) -> Iterator[RobotPl
                 return False
 
         _wait_for(healthy, 60, "crowdgrasp serve did not come up")
+        # an admin issues the robot's credentials, so this process can run (and restart) the bridge itself
         subprocess.run([sys.executable, "-m", "crowdgrasp.cli", "users", "create", "--email", ADMIN_EMAIL, "--password",
                         ADMIN_PASSWORD, "--role", "admin", "--data-dir", str(data_dir)], check=True, cwd=ROOT, env=env,
                        capture_output=True)
@@ -204,6 +206,12 @@ def robot_platform(tmp_path_factory: pytest.TempPathFactory) -> Iterator[RobotPl
         except subprocess.TimeoutExpired:
             server.kill()
         log.close()
+
+
+@pytest.fixture(scope="module")
+def robot_platform(tmp_path_factory: pytest.TempPathFactory) -> Iterator[RobotPlatform]:
+    with running_robot_platform(tmp_path_factory.mktemp("robot-platform")) as platform:
+        yield platform
 
 
 @pytest.fixture(scope="module")

@@ -4,8 +4,10 @@ from __future__ import annotations
 
 import base64
 import io
+import re
 import time
 from collections.abc import Callable
+from dataclasses import dataclass
 
 import numpy as np
 from playwright.sync_api import Page, expect
@@ -128,3 +130,101 @@ def drag_marker(page: Page, arm: str, handle: str, dx: float, dy: float, steps: 
     page.mouse.down()
     page.mouse.move(x + dx, y + dy, steps=steps)
     page.mouse.up()
+
+
+TABLE_TOP = 0.55
+ASSIST_Z = TABLE_TOP + 0.15  # where the assist puts the tool frame
+SHOULDER_Y = {"l": 0.188, "r": -0.188}
+# the six sections as robot_bridge/sim/scene.py lays them out: (x range, y range) in base_footprint
+SECTIONS = {row * 3 + col + 1: ((0.37 + row * 0.25, 0.62 + row * 0.25), (0.6 - (col + 1) * 0.4, 0.6 - col * 0.4))
+            for row in range(2) for col in range(3)}
+
+
+def settle(page: Page, arm: str, z: float | None = None, timeout: float = 15) -> np.ndarray:
+    """Wait until the gripper has stopped moving (and is at height z when given)."""
+    last: list[np.ndarray] = []
+
+    def still() -> np.ndarray | None:
+        now = tool_position(page, arm)
+        if now is None:
+            return None
+        last.append(now)
+        if len(last) < 3:
+            return None
+        moved = np.linalg.norm(last[-1] - last[-3])
+        if moved < 0.003 and (z is None or abs(now[2] - z) < 0.012):
+            return now
+        return None
+
+    return wait_until(still, timeout, f"the {arm} gripper to settle" + (f" at z={z:.3f}" if z else ""), every=0.25)  # type: ignore[return-value]
+
+
+def press(page: Page, key: str, times: int = 1) -> None:
+    for _ in range(times):
+        page.keyboard.press(key)
+        time.sleep(0.12)  # each press is a new goal: let the throttle pass it on
+
+
+@dataclass
+class PickResult:
+    cycle_s: float
+    label: str
+    section: int
+    score_after_pickup: int
+
+
+def pick_label_place(page: Page, label: str, shot: Callable[[str], object] = lambda name: None) -> PickResult:
+    """One pick-label-place cycle as a participant does it: click a fruit in the head camera picture (the
+    assist), lower with the keyboard, close, lift, label, click the green section, lower, open."""
+    # the assist: click a round fruit in the head camera picture with the arm on its side
+    image = camera_image(page)
+    u, v, _ = find_round_fruit(image)
+    arm = "l" if u < image.shape[1] / 2 else "r"
+    page.keyboard.press("1" if arm == "l" else "2")
+    expect(page.get_by_test_id("click-mode-assist")).to_have_class("selected")
+    started = time.time()
+    click_in_image(page, u, v)
+    expect(page.get_by_test_id("feedback")).to_contain_text("Moving the")
+    settle(page, arm, ASSIST_Z)
+    shot("12-assist-above-object")
+
+    # lower with the keyboard, close, lift: the robot reports the pickup and asks for a label
+    press(page, "Shift+F", 2)
+    press(page, "F", 2)
+    settle(page, arm, ASSIST_Z - 0.12)
+    press(page, "c")
+    expect(page.get_by_test_id("feedback")).to_contain_text("You've got it", timeout=10_000)
+    press(page, "Shift+R", 2)
+    expect(page.get_by_test_id("label-prompt")).to_be_visible(timeout=20_000)
+    shot("13-label-prompt")
+    page.get_by_test_id("label-input").fill(label)
+    page.get_by_test_id("label-submit").click()
+    expect(page.get_by_test_id("label-prompt")).to_be_hidden()
+    expect(page.get_by_test_id("score-value")).not_to_have_text("0", timeout=15_000)
+    score_after_pickup = int(page.get_by_test_id("score-value").inner_text())
+    section = int(page.get_by_test_id("session").get_attribute("data-highlighted") or 0)
+    assert 1 <= section <= 6
+    expect(page.get_by_test_id("view-panel")).to_have_attribute("data-highlight-drawn", "true")
+    shot("14-highlighted-section")
+
+    # place: click the highlighted section in the picture (where it is nearest this arm), lower, open
+    (x0, x1), (y0, y1) = SECTIONS[section]
+    # as near the middle as the arm reaches: a round fruit may roll a little when let go
+    px = float(np.clip(0.45, x0 + 0.11, x1 - 0.11))
+    py = float(np.clip(SHOULDER_Y[arm], y0 + 0.13, y1 - 0.13))
+    target = page.evaluate(f"window.crowdgraspTeleop.project({px}, {py}, {TABLE_TOP + 0.03})")
+    assert target is not None
+    box = page.get_by_test_id("camera-image").bounding_box()
+    assert box is not None
+    page.mouse.click(box["x"] + target[0], box["y"] + target[1])
+    settle(page, arm, ASSIST_Z, timeout=20)
+    press(page, "Shift+F", 2)
+    press(page, "F")
+    settle(page, arm, ASSIST_Z - 0.11)  # the object's bottom just above the table: it must not roll away
+    press(page, "o")
+    time.sleep(0.8)
+    press(page, "Shift+R", 3)
+    expect(page.get_by_test_id("feedback")).to_contain_text(re.compile("Perfect placement|Placed"), timeout=20_000)
+    assert "Perfect placement" in page.get_by_test_id("feedback").inner_text(), \
+        f"missed the green section {section}: {page.get_by_test_id('feedback').inner_text()}"
+    return PickResult(time.time() - started, label, section, score_after_pickup)

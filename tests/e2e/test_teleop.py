@@ -6,56 +6,23 @@ from __future__ import annotations
 import time
 from datetime import datetime, timedelta, timezone
 
-import numpy as np
 import pytest
 from playwright.sync_api import Page, expect
 
 from tests.e2e.conftest import RobotPlatform, screenshot
 from tests.e2e.participant import (
-    camera_image, click_in_image, drag_marker, find_round_fruit, frames, join_and_begin, sign_up, tool_position,
-    wait_for_frames, wait_until,
+    drag_marker, frames, join_and_begin, pass_tutorial, pick_label_place, settle, sign_up, tool_position, wait_for_frames,
+    wait_until,
 )
 
 pytestmark = [pytest.mark.slow, pytest.mark.timeout(300)]
-
-TABLE_TOP = 0.55
-ASSIST_Z = TABLE_TOP + 0.15
-SHOULDER_Y = {"l": 0.188, "r": -0.188}
-# the six sections as robot_bridge/sim/scene.py lays them out: (x range, y range) in base_footprint
-SECTIONS = {row * 3 + col + 1: ((0.37 + row * 0.25, 0.62 + row * 0.25), (0.6 - (col + 1) * 0.4, 0.6 - col * 0.4))
-            for row in range(2) for col in range(3)}
-
-
-def settle(page: Page, arm: str, z: float | None = None, timeout: float = 15) -> np.ndarray:
-    """Wait until the gripper has stopped moving (and is at height z when given)."""
-    last: list[np.ndarray] = []
-
-    def still() -> np.ndarray | None:
-        now = tool_position(page, arm)
-        if now is None:
-            return None
-        last.append(now)
-        if len(last) < 3:
-            return None
-        moved = np.linalg.norm(last[-1] - last[-3])
-        if moved < 0.003 and (z is None or abs(now[2] - z) < 0.012):
-            return now
-        return None
-
-    return wait_until(still, timeout, f"the {arm} gripper to settle" + (f" at z={z:.3f}" if z else ""), every=0.25)  # type: ignore[return-value]
-
-
-def press(page: Page, key: str, times: int = 1) -> None:
-    for _ in range(times):
-        page.keyboard.press(key)
-        time.sleep(0.12)  # each press is a new goal: let the throttle pass it on
-
 
 def test_first_participant_picks_labels_and_places(robot_platform: RobotPlatform, gl_page: Page) -> None:
     page = gl_page
     sign_up(page, robot_platform.url, "picker@example.org", "Robin")
     join_and_begin(page)
     wait_for_frames(page, 3)
+    live_at = time.time()
     expect(page.get_by_test_id("link-status")).to_have_text("Connected")
     page.wait_for_function("window.crowdgraspTeleop && window.crowdgraspTeleop.toolPosition('l') !== null")
     screenshot(page, "10-teleop-start")
@@ -67,60 +34,14 @@ def test_first_participant_picks_labels_and_places(robot_platform: RobotPlatform
     assert page.evaluate("window.crowdgraspTeleop.goalLatencyMs()") < 50
     screenshot(page, "11-marker-dragged")
 
-    # the assist: click a round fruit in the head camera picture with the arm on its side
-    image = camera_image(page)
-    u, v, _ = find_round_fruit(image)
-    arm = "l" if u < image.shape[1] / 2 else "r"
-    page.keyboard.press("1" if arm == "l" else "2")
-    expect(page.get_by_test_id("click-mode-assist")).to_have_class("selected")
-    cycle_started = time.time()
-    click_in_image(page, u, v)
-    expect(page.get_by_test_id("feedback")).to_contain_text("Moving the")
-    above = settle(page, arm, ASSIST_Z)
-    screenshot(page, "12-assist-above-object")
-
-    # lower with the keyboard, close, lift: the robot reports the pickup and asks for a label
-    press(page, "Shift+F", 2)
-    press(page, "F", 2)
-    settle(page, arm, ASSIST_Z - 0.12)
-    press(page, "c")
-    expect(page.get_by_test_id("feedback")).to_contain_text("You've got it", timeout=10_000)
-    press(page, "Shift+R", 2)
-    expect(page.get_by_test_id("label-prompt")).to_be_visible(timeout=20_000)
-    screenshot(page, "13-label-prompt")
-    label = "round fruit"
-    page.get_by_test_id("label-input").fill(label)
-    page.get_by_test_id("label-submit").click()
-    expect(page.get_by_test_id("label-prompt")).to_be_hidden()
-    expect(page.get_by_test_id("score-value")).not_to_have_text("0", timeout=15_000)
-    score_after_pickup = int(page.get_by_test_id("score-value").inner_text())
-    section = int(page.get_by_test_id("session").get_attribute("data-highlighted") or 0)
-    assert 1 <= section <= 6
-    expect(page.get_by_test_id("view-panel")).to_have_attribute("data-highlight-drawn", "true")
-    screenshot(page, "14-highlighted-section")
-
-    # place: click the highlighted section in the picture (where it is nearest this arm), lower, open
-    (x0, x1), (y0, y1) = SECTIONS[section]
-    px = float(np.clip(0.45, x0 + 0.09, x1 - 0.09))  # well inside, yet within the arm's reach
-    py = float(np.clip(SHOULDER_Y[arm], y0 + 0.09, y1 - 0.09))
-    target = page.evaluate(f"window.crowdgraspTeleop.project({px}, {py}, {TABLE_TOP + 0.03})")
-    assert target is not None
-    box = page.get_by_test_id("camera-image").bounding_box()
-    assert box is not None
-    page.mouse.click(box["x"] + target[0], box["y"] + target[1])
-    settle(page, arm, ASSIST_Z, timeout=20)
-    press(page, "Shift+F", 2)
-    press(page, "F")
-    settle(page, arm, ASSIST_Z - 0.11)  # the object's bottom just above the table: it must not roll away
-    press(page, "o")
-    time.sleep(0.8)
-    press(page, "Shift+R", 3)
-    expect(page.get_by_test_id("feedback")).to_contain_text("Perfect placement", timeout=20_000)
-    cycle = time.time() - cycle_started
-    page.wait_for_function(f"Number(document.querySelector('[data-testid=score-value]').textContent) > {score_after_pickup}", timeout=15_000)
+    result = pick_label_place(page, "round fruit", shot=lambda name: screenshot(page, name))
+    cycle = time.time() - live_at
+    page.wait_for_function(f"Number(document.querySelector('[data-testid=score-value]').textContent) > {result.score_after_pickup}",
+                           timeout=15_000)
     screenshot(page, "15-placed-score")
-    print(f"pick-label-place cycle: {cycle:.1f} s (from the assist click)")
+    print(f"pick-label-place cycle: {cycle:.1f} s from the first camera frame, {result.cycle_s:.1f} s from the assist click")
     assert cycle <= 90
+    label, section = result.label, result.section
 
     with robot_platform.researcher() as researcher:
         grasps = researcher.get("/grasps", params={"label": label}).raise_for_status().json()
@@ -148,7 +69,6 @@ def test_the_timer_ends_the_session(robot_platform: RobotPlatform, gl_page: Page
     sign_up(page, robot_platform.url, "timer@example.org")
     page.goto(f"{robot_platform.url}/#/study/{study['id']}")
     page.get_by_test_id("join").click()
-    from tests.e2e.participant import pass_tutorial
     pass_tutorial(page)
     page.get_by_test_id("begin").click()
     wait_for_frames(page)

@@ -6,8 +6,9 @@ import type { RobotLink } from "./link";
 export type Arm = "l" | "r";
 export const ARM_NAMES: Record<Arm, string> = { l: "left", r: "right" };
 
-/** The robot follows a new goal every 100 ms at most; faster drags only replace the pending goal. */
-export const GOAL_INTERVAL_MS = 100;
+/** At most one goal per arm every 50 ms (20 Hz, what the robot's IK and controllers follow smoothly); a faster
+ * drag only replaces the goal waiting to go. */
+export const GOAL_INTERVAL_MS = 50;
 export const GRIPPER_OPEN = 0.09;
 export const GRIPPER_CLOSED = 0.0;
 export const BASE_FRAME = "base_footprint";
@@ -20,14 +21,19 @@ interface Pending {
   orientation: Quaternion;
 }
 
+interface Queued extends Pending {
+  causedAt: number;
+}
+
 export class RobotCommands {
   private lastSent: Record<Arm, number> = { l: -Infinity, r: -Infinity };
-  private pending: Record<Arm, Pending | null> = { l: null, r: null };
+  private pending: Record<Arm, Queued | null> = { l: null, r: null };
   private timers: Record<Arm, number | undefined> = { l: undefined, r: undefined };
   /** The latest goal given per arm (the marker's and the keyboard's starting point). */
   readonly goals: Record<Arm, Pending | null> = { l: null, r: null };
-  /** performance.now() of the event that caused the latest goal, and when it went out (for the benchmark). */
+  /** ms from the input event that caused a goal to its publish, latest first-of-burst and all recent (benchmark) */
   lastGoalLatencyMs: number | null = null;
+  readonly recentLatenciesMs: number[] = [];
 
   constructor(private readonly link: RobotLink) {}
 
@@ -37,28 +43,32 @@ export class RobotCommands {
     this.goals[arm] = goal;
     const wait = this.lastSent[arm] + GOAL_INTERVAL_MS - performance.now();
     if (wait <= 0) {
-      this.send(arm, goal, causedAt);
+      this.send(arm, goal, causedAt, true);
       return;
     }
-    this.pending[arm] = goal;
+    this.pending[arm] = { ...goal, causedAt };
     if (this.timers[arm] === undefined) {
       this.timers[arm] = window.setTimeout(() => {
         this.timers[arm] = undefined;
         const next = this.pending[arm];
         this.pending[arm] = null;
-        if (next) this.send(arm, next, performance.now());
+        if (next) this.send(arm, next, next.causedAt, false);
       }, wait);
     }
   }
 
-  private send(arm: Arm, goal: Pending, causedAt: number): void {
+  private send(arm: Arm, goal: Pending, causedAt: number, firstOfBurst: boolean): void {
     this.lastSent[arm] = performance.now();
     const { position: p, orientation: q } = goal;
     const sent = this.link.publish(`/${arm}_arm_pose_goal`, "geometry_msgs/PoseStamped", {
       header: { frame_id: BASE_FRAME, stamp: { secs: 0, nsecs: 0 } },
       pose: { position: { x: p.x, y: p.y, z: p.z }, orientation: { x: q.x, y: q.y, z: q.z, w: q.w } },
     });
-    if (sent) this.lastGoalLatencyMs = performance.now() - causedAt;
+    if (!sent) return;
+    const latency = performance.now() - causedAt;
+    if (firstOfBurst) this.lastGoalLatencyMs = latency;
+    this.recentLatenciesMs.push(latency);
+    if (this.recentLatenciesMs.length > 200) this.recentLatenciesMs.shift();
   }
 
   gripper(arm: Arm, gap: number): void {

@@ -1,6 +1,6 @@
 // After a pickup: ask what the object is, in the participant's own words.
 
-import { button, h } from "../dom";
+import { h } from "../dom";
 
 export class LabelPrompt {
   readonly root: HTMLElement;
@@ -15,8 +15,7 @@ export class LabelPrompt {
       h("h2", {}, "Great pickup! What is it?"),
       h("p", { class: "muted" }, "Tell us in your own words. Keep holding it: next you will put it down in the green section."),
       this.input, this.error,
-      h("div", { class: "row" }, h("button", { type: "submit", class: "primary", "data-testid": "label-submit" }, "Save label"),
-        button("Later", "label-later", () => this.hide()))) as HTMLFormElement;
+      h("div", { class: "row" }, h("button", { type: "submit", class: "primary", "data-testid": "label-submit" }, "Save label"))) as HTMLFormElement;
     form.addEventListener("submit", (event) => {
       event.preventDefault();
       void this.send();

@@ -5,6 +5,7 @@
 
 import { Ros, Service, Topic } from "roslib";
 import type { SessionStart } from "../api";
+import { browserTransport } from "./transport";
 
 export type LinkState =
   | { kind: "connecting"; attempt: number }
@@ -125,6 +126,7 @@ export class RobotLink {
         this.sawTraffic = true;
         this.attempt = 0;
         this.refusals = 0;
+        performance.mark("robot-first-message");
         this.onState({ kind: "live" });
       }
       sub.onMessage(message as never);
@@ -138,14 +140,16 @@ export class RobotLink {
     this.onState({ kind: "connecting", attempt: this.attempt });
     let started: SessionStart;
     try {
+      performance.mark("robot-grant-asked");
       started = await this.grant(this.attempt);
+      performance.mark("robot-grant-received");
     } catch (error) {
       if (error instanceof GrantRefused) return this.finish({ kind: error.kind, message: error.message });
       return this.retry();
     }
     if (this.stopped) return;
     this.url = started.robot_url;
-    const ros = new Ros({});
+    const ros = new Ros({ transportFactory: browserTransport });
     this.ros = ros;
     this.sawTraffic = false;
     this.publishers.clear();
@@ -168,6 +172,7 @@ export class RobotLink {
       this.retry();
     });
     ros.on("error", () => undefined);  // a "close" always follows
+    ros.on("connection", () => performance.mark("robot-socket-open"));
     try {
       await ros.connect(started.robot_url);
     } catch {

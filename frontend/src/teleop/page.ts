@@ -50,6 +50,7 @@ function grantError(error: unknown): Error {
 }
 
 export async function teleopPage(app: HTMLElement, sessionId: number): Promise<() => void> {
+  performance.mark("teleop-code-loaded");
   const session: Session = await api.session(sessionId);
   if (session.status === "ended") {
     location.hash = `#/summary/${sessionId}`;
@@ -101,16 +102,6 @@ export async function teleopPage(app: HTMLElement, sessionId: number): Promise<(
     return { position, orientation };
   };
 
-  const scene = new ControlScene(
-    (goal) => {
-      selectArm(goal.arm);
-      commands.goal(goal.arm, goal.position, goal.orientation, goal.causedAt);
-      board.setStep(joints.get(`${goal.arm}_gripper_joint`) !== undefined && (joints.get(`${goal.arm}_gripper_joint`) ?? 1) < 0.02 ? "lift" : "grip");
-    },
-    () => scene.placeMarkers(arm),
-    currentGoal,
-  );
-  cleanups.push(() => scene.dispose());
 
   const cameraPose = (spec: CameraSpec): Matrix4 | null => tf.lookup(spec.opticalFrame) ?? scene.linkPose(spec.opticalFrame);
   let cameraUnsubscribe: (() => void) | null = null;
@@ -121,6 +112,20 @@ export async function teleopPage(app: HTMLElement, sessionId: number): Promise<(
   };
   const view = new CameraView(cameraPose, watchCamera, (mode, spec, u, v, w, hgt) => clickImage(mode, spec, u, v, w, hgt),
     (pan, tilt) => stepHead(pan, tilt));
+  // connect before building the 3D view: the camera picture is what the participant waits for
+  watchCamera(view.camera);
+  link.start();
+
+  const scene = new ControlScene(
+    (goal) => {
+      selectArm(goal.arm);
+      commands.goal(goal.arm, goal.position, goal.orientation, goal.causedAt);
+      board.setStep(joints.get(`${goal.arm}_gripper_joint`) !== undefined && (joints.get(`${goal.arm}_gripper_joint`) ?? 1) < 0.02 ? "lift" : "grip");
+    },
+    () => scene.placeMarkers(arm),
+    currentGoal,
+  );
+  cleanups.push(() => scene.dispose());
 
   const label = new LabelPrompt(async (text, graspId) => {
     const answer = await link.call<{ success: boolean; message: string; highlighted_section: number }>(
@@ -314,6 +319,7 @@ export async function teleopPage(app: HTMLElement, sessionId: number): Promise<(
         break;
       case "live":
         linkPill.textContent = "Connected";
+        void fetchModel();
         break;
       case "lost":
         linkPill.textContent = "Link lost";
@@ -399,20 +405,24 @@ export async function teleopPage(app: HTMLElement, sessionId: number): Promise<(
       /* ignore */
     }
   }, 0, 4);
-  watchCamera(view.camera);
-  link.start();
 
   // the robot model: asked for once the link is up (and again after a reconnect if it failed)
-  const loadModel = window.setInterval(async () => {
-    if (scene.hasRobot || !link.live) return;
+  const loadModel = window.setInterval(() => void fetchModel(), 700);
+  let modelRequested = false;
+  let modelFailures = 0;
+  async function fetchModel(): Promise<void> {
+    if (scene.hasRobot || modelRequested || modelFailures >= 5 || !link.live) return;
+    modelRequested = true;
     try {
       const answer = await link.call<{ urdf: string }>("/crowdgrasp/robot_description", "crowdgrasp/GetRobotDescription", {});
       if (!scene.hasRobot) scene.loadRobot(answer.urdf);
       scene.setJoints([...joints.keys()], [...joints.values()]);
     } catch {
-      /* a real robot may not offer it: the markers and table still work */
+      modelFailures += 1;  // a real robot may not offer it: the markers and table still work
+    } finally {
+      modelRequested = false;
     }
-  }, 700);
+  }
   cleanups.push(() => window.clearInterval(loadModel));
 
   cleanups.push(bindKeys({
@@ -428,6 +438,7 @@ export async function teleopPage(app: HTMLElement, sessionId: number): Promise<(
     },
     toolPosition: (a: Arm) => { const m = toolPose(a); return m ? new Vector3().setFromMatrixPosition(m).toArray() : null; },
     goalLatencyMs: () => commands.lastGoalLatencyMs,
+    goalLatenciesMs: () => [...commands.recentLatenciesMs],
     firstFrameAt: () => view.firstFrameAt,
     highlighted: () => highlighted,
     joints: () => Object.fromEntries(joints),

@@ -45,6 +45,17 @@ function numberTexture(n: number): CanvasTexture {
   return new CanvasTexture(canvas);
 }
 
+/** True when WebGL runs on the CPU (SwiftShader, llvmpipe): then no multisampling, or every frame would
+ * hold up the pointer events that drive the markers. */
+function softwareRenderer(): boolean {
+  const gl = document.createElement("canvas").getContext("webgl2") ?? document.createElement("canvas").getContext("webgl");
+  if (!gl) return true;
+  const info = gl.getExtension("WEBGL_debug_renderer_info");
+  const name = String(info ? gl.getParameter(info.UNMASKED_RENDERER_WEBGL) : gl.getParameter(gl.RENDERER));
+  gl.getExtension("WEBGL_lose_context")?.loseContext();
+  return /swiftshader|llvmpipe|software/i.test(name);
+}
+
 export class ControlScene {
   readonly canvas: HTMLCanvasElement;
   private renderer: WebGLRenderer | null = null;
@@ -59,6 +70,7 @@ export class ControlScene {
   private dirty = true;
   private frame = 0;
   private resizeObserver: ResizeObserver;
+  private maxPixelRatio = 2;
   /** false when the browser has no WebGL: the page then works from the camera view and keys alone */
   readonly available: boolean;
 
@@ -71,7 +83,9 @@ export class ControlScene {
     this.canvas.setAttribute("data-testid", "scene");
     this.canvas.className = "scene";
     try {
-      this.renderer = new WebGLRenderer({ canvas: this.canvas, antialias: true, preserveDrawingBuffer: true });
+      const software = softwareRenderer();
+      this.renderer = new WebGLRenderer({ canvas: this.canvas, antialias: !software, preserveDrawingBuffer: true });
+      this.maxPixelRatio = software ? 1 : 2;
     } catch {
       this.renderer = null;
     }
@@ -267,7 +281,7 @@ export class ControlScene {
     if (!this.renderer) return;
     const { clientWidth: w, clientHeight: h } = this.canvas;
     if (!w || !h) return;
-    this.renderer.setPixelRatio(Math.min(window.devicePixelRatio, 2));
+    this.renderer.setPixelRatio(Math.min(window.devicePixelRatio, this.maxPixelRatio));
     this.renderer.setSize(w, h, false);
     this.camera.aspect = w / h;
     this.camera.updateProjectionMatrix();

@@ -15,7 +15,7 @@ export class SessionTimer {
     this.value = h("strong", { "data-testid": "timer-value" }, "–:––");
     this.root = h("div", { class: "timer", "data-testid": "timer" }, h("span", { class: "muted small" }, "Time left"), this.value);
     this.warning = h("div", { class: "banner warning", "data-testid": "time-warning", hidden: "", role: "status" },
-      "⏰ Two minutes left: finish the object you are holding: label it and put it down.");
+      "Two minutes left: finish the object you are holding: label it and put it down.");
     this.tick();
     this.interval = window.setInterval(() => this.tick(), 500);
   }
