@@ -21,6 +21,7 @@ log = logging.getLogger(__name__)
 PublishHandler = Callable[[dict[str, Any], ClientConnection], None]
 ServiceHandler = Callable[[dict[str, Any], ClientConnection], Awaitable[dict[str, Any]]]
 SERVICE_CALL_TIMEOUT_S = 60.0
+MAX_TOPICS_PER_CLIENT = 256  # subscriptions, and separately advertisements: bounds a hostile client
 
 
 class ServiceFailure(Exception):
@@ -137,7 +138,9 @@ class LocalGraph:
         for topic in list(client.subscriptions):
             self._unsubscribe(client, topic)
         for entry in list(self.topics.values()):
-            entry.publishers.discard(client)
+            if client in entry.publishers:
+                entry.publishers.discard(client)
+                self._forget_if_unused(entry.name)
         for name in list(client.advertised_services):
             self.services.pop(name, None)
         for call_id, pending in list(self._pending.items()):
@@ -175,6 +178,9 @@ class LocalGraph:
         entry = self.topics.get(topic)
         if entry is not None and wanted and normalise_type(wanted) != entry.type:
             client.status("error", f"subscribe: {topic} is of type {entry.type}, not {wanted}", id)
+            return
+        if topic not in client.subscriptions and len(client.subscriptions) >= MAX_TOPICS_PER_CLIENT:
+            client.status("error", f"subscribe: at most {MAX_TOPICS_PER_CLIENT} subscriptions per client", id)
             return
         if entry is None:
             if not isinstance(wanted, str) or not wanted:
@@ -214,6 +220,13 @@ class LocalGraph:
         entry.subscribers.discard(client)
         if entry.on_subscribers is not None:
             entry.on_subscribers(len(entry.subscribers))
+        self._forget_if_unused(topic)
+
+    def _forget_if_unused(self, topic: str) -> None:
+        """Client-created topics go when their last publisher and subscriber do."""
+        entry = self.topics.get(topic)
+        if entry is not None and not entry.exists and not entry.subscribers and entry.on_subscribers is None:
+            del self.topics[topic]
 
     async def _op_advertise(self, client: ClientConnection, message: dict[str, Any]) -> None:
         topic, type_name, id = message.get("topic"), message.get("type"), message.get("id")
@@ -229,6 +242,9 @@ class LocalGraph:
         if entry is not None and entry.robot_publishes and entry.on_publish is None:
             client.status("error", f"advertise: {topic} is published by the robot only", id)
             return
+        if topic not in client.advertised_topics and len(client.advertised_topics) >= MAX_TOPICS_PER_CLIENT:
+            client.status("error", f"advertise: at most {MAX_TOPICS_PER_CLIENT} topics per client", id)
+            return
         if entry is None:
             entry = self.topics[topic] = TopicEntry(name=topic, type=normalise_type(type_name), latch=bool(message.get("latch")))
         entry.publishers.add(client)
@@ -242,6 +258,7 @@ class LocalGraph:
             return
         entry.publishers.discard(client)
         client.advertised_topics.pop(topic, None)
+        self._forget_if_unused(topic)
 
     async def _op_publish(self, client: ClientConnection, message: dict[str, Any]) -> None:
         topic, msg, id = message.get("topic"), message.get("msg"), message.get("id")

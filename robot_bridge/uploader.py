@@ -22,6 +22,7 @@ log = logging.getLogger(__name__)
 
 GRASPS_PATH = "/api/v1/grasps"
 RETRYABLE_4XX = (408, 429)
+PLACEMENT_FIELDS = ("placement_section", "placement_hit")
 IDLE_RECHECK_S = 30.0  # a pass over the spool at least this often, even without a wake-up
 
 
@@ -102,7 +103,7 @@ class GraspUploader:
             log.warning("grasp %s: update for a record no longer spooled: %s", key, fields)
             return
         if record.backend_id is not None:
-            placement = {k: v for k, v in fields.items() if k in ("placement_section", "placement_hit")}
+            placement = {k: v for k, v in fields.items() if k in PLACEMENT_FIELDS}
             if placement:
                 record.patch = {**(record.patch or {}), **placement}
         record.metadata.update(fields)
@@ -163,17 +164,26 @@ class GraspUploader:
             if record is None or not record.ready:
                 continue
             if record.backend_id is None:
-                record.backend_id = await self._post(http, record)
-                if record.backend_id is None:
+                backend_id = await self._post(http, record)
+                if backend_id is None:
                     continue  # rejected and moved aside
-                record.patch = None  # the POST carried the latest placement fields
-                self._save(record)
-                sent = True
+                # update() may have run during the request: merge into the record as it is now
+                fresh = self._load(key) or record
+                fresh.backend_id = backend_id
+                changed = {k: fresh.metadata.get(k) for k in PLACEMENT_FIELDS
+                           if fresh.metadata.get(k) != record.metadata.get(k)}
+                fresh.patch = changed or None
+                self._save(fresh)
+                record, sent = fresh, True
             if record.patch:
+                patch = dict(record.patch)
                 await self._patch(http, record)
-                record.patch = None
-                self._save(record)
-                sent = True
+                fresh = self._load(key) or record
+                fresh.patch = None if fresh.patch == patch else fresh.patch
+                self._save(fresh)
+                record, sent = fresh, True
+                if record.patch:
+                    continue  # a newer placement arrived meanwhile: next pass
             if record.closed:
                 for path in self._paths(key):
                     path.unlink(missing_ok=True)

@@ -26,6 +26,7 @@ log = logging.getLogger(__name__)
 
 WORLD_FRAMES = ("", "world", "map", "odom_combined", "base_footprint")
 PRESSURE_HZ = 25.0
+MIN_GOAL_INTERVAL_S = 0.02  # pose goals faster than 50 Hz are coalesced to the latest
 # pr2_gazebo's fingertip translator scales contact by force_per_unit; the 15 front cells read 1600/N
 FRONT_CELLS = range(7, 22)
 PRESSURE_PER_NEWTON = 1600.0
@@ -45,6 +46,8 @@ class SimRobot:
         self._streams: dict[str, asyncio.Task[None]] = {}
         self._last_tf = 0.0
         self._last_pressure = 0.0
+        self._last_goal: dict[str, float] = {}
+        self._deferred_goals: dict[str, tuple[tuple[Any, Any], dict[str, Any], ClientConnection]] = {}
         self._joint_names = [world.joint_names[j] for j in world.movable]
         self.camera_topics = {"head": self.topics.head_rgb}
         for side in SIDES:
@@ -166,18 +169,39 @@ class SimRobot:
         return snapshot.link_poses[link]
 
     def _pose_goal(self, side: str, msg: dict[str, Any], client: ClientConnection) -> None:
+        """Check the goal now; solve it now, or (when goals stream faster than MIN_GOAL_INTERVAL_S,
+        as a dragged marker can) coalesce to the latest, so a flood of goals cannot hog the loop."""
         frame, position, orientation = read_pose_stamped(msg)
-        snapshot = self.world.latest
-        frame_pose = self._frame_pose(frame, snapshot)
-        world_position, world_orientation = p.multiplyTransforms(frame_pose[0], frame_pose[1], position.tolist(), orientation.tolist())
-        current = {j: snapshot.joint_positions[j] for j in self.world.movable}
-        result = self.kinematics.solve(side, np.asarray(world_position), np.asarray(world_orientation), current)
+        frame_pose = self._frame_pose(frame, self.world.latest)
+        world = p.multiplyTransforms(frame_pose[0], frame_pose[1], position.tolist(), orientation.tolist())
         status = {"arm": side, "frame": frame or "base_footprint", "position": position.tolist()}
+        now = time.monotonic()
+        if side not in self._deferred_goals and now - self._last_goal.get(side, 0.0) >= MIN_GOAL_INTERVAL_S:
+            self._last_goal[side] = now
+            if not self._solve_and_move(side, world, status):
+                raise ValueError("pose unreachable for the arm within its joint limits")
+            return
+        if side not in self._deferred_goals:
+            delay = max(MIN_GOAL_INTERVAL_S - (now - self._last_goal.get(side, 0.0)), 0.0)
+            asyncio.get_running_loop().call_later(delay, self._run_deferred_goal, side)
+        self._deferred_goals[side] = (world, status, client)
+
+    def _run_deferred_goal(self, side: str) -> None:
+        world, status, client = self._deferred_goals.pop(side)
+        self._last_goal[side] = time.monotonic()
+        if not self._solve_and_move(side, world, status):
+            client.status("error", f"pose goal for the {side} arm unreachable within its joint limits")
+
+    def _solve_and_move(self, side: str, world: tuple[Any, Any], status: dict[str, Any]) -> bool:
+        snapshot = self.world.latest
+        current = {j: snapshot.joint_positions[j] for j in self.world.movable}
+        result = self.kinematics.solve(side, np.asarray(world[0]), np.asarray(world[1]), current)
         if result is None:
             self.graph.publish(self.topics.goal_status, {"data": json.dumps({**status, "state": "unreachable"})})
-            raise ValueError("pose unreachable for the arm within its joint limits")
+            return False
         self.world.set_arm_goal(side, result.joint_positions)
         self.graph.publish(self.topics.goal_status, {"data": json.dumps({**status, "state": "accepted"})})
+        return True
 
     def _gripper_command(self, side: str, msg: dict[str, Any]) -> None:
         position = number(msg, "position")

@@ -256,3 +256,14 @@ def test_the_same_session_reconnecting_takes_over_control(bridge: Fixture) -> No
         second.send(json.dumps({"op": "call_service", "id": "x", "service": "/rosapi/services"}))
         assert recv_json(second)["id"] == "x"
     first.close()
+
+
+def test_client_topics_are_bounded_and_forgotten(bridge: Fixture) -> None:
+    with connect(bridge.url, open_timeout=5) as ws:
+        ws.send(json.dumps(grant()))
+        for n in range(257):
+            ws.send(json.dumps({"op": "subscribe", "id": f"s{n}", "topic": f"/junk/{n}", "type": "std_msgs/String"}))
+        status = recv_until(ws, lambda m: m.get("level") == "error", timeout=10)
+        assert status["id"] == "s256" and "at most" in status["msg"]
+        assert len([t for t in bridge.graph.topics if t.startswith("/junk/")]) == 256
+    assert wait_for(lambda: not any(t.startswith("/junk/") for t in bridge.graph.topics))

@@ -227,3 +227,22 @@ def test_the_next_run_starts_where_the_last_left_the_objects(tmp_path: Path) -> 
         assert any(np.linalg.norm(np.subtract(a[0], b[0])) > 0.02 for a, b in zip(saved, third.latest.object_poses))
     finally:
         third.stop()
+
+
+def test_a_flood_of_pose_goals_is_coalesced_and_the_robot_stays_responsive(sim: SimFixture) -> None:
+    world = sim.world
+    with connect(sim.url, open_timeout=5) as ws:
+        ws.send(json.dumps(grant("control")))
+        ws.send(json.dumps({"op": "advertise", "topic": "/r_arm_pose_goal", "type": "geometry_msgs/PoseStamped"}))
+        q = {"x": 0.0, "y": 0.7071068, "z": 0.0, "w": 0.7071068}
+        for n in range(300):  # a marker dragged far faster than any UI sends
+            y = -0.35 + 0.2 * n / 299
+            ws.send(json.dumps({"op": "publish", "topic": "/r_arm_pose_goal", "msg": {
+                "header": {"frame_id": "base_link"}, "pose": {"position": {"x": 0.5, "y": y, "z": 0.72}, "orientation": q}}}))
+        started = time.monotonic()
+        ws.send(json.dumps({"op": "call_service", "id": "ping", "service": "/rosapi/topics"}))
+        recv_until(ws, lambda m: m.get("id") == "ping", timeout=10)
+        assert time.monotonic() - started < 2.0
+        final = np.array([0.5, -0.15, 0.72 + BASE_LINK_Z])
+        tool = lambda: np.asarray(world.latest.link_poses[world.scene.links["r_gripper_tool_frame"]][0])  # noqa: E731
+        assert wait_for(lambda: np.linalg.norm(tool() - final) < 0.015 and world.arms["r"].goal is None, timeout=15), tool()

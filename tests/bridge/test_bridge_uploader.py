@@ -141,3 +141,27 @@ def test_rejected_records_are_set_aside(backend: FakeBackend, tmp_path: Path) ->
     assert backend.records == {}
     errors = list((tmp_path / "rejected").glob("*.error.json"))
     assert len(errors) == 1 and json.loads(errors[0].read_text())["status"] == 401
+
+
+def test_a_placement_arriving_during_the_post_is_not_lost(backend: FakeBackend, tmp_path: Path) -> None:
+    """The bridge may learn the placement while the POST is in flight: it must still reach the backend."""
+
+    async def scenario() -> None:
+        uploader = GraspUploader(tmp_path, backend.url, TOKEN, retry_initial_s=0.05)
+        key = uploader.capture(metadata(raw_label="cup"), cloud())
+        uploader.update(key, ready=True)
+        original_post = uploader._post
+
+        async def slow_post(http, record):  # type: ignore[no-untyped-def]
+            result = await original_post(http, record)
+            uploader.update(key, placement_section=5, placement_hit=False, closed=True)  # lands mid-delivery
+            return result
+
+        uploader._post = slow_post  # type: ignore[method-assign]
+        uploader.start()
+        await _until(lambda: uploader.pending() == [])
+        await uploader.stop()
+
+    asyncio.run(scenario())
+    record = backend.records[1]
+    assert record["metadata"]["placement_section"] == 5 and record["metadata"]["placement_hit"] is False
