@@ -96,5 +96,32 @@ def test_reconnects_after_the_bridge_restarts(robot_platform: RobotPlatform, gl_
     wait_for_frames(page, before + 3)  # the camera subscription came back
     expect(page.get_by_test_id("link-banner")).to_be_hidden()
     screenshot(page, "31-link-restored")
+
+    # a pass the robot refuses (here: a tampered MAC kept by the tab) is replaced by a fresh one from the backend
+    page.evaluate("""(() => {
+        const key = Object.keys(sessionStorage).find((k) => k.startsWith('session-'));
+        const grant = JSON.parse(sessionStorage.getItem(key));
+        grant.auth.mac = '0'.repeat(128);
+        sessionStorage.setItem(key, JSON.stringify(grant));
+    })()""")
+    page.reload()
+    expect(page.get_by_test_id("link-status")).to_have_text("Connected", timeout=20_000)
+    wait_for_frames(page, 2)
+
+    # the other cameras, and pointing the head by clicking in its picture
+    page.get_by_test_id("camera-l_forearm").click()
+    expect(page.get_by_test_id("view-panel")).to_have_attribute("data-camera", "l_forearm")
+    wait_for_frames(page, 2)
+    screenshot(page, "32-forearm-camera")
+    page.keyboard.press("v")
+    page.keyboard.press("v")
+    expect(page.get_by_test_id("view-panel")).to_have_attribute("data-camera", "head")
+    tilt = page.evaluate("window.crowdgraspTeleop.joints().head_tilt_joint")
+    page.get_by_test_id("click-mode-look").click()
+    box = page.get_by_test_id("camera-image").bounding_box()
+    assert box is not None
+    page.mouse.click(box["x"] + box["width"] / 2, box["y"] + box["height"] * 0.95)  # look lower
+    wait_until(lambda: page.evaluate("window.crowdgraspTeleop.joints().head_tilt_joint") > tilt + 0.05 or None, 10,
+               "the head to tilt down")
     page.get_by_test_id("end-session").click()
     expect(page.get_by_test_id("summary")).to_be_visible()

@@ -30,13 +30,17 @@ export function project(spec: CameraSpec, cameraPose: Matrix4, point: Vector3, w
   return [f * local.x / local.z + width / 2 - 0.5, f * local.y / local.z + height / 2 - 0.5];
 }
 
+/** The direction (base frame, unit length) of the ray through pixel (u, v). */
+export function pixelDirection(spec: CameraSpec, cameraPose: Matrix4, u: number, v: number, width: number, height: number): Vector3 {
+  const f = spec.focalPerWidth * width;
+  return new Vector3((u - width / 2 + 0.5) / f, (v - height / 2 + 0.5) / f, 1).transformDirection(cameraPose);
+}
+
 /** Where the ray through pixel (u, v) meets the horizontal plane z = planeZ (base frame), or null. */
 export function pixelToPlane(spec: CameraSpec, cameraPose: Matrix4, u: number, v: number, width: number, height: number,
   planeZ: number): Vector3 | null {
-  const f = spec.focalPerWidth * width;
-  const dirLocal = new Vector3((u - width / 2 + 0.5) / f, (v - height / 2 + 0.5) / f, 1);
   const origin = new Vector3().setFromMatrixPosition(cameraPose);
-  const direction = dirLocal.transformDirection(cameraPose);
+  const direction = pixelDirection(spec, cameraPose, u, v, width, height);
   if (Math.abs(direction.z) < 1e-6) return null;
   const t = (planeZ - origin.z) / direction.z;
   return t > 0 ? origin.add(direction.multiplyScalar(t)) : null;

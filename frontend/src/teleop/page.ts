@@ -6,7 +6,7 @@ import { Matrix4, Quaternion, Vector3 } from "three";
 import { api, ApiError, type Session, type SessionStart, type WantedObject } from "../api";
 import { button, h } from "../dom";
 import { recalledStart, rememberStart } from "../pages/start";
-import { CAMERAS, pixelToPlane, type CameraId, type CameraSpec } from "./cameras";
+import { CAMERAS, pixelDirection, pixelToPlane, type CameraId, type CameraSpec } from "./cameras";
 import { ARM_NAMES, GRIPPER_CLOSED, GRIPPER_OPEN, POINTING_DOWN, RobotCommands, type Arm } from "./commands";
 import { bindKeys, SHORTCUTS } from "./keys";
 import { LabelPrompt } from "./label";
@@ -203,10 +203,8 @@ export async function teleopPage(app: HTMLElement, sessionId: number): Promise<(
     const pose = cameraPose(spec);
     if (!pose) return board.say("The robot's position is not known yet; try again in a moment.", "bad");
     if (mode === "look") {
-      const far = pixelToPlane(spec, pose, u, v, w, hgt, TABLE.topZ) ?? null;
-      const head = tf.position("head_pan_link") ?? new Vector3(0, 0, 1.2);
-      if (!far) return;
-      const d = far.sub(head);
+      // the camera sits close to the head's axes: aim the head along the clicked ray
+      const d = pixelDirection(spec, pose, u, v, w, hgt);
       commands.head(Math.atan2(d.y, d.x), Math.max(-0.47, Math.min(1.39, Math.atan2(-d.z, Math.hypot(d.x, d.y)))));
       return;
     }
