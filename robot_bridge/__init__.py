@@ -1,0 +1,1 @@
+"""The robot bridge: a rosbridge v2 server for the simulated PR2 or a real robot, grasp capture and upload."""

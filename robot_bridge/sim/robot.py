@@ -13,7 +13,7 @@ import pybullet as p
 
 from robot_bridge.config import BridgeConfig
 from robot_bridge.connection import ClientConnection
-from robot_bridge.graph import LocalGraph, ServiceFailure
+from robot_bridge.graph import LocalGraph
 from robot_bridge.messages import compressed_image, header, number, point_cloud2, read_pose_stamped, transform_stamped
 from robot_bridge.perception import kinect_depth_noise, transform_points
 from robot_bridge.recorder import ArmObservation, Capture
