@@ -209,4 +209,6 @@ def _id(message: dict[str, Any]) -> Any:
 
 
 def _same_session(a: Grant, b: Grant) -> bool:
-    return (a.client, a.rand, a.end, a.level) == (b.client, b.rand, b.end, b.level)
+    """The same participant's session: same address, level and end. The backend hands out a fresh
+    MAC (new rand) when a browser rejoins, so rand may differ."""
+    return (a.client, a.end, a.level) == (b.client, b.end, b.level)

@@ -108,7 +108,7 @@ def test_relays_client_topics_and_services(bridge: Fixture, ros_client: roslibpy
         message = recv_until(ws, lambda m: m.get("op") == "publish")
         assert message == {"op": "publish", "topic": "/relay", "msg": {"data": "relayed"}}
     with connect(bridge.url, open_timeout=5) as ws:
-        ws.send(json.dumps(grant("control", rand="other")))  # a different session: robot busy
+        ws.send(json.dumps(grant("control", rand="other", end_in=900)))  # another session: robot busy
         assert "robot busy" in recv_until(ws, lambda m: m.get("op") == "status")["msg"]
 
 
@@ -247,7 +247,9 @@ def test_the_same_session_reconnecting_takes_over_control(bridge: Fixture) -> No
     first.send(json.dumps(auth))
     assert wait_for(lambda: bridge.server.controller is not None)
     with connect(bridge.url, open_timeout=5) as second:
-        second.send(json.dumps(auth))  # a browser reload: same MAC
+        fresh = grant("control", rand="session-1-again")  # a browser reload with a fresh MAC for the same session
+        assert (fresh["end"], fresh["client"]) == (auth["end"], auth["client"])
+        second.send(json.dumps(fresh))
         assert "taken over" in recv_json(first)["msg"]
         with pytest.raises(ConnectionClosed):
             first.recv(timeout=5)
