@@ -190,6 +190,7 @@ def test_watchers_are_read_only(bridge: Fixture) -> None:
         assert recv_json(ws)["result"] is False
 
 
+@pytest.mark.slow
 def test_a_client_that_never_reads_does_not_stall_others(bridge: Fixture) -> None:
     stalled = connect(bridge.url, open_timeout=5)
     stalled.send(json.dumps(grant("watch")))
