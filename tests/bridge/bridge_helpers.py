@@ -106,8 +106,8 @@ class Driver:
     def tool_position(self) -> np.ndarray:
         return np.asarray(self.world.latest.link_poses[self.world.scene.links[f"{self.side}_gripper_tool_frame"]][0])
 
-    def grip(self, gap: float) -> None:
-        self.gripper.publish(roslibpy.Message({"position": gap, "max_effort": 50.0}))
+    def grip(self, gap: float, max_effort: float = 50.0) -> None:
+        self.gripper.publish(roslibpy.Message({"position": gap, "max_effort": max_effort}))
 
 
 def roslibpy_client(port: int, auth: dict[str, Any], is_authenticated: Callable[[], bool]) -> roslibpy.Ros:

@@ -119,7 +119,7 @@ def test_grasp_lift_label_and_place(sim: SimFixture, ros: roslibpy.Ros) -> None:
     driver.grip(0.09)
     driver.move(x, y, table_z + height + 0.12)
     driver.move(x, y, table_z + max(0.015, height * 0.5))
-    driver.grip(0.0)
+    driver.grip(0.0, max_effort=20.0)
     assert wait_for(lambda: any(e["type"] == "grasped" for e in events), timeout=5)
     driver.move(x, y, table_z + height + 0.15)
     assert wait_for(lambda: any(e["type"] == "captured" for e in events), timeout=10), events
@@ -135,6 +135,8 @@ def test_grasp_lift_label_and_place(sim: SimFixture, ros: roslibpy.Ros) -> None:
     assert record["key"] == captured["grasp_id"] and record["metadata"]["raw_label"] == "orange ball"
     assert record["metadata"]["gripper_pose"]["frame"] == "base_link" and record["metadata"]["arm"] in ("left", "right")
     assert len(record["metadata"]["finger_forces"]["left"]) > 10
+    squeeze = [f for _, f in record["metadata"]["finger_forces"]["left"] + record["metadata"]["finger_forces"]["right"]]
+    assert 5.0 < max(squeeze) <= 30.0, max(squeeze)  # the effort limit (20 N) holds, with contact jitter
     points, colours = read_pcd(record["cloud"])
     held = np.asarray(world.latest.object_poses[index][0]) - [0, 0, BASE_LINK_Z]
     assert len(points) > 100 and np.linalg.norm(points.mean(axis=0) - held) < 0.05  # the object, in base_link
