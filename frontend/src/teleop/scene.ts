@@ -71,6 +71,9 @@ export class ControlScene {
   private frame = 0;
   private resizeObserver: ResizeObserver;
   private maxPixelRatio = 2;
+  /** On a CPU renderer every frame costs tens of ms of the main thread: draw at most ~15 per second there. */
+  private minFrameMs = 0;
+  private lastFrameAt = 0;
   /** false when the browser has no WebGL: the page then works from the camera view and keys alone */
   readonly available: boolean;
 
@@ -86,6 +89,7 @@ export class ControlScene {
       const software = softwareRenderer();
       this.renderer = new WebGLRenderer({ canvas: this.canvas, antialias: !software, preserveDrawingBuffer: true });
       this.maxPixelRatio = software ? 1 : 2;
+      this.minFrameMs = software ? 66 : 0;
     } catch {
       this.renderer = null;
     }
@@ -292,6 +296,9 @@ export class ControlScene {
   private loop = (): void => {
     this.frame = requestAnimationFrame(this.loop);
     if (!this.dirty || !this.renderer) return;
+    const now = performance.now();
+    if (now - this.lastFrameAt < this.minFrameMs) return;
+    this.lastFrameAt = now;
     this.dirty = false;
     this.renderer.render(this.scene, this.camera);
   };
