@@ -16,11 +16,10 @@ from __future__ import annotations
 
 import logging
 import random
-import threading
 from dataclasses import dataclass
 from datetime import datetime, timedelta
 
-from sqlalchemy import func, or_, select
+from sqlalchemy import func, or_, select, update
 from sqlalchemy.orm import Session
 
 from backend.core.config import Settings
@@ -44,8 +43,6 @@ log = logging.getLogger(__name__)
 OPEN_APPOINTMENT = (AppointmentStatus.booked, AppointmentStatus.active)
 TOOK_PART = (AppointmentStatus.booked, AppointmentStatus.active, AppointmentStatus.completed)
 
-# One dispatcher at a time per process; PostgreSQL additionally row-locks the study (FOR UPDATE).
-_dispatch_lock = threading.Lock()
 
 
 def session_length(study: Study) -> timedelta | None:
@@ -227,45 +224,46 @@ def leave_queue(db: Session, entry: QueueEntry) -> None:
 
 def dispatch_queue(db: Session, study: Study, settings: Settings) -> int:
     """Expire stale offers, then offer free robots to the queue in order. Returns how many were offered."""
-    with _dispatch_lock:
-        if db.bind is not None and db.bind.dialect.name == "postgresql":
-            db.execute(select(Study.id).where(Study.id == study.id).with_for_update())
-        now = utcnow()
-        for entry in db.scalars(select(QueueEntry).where(
-                QueueEntry.study_id == study.id, QueueEntry.status == QueueStatus.ready,
-                QueueEntry.offer_expires_at <= now)):
-            appointment = db.get(Appointment, entry.appointment_id) if entry.appointment_id else None
-            if appointment is not None and appointment.status == AppointmentStatus.booked:
-                cancel_appointment(db, appointment)
-            entry.status = QueueStatus.expired
-            entry.note = "you did not begin in time"
-            log.info("queue offer to user %d in study %d expired", entry.user_id, study.id)
-        offered = 0
-        if now >= study.end_date or now < study.start_date:
-            return 0
-        for entry in db.scalars(select(QueueEntry).where(
-                QueueEntry.study_id == study.id, QueueEntry.status == QueueStatus.waiting).order_by(QueueEntry.id)):
-            choice = available_condition(db, study, now)
-            if choice.condition is None:
-                entry.note = choice.reason
-                break
-            length = session_length(study)
-            slot = Slot(condition_id=choice.condition.id, study_id=study.id, robot_id=choice.condition.robot_id,
-                        start=now, end=now + length if length else None, on_the_fly=True)
-            db.add(slot)
-            db.flush()
-            appointment = Appointment(slot_id=slot.id, study_id=study.id, user_id=entry.user_id,
-                                      status=AppointmentStatus.booked, slot_claim=slot.id)
-            db.add(appointment)
-            db.flush()
-            entry.status = QueueStatus.ready
-            entry.appointment_id = appointment.id
-            entry.offer_expires_at = now + timedelta(seconds=settings.queue_offer_seconds)
-            entry.note = "your turn: begin now"
-            offered += 1
-            log.info("offered condition %d to user %d (study %d)", choice.condition.id, entry.user_id, study.id)
+    # One dispatcher per study at a time, across processes: a no-op write on the study row takes
+    # PostgreSQL's row lock and SQLite's write lock before the queue is read.
+    db.execute(update(Study).where(Study.id == study.id).values(id=Study.id)
+               .execution_options(synchronize_session=False))
+    now = utcnow()
+    for entry in db.scalars(select(QueueEntry).where(
+            QueueEntry.study_id == study.id, QueueEntry.status == QueueStatus.ready,
+            QueueEntry.offer_expires_at <= now)):
+        appointment = db.get(Appointment, entry.appointment_id) if entry.appointment_id else None
+        if appointment is not None and appointment.status == AppointmentStatus.booked:
+            cancel_appointment(db, appointment)
+        entry.status = QueueStatus.expired
+        entry.note = "you did not begin in time"
+        log.info("queue offer to user %d in study %d expired", entry.user_id, study.id)
+    offered = 0
+    if now >= study.end_date or now < study.start_date:
+        return 0
+    for entry in db.scalars(select(QueueEntry).where(
+            QueueEntry.study_id == study.id, QueueEntry.status == QueueStatus.waiting).order_by(QueueEntry.id)):
+        choice = available_condition(db, study, now)
+        if choice.condition is None:
+            entry.note = choice.reason
+            break
+        length = session_length(study)
+        slot = Slot(condition_id=choice.condition.id, study_id=study.id, robot_id=choice.condition.robot_id,
+                    start=now, end=now + length if length else None, on_the_fly=True)
+        db.add(slot)
         db.flush()
-        return offered
+        appointment = Appointment(slot_id=slot.id, study_id=study.id, user_id=entry.user_id,
+                                  status=AppointmentStatus.booked, slot_claim=slot.id)
+        db.add(appointment)
+        db.flush()
+        entry.status = QueueStatus.ready
+        entry.appointment_id = appointment.id
+        entry.offer_expires_at = now + timedelta(seconds=settings.queue_offer_seconds)
+        entry.note = "your turn: begin now"
+        offered += 1
+        log.info("offered condition %d to user %d (study %d)", choice.condition.id, entry.user_id, study.id)
+    db.flush()
+    return offered
 
 
 def queue_position(db: Session, entry: QueueEntry) -> int | None:

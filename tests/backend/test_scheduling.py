@@ -341,3 +341,16 @@ def test_queue_events_push_the_call_over_sse(api: Api) -> None:
     assert events[-1]["appointment"]["slot"]["on_the_fly"]
     never_joined = register(api, "third@example.org")
     assert api.get(f"/studies/{w.study['id']}/queue/events", never_joined).status_code == 404
+
+
+def test_concurrent_joins_offer_the_one_robot_once(api: Api) -> None:
+    from concurrent.futures import ThreadPoolExecutor
+
+    w = make_world(api, on_the_fly_allowed=True)
+    tokens = [register(api, f"rush{i}@example.org") for i in range(6)]
+    with ThreadPoolExecutor(max_workers=6) as pool:
+        answers = list(pool.map(lambda t: api.post(f"/studies/{w.study['id']}/join", t), tokens))
+    assert all(a.status_code == 200 for a in answers), [a.text for a in answers]
+    states = [api.get(f"/studies/{w.study['id']}/queue/me", t).json() for t in tokens]
+    assert [s["status"] for s in states].count("ready") == 1
+    assert sorted(s["position"] for s in states if s["status"] == "waiting") == [1, 2, 3, 4, 5]
