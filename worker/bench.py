@@ -1,6 +1,6 @@
 """The perception benchmark (``make bench``): the paper's protocol on rendered and real data.
 
-    .venv/bin/python -m worker.bench [--out DIR] [--data DIR] [--iterations 5] [--quick]
+    .venv/bin/python -m worker.bench [--out DIR] [--data DIR] [--iterations 5] [--quick] [--skip PARTS]
 
 1. Renders (once, cached in ``--data``) 20 views of each of the 30 scanned objects.
 2. Runs the protocol — 5 iterations of random sub-sampling, half of each object's views for
@@ -140,7 +140,7 @@ def markdown(res: dict) -> str:
 
 def main(argv: list[str] | None = None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--out", default="bench_results", help="folder for bench.json and the heatmaps")
+    ap.add_argument("--out", default="/tmp/crowdgrasp-bench/results", help="folder for bench.json, bench.md and the heatmaps")
     ap.add_argument("--data", default="/tmp/crowdgrasp-bench", help="cache folder for the rendered dataset")
     ap.add_argument("--iterations", type=int, default=5)
     ap.add_argument("--seed", type=int, default=0)

@@ -51,7 +51,7 @@ DEFAULT_MARGIN = 0.02
 #: Models (and, against them, queries) are registered at the voxel ``v_m = v · 1.25^k`` that
 #: leaves at most this many model points (``norm(d_err)`` then uses ``v_m``); descriptors stay at ``v``.
 MAX_REGISTRATION_POINTS = 1500
-DEFAULT_RANSAC_ITERATIONS = 20000
+DEFAULT_RANSAC_ITERATIONS = 10000  # 97.0% vs 96.5% at 20 000 on the tuning objects, half the time
 
 
 @dataclass
