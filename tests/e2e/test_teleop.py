@@ -125,3 +125,32 @@ def test_reconnects_after_the_bridge_restarts(robot_platform: RobotPlatform, gl_
                "the head to tilt down")
     page.get_by_test_id("end-session").click()
     expect(page.get_by_test_id("summary")).to_be_visible()
+
+
+def test_a_busy_robot_is_explained(robot_platform: RobotPlatform, gl_page: Page) -> None:
+    import hashlib
+    import secrets
+
+    import roslibpy
+
+    # someone else (a researcher's script) holds control of the robot with a pass of their own
+    t = int(time.time())
+    end, rand = t + 120, secrets.token_hex(8)
+    dest = f"robot:{robot_platform.robot_id}"
+    mac = hashlib.sha512(f"{robot_platform.robot_secret}script{dest}{rand}{t}control{end}".encode()).hexdigest()
+    other = roslibpy.Ros(host="127.0.0.1", port=robot_platform.bridge_port)
+    other.authenticate(mac, "script", dest, rand, t, "control", end)
+    other.run(timeout=10)
+    try:
+        page = gl_page
+        sign_up(page, robot_platform.url, "patient@example.org")
+        join_and_begin(page)
+        expect(page.get_by_test_id("link-banner")).to_contain_text("The robot is busy", timeout=15_000)
+        expect(page.get_by_test_id("link-status")).to_have_text("Robot busy")
+        screenshot(page, "40-robot-busy")
+    finally:
+        other.close()
+    page.get_by_test_id("retry-link").click()
+    expect(page.get_by_test_id("link-status")).to_have_text("Connected", timeout=20_000)
+    page.get_by_test_id("end-session").click()
+    expect(page.get_by_test_id("summary")).to_be_visible()

@@ -37,7 +37,7 @@ const BACKOFF_MAX_MS = 8000;
 /** What a `status` op from the bridge means for the participant. */
 function classifyStatus(message: string): LinkState | null {
   if (/session ended|session has ended|revoked/i.test(message)) return { kind: "ended", message };
-  if (/robot busy/i.test(message)) return { kind: "busy", message };
+  if (/robot busy/i.test(message)) return { kind: "busy", message: "Someone else is controlling it right now." };
   if (/taken over by a newer connection/i.test(message)) return { kind: "busy", message: "This session was opened in another tab or window." };
   if (/^auth:/i.test(message)) return { kind: "refused", message };
   return null;

@@ -332,13 +332,15 @@ export async function teleopPage(app: HTMLElement, sessionId: number): Promise<(
         break;
       case "refused":
         linkPill.textContent = "Refused";
+        view.showNoPicture("No picture: the robot refused the connection.");
         banner.replaceChildren(h("strong", {}, "The robot refused this session's pass. "), `(${state.message}) `,
           "Go back to the studies and start again; if it happens again, please tell the researcher. ",
           h("a", { href: "#/studies", "data-testid": "back-to-studies" }, "Back to studies"));
         break;
       case "busy":
         linkPill.textContent = "Robot busy";
-        banner.replaceChildren(h("strong", {}, "The robot is busy. "), `${state.message} Wait a minute, then try again. `,
+        view.showNoPicture("No picture while the robot is busy.");
+        banner.replaceChildren(h("strong", {}, "The robot is busy. "), `${state.message.replace(/\.?$/, ".")} Wait a minute, then try again. `,
           button("Try again", "retry-link", () => link.restart()));
         break;
     }
