@@ -94,6 +94,7 @@ class _OpenRecord:
     placed: bool = False
     highlighted: int | None = None
     placed_at: float | None = None
+    posted_unlabelled: bool = False
 
 
 class GraspRecorder:
@@ -217,10 +218,12 @@ class GraspRecorder:
             await asyncio.sleep(0.5)
             latest = (self.source.observe() or {}).get(arm)
             success = latest is not None and self.holding(latest)
-            for open_record in self.records.values():  # a new grasp closes the label window of older ones
+            for old_key, open_record in list(self.records.items()):  # a new grasp closes older label windows
                 if not open_record.labelled:
-                    self.uploader.update(open_record.key, ready=True, closed=open_record.placed)
+                    self.uploader.update(old_key, ready=True, closed=open_record.placed)
                     open_record.labelled = True
+                if open_record.placed:
+                    self.records.pop(old_key)
             since = state.since - HOLD_CONFIRM_S - 1.0  # from a second before the fingers closed
             forces = [(t, fl, fr) for t, fl, fr in state.forces if t >= since]
             metadata = {
@@ -265,6 +268,8 @@ class GraspRecorder:
             self.highlighted = record.highlighted
             self.source.set_highlight(record.highlighted)
         self.uploader.update(key, raw_label=label[:200], ready=True, closed=record.placed)
+        if record.placed:
+            self.records.pop(key, None)
         self.on_event({"type": "labelled", "grasp_id": key, "label": label, "highlighted_section": record.highlighted})
         return {"grasp_id": key, "highlighted_section": record.highlighted or 0}
 
@@ -300,8 +305,15 @@ class GraspRecorder:
             state.phase = "idle"
 
     def _post_overdue(self, now: float) -> None:
+        """Post placed records whose label is late; a label arriving later still goes, as a PATCH."""
         for key, record in list(self.records.items()):
-            if record.placed and not record.labelled and record.placed_at and now - record.placed_at > LABEL_GRACE_S:
+            if not record.placed or record.placed_at is None or record.labelled:
+                continue
+            waited = now - record.placed_at
+            if not record.posted_unlabelled and waited > LABEL_GRACE_S:
+                record.posted_unlabelled = True
+                self.uploader.update(key, ready=True, closed=False)
+            elif waited > LATE_LABEL_S:
                 record.labelled = True
                 self.uploader.update(key, ready=True, closed=True)
                 self.records.pop(key)

@@ -22,7 +22,7 @@ log = logging.getLogger(__name__)
 
 GRASPS_PATH = "/api/v1/grasps"
 RETRYABLE_4XX = (408, 429)
-PLACEMENT_FIELDS = ("placement_section", "placement_hit")
+PATCHABLE_FIELDS = ("placement_section", "placement_hit", "raw_label")  # what a robot may change later
 IDLE_RECHECK_S = 30.0  # a pass over the spool at least this often, even without a wake-up
 
 
@@ -42,7 +42,7 @@ class SpooledRecord:
     ready: bool = False  # labelled (or given up waiting): may be posted
     closed: bool = False  # no more updates will come (placement known or abandoned)
     backend_id: Any = None
-    patch: dict[str, Any] | None = None  # placement fields still to PATCH
+    patch: dict[str, Any] | None = None  # fields still to PATCH (placement, a late label)
 
     def to_json(self) -> bytes:
         return json.dumps(self.__dict__, indent=1).encode()
@@ -97,15 +97,15 @@ class GraspUploader:
         return key
 
     def update(self, key: str, *, ready: bool | None = None, closed: bool | None = None, **fields: Any) -> None:
-        """Change metadata fields; placement fields on an already posted record become a PATCH."""
+        """Change metadata fields; placement (or a late label) on an already posted record becomes a PATCH."""
         record = self._load(key)
         if record is None:
             log.warning("grasp %s: update for a record no longer spooled: %s", key, fields)
             return
         if record.backend_id is not None:
-            placement = {k: v for k, v in fields.items() if k in PLACEMENT_FIELDS}
-            if placement:
-                record.patch = {**(record.patch or {}), **placement}
+            later = {k: v for k, v in fields.items() if k in PATCHABLE_FIELDS}
+            if later:
+                record.patch = {**(record.patch or {}), **later}
         record.metadata.update(fields)
         if ready is not None:
             record.ready = ready
@@ -170,7 +170,7 @@ class GraspUploader:
                 # update() may have run during the request: merge into the record as it is now
                 fresh = self._load(key) or record
                 fresh.backend_id = backend_id
-                changed = {k: fresh.metadata.get(k) for k in PLACEMENT_FIELDS
+                changed = {k: fresh.metadata.get(k) for k in PATCHABLE_FIELDS
                            if fresh.metadata.get(k) != record.metadata.get(k)}
                 fresh.patch = changed or None
                 self._save(fresh)

@@ -111,8 +111,8 @@ class FakeBackend:
                     self._reply(404, {"detail": "no such grasp"})
                     return
                 fields = json.loads(body)
-                if set(fields) - {"placement_section", "placement_hit"}:
-                    self._reply(422, {"detail": "robot may only patch placement"})
+                if set(fields) - {"placement_section", "placement_hit", "raw_label"}:
+                    self._reply(403, {"detail": "robot may only patch placement and label"})
                     return
                 record["metadata"].update(fields)
                 self._reply(200, {"id": record_id})

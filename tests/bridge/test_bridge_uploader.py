@@ -165,3 +165,20 @@ def test_a_placement_arriving_during_the_post_is_not_lost(backend: FakeBackend, 
     asyncio.run(scenario())
     record = backend.records[1]
     assert record["metadata"]["placement_section"] == 5 and record["metadata"]["placement_hit"] is False
+
+
+def test_a_late_label_goes_as_a_patch(backend: FakeBackend, tmp_path: Path) -> None:
+    async def scenario() -> None:
+        uploader = GraspUploader(tmp_path, backend.url, TOKEN, retry_initial_s=0.05)
+        uploader.start()
+        key = uploader.capture(metadata(placement_section=1, placement_hit=None), cloud())
+        uploader.update(key, ready=True)  # posted without a label, still open
+        await _until(lambda: len(backend.records) == 1)
+        await _until(lambda: json.loads((tmp_path / "records" / f"{key}.json").read_text())["backend_id"] is not None)
+        uploader.update(key, raw_label="stapler", closed=True)
+        await _until(lambda: uploader.pending() == [])
+        await uploader.stop()
+
+    asyncio.run(scenario())
+    assert backend.records[1]["metadata"]["raw_label"] == "stapler"
+    assert [r[0] for r in backend.requests] == ["POST", "PATCH"]
