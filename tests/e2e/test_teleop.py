@@ -18,6 +18,10 @@ from tests.e2e.participant import (
 pytestmark = [pytest.mark.slow, pytest.mark.timeout(300)]
 
 def test_first_participant_picks_labels_and_places(robot_platform: RobotPlatform, gl_page: Page) -> None:
+    # the database's canonical objects: with no views yet, all of them are wanted
+    with robot_platform.researcher() as researcher:
+        for name, aliases in (("round fruit", ["orange", "apple", "lemon"]), ("banana", [])):
+            researcher.post("/objects", json={"name": name, "description": "", "aliases": aliases}).raise_for_status()
     page = gl_page
     sign_up(page, robot_platform.url, "picker@example.org", "Robin")
     join_and_begin(page)
@@ -25,6 +29,8 @@ def test_first_participant_picks_labels_and_places(robot_platform: RobotPlatform
     live_at = time.time()
     expect(page.get_by_test_id("link-status")).to_have_text("Connected")
     page.wait_for_function("window.crowdgraspTeleop && window.crowdgraspTeleop.toolPosition('l') !== null")
+    expect(page.get_by_test_id("wanted")).to_contain_text("round fruit +5")
+    expect(page.get_by_test_id("wanted")).to_contain_text("banana +5")
     screenshot(page, "10-teleop-start")
 
     # the marker: drag the left gripper's up arrow upwards on screen; the gripper follows
@@ -38,6 +44,9 @@ def test_first_participant_picks_labels_and_places(robot_platform: RobotPlatform
     cycle = time.time() - live_at
     page.wait_for_function(f"Number(document.querySelector('[data-testid=score-value]').textContent) > {result.score_after_pickup}",
                            timeout=15_000)
+    # the round fruit now has a view: only the banana is still wanted
+    expect(page.get_by_test_id("wanted")).not_to_contain_text("round fruit", timeout=10_000)
+    expect(page.get_by_test_id("wanted")).to_contain_text("banana +5")
     screenshot(page, "15-placed-score")
     print(f"pick-label-place cycle: {cycle:.1f} s from the first camera frame, {result.cycle_s:.1f} s from the assist click")
     assert cycle <= 90
@@ -49,9 +58,11 @@ def test_first_participant_picks_labels_and_places(robot_platform: RobotPlatform
         record = grasps["items"][0]
         assert record["raw_label"] == label and record["success"] is True
         assert record["placement_section"] == section and record["placement_hit"] is True
+        assert record["bonus_points"] == 5  # it was wanted
 
     page.get_by_test_id("end-session").click()
     expect(page.get_by_test_id("summary")).to_contain_text(label)
+    expect(page.get_by_test_id("summary")).to_contain_text("wanted object, +5")
     expect(page.get_by_test_id("summary-score")).not_to_have_text("0")
     screenshot(page, "16-summary")
 
