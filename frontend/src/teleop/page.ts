@@ -408,14 +408,26 @@ export async function teleopPage(app: HTMLElement, sessionId: number): Promise<(
 
   // the robot model: asked for once the link is up (and again after a reconnect if it failed)
   const loadModel = window.setInterval(() => void fetchModel(), 700);
+  /** The simulated robot serves its URDF; a real ROS 1 robot has it as the `robot_description` parameter. */
+  async function robotDescription(): Promise<string> {
+    try {
+      return (await link.call<{ urdf: string }>("/crowdgrasp/robot_description", "crowdgrasp/GetRobotDescription", {})).urdf;
+    } catch (error) {
+      const answer = await link.call<{ value: string }>("/rosapi/get_param", "rosapi/GetParam", { name: "/robot_description", default: "" })
+        .catch(() => { throw error; });
+      const urdf = answer.value ? JSON.parse(answer.value) as string : "";
+      if (!urdf) throw error;
+      return urdf;
+    }
+  }
   let modelRequested = false;
   let modelFailures = 0;
   async function fetchModel(): Promise<void> {
     if (scene.hasRobot || modelRequested || modelFailures >= 5 || !link.live) return;
     modelRequested = true;
     try {
-      const answer = await link.call<{ urdf: string }>("/crowdgrasp/robot_description", "crowdgrasp/GetRobotDescription", {});
-      if (!scene.hasRobot) scene.loadRobot(answer.urdf);
+      const urdf = await robotDescription();
+      if (!scene.hasRobot) scene.loadRobot(urdf);
       scene.setJoints([...joints.keys()], [...joints.values()]);
     } catch {
       modelFailures += 1;  // a real robot may not offer it: the markers and table still work
