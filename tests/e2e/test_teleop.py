@@ -6,6 +6,7 @@ from __future__ import annotations
 import time
 from datetime import datetime, timedelta, timezone
 
+import numpy as np
 import pytest
 from playwright.sync_api import Page, expect
 
@@ -118,6 +119,17 @@ def test_reconnects_after_the_bridge_restarts(robot_platform: RobotPlatform, gl_
     page.reload()
     expect(page.get_by_test_id("link-status")).to_have_text("Connected", timeout=20_000)
     wait_for_frames(page, 2)
+
+    # the marker's rings turn the gripper: a drag across the vertical ring changes the goal's orientation
+    page.wait_for_function("window.crowdgraspTeleop.toolPosition('l') !== null")
+    page.keyboard.press("1")
+    page.keyboard.press("r")  # a first goal: the gripper's own orientation, 1 cm higher
+    before = np.asarray(page.evaluate("window.crowdgraspTeleop.goal('l')")[3:])
+    drag_marker(page, "l", "ring-z", 40, 25)
+    after = np.asarray(page.evaluate("window.crowdgraspTeleop.goal('l')")[3:])
+    turned = 2 * np.degrees(np.arccos(min(1.0, abs(float(before @ after)))))
+    assert turned > 5, f"the ring drag turned the goal by {turned:.1f} degrees"
+    settle(page, "l")
 
     # the other cameras, and pointing the head by clicking in its picture
     page.get_by_test_id("camera-l_forearm").click()

@@ -65,8 +65,9 @@ export class GripperMarker {
     const axis = AXES.find(([n]) => name.startsWith(n) || name === `ring-${n}`);
     if (!axis) return null;
     if (name.startsWith("ring-")) {
-      const perpendicular = axis[0] === "z" ? new Vector3(1, 0, 0) : new Vector3(0, 0, 1);
-      return this.group.position.clone().add(perpendicular.multiplyScalar(RING_RADIUS));
+      // halfway between the two other axes, clear of their arrows
+      const diagonal = new Vector3(1, 1, 1).sub(axis[1]).normalize();
+      return this.group.position.clone().add(diagonal.multiplyScalar(RING_RADIUS));
     }
     const sign = name.endsWith("-") ? -1 : 1;
     return this.group.position.clone().add(axis[1].clone().multiplyScalar(sign * (ARROW_GAP + ARROW_LENGTH * 0.75)));

@@ -449,6 +449,7 @@ export async function teleopPage(app: HTMLElement, sessionId: number): Promise<(
       return point ? scene.toScreen(point) : null;
     },
     toolPosition: (a: Arm) => { const m = toolPose(a); return m ? new Vector3().setFromMatrixPosition(m).toArray() : null; },
+    goal: (a: Arm) => { const g = commands.goals[a]; return g ? [...g.position.toArray(), ...g.orientation.toArray()] : null; },
     goalLatencyMs: () => commands.lastGoalLatencyMs,
     goalLatenciesMs: () => [...commands.recentLatenciesMs],
     firstFrameAt: () => view.firstFrameAt,
