@@ -38,6 +38,8 @@ class Bridge:
         self.proxy: Any = None
         self.port: int | None = None
         self.http_transport = http_transport
+        self._watch: asyncio.Task[None] | None = None
+        self._watch_stop = asyncio.Event()
 
     async def start(self) -> int:
         config = self.config
@@ -71,6 +73,12 @@ class Bridge:
         self.server = RosbridgeServer(handler, config.robot_id, config.secret, config.clock_skew_s, config.default_queue_length,
                                       config.max_message_bytes, config.send_timeout_s, on_control_lost=self._control_lost)
         self.port = await self.server.start(config.host, config.port)
+        if config.backend_url and config.robot_token:
+            from robot_bridge.session_watch import watch_sessions
+
+            self._watch_stop = asyncio.Event()
+            self._watch = loop.create_task(watch_sessions(self.server, config.backend_url, config.robot_token,
+                                                          config.session_check_s, self._watch_stop, self.http_transport))
         return self.port
 
     async def _start_sim(self, loop: asyncio.AbstractEventLoop) -> GraspSource:
@@ -129,6 +137,9 @@ class Bridge:
         self.graph.add_service(topics.state_service, "crowdgrasp/GetState", state, control_only=False)
 
     async def stop(self) -> None:
+        if self._watch is not None:
+            self._watch_stop.set()
+            await self._watch
         if self.server is not None:
             await self.server.close()
         if self.recorder is not None:

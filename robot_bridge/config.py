@@ -93,3 +93,4 @@ class BridgeConfig:
     upload_retry_initial_s: float = 1.0
     upload_retry_max_s: float = 60.0
     upload_timeout_s: float = 15.0
+    session_check_s: float = 2.0  # how often the controller's session is checked with the backend

@@ -177,6 +177,12 @@ class RosbridgeServer:
             self._lose_control()
         await self._refuse(client, msg, None)
 
+    async def revoke(self, client: ClientConnection, msg: str) -> None:
+        """End a client's grant before its MAC's end (the backend ended the session): say why, close."""
+        if self.controller is client:
+            self._lose_control()
+        await self._refuse(client, msg, None)
+
     def _lose_control(self) -> None:
         self.controller = None
         if self.on_control_lost is not None:

@@ -28,6 +28,9 @@ class FakeBackend:
         self.fail_next = 0
         self.lose_next_answer = 0
         self.lock = threading.Lock()
+        # what GET /api/v1/robot/session answers: a live session without a fixed end, unless told otherwise
+        self.session_live = True
+        self.session_ends_at: str | None = None
         backend = self
 
         class Handler(BaseHTTPRequestHandler):
@@ -51,6 +54,16 @@ class FakeBackend:
                     self._reply(401, {"detail": "bad robot token"})
                     return False
                 return True
+
+            def do_GET(self) -> None:  # noqa: N802 - http.server's naming
+                if not self._authorised():
+                    return
+                if self.path != "/api/v1/robot/session":
+                    self._reply(404, {"detail": f"no endpoint {self.path}"})
+                elif backend.session_live:
+                    self._reply(200, {"id": 1, "status": "live", "ends_at": backend.session_ends_at})
+                else:
+                    self._reply(404, {"detail": "no session is live on this robot"})
 
             def do_POST(self) -> None:  # noqa: N802 - http.server's naming
                 body = self._body()

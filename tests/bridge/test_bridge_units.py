@@ -140,3 +140,17 @@ def test_point_cloud2_round_trip_and_pose_validation() -> None:
     frame, _, orientation = read_pose_stamped({"header": {"frame_id": "/base_link"},
                                                "pose": {"position": {"x": 0, "y": 0, "z": 0}, "orientation": {"x": 0, "y": 0, "z": 0, "w": 2}}})
     assert frame == "base_link" and np.allclose(orientation, [0, 0, 0, 1])
+
+
+def test_session_watch_reads_the_backends_answer() -> None:
+    import httpx
+
+    from robot_bridge.session_watch import session_still_live
+
+    end = 1_900_000_000
+    live = httpx.Response(200, json={"ends_at": "2030-03-17T17:46:40+00:00"})
+    assert session_still_live(live, end) is True
+    assert session_still_live(httpx.Response(200, json={"ends_at": "2030-03-17T17:50:00+00:00"}), end) is False
+    assert session_still_live(httpx.Response(200, json={"ends_at": None}), end) is True
+    assert session_still_live(httpx.Response(404, json={"detail": "no session"}), end) is False
+    assert session_still_live(httpx.Response(503, json={"detail": "busy"}), end) is None

@@ -160,11 +160,14 @@ def test_grasp_reaches_the_backend_and_survives_an_outage(stack, tmp_path: Path)
             cloud = read_cloud(api.get(f"/grasps/{grasp['id']}/cloud.pcd", w.researcher).content)
             assert len(cloud) == grasp["cloud_points"] == captured["points"] and cloud.colors is not None
             assert api.get(f"/sessions/{started['session_id']}", participant).json()["score"] >= 10
+            # the participant ends the session early: the bridge hears it from the backend and
+            # takes control away, long before the MAC's end
+            api.post(f"/sessions/{started['session_id']}/end", participant)
+            assert wait_for(lambda: bridge.server.controller is None, timeout=3 * bridge.config.session_check_s + 2)
         finally:
             ros.close()
 
         # a session whose time is up: its (genuine) MAC no longer opens the robot
-        api.post(f"/sessions/{started['session_id']}/end", participant)
         short = api.post(f"/appointments/{live_slot(api, w, participant, seconds_left=2)}/begin", participant).json()
         time.sleep(2.5)
         with connect(f"ws://127.0.0.1:{bridge.port}") as ws:
