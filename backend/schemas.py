@@ -153,11 +153,20 @@ class ConditionOut(ORMModel):
     robot_id: int
 
 
+class PointsOut(BaseModel):
+    """What each achievement is worth, so the page can say so before it happens."""
+
+    grasp: int
+    placement_hit: int
+    wanted_bonus: int
+
+
 class StudyOut(ORMModel, StudyBase):
     id: int
     owner_id: int | None
     created_at: datetime
     conditions: list[ConditionOut]
+    points: PointsOut | None = None
 
 
 class SlotSeries(BaseModel):

@@ -183,3 +183,12 @@ def test_study_dates_and_length_validation(api: Api) -> None:
     locked = api.patch(f"/studies/{w.study['id']}", w.researcher, json={"session_minutes": 30})
     assert locked.status_code == 409
     assert api.get(f"/studies/{w.study['id']}", w.researcher).json()["session_minutes"] == 10
+
+
+def test_studies_say_what_each_achievement_scores(api: Api) -> None:
+    w = make_world(api)
+    p = register(api)
+    points = api.get(f"/studies/{w.study['id']}", p).json()["points"]
+    assert points == {"grasp": api.settings.points_per_grasp, "placement_hit": api.settings.points_per_placement_hit,
+                      "wanted_bonus": api.settings.points_wanted_bonus}
+    assert api.get("/studies", p).json()[0]["points"] == points

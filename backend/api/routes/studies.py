@@ -7,10 +7,20 @@ from datetime import timedelta
 from fastapi import APIRouter, HTTPException, status
 from sqlalchemy import func, select
 
-from backend.api.deps import CurrentUser, ItemId, ResearcherUser, SessionDep, get_or_404, is_staff
+from backend.api.deps import CurrentUser, ItemId, ResearcherUser, SessionDep, SettingsDep, get_or_404, is_staff
 from backend.core.db import utcnow
 from backend.models import Appointment, Condition, Robot, RobotSession, Slot, Study
-from backend.schemas import ConditionIn, ConditionOut, Message, SlotOut, SlotsIn, StudyIn, StudyOut, StudyUpdate
+from backend.schemas import (
+    ConditionIn,
+    ConditionOut,
+    Message,
+    PointsOut,
+    SlotOut,
+    SlotsIn,
+    StudyIn,
+    StudyOut,
+    StudyUpdate,
+)
 from backend.services import scheduling
 from backend.services.errors import ServiceError
 
@@ -21,13 +31,19 @@ def _study(db: SessionDep, study_id: int) -> Study:
     return get_or_404(db, Study, study_id, "study")
 
 
+def study_out(study: Study, settings: SettingsDep) -> StudyOut:
+    points = PointsOut(grasp=settings.points_per_grasp, placement_hit=settings.points_per_placement_hit,
+                       wanted_bonus=settings.points_wanted_bonus)
+    return StudyOut.model_validate(study).model_copy(update={"points": points})
+
+
 def _check_dates(study: Study) -> None:
     if study.end_date <= study.start_date:
         raise ServiceError(422, "end_date must be after start_date")
 
 
 @router.get("/studies", response_model=list[StudyOut])
-def list_studies(user: CurrentUser, db: SessionDep, include_past: bool = False) -> list[Study]:
+def list_studies(user: CurrentUser, db: SessionDep, settings: SettingsDep, include_past: bool = False) -> list[StudyOut]:
     """Studies. Participants see those not yet ended (anonymous participants: only those allowing them);
     researchers see all with `include_past=true`."""
     query = select(Study).order_by(Study.start_date, Study.id)
@@ -35,7 +51,7 @@ def list_studies(user: CurrentUser, db: SessionDep, include_past: bool = False) 
         query = query.where(Study.end_date > utcnow())
     if user.is_anonymous:
         query = query.where(Study.anonymous_allowed.is_(True))
-    return list(db.scalars(query))
+    return [study_out(s, settings) for s in db.scalars(query)]
 
 
 @router.post("/studies", response_model=StudyOut, status_code=status.HTTP_201_CREATED)
@@ -49,9 +65,9 @@ def create_study(body: StudyIn, user: ResearcherUser, db: SessionDep) -> Study:
 
 
 @router.get("/studies/{study_id}", response_model=StudyOut)
-def read_study(study_id: ItemId, _: CurrentUser, db: SessionDep) -> Study:
-    """One study with its conditions (any logged-in user)."""
-    return _study(db, study_id)
+def read_study(study_id: ItemId, _: CurrentUser, db: SessionDep, settings: SettingsDep) -> StudyOut:
+    """One study with its conditions and what each achievement scores (any logged-in user)."""
+    return study_out(_study(db, study_id), settings)
 
 
 @router.patch("/studies/{study_id}", response_model=StudyOut)
