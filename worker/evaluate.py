@@ -79,7 +79,7 @@ def evaluate(items: list[tuple[str, str, Cloud]], config: EvalConfig | None = No
         with tqdm(desc=f"build {it + 1}/{cfg.iterations}", unit="pair", leave=False, disable=not progress) as bar:
             report = build_models([ViewItem(clean[i][2], clean[i][1], (), clean[i][0]) for i in train], classifier,
                                   BuildConfig(voxel=cfg.voxel, seed=cfg.seed + it, merge=not cfg.baseline),
-                                  progress=bar.update)
+                                  progress=lambda done: bar.update(done - bar.n))
         index = build_index(report.models, cfg.voxel)
         build_s.append(time.perf_counter() - t0)
         per_obj = {lab: sum(m.label == lab for m in report.models) for lab in labels_all}

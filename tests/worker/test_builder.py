@@ -97,3 +97,10 @@ def test_model_blob_round_trip(views):
     np.testing.assert_allclose(back.views[1].transform, model.views[1].transform)
     assert [g.successes for g in back.grasps] == [g.successes for g in model.grasps]
     assert back.views[0].descriptor is not None
+
+
+def test_progress_reports_a_running_total(views):
+    items, _ = views
+    seen: list[int] = []
+    build_models(items, REJECT_ALL, BuildConfig(), progress=seen.append)
+    assert seen == [1, 2, 3]

@@ -167,7 +167,10 @@ def _merge(b: _Node, t: _Node, reg: Registration, voxel: float) -> _Node:
 
 def graph_merge(nodes: list[_Node], classifier: MergeClassifier, cfg: BuildConfig,
                 decisions: list[dict] | None = None, progress: Callable[[int], None] | None = None) -> tuple[list[_Node], int, int]:
-    """Algorithm 1 on ``nodes``; returns the final nodes, pairs tested and merges made."""
+    """Algorithm 1 on ``nodes``; returns the final nodes, pairs tested and merges made.
+
+    ``progress`` is called with 1 after each pair test (or prefiltered pair).
+    """
     rng = np.random.default_rng(cfg.seed)
     live: dict[int, _Node] = dict(enumerate(nodes))
     next_id = len(nodes)
@@ -211,6 +214,8 @@ def graph_merge(nodes: list[_Node], classifier: MergeClassifier, cfg: BuildConfi
             if other == nid:
                 continue
             d = _test(live, nid, other, classifier, cfg)
+            if progress:
+                progress(1)
             if d is None:
                 continue
             tested += 1
@@ -230,7 +235,8 @@ def build_models(items: Iterable[ViewItem], classifier: MergeClassifier | None =
     """Build object models per label from ``items`` (merging into ``existing`` models of the same label).
 
     Views that fail validation are skipped and listed in ``report.skipped`` as ``(view_id, reason)``;
-    the other views still build. ``progress`` is called with the number of pair tests done.
+    the other views still build. ``progress`` is called with the running total of pair tests done
+    (all pairs of a label first, ``n(n−1)/2``, then the re-tests after each merge).
     """
     cfg = config or BuildConfig()
     if cfg.merge and classifier is None:
@@ -258,11 +264,19 @@ def build_models(items: Iterable[ViewItem], classifier: MergeClassifier | None =
         by_label.setdefault(m.label, []).insert(0, _node_from_model(m))
     models: list[ObjectModel] = []
     decisions: list[dict] | None = [] if keep_decisions else None
+    done = 0
+
+    def tick(k: int) -> None:  # graph_merge counts increments; callers get the running total
+        nonlocal done
+        done += k
+        if progress:
+            progress(done)
+
     tested = merges = 0
     for label in sorted(by_label):
         nodes = by_label[label]
         if cfg.merge and len(nodes) > 1:
-            nodes, t, mg = graph_merge(nodes, classifier, cfg, decisions, progress)  # type: ignore[arg-type]
+            nodes, t, mg = graph_merge(nodes, classifier, cfg, decisions, tick)  # type: ignore[arg-type]
             tested += t
             merges += mg
         for i, n in enumerate(nodes):
