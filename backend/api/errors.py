@@ -8,9 +8,9 @@ from fastapi import FastAPI, HTTPException, Request
 from fastapi.responses import JSONResponse
 from sqlalchemy.exc import DataError, IntegrityError, OperationalError
 
-from backend.core.cloudfile import CloudFormatError
 from backend.services.accounts import AccountError
 from backend.services.errors import ServiceError
+from worker.perception.errors import CloudError
 
 log = logging.getLogger(__name__)
 
@@ -29,8 +29,8 @@ def install_error_handlers(app: FastAPI) -> None:
         headers = {"Retry-After": str(exc.retry_after)} if exc.retry_after else None
         return JSONResponse({"detail": exc.detail}, status_code=exc.status_code, headers=headers)
 
-    @app.exception_handler(CloudFormatError)
-    async def _cloud(_: Request, exc: CloudFormatError) -> JSONResponse:
+    @app.exception_handler(CloudError)
+    async def _cloud(_: Request, exc: CloudError) -> JSONResponse:
         return JSONResponse({"detail": f"cloud: {exc}"}, status_code=422)
 
     @app.exception_handler(IntegrityError)

@@ -22,12 +22,13 @@ from sqlalchemy import select
 from sqlalchemy.orm import Session
 
 from backend.core.blobstore import BlobCorrupt, BlobStore
-from backend.core.cloudfile import CloudFormatError, read_cloud, write_pcd
 from backend.core.config import Settings
 from backend.core.db import utcnow
 from backend.models import CanonicalObject, Grasp, Study
 from backend.services.errors import ServiceError
 from backend.services.grasps import object_for_label, validate_cloud
+from worker.perception.errors import CloudError
+from worker.perception.io import pcd_bytes, read_cloud
 
 log = logging.getLogger(__name__)
 
@@ -58,7 +59,7 @@ def iter_export(db: Session, blobs: BlobStore, study_id: int) -> Iterator[tuple[
         except (FileNotFoundError, BlobCorrupt) as exc:
             raise ServiceError(410, f"grasp {grasp.id}: its cloud file is missing or corrupt in the blob store") from exc
         if grasp.cloud_format != "pcd":
-            data = write_pcd(read_cloud(data))
+            data = pcd_bytes(read_cloud(data, fmt=grasp.cloud_format))
         row = {
             "cloud": f"clouds/grasp-{grasp.id}.pcd", "label": label, "raw_label": grasp.raw_label or "",
             "object": objects.get(grasp.object_id, "") if grasp.object_id else "",
@@ -168,7 +169,7 @@ def import_folder(db: Session, blobs: BlobStore, directory: Path, settings: Sett
         data = path.read_bytes()
         try:
             fmt, cloud = validate_cloud(data, path.name, settings)
-        except CloudFormatError as exc:
+        except CloudError as exc:
             report.problems.append(f"{where}: {cloud_name}: {exc}")
             continue
         try:

@@ -5,14 +5,15 @@ from __future__ import annotations
 import logging
 from datetime import timedelta
 
-import numpy as np
 from sqlalchemy import or_, select
 from sqlalchemy.orm import Session
 
 from backend.core.blobstore import BlobStore
-from backend.core.cloudfile import Cloud, CloudFormatError, read_cloud, sniff_format
 from backend.core.config import Settings
 from backend.models import CanonicalObject, Grasp, Robot, RobotSession
+from worker.perception.cloud import Cloud, validate
+from worker.perception.errors import CloudError
+from worker.perception.io import detect_format, read_cloud
 from backend.schemas import GraspMetadata
 from backend.services.errors import ServiceError, conflict
 from backend.services.wanted import award_bonus
@@ -21,22 +22,16 @@ log = logging.getLogger(__name__)
 
 
 def validate_cloud(data: bytes, filename: str | None, settings: Settings) -> tuple[str, Cloud]:
-    """Parse an uploaded cloud and check it is a plausible segmented object; raises CloudFormatError."""
-    fmt = sniff_format(data, filename)
-    cloud = read_cloud(data, filename)
-    if len(cloud) == 0:
-        raise CloudFormatError("the cloud has no valid (finite) points")
-    if len(cloud) < settings.min_cloud_points:
-        raise CloudFormatError(f"the cloud has {len(cloud)} points; at least {settings.min_cloud_points} are needed")
+    """Parse an upload with the perception library's reader (NumPy only: no Open3D in the web process)
+    and check it is a plausible cloud; raises CloudError naming the problem. Returns (format, cloud)."""
+    name = filename or "cloud"
+    fmt = detect_format(data, name)
+    cloud = read_cloud(data, fmt=fmt, name=name)
     if len(cloud) > settings.max_cloud_points:
-        raise CloudFormatError(f"the cloud has {len(cloud)} points; at most {settings.max_cloud_points} are accepted")
-    extent = float(np.ptp(cloud.points, axis=0).max())
-    if extent > settings.max_cloud_extent_m:
-        raise CloudFormatError(f"the cloud spans {extent:.1f} m; clouds must be in metres "
-                               f"(millimetres passed as metres?) and at most {settings.max_cloud_extent_m} m across")
-    if extent == 0:
-        raise CloudFormatError("all points of the cloud are the same point")
-    return fmt, cloud
+        raise CloudError(f"{name}: {len(cloud)} points; at most {settings.max_cloud_points} are accepted", "too_many")
+    checked = validate(cloud, require_color=False, max_extent_m=settings.max_cloud_extent_m,
+                       min_points=settings.min_cloud_points, name=name)
+    return fmt, checked
 
 
 def session_at(db: Session, robot: Robot, metadata: GraspMetadata, settings: Settings) -> RobotSession:

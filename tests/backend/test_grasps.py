@@ -10,7 +10,10 @@ from pathlib import Path
 import numpy as np
 from fastapi.testclient import TestClient
 
-from backend.core.cloudfile import Cloud, read_cloud, write_pcd, write_ply
+from worker.perception.cloud import Cloud
+from worker.perception.io import pcd_bytes as write_pcd
+from worker.perception.io import ply_bytes as write_ply
+from worker.perception.io import read_cloud
 from backend.main import create_app
 from tests.backend.conftest import Api, live_slot, make_settings, make_world, now, register, table_counts
 from tests.conftest import REALDATA
@@ -19,7 +22,7 @@ from tests.conftest import REALDATA
 
 def small_cloud(n: int = 200, scale: float = 0.05, seed: int = 0) -> Cloud:
     rng = np.random.default_rng(seed)
-    return Cloud(rng.normal(0, scale, (n, 3)) + [0.6, 0.0, 0.75], rng.integers(0, 255, (n, 3), dtype=np.uint8))
+    return Cloud(rng.normal(0, scale, (n, 3)) + [0.6, 0.0, 0.75], rng.integers(0, 256, (n, 3)) / 255.0)
 
 
 def metadata(**overrides: object) -> dict:
@@ -79,7 +82,7 @@ def test_ply_upload_is_served_as_pcd(api: Api) -> None:
     assert response.status_code == 201 and response.json()["cloud_format"] == "ply"
     back = read_cloud(api.get(f"/grasps/{response.json()['id']}/cloud.pcd", p).content)
     np.testing.assert_allclose(back.points, cloud.points, atol=1e-6)
-    np.testing.assert_array_equal(back.colors, cloud.colors)
+    np.testing.assert_allclose(back.colors, cloud.colors, atol=1e-6)
 
 
 def test_idempotency_key_prevents_duplicates(api: Api) -> None:
@@ -99,17 +102,17 @@ def test_bad_clouds_get_specific_errors_and_store_nothing(api: Api) -> None:
     before = table_counts(api)
     cases = {
         "truncated": (good[: len(good) - 100], "truncated"),
-        "garbage": (b"\x00\x01garbage bytes that are no cloud", "not a valid PCD header"),
-        "empty": (b"", "empty"),
+        "garbage": (b"\x00\x01garbage bytes that are no cloud", "unknown point-cloud format"),
+        "empty": (b"", "empty file"),
         "wrong header": (b"VERSION 0.7\nFIELDS a b c\nSIZE 4 4 4\nTYPE F F F\nCOUNT 1 1 1\nWIDTH 1\nHEIGHT 1\n"
-                         b"POINTS 1\nDATA ascii\n1 2 3\n", "no x y z"),
+                         b"POINTS 1\nDATA ascii\n1 2 3\n", "no 'x' field"),
         "millimetres": (write_pcd(small_cloud(scale=50.0)), "millimetres"),
-        "single point": (write_pcd(Cloud(np.array([[0.1, 0.2, 0.3]]), None)), "at least"),
-        "all nan": (write_pcd(Cloud(np.full((50, 3), np.nan), None)), "no valid"),
-        "duplicates only": (write_pcd(Cloud(np.tile([[0.1, 0.2, 0.3]], (50, 1)), None)), "same point"),
+        "single point": (write_pcd(Cloud(np.array([[0.1, 0.2, 0.3]]), None)), "a single point"),
+        "all nan": (write_pcd(Cloud(np.full((50, 3), np.nan), None)), "NaN or infinite"),
+        "duplicates only": (write_pcd(Cloud(np.tile([[0.1, 0.2, 0.3]], (50, 1)), None)), "duplicate points"),
     }
     unknown = upload(api, token, b"0.1 0.2 0.3\n", metadata(), filename="points.xyz")
-    assert unknown.status_code == 422 and "unknown cloud format" in unknown.json()["detail"]
+    assert unknown.status_code == 422 and "unknown point-cloud format" in unknown.json()["detail"]
     for name, (data, expected) in cases.items():
         response = upload(api, token, data, metadata())
         assert response.status_code == 422, (name, response.text)

@@ -14,7 +14,7 @@ from pathlib import Path
 import pytest
 
 from backend.core.blobstore import BlobStore
-from backend.core.cloudfile import read_cloud
+from worker.perception.io import read_cloud
 from backend.services import datasets
 from tests.backend.conftest import Api, make_world
 from tests.conftest import REALDATA, REDIS_URL

@@ -8,11 +8,14 @@ from __future__ import annotations
 
 import logging
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import numpy as np
-import open3d as o3d
 
 from .errors import CloudError
+
+if TYPE_CHECKING:  # Open3D loads only where a conversion needs it: the web process parses clouds too
+    import open3d as o3d
 
 log = logging.getLogger(__name__)
 
@@ -89,8 +92,10 @@ def concatenate(clouds: list[Cloud]) -> Cloud:
     return Cloud(pts, cols, {}, nrm)
 
 
-def to_o3d(cloud: Cloud) -> o3d.geometry.PointCloud:
+def to_o3d(cloud: Cloud) -> "o3d.geometry.PointCloud":
     """Convert to an Open3D point cloud (a copy)."""
+    import open3d as o3d
+
     pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(cloud.points))
     if cloud.colors is not None:
         pc.colors = o3d.utility.Vector3dVector(np.clip(cloud.colors, 0.0, 1.0))
@@ -99,7 +104,7 @@ def to_o3d(cloud: Cloud) -> o3d.geometry.PointCloud:
     return pc
 
 
-def from_o3d(pc: o3d.geometry.PointCloud) -> Cloud:
+def from_o3d(pc: "o3d.geometry.PointCloud") -> Cloud:
     """Convert an Open3D point cloud into a :class:`Cloud` (a copy)."""
     pts = np.asarray(pc.points).copy()
     cols = np.asarray(pc.colors).copy() if pc.has_colors() else None

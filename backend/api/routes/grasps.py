@@ -22,13 +22,13 @@ from backend.api.deps import (
     not_logged_in,
 )
 from backend.core.blobstore import BlobCorrupt
-from backend.core.cloudfile import read_cloud, write_pcd, write_ply
 from backend.models import CanonicalObject, Grasp, RobotSession, SessionStatus, User
 from backend.schemas import GraspMetadata, GraspOut, GraspPage, GraspUpdate
 from backend.services import grasps as grasp_service
 from backend.services import sessions
 from backend.services.errors import ServiceError, forbidden
 from backend.services.wanted import award_bonus
+from worker.perception.io import pcd_bytes, ply_bytes, read_cloud
 
 router = APIRouter(prefix="/grasps", tags=["grasps"])
 
@@ -133,7 +133,7 @@ def grasp_cloud_pcd(grasp_id: ItemId, db: SessionDep, user: OptionalUser, blobs:
     grasp = _visible_grasp(db, grasp_id, user)
     data = _cloud_bytes(grasp, blobs)
     if grasp.cloud_format != "pcd":
-        data = write_pcd(read_cloud(data))
+        data = pcd_bytes(read_cloud(data, fmt=grasp.cloud_format))
     return Response(data, media_type="application/octet-stream", headers={
         "Content-Disposition": f'attachment; filename="grasp-{grasp.id}.pcd"', "X-Content-SHA256": grasp.cloud_sha256})
 
@@ -145,7 +145,7 @@ def grasp_cloud_ply(grasp_id: ItemId, db: SessionDep, user: OptionalUser, blobs:
     grasp = _visible_grasp(db, grasp_id, user)
     data = _cloud_bytes(grasp, blobs)
     if grasp.cloud_format != "ply":
-        data = write_ply(read_cloud(data))
+        data = ply_bytes(read_cloud(data, fmt=grasp.cloud_format))
     return Response(data, media_type="application/octet-stream",
                     headers={"Content-Disposition": f'attachment; filename="grasp-{grasp.id}.ply"'})
 

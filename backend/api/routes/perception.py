@@ -80,16 +80,17 @@ def model_cloud(model_id: ItemId, _: CurrentUser, db: SessionDep, blobs: BlobsDe
 
     import numpy as np
 
-    from backend.core.cloudfile import Cloud, write_ply
+    from worker.perception.cloud import Cloud
+    from worker.perception.io import ply_bytes
 
     row: ObjectModelRow = get_or_404(db, ObjectModelRow, model_id, "model")
     try:
         archive = np.load(io.BytesIO(blobs.get(row.blob_sha256)), allow_pickle=False)
         points = archive["points"].astype(np.float64)
-        colors = (np.clip(archive["colors"], 0, 1) * 255 + 0.5).astype(np.uint8) if "colors" in archive else None
+        colors = np.clip(archive["colors"], 0, 1).astype(np.float64) if "colors" in archive else None
     except (FileNotFoundError, BlobCorrupt, KeyError, ValueError) as exc:
         raise ServiceError(410, f"model {model_id}: its stored cloud is missing or unreadable") from exc
-    return Response(write_ply(Cloud(points, colors)), media_type="application/octet-stream",
+    return Response(ply_bytes(Cloud(points, colors)), media_type="application/octet-stream",
                     headers={"Content-Disposition": f'attachment; filename="model-{row.id}-{row.label}.ply"'})
 
 
