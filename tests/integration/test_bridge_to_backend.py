@@ -21,7 +21,7 @@ import pytest
 import roslibpy
 import uvicorn
 
-from backend.core.cloudfile import read_cloud
+from worker.perception.io import read_cloud
 from backend.main import create_app
 from tests.backend.conftest import Api, _truncate, make_settings, make_world, register
 from tests.backend.conftest import live_slot
