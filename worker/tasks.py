@@ -279,7 +279,7 @@ def recognize(self: Task, cloud_sha256: str, filename: str, params: dict[str, An
     from worker.perception.errors import PerceptionError
     from worker.perception.io import read_cloud
     from worker.perception.recognition import recognize as recognize_cloud
-    from worker.perception.segmentation import segment_tabletop
+    from worker.perception.recognition import recognize_scene
 
     settings = get_settings()
     blobs = BlobStore(settings.blob_root)
@@ -294,25 +294,21 @@ def recognize(self: Task, cloud_sha256: str, filename: str, params: dict[str, An
         cloud = read_cloud(blobs.get(cloud_sha256), name=filename)
         alpha = float(params.get("alpha", 0.5))
         if params.get("segment"):
-            scene = segment_tabletop(cloud)
-            objects = []
-            for segment in scene.segments:
-                answer = _answer(recognize_cloud(segment.cloud, index, alpha=alpha), labels_to_objects)
-                objects.append({**answer, **segment.to_dict()})
+            objects = [_answer(found, labels_to_objects) for found in recognize_scene(cloud, index, alpha=alpha)]
             return jsonable({"objects": objects, "ms": 1000 * (time.perf_counter() - t0)})
-        answer = _answer(recognize_cloud(cloud, index, alpha=alpha), labels_to_objects)
+        answer = _answer(recognize_cloud(cloud, index, alpha=alpha).to_dict(), labels_to_objects)
         return jsonable({**answer, "ms": 1000 * (time.perf_counter() - t0)})
     except PerceptionError as exc:
         return {"error": str(exc), "status_code": 422}
 
 
-def _answer(result, labels_to_objects: dict[int, int | None]) -> dict[str, Any]:  # noqa: ANN001
-    doc = result.to_dict()
-    model_id = int(result.model_id) if result.model_id not in (None, "") else None
-    return {"label": doc["label"], "model_id": model_id,
-            "object_id": labels_to_objects.get(model_id) if model_id is not None else None,
-            "score": doc["score"], "candidates": doc["candidates"], "grasps": doc["grasps"],
-            "model_to_query": doc["model_to_query"]}
+def _answer(doc: dict[str, Any], labels_to_objects: dict[int, int | None]) -> dict[str, Any]:
+    """A recognition document with the model id as the database's id and its canonical object."""
+    model_id = int(doc["model_id"]) if doc.get("model_id") not in (None, "") else None
+    kept = {k: doc[k] for k in ("label", "score", "candidates", "grasps", "model_to_query", "centroid",
+                                "bbox_min", "bbox_max", "points") if k in doc}
+    return {**kept, "model_id": model_id,
+            "object_id": labels_to_objects.get(model_id) if model_id is not None else None}
 
 
 # --- evaluation -----------------------------------------------------------------------------------

@@ -116,6 +116,13 @@ def test_build_models_then_recognise_held_out_views(worker_api: Api, tmp_path: P
         assert answer["label"] == label, (label, answer["label"], answer["candidates"][:3])
         assert answer["model_id"] in {m["id"] for m in models} and answer["ms"] > 0
 
+    scene = api.client.post("/api/v1/recognitions", headers={"Authorization": f"Bearer {w.researcher}"},
+                            files={"cloud": ("scene.pcd", (REALDATA / "milk_cartoon_all_small_clorox.pcd").read_bytes())},
+                            data={"study_id": str(w.study["id"]), "segment": "true"})
+    assert scene.status_code == 200, scene.text
+    objects = scene.json()["objects"]
+    assert objects and all(len(o["centroid"]) == 3 and o["label"] in set(OBJECTS) | {"unknown"} for o in objects)
+
     garbage = api.client.post("/api/v1/recognitions", headers={"Authorization": f"Bearer {w.researcher}"},
                               files={"cloud": ("q.pcd", b"VERSION 0.7\nFIELDS x y z\n")})
     assert garbage.status_code == 422 and garbage.json()["detail"].startswith("cloud:")
