@@ -72,25 +72,34 @@ def live_server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[LiveServer
         log.close()
 
 
-@pytest.fixture(scope="module")
-def browser() -> Iterator[object]:
+def _launch(args: list[str]) -> Iterator[object]:
+    """Debian's Chromium under Playwright, with these flags."""
     from playwright.sync_api import sync_playwright
 
     if not Path(CHROMIUM).exists():
         pytest.fail(f"{CHROMIUM} is missing: `make test` installs Debian's chromium package")
     with sync_playwright() as playwright:
-        instance = playwright.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS, headless=True)
+        instance = playwright.chromium.launch(executable_path=CHROMIUM, args=args, headless=True)
         yield instance
         instance.close()
 
 
-@pytest.fixture
-def page(browser):  # noqa: ANN001, ANN201
-    context = browser.new_context(viewport={"width": 1200, "height": 800})
+def _page(browser, width: int, height: int):  # noqa: ANN001, ANN202
+    context = browser.new_context(viewport={"width": width, "height": height})
     page = context.new_page()
     page.set_default_timeout(15_000)
     yield page
     context.close()
+
+
+@pytest.fixture(scope="module")
+def browser() -> Iterator[object]:
+    yield from _launch(CHROMIUM_ARGS)
+
+
+@pytest.fixture
+def page(browser):  # noqa: ANN001, ANN201
+    yield from _page(browser, 1200, 800)
 
 
 def screenshot(page, name: str) -> Path:  # noqa: ANN001
@@ -217,20 +226,9 @@ def robot_platform(tmp_path_factory: pytest.TempPathFactory) -> Iterator[RobotPl
 @pytest.fixture(scope="module")
 def gl_browser() -> Iterator[object]:
     """Chromium with software WebGL (SwiftShader), for the teleoperation page's 3D view."""
-    from playwright.sync_api import sync_playwright
-
-    if not Path(CHROMIUM).exists():
-        pytest.fail(f"{CHROMIUM} is missing: `make test` installs Debian's chromium package")
-    with sync_playwright() as playwright:
-        instance = playwright.chromium.launch(executable_path=CHROMIUM, args=GL_ARGS, headless=True)
-        yield instance
-        instance.close()
+    yield from _launch(GL_ARGS)
 
 
 @pytest.fixture
 def gl_page(gl_browser):  # noqa: ANN001, ANN201
-    context = gl_browser.new_context(viewport={"width": 1280, "height": 860})
-    page = context.new_page()
-    page.set_default_timeout(15_000)
-    yield page
-    context.close()
+    yield from _page(gl_browser, 1280, 860)
