@@ -3,7 +3,12 @@
 from __future__ import annotations
 
 import os
+from collections.abc import Iterator
 from pathlib import Path
+
+import pytest
+
+from backend.core.config import get_settings
 
 POSTGRES_URL = os.environ.get("CROWDGRASP_TEST_POSTGRES_URL", "postgresql+psycopg://postgres@127.0.0.1:5432/test")
 REDIS_URL = os.environ.get("CROWDGRASP_TEST_REDIS_URL", "redis://127.0.0.1:6379/15")
@@ -11,3 +16,12 @@ REDIS_URL = os.environ.get("CROWDGRASP_TEST_REDIS_URL", "redis://127.0.0.1:6379/
 # ../shared beside the checkout: real sensor clouds and scanned objects (see their SOURCES.md).
 SHARED = Path(__file__).resolve().parents[1].parent / "shared"
 REALDATA = SHARED / "realdata"
+
+
+@pytest.fixture
+def data_dir(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> Iterator[Path]:
+    """A fresh CROWDGRASP_DATA_DIR for commands that read the process-wide settings (the CLI)."""
+    monkeypatch.setenv("CROWDGRASP_DATA_DIR", str(tmp_path / "var"))
+    get_settings.cache_clear()
+    yield tmp_path / "var"
+    get_settings.cache_clear()

@@ -10,20 +10,11 @@ from pathlib import Path
 import pytest
 from click.testing import CliRunner
 
-from backend.core.config import get_settings
 from crowdgrasp.cli import main
 from tests.conftest import REALDATA
 
 pytestmark = pytest.mark.slow
 MOSD = REALDATA / "mosd_dev"
-
-
-@pytest.fixture
-def data_dir(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> Path:
-    monkeypatch.setenv("CROWDGRASP_DATA_DIR", str(tmp_path / "var"))
-    get_settings.cache_clear()
-    yield tmp_path / "var"
-    get_settings.cache_clear()
 
 
 def test_build_from_a_dataset_folder_and_recognise(data_dir: Path, tmp_path: Path) -> None:

@@ -19,14 +19,6 @@ from tests.conftest import REALDATA
 MOSD = REALDATA / "mosd_dev"
 
 
-@pytest.fixture
-def data_dir(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> Path:
-    monkeypatch.setenv("CROWDGRASP_DATA_DIR", str(tmp_path / "var"))
-    get_settings.cache_clear()
-    yield tmp_path / "var"
-    get_settings.cache_clear()
-
-
 def run(*args: str) -> object:
     return CliRunner().invoke(main, list(args), catch_exceptions=False)
 
