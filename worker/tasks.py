@@ -167,14 +167,20 @@ def build_models(self: Task, job_id: int) -> dict[str, Any]:
     merge into the active models, the paper's way) or ``full`` (rebuild from all views).
     """
     settings = get_settings()
+    return _run_job(job_id, settings, lambda params: run_build(
+        job_id, params, settings, JobProgress(self, job_id, settings.sqlalchemy_url)))
+
+
+def _run_job(job_id: int, settings: Settings, work: Callable[[dict[str, Any]], dict[str, Any]]) -> dict[str, Any]:
+    """Mark the job running and do its work; a transient fault propagates (Celery retries the task),
+    any other failure is recorded on the job, which is what the user sees."""
     url = settings.sqlalchemy_url
     try:
-        params = _start(job_id, url)
-        return run_build(job_id, params, settings, JobProgress(self, job_id, url))
+        return work(_start(job_id, url))
     except TRANSIENT:
         raise
     except Exception as exc:
-        log.exception("model build job %d failed", job_id)
+        log.exception("job %d failed", job_id)
         _fail(job_id, url, f"{type(exc).__name__}: {exc}")
         return {"job_id": job_id, "status": "failed", "error": str(exc)}
 
@@ -322,8 +328,8 @@ def evaluate(self: Task, job_id: int) -> dict[str, Any]:
 
     settings = get_settings()
     url = settings.sqlalchemy_url
-    try:
-        params = _start(job_id, url)
+
+    def work(params: dict[str, Any]) -> dict[str, Any]:
         progress = JobProgress(self, job_id, url)
         with session_scope(url) as db:
             views = collect_views(db, BlobStore(settings.blob_root), params)
@@ -337,9 +343,5 @@ def evaluate(self: Task, job_id: int) -> dict[str, Any]:
             job.status, job.progress, job.finished_at, job.result = JobStatus.succeeded, 1.0, utcnow(), result
             job.message = f"accuracy {result['accuracy_mean']:.3f} ± {result['accuracy_std']:.3f}"
         return {"job_id": job_id, "status": "succeeded"}
-    except TRANSIENT:
-        raise
-    except Exception as exc:
-        log.exception("evaluation job %d failed", job_id)
-        _fail(job_id, url, f"{type(exc).__name__}: {exc}")
-        return {"job_id": job_id, "status": "failed", "error": str(exc)}
+
+    return _run_job(job_id, settings, work)

@@ -136,6 +136,16 @@ def test_build_models_then_recognise_held_out_views(worker_api: Api, tmp_path: P
     assert {m["id"] for m in active}.isdisjoint({m["id"] for m in models})
     assert len(retired) == len(active) + len(models)
 
+    # the paper's protocol on the same grasps, as a job
+    evaluation = api.post("/evaluations", w.researcher, json={"study_id": w.study["id"], "iterations": 1, "seed": 1})
+    assert evaluation.status_code == 202
+    _wait(api, w.researcher, evaluation.json()["id"])
+    done = api.get(f"/evaluations/{evaluation.json()['id']}", w.researcher).json()
+    assert done["status"] == "succeeded", done
+    assert 0.0 <= done["result"]["accuracy_mean"] <= 1.0 and len(done["result"]["iterations"]) == 1
+    assert done["result"]["confusion"]["labels"] == sorted(OBJECTS) and "recognize_ms_p95" in done["result"]["timing"]
+    assert api.get(f"/evaluations/{started.json()['id']}", w.researcher).status_code == 404  # a build, not an evaluation
+
     # a build that fails half-way (an active model's blob is damaged) changes no model
     _corrupt_a_model_blob(api, active[0])
     failed = _wait(api, w.researcher, api.post("/model-builds", w.researcher,
