@@ -63,6 +63,7 @@ test-fast: install services
 	$(PY) -m pytest -q -m "not slow" $(PYTEST_ARGS)
 
 bench: install
+	$(PY) -m backend.bench
 	@if [ -f worker/bench.py ]; then $(PY) -m worker.bench; fi
 	@if [ -f robot_bridge/bench.py ]; then $(PY) -m robot_bridge.bench; fi
 
