@@ -335,3 +335,15 @@ class ObjectModelRow(Base):
     grasps: Mapped[list[dict[str, Any]]] = mapped_column(JSON, default=list)  # in the model frame
     active: Mapped[bool] = mapped_column(Boolean, default=True)
     created_at: Mapped[datetime] = mapped_column(UTCDateTime, default=utcnow)
+
+
+class SessionGrant(Base):
+    """A rosauth MAC the backend issued for a session (by its ``rand``), so a bridge can ask whether
+    the session behind a connected client is still live."""
+
+    __tablename__ = "session_grants"
+
+    rand: Mapped[str] = mapped_column(String(64), primary_key=True)
+    session_id: Mapped[int] = mapped_column(ForeignKey("sessions.id", ondelete="CASCADE"), index=True)
+    robot_id: Mapped[int] = mapped_column(ForeignKey("robots.id", ondelete="CASCADE"))
+    issued_at: Mapped[datetime] = mapped_column(UTCDateTime, default=utcnow)

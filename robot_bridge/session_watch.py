@@ -1,16 +1,16 @@
-"""Ends control when the backend says the session is over, not only when its MAC's ``end`` passes.
+"""Ends control when the backend says the session behind it is over, not only when its MAC's ``end`` passes.
 
-A participant may end a session early, or a researcher may end it; the MAC stays valid until its
-``end``, so the bridge asks the backend (``GET /api/v1/robot/session`` with the robot token) which
-session is live. No live session, or a live session with another end time, revokes the controller.
-If the backend cannot be reached the controller keeps control: the MAC's ``end`` still bounds it.
+A participant or a researcher may end a session early, while its MAC stays valid until ``end``. So the
+bridge asks the backend about the controller's MAC, by its ``rand``
+(``GET /api/v1/robot/grants/{rand}`` with the robot token): if the session it was issued for has
+ended, control is revoked. A MAC the backend never issued (404: e.g. a maintenance script holding the
+shared secret) and an unreachable backend leave control alone: the MAC's ``end`` still bounds it.
 """
 
 from __future__ import annotations
 
 import asyncio
 import logging
-from datetime import datetime
 from typing import Any
 
 import httpx
@@ -19,19 +19,14 @@ from robot_bridge.server import RosbridgeServer
 
 log = logging.getLogger(__name__)
 
-SESSION_PATH = "/api/v1/robot/session"
+GRANTS_PATH = "/api/v1/robot/grants/{rand}"
 
 
-def session_still_live(answer: httpx.Response, grant_end: int) -> bool | None:
-    """True/False from the backend's answer; None when it says nothing either way (errors)."""
-    if answer.status_code == 404:
-        return False
+def session_ended(answer: httpx.Response) -> bool:
+    """Whether the backend's answer says the MAC's session is over (anything unclear: no)."""
     if answer.status_code != 200:
-        return None
-    ends_at = answer.json().get("ends_at")
-    if ends_at is None:  # an unlimited session: its MACs carry a rolling end, nothing to compare
-        return True
-    return int(datetime.fromisoformat(ends_at).timestamp()) == int(grant_end)
+        return False
+    return answer.json().get("status") == "ended"
 
 
 async def watch_sessions(server: RosbridgeServer, backend_url: str, robot_token: str, interval_s: float,
@@ -48,9 +43,9 @@ async def watch_sessions(server: RosbridgeServer, backend_url: str, robot_token:
             if controller is None or controller.grant is None:
                 continue
             try:
-                live = session_still_live(await http.get(SESSION_PATH), controller.grant.end)
+                ended = session_ended(await http.get(GRANTS_PATH.format(rand=controller.grant.rand)))
             except (httpx.HTTPError, ValueError) as exc:
                 log.debug("session check failed (%s); control stays until the MAC's end", exc)
                 continue
-            if live is False and server.controller is controller:
+            if ended and server.controller is controller:
                 await server.revoke(controller, "the session has ended on the server: control revoked")

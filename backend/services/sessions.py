@@ -22,6 +22,7 @@ from backend.models import (
     QueueStatus,
     Robot,
     RobotSession,
+    SessionGrant,
     SessionLog,
     SessionStatus,
     Slot,
@@ -39,10 +40,15 @@ def robot_dest(robot: Robot) -> str:
     return f"robot:{robot.id}"
 
 
-def session_mac(session: RobotSession, robot: Robot, client_ip: str, level: str, settings: Settings) -> MacFields:
+def session_mac(db: Session, session: RobotSession, robot: Robot, client_ip: str, level: str,
+                settings: Settings) -> MacFields:
+    """Fresh MAC fields for the session, remembered by their ``rand`` so the bridge can check them."""
     now = utcnow()
     end = session.ends_at or now + timedelta(minutes=settings.unlimited_session_mac_minutes)
-    return issue_mac(robot.secret, client_ip, robot_dest(robot), level, int(now.timestamp()), int(end.timestamp()))
+    fields = issue_mac(robot.secret, client_ip, robot_dest(robot), level, int(now.timestamp()), int(end.timestamp()))
+    db.add(SessionGrant(rand=fields.rand, session_id=session.id, robot_id=robot.id))
+    db.flush()
+    return fields
 
 
 def begin(db: Session, appointment: Appointment, user: User, settings: Settings) -> RobotSession:

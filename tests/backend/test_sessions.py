@@ -192,3 +192,21 @@ def test_studies_say_what_each_achievement_scores(api: Api) -> None:
     assert points == {"grasp": api.settings.points_per_grasp, "placement_hit": api.settings.points_per_placement_hit,
                       "wanted_bonus": api.settings.points_wanted_bonus}
     assert api.get("/studies", p).json()[0]["points"] == points
+
+
+def test_bridges_can_ask_about_the_session_behind_a_mac(api: Api) -> None:
+    from tests.backend.conftest import make_robot
+
+    w = make_world(api)
+    p = register(api)
+    started = api.post(f"/appointments/{live_slot(api, w, p)}/begin", p).json()
+    rand = started["auth"]["rand"]
+    robot = w.robot["token"]
+    live = api.get(f"/robot/grants/{rand}", robot).json()
+    assert live["id"] == started["session_id"] and live["status"] == "live"
+    api.post(f"/sessions/{started['session_id']}/end", p)
+    assert api.get(f"/robot/grants/{rand}", robot).json()["status"] == "ended"
+    assert api.get("/robot/grants/not-issued-here", robot).status_code == 404
+    other = make_robot(api, w.admin, "pr2-other")
+    assert api.get(f"/robot/grants/{rand}", other["token"]).status_code == 404  # another robot's MAC
+    assert api.get(f"/robot/grants/{rand}", p).status_code == 401  # a user token is not a robot token

@@ -28,9 +28,8 @@ class FakeBackend:
         self.fail_next = 0
         self.lose_next_answer = 0
         self.lock = threading.Lock()
-        # what GET /api/v1/robot/session answers: a live session without a fixed end, unless told otherwise
-        self.session_live = True
-        self.session_ends_at: str | None = None
+        # MACs (by rand) whose session GET /api/v1/robot/grants/{rand} reports as ended
+        self.ended_grants: set[str] = set()
         backend = self
 
         class Handler(BaseHTTPRequestHandler):
@@ -58,12 +57,11 @@ class FakeBackend:
             def do_GET(self) -> None:  # noqa: N802 - http.server's naming
                 if not self._authorised():
                     return
-                if self.path != "/api/v1/robot/session":
-                    self._reply(404, {"detail": f"no endpoint {self.path}"})
-                elif backend.session_live:
-                    self._reply(200, {"id": 1, "status": "live", "ends_at": backend.session_ends_at})
+                rand = self.path.rsplit("/", 1)[-1]
+                if self.path.startswith("/api/v1/robot/grants/") and rand in backend.ended_grants:
+                    self._reply(200, {"id": 1, "status": "ended"})
                 else:
-                    self._reply(404, {"detail": "no session is live on this robot"})
+                    self._reply(404, {"detail": "this backend issued no such MAC for this robot"})
 
             def do_POST(self) -> None:  # noqa: N802 - http.server's naming
                 body = self._body()

@@ -145,12 +145,9 @@ def test_point_cloud2_round_trip_and_pose_validation() -> None:
 def test_session_watch_reads_the_backends_answer() -> None:
     import httpx
 
-    from robot_bridge.session_watch import session_still_live
+    from robot_bridge.session_watch import session_ended
 
-    end = 1_900_000_000
-    live = httpx.Response(200, json={"ends_at": "2030-03-17T17:46:40+00:00"})
-    assert session_still_live(live, end) is True
-    assert session_still_live(httpx.Response(200, json={"ends_at": "2030-03-17T17:50:00+00:00"}), end) is False
-    assert session_still_live(httpx.Response(200, json={"ends_at": None}), end) is True
-    assert session_still_live(httpx.Response(404, json={"detail": "no session"}), end) is False
-    assert session_still_live(httpx.Response(503, json={"detail": "busy"}), end) is None
+    assert session_ended(httpx.Response(200, json={"id": 3, "status": "ended"})) is True
+    assert session_ended(httpx.Response(200, json={"id": 3, "status": "live"})) is False
+    assert session_ended(httpx.Response(404, json={"detail": "this backend issued no such MAC"})) is False
+    assert session_ended(httpx.Response(503, json={"detail": "busy"})) is False

@@ -68,9 +68,9 @@ def begin(appointment_id: ItemId, request: Request, user: CurrentUser, db: Sessi
     during the session returns fresh MAC fields (for reconnects)."""
     appointment = _own_appointment(db, appointment_id, user, staff_ok=False)
     session = sessions.begin(db, appointment, user, settings)
-    db.commit()
     condition: Condition = db.get(Condition, session.condition_id)  # type: ignore[assignment]
     robot: Robot = db.get(Robot, session.robot_id)  # type: ignore[assignment]
-    mac = sessions.session_mac(session, robot, client_ip(request), "control", settings)
+    mac = sessions.session_mac(db, session, robot, client_ip(request), "control", settings)
+    db.commit()
     return SessionStartOut(session_id=session.id, robot_url=robot.bridge_url, robot_id=robot.id,
                            interface=condition.interface, auth=MacOut(**mac.as_dict()), ends_at=session.ends_at)

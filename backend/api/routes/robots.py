@@ -4,12 +4,14 @@ from __future__ import annotations
 
 import secrets
 
-from fastapi import APIRouter, HTTPException, status
+from typing import Annotated
+
+from fastapi import APIRouter, HTTPException, Path, status
 from sqlalchemy import select
 
 from backend.api.deps import AdminUser, CurrentRobot, ItemId, ResearcherUser, SessionDep, get_or_404
 from backend.core.security import new_token, token_digest
-from backend.models import Robot, RobotSession, SessionStatus
+from backend.models import Robot, RobotSession, SessionGrant, SessionStatus
 from backend.schemas import RobotCredentials, RobotIn, RobotOut, RobotUpdate, SessionOut
 
 router = APIRouter(tags=["robots"])
@@ -79,3 +81,14 @@ def current_robot_session(robot: CurrentRobot, db: SessionDep) -> RobotSession:
     if session is None:
         raise HTTPException(status.HTTP_404_NOT_FOUND, f"no session is live on robot {robot.id}")
     return session
+
+
+@router.get("/robot/grants/{rand}", response_model=SessionOut, tags=["robots"])
+def grant_session(rand: Annotated[str, Path(min_length=1, max_length=64)], robot: CurrentRobot,
+                  db: SessionDep) -> RobotSession:
+    """For bridges (robot token): the session behind MAC fields this backend issued for this robot,
+    found by their `rand` (is it still live?). 404 when this backend never issued them."""
+    grant = db.get(SessionGrant, rand)
+    if grant is None or grant.robot_id != robot.id:
+        raise HTTPException(status.HTTP_404_NOT_FOUND, "this backend issued no such MAC for this robot")
+    return db.get(RobotSession, grant.session_id)
