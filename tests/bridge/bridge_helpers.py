@@ -10,6 +10,7 @@ import threading
 import time
 from collections.abc import Callable, Coroutine
 from concurrent.futures import Future
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -122,3 +123,45 @@ def roslibpy_client(port: int, auth: dict[str, Any], is_authenticated: Callable[
     client.send_on_ready(roslibpy.Message(auth))
     assert wait_for(is_authenticated, timeout=10), "bridge did not accept the auth op"
     return client
+
+
+ROUND_FRUIT = ("plastic_orange", "plastic_apple", "plastic_lemon", "plastic_peach")
+
+
+@dataclass
+class Pickup:
+    """A fruit the robot holds, lifted clear of the table, and what it took."""
+
+    index: int  # the object's index in the simulated world
+    side: str  # "l" or "r"
+    height: float  # the object's height above the table top (m)
+    events: list[dict[str, Any]]  # /crowdgrasp/grasp_events so far (and from now on)
+
+    @property
+    def captured(self) -> dict[str, Any]:
+        return next(e for e in self.events if e["type"] == "captured")
+
+
+def pick_up_fruit(world: Any, ros: Any, capture_timeout: float = 15.0) -> Pickup:
+    """Grasp and lift the round fruit nearest the arms' easy reach, the way a participant would."""
+    from robot_bridge.sim.scene import TABLE_TOP_Z
+
+    names = world.spec.object_names
+    fruit = [i for i, n in enumerate(names) if n in ROUND_FRUIT]
+    index = min(fruit, key=lambda i: abs(world.latest.object_poses[i][0][0] - 0.48)
+                + abs(abs(world.latest.object_poses[i][0][1]) - 0.1))
+    low, high = p.getAABB(world.scene.objects[index], physicsClientId=world.client)
+    x, y, height = (low[0] + high[0]) / 2, (low[1] + high[1]) / 2, high[2] - TABLE_TOP_Z
+    side = "l" if y > 0 else "r"
+    events: list[dict[str, Any]] = []
+    roslibpy.Topic(ros, "/crowdgrasp/grasp_events", "std_msgs/String").subscribe(lambda m: events.append(json.loads(m["data"])))
+    driver = Driver(world, ros, side)
+    table_z = TABLE_TOP_Z - BASE_LINK_Z
+    driver.grip(0.09)
+    driver.move(x, y, table_z + height + 0.12)
+    driver.move(x, y, table_z + max(0.015, height * 0.5))
+    driver.grip(0.0)
+    assert wait_for(lambda: any(e["type"] == "grasped" for e in events), timeout=5), events
+    driver.move(x, y, table_z + height + 0.15)
+    assert wait_for(lambda: any(e["type"] == "captured" for e in events), timeout=capture_timeout), events
+    return Pickup(index, side, height, events)

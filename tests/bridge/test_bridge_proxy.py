@@ -7,17 +7,26 @@ from collections.abc import Iterator
 from typing import Any
 
 import numpy as np
-import pybullet as p
 import pytest
 import roslibpy
 from websockets.sync.client import connect
 
 from bridge_fake_backend import TOKEN, FakeBackend
-from bridge_helpers import BASE_LINK_Z, ROBOT_ID, SECRET, Driver, LoopThread, grant, recv_json, recv_until, roslibpy_client, wait_for
+from bridge_helpers import (
+    BASE_LINK_Z,
+    ROBOT_ID,
+    SECRET,
+    LoopThread,
+    grant,
+    pick_up_fruit,
+    recv_json,
+    recv_until,
+    roslibpy_client,
+    wait_for,
+)
 from robot_bridge.app import Bridge
 from robot_bridge.config import BridgeConfig
 from robot_bridge.pcd import read_pcd
-from robot_bridge.sim.scene import TABLE_TOP_Z
 
 pytestmark = [pytest.mark.timeout(240), pytest.mark.slow]
 UPSTREAM_SECRET = "upstream-secret!"
@@ -85,23 +94,7 @@ def test_proxy_checks_the_mac_and_watch_level(pair: ProxyFixture) -> None:
 
 def test_grasp_through_the_proxy_is_recorded_from_the_robots_topics(pair: ProxyFixture, ros: roslibpy.Ros) -> None:
     world = pair.upstream.world
-    names = world.spec.object_names
-    compact = [i for i, n in enumerate(names) if n in ("plastic_orange", "plastic_apple", "plastic_lemon")]
-    index = min(compact, key=lambda i: abs(world.latest.object_poses[i][0][0] - 0.48) + abs(abs(world.latest.object_poses[i][0][1]) - 0.1))
-    low, high = p.getAABB(world.scene.objects[index], physicsClientId=world.client)
-    x, y, height = (low[0] + high[0]) / 2, (low[1] + high[1]) / 2, high[2] - TABLE_TOP_Z
-    side = "l" if y > 0 else "r"
-    events: list[dict[str, Any]] = []
-    roslibpy.Topic(ros, "/crowdgrasp/grasp_events", "std_msgs/String").subscribe(lambda m: events.append(json.loads(m["data"])))
-    driver = Driver(world, ros, side)
-    table_z = TABLE_TOP_Z - BASE_LINK_Z
-    driver.grip(0.09)
-    driver.move(x, y, table_z + height + 0.12)
-    driver.move(x, y, table_z + max(0.015, height * 0.5))
-    driver.grip(0.0)
-    assert wait_for(lambda: any(e["type"] == "grasped" for e in events), timeout=5), events
-    driver.move(x, y, table_z + height + 0.15)
-    assert wait_for(lambda: any(e["type"] == "captured" for e in events), timeout=15), events
+    index = pick_up_fruit(world, ros).index
     answer = roslibpy.Service(ros, "/crowdgrasp/label_grasp", "crowdgrasp/LabelGrasp").call(
         roslibpy.ServiceRequest({"label": "fruit"}), timeout=5)
     assert 1 <= answer["highlighted_section"] <= 6

@@ -11,27 +11,22 @@ import sys
 import threading
 import time
 from collections.abc import Iterator
-from datetime import timedelta
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-import pybullet as p
 import pytest
 import roslibpy
 import uvicorn
 
-from worker.perception.io import read_cloud
 from backend.main import create_app
-from tests.backend.conftest import Api, _truncate, make_settings, make_world, register
-from tests.backend.conftest import live_slot
+from tests.backend.conftest import Api, _truncate, live_slot, make_settings, make_world, register
+from worker.perception.io import read_cloud
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "bridge"))
-from bridge_helpers import BASE_LINK_Z, Driver, LoopThread, roslibpy_client, wait_for  # noqa: E402
+from bridge_helpers import LoopThread, pick_up_fruit, roslibpy_client, wait_for  # noqa: E402
 
 from robot_bridge.app import Bridge  # noqa: E402
 from robot_bridge.config import BridgeConfig  # noqa: E402
-from robot_bridge.sim.scene import TABLE_TOP_Z  # noqa: E402
 
 pytestmark = [pytest.mark.slow, pytest.mark.timeout(300)]
 
@@ -94,27 +89,8 @@ def _auth_op(fields: dict) -> dict:
 
 
 def _pick_up(bridge: Bridge, ros: roslibpy.Ros) -> dict:
-    """Grasp and lift the fruit nearest the robot's reach; returns the 'captured' grasp event."""
-    world = bridge.world
-    names = world.spec.object_names
-    fruit = [i for i, n in enumerate(names) if n in ("plastic_orange", "plastic_apple", "plastic_lemon", "plastic_peach")]
-    index = min(fruit, key=lambda i: abs(world.latest.object_poses[i][0][0] - 0.48)
-                + abs(abs(world.latest.object_poses[i][0][1]) - 0.1))
-    low, high = p.getAABB(world.scene.objects[index], physicsClientId=world.client)
-    x, y = (low[0] + high[0]) / 2, (low[1] + high[1]) / 2
-    height = high[2] - TABLE_TOP_Z
-    events: list[dict] = []
-    roslibpy.Topic(ros, "/crowdgrasp/grasp_events", "std_msgs/String").subscribe(lambda m: events.append(json.loads(m["data"])))
-    driver = Driver(world, ros, "l" if y > 0 else "r")
-    table_z = TABLE_TOP_Z - BASE_LINK_Z
-    driver.grip(0.09)
-    driver.move(x, y, table_z + height + 0.12)
-    driver.move(x, y, table_z + max(0.015, height * 0.5))
-    driver.grip(0.0)
-    assert wait_for(lambda: any(e["type"] == "grasped" for e in events), timeout=5), events
-    driver.move(x, y, table_z + height + 0.15)
-    assert wait_for(lambda: any(e["type"] == "captured" for e in events), timeout=10), events
-    return next(e for e in events if e["type"] == "captured")
+    """Grasp and lift a fruit; returns the 'captured' grasp event."""
+    return pick_up_fruit(bridge.world, ros).captured
 
 
 @pytest.mark.parametrize("database_url", ["sqlite"], indirect=True)
