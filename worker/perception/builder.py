@@ -184,18 +184,23 @@ def graph_merge(nodes: list[_Node], classifier: MergeClassifier, cfg: BuildConfi
                               "fitness": d.registration.fitness,
                               "descriptor_gap": _descriptor_gap(live[d.base], live[d.target])})
 
+    def consider(a: int, b: int) -> None:
+        """Test the pair (a, b) and keep it as an edge if the classifier accepts the merge."""
+        nonlocal tested
+        d = _test(live, a, b, classifier, cfg)
+        if progress:
+            progress(1)
+        if d is None:
+            return
+        tested += 1
+        record(d)
+        if d.accepted:
+            edges.append(d)
+
     keys = list(live)
     for i, a in enumerate(keys):  # lines 4-8
         for b in keys[i + 1:]:
-            d = _test(live, a, b, classifier, cfg)
-            if progress:
-                progress(1)
-            if d is None:
-                continue
-            tested += 1
-            record(d)
-            if d.accepted:
-                edges.append(d)
+            consider(a, b)
     merges = 0
     while edges:  # lines 9-20
         if cfg.order == "random":
@@ -211,17 +216,8 @@ def graph_merge(nodes: list[_Node], classifier: MergeClassifier, cfg: BuildConfi
         live[nid] = merged
         merges += 1
         for other in list(live):
-            if other == nid:
-                continue
-            d = _test(live, nid, other, classifier, cfg)
-            if progress:
-                progress(1)
-            if d is None:
-                continue
-            tested += 1
-            record(d)
-            if d.accepted:
-                edges.append(d)
+            if other != nid:
+                consider(nid, other)
     return list(live.values()), tested, merges
 
 
