@@ -16,6 +16,7 @@ from backend.api.routes import (
     auth,
     exports,
     grasps,
+    merges,
     objects,
     perception,
     queue,
@@ -77,7 +78,7 @@ class _TooLarge(Exception):
 
 def api_router() -> APIRouter:
     router = APIRouter()
-    for module in (auth, users, robots, studies, appointments, queue, sessions, grasps, objects, perception, exports):
+    for module in (auth, users, robots, studies, appointments, queue, sessions, grasps, objects, perception, merges, exports):
         router.include_router(module.router)
     router.include_router(objects.wanted_router)
 

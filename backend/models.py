@@ -17,6 +17,7 @@ from sqlalchemy import (
     String,
     Text,
     UniqueConstraint,
+    text,
 )
 from sqlalchemy.orm import Mapped, mapped_column, relationship
 
@@ -289,6 +290,7 @@ class Grasp(Base):
 class JobKind(str, enum.Enum):
     model_build = "model_build"
     evaluation = "evaluation"
+    merge_training = "merge_training"
 
 
 class JobStatus(str, enum.Enum):
@@ -347,3 +349,61 @@ class SessionGrant(Base):
     session_id: Mapped[int] = mapped_column(ForeignKey("sessions.id", ondelete="CASCADE"), index=True)
     robot_id: Mapped[int] = mapped_column(ForeignKey("robots.id", ondelete="CASCADE"))
     issued_at: Mapped[datetime] = mapped_column(UTCDateTime, default=utcnow)
+
+
+class MergeClassifierRow(Base):
+    """A merge classifier retrained from researcher verdicts; its JSON (``MergeClassifier.to_dict``)
+    is in the blob store. At most one is active (model builds use it); none active: the shipped one."""
+
+    __tablename__ = "merge_classifiers"
+    __table_args__ = (
+        # At most one active row, on both databases (a partial unique index).
+        Index("uq_merge_classifiers_active", "active", unique=True,
+              postgresql_where=text("active"), sqlite_where=text("active")),
+    )
+
+    id: Mapped[int] = mapped_column(primary_key=True)
+    blob_sha256: Mapped[str] = mapped_column(String(64))
+    version: Mapped[int] = mapped_column(Integer)  # 1, 2, ...: the n-th classifier trained here
+    accept_threshold: Mapped[float] = mapped_column(Float)
+    cv: Mapped[dict[str, Any]] = mapped_column(JSON, default=dict)
+    params: Mapped[dict[str, Any]] = mapped_column(JSON, default=dict)
+    n_pairs: Mapped[int] = mapped_column(Integer)  # training rows: the base's pairs plus the verdicts
+    n_verdicts: Mapped[int] = mapped_column(Integer)
+    study_id: Mapped[int | None] = mapped_column(ForeignKey("studies.id", ondelete="SET NULL"))
+    active: Mapped[bool] = mapped_column(Boolean, default=False)
+    job_id: Mapped[int | None] = mapped_column(ForeignKey("jobs.id", ondelete="SET NULL"), index=True)
+    created_by: Mapped[int | None] = mapped_column(ForeignKey("users.id", ondelete="SET NULL"))
+    created_at: Mapped[datetime] = mapped_column(UTCDateTime, default=utcnow)
+
+
+class MergeCandidate(Base):
+    """One pairwise merge a model build tested: the views on each side, the registration, the seven
+    metrics and the classifier's decision, and a researcher's verdict once judged."""
+
+    __tablename__ = "merge_candidates"
+    __table_args__ = (
+        Index("ix_merge_candidates_verdict_label", "verdict", "label"),
+        Index("ix_merge_candidates_study", "study_id", "id"),
+    )
+
+    id: Mapped[int] = mapped_column(primary_key=True)
+    job_id: Mapped[int | None] = mapped_column(ForeignKey("jobs.id", ondelete="SET NULL"), index=True)
+    study_id: Mapped[int | None] = mapped_column(ForeignKey("studies.id", ondelete="SET NULL"))
+    label: Mapped[str] = mapped_column(String(200))
+    base_view_ids: Mapped[list[str]] = mapped_column(JSON, default=list)
+    base_transforms: Mapped[list[list[list[float]]]] = mapped_column(JSON, default=list)  # view -> base node
+    target_view_ids: Mapped[list[str]] = mapped_column(JSON, default=list)
+    target_transforms: Mapped[list[list[list[float]]]] = mapped_column(JSON, default=list)  # view -> target node
+    transformation: Mapped[list[list[float]]] = mapped_column(JSON)  # target node frame -> base node frame
+    metrics: Mapped[dict[str, float | None]] = mapped_column(JSON)  # the seven; None where NaN
+    p_success: Mapped[float | None] = mapped_column(Float)
+    accept_threshold: Mapped[float] = mapped_column(Float)  # of the classifier that decided
+    accepted: Mapped[bool] = mapped_column(Boolean)
+    fitness: Mapped[float | None] = mapped_column(Float)
+    descriptor_gap: Mapped[float | None] = mapped_column(Float)
+    classifier_id: Mapped[int | None] = mapped_column(ForeignKey("merge_classifiers.id", ondelete="SET NULL"))
+    verdict: Mapped[bool | None] = mapped_column(Boolean)  # True: a good merge; None: not judged yet
+    judged_by: Mapped[int | None] = mapped_column(ForeignKey("users.id", ondelete="SET NULL"))
+    judged_at: Mapped[datetime | None] = mapped_column(UTCDateTime)
+    created_at: Mapped[datetime] = mapped_column(UTCDateTime, default=utcnow)

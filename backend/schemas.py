@@ -444,3 +444,80 @@ class RecognitionOut(BaseModel):
     model_to_query: list[list[float]] | None = None
     objects: list[dict[str, Any]] | None = Field(None, description="With `segment=true`: one answer per object in the scene.")
     ms: float = Field(description="Worker time for this recognition, in milliseconds.")
+
+
+# --- merges: candidate pairwise merges and the merge classifier ----------------------------------
+
+class MergeCandidateOut(ORMModel):
+    id: int
+    job_id: int | None = Field(description="The model build that tested this pair.")
+    study_id: int | None
+    label: str = Field(description="The object both sides were labelled as.")
+    base_view_ids: list[str] = Field(description="Grasp ids of the views in the base node.")
+    base_transforms: list[list[list[float]]] = Field(description="Per base view: 4×4, view cloud (robot base frame) → base node frame.")
+    target_view_ids: list[str] = Field(description="Grasp ids of the views in the target node.")
+    target_transforms: list[list[list[float]]] = Field(description="Per target view: 4×4, view cloud → target node frame.")
+    transformation: list[list[float]] = Field(description="The registration, 4×4: target node frame → base node frame.")
+    metrics: dict[str, float | None] = Field(description="The seven merge metrics (paper eqs. 1–7); null where undefined (no colour).")
+    p_success: float | None = Field(description="The classifier's P(successful merge).")
+    accept_threshold: float = Field(description="The deciding classifier's threshold on p_success.")
+    accepted: bool = Field(description="Whether the classifier accepted the merge.")
+    fitness: float | None
+    descriptor_gap: float | None
+    classifier_id: int | None = Field(description="The merge classifier that decided; null: the shipped one.")
+    verdict: bool | None = Field(description="A researcher's verdict: true = a good merge, false = reject, null = pending.")
+    judged_by: int | None
+    judged_at: datetime | None
+    created_at: datetime
+
+
+class MergeCandidatePage(BaseModel):
+    items: list[MergeCandidateOut]
+    total: int
+    limit: int
+    offset: int
+
+
+class VerdictIn(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    merge: bool = Field(description="true: the two sides are the same object and registered correctly; false: reject.")
+
+
+class MergeTrainingIn(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    study_id: DbInt | None = Field(None, description="Use this study's verdicts; omit for every verdict.")
+    max_fpr: float = Field(0.03, ge=0, le=1, description="Bound on the cross-validated false-positive rate.")
+    activate: bool = Field(True, description="Activate the new classifier if its cross-validated FPR is within max_fpr.")
+
+
+class MergeClassifierOut(BaseModel):
+    model_config = ConfigDict(from_attributes=True)
+
+    id: int | None = Field(description="null for the shipped classifier.")
+    source: Literal["trained", "shipped"] = Field(
+        description="`trained`: retrained here from researcher verdicts; `shipped`: worker/merge_classifier.json.")
+    version: int | None
+    active: bool = Field(description="Whether model builds use this classifier now.")
+    accept_threshold: float
+    cv: dict[str, Any] = Field(description="Cross-validated figures: accuracy, fpr, tpr, folds, n, max_fpr, ...")
+    params: dict[str, Any] = Field(description="The selected tree settings.")
+    n_pairs: int = Field(description="Training pairs: the base classifier's plus the verdicts.")
+    n_verdicts: int = Field(description="Of them, researcher verdicts.")
+    study_id: int | None = None
+    job_id: int | None = None
+    created_by: int | None = None
+    created_at: datetime | None = None
+
+
+class MergeClassifierDetail(MergeClassifierOut):
+    tree: str = Field(description="The decision tree as indented text rules.")
+    depth: int
+    provenance: dict[str, Any] = Field(description="Where the training pairs came from (long lists left out).")
+
+
+class MergeClassifierList(BaseModel):
+    active_id: int | None = Field(description="The active trained classifier; null: the shipped one is in use.")
+    default: MergeClassifierOut = Field(description="The shipped classifier (active when no trained one is).")
+    items: list[MergeClassifierOut] = Field(description="The trained classifiers, newest first.")

@@ -22,7 +22,7 @@ def make_celery(settings: Settings | None = None) -> Celery:
     settings = settings or get_settings()
     settings.data_dir.mkdir(parents=True, exist_ok=True)
     # Task modules load only in worker processes (and only once they exist in this install).
-    include = ["worker.tasks"] if importlib.util.find_spec("worker.tasks") is not None else []
+    include = [name for name in ("worker.tasks", "worker.merge_tasks") if importlib.util.find_spec(name) is not None]
     app = Celery("crowdgrasp", broker=settings.celery_broker_url, backend=settings.celery_result_backend,
                  include=include)
     app.conf.update(
@@ -40,6 +40,7 @@ def make_celery(settings: Settings | None = None) -> Celery:
             "worker.tasks.evaluate": {"queue": QUEUE_BUILDS},
             "worker.tasks.register_pair": {"queue": QUEUE_REGISTRATION},
             "worker.tasks.recognize": {"queue": QUEUE_RECOGNITION},
+            "worker.merge_tasks.train_merge_classifier": {"queue": QUEUE_BUILDS},
         },
         broker_connection_retry_on_startup=True,
     )

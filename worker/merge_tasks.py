@@ -1,0 +1,199 @@
+"""Celery task and helpers for the merge classifier retrained from researcher verdicts.
+
+The backend enqueues ``worker.merge_tasks.train_merge_classifier`` by name (``POST
+/api/v1/merge-classifiers``); model builds call :func:`load_active_classifier` for the classifier
+to decide merges with. Trained classifiers are JSON files (``MergeClassifier.to_dict``) in the blob
+store, one ``merge_classifiers`` row each; at most one is active.
+
+Self-contained (it shares no helpers with ``worker.tasks``), so the two task modules can change
+independently; the job-row handling follows the same rules: running → succeeded in one transaction
+with the results, a transient fault retries the task, any other failure is recorded on the job.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import time
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+from celery import Task
+from sqlalchemy.exc import OperationalError
+from sqlalchemy.orm import Session
+
+from backend.core.blobstore import BlobStore
+from backend.core.celery_app import get_celery
+from backend.core.config import Settings, get_settings
+from backend.core.db import session_scope, utcnow
+from backend.models import Job, JobStatus, MergeClassifierRow
+from backend.services import merges
+from backend.services.errors import ServiceError
+from worker.perception.classifier import MergeClassifier, load_default, retrain
+
+log = logging.getLogger(__name__)
+app = get_celery()
+
+DEFAULT_MAX_FPR = 0.03
+# Transient faults worth a retry: the database or the blob volume briefly unavailable.
+TRANSIENT = (OperationalError, ConnectionError, TimeoutError)
+PROGRESS_EVERY_S = 0.5
+
+Progress = Callable[..., None]
+
+
+def jsonable(value: Any) -> Any:
+    """Plain JSON values: NumPy scalars and arrays become Python ones."""
+    if isinstance(value, dict):
+        return {str(k): jsonable(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [jsonable(v) for v in value]
+    if isinstance(value, np.ndarray):
+        return jsonable(value.tolist())
+    if isinstance(value, np.generic):
+        return value.item()
+    return value
+
+
+class JobProgressWriter:
+    """Writes a job's progress and message (at most every PROGRESS_EVERY_S unless forced) in its own
+    short transaction, and mirrors it into the Celery task state."""
+
+    def __init__(self, task: Task | None, job_id: int, url: str) -> None:
+        self.task, self.job_id, self.url = task, job_id, url
+        self._last = 0.0
+
+    def __call__(self, fraction: float, message: str, force: bool = False) -> None:
+        now = time.monotonic()
+        if not force and now - self._last < PROGRESS_EVERY_S:
+            return
+        self._last = now
+        fraction = float(min(max(fraction, 0.0), 1.0))
+        with session_scope(self.url) as db:
+            job = db.get(Job, self.job_id)
+            if job is not None and job.status == JobStatus.running:
+                job.progress, job.message = fraction, message
+        if self.task is not None and self.task.request.id:
+            self.task.update_state(state="PROGRESS", meta={"job_id": self.job_id, "progress": fraction,
+                                                           "message": message})
+
+
+def _start(job_id: int, url: str) -> dict[str, Any]:
+    with session_scope(url) as db:
+        job = db.get(Job, job_id)
+        if job is None:
+            raise LookupError(f"job {job_id} does not exist")
+        job.status, job.started_at, job.progress, job.error = JobStatus.running, utcnow(), 0.0, None
+        return dict(job.params or {})
+
+
+def _fail(job_id: int, url: str, error: str) -> None:
+    with session_scope(url) as db:
+        job = db.get(Job, job_id)
+        if job is not None:
+            job.status, job.error, job.finished_at = JobStatus.failed, error, utcnow()
+            job.message = f"failed: {error}"
+
+
+def load_active_classifier(db: Session, blobs: BlobStore) -> tuple[MergeClassifier, int | None]:
+    """The researcher-activated merge classifier and its row id, or ``(load_default(), None)`` when
+    none is active. An active classifier whose file is missing or invalid is logged and the shipped
+    one used instead (with id None, so candidates recorded with it say so truthfully)."""
+    row = merges.active_classifier_row(db)
+    if row is None:
+        return load_default(), None
+    try:
+        return merges.load_classifier(blobs, row), row.id
+    except ServiceError as exc:
+        log.error("the active merge classifier is unusable, using the shipped one: %s", exc.detail)
+        return load_default(), None
+
+
+def _original_pairs(base: MergeClassifier) -> MergeClassifier:
+    """``base`` with its training set cut back to the pairs it did not get from verdicts here, so
+    that retraining from the current verdicts counts each verdict once (and a changed or withdrawn
+    verdict really changes or leaves the training set)."""
+    keep = base.provenance.get("base_pairs")
+    ts = base.training_set or {}
+    if keep is None or not ts.get("x"):
+        return base
+    keep = int(keep)
+    trimmed = MergeClassifier.from_dict(base.to_dict())
+    trimmed.training_set = {**ts, "x": ts["x"][:keep], "y": ts["y"][:keep]}
+    return trimmed
+
+
+def run_training(job_id: int, params: dict[str, Any], settings: Settings, progress: Progress) -> dict[str, Any]:
+    """Retrain the merge classifier for a running job and store it; activate it when asked and its
+    cross-validated false-positive rate is within ``max_fpr``. ``params``: ``study_id`` (None: every
+    verdict), ``max_fpr`` (default 0.03), ``activate`` (default true)."""
+    url = settings.sqlalchemy_url
+    blobs = BlobStore(settings.blob_root)
+    study_id = params.get("study_id")
+    max_fpr = float(params.get("max_fpr", DEFAULT_MAX_FPR))
+    want_active = bool(params.get("activate", True))
+    with session_scope(url) as db:
+        ids, x, y = merges.training_rows(db, study_id)
+        base, base_id = load_active_classifier(db, blobs)
+    if not ids:
+        scope = f" in study {study_id}" if study_id is not None else ""
+        raise ValueError(f"no judged merge candidates{scope} to train on")
+    base = _original_pairs(base)
+    base_pairs = len((base.training_set or {}).get("y", []))
+    progress(0.1, f"retraining on {base_pairs} base pairs and {len(ids)} verdicts", force=True)
+    model = retrain(base, x, y, max_fpr=max_fpr)
+    model.provenance = jsonable({
+        **model.provenance, "source": "researcher verdicts", "job_id": job_id, "study_id": study_id,
+        "base_classifier_id": base_id, "base_source": base.provenance.get("base_source", base.provenance.get("source")),
+        "base_pairs": base_pairs, "verdicts": len(ids), "verdict_candidate_ids": ids})
+    cv = jsonable(model.cv)
+    allowed = float(cv["fpr"]) <= max_fpr
+    activated = want_active and allowed
+    if activated:
+        reason = None
+    elif not want_active:
+        reason = "not asked to activate (activate=false); activate it with POST /merge-classifiers/{id}/activate"
+    else:
+        reason = (f"its cross-validated false-positive rate {cv['fpr']:.3f} is above max_fpr {max_fpr:.3f}; "
+                  "the active classifier is unchanged")
+    progress(0.9, "storing the classifier", force=True)
+    digest = blobs.put(json.dumps(jsonable(model.to_dict())).encode())
+    with session_scope(url) as db:
+        row = MergeClassifierRow(blob_sha256=digest, version=merges.next_version(db),
+                                 accept_threshold=float(model.accept_threshold), cv=cv,
+                                 params=jsonable(model.params), n_pairs=int(cv["n"]), n_verdicts=len(ids),
+                                 study_id=study_id, active=False, job_id=job_id)
+        job = db.get(Job, job_id)
+        row.created_by = job.created_by
+        db.add(row)
+        db.flush()
+        if activated:
+            merges.activate(db, row)
+        result = {"classifier_id": row.id, "version": row.version, "accuracy": cv["accuracy"], "fpr": cv["fpr"],
+                  "tpr": cv["tpr"], "cv": cv, "n_pairs": row.n_pairs, "n_verdicts": len(ids), "max_fpr": max_fpr,
+                  "activated": activated, "not_activated_because": reason, "base_classifier_id": base_id,
+                  "depth": model.depth}
+        job.status, job.progress, job.finished_at, job.result = JobStatus.succeeded, 1.0, utcnow(), result
+        job.message = (f"classifier v{row.version}: cv accuracy {cv['accuracy']:.3f}, fpr {cv['fpr']:.3f} on "
+                       f"{row.n_pairs} pairs ({len(ids)} verdicts); " + ("activated" if activated else "not activated"))
+    progress(1.0, job.message, force=True)
+    log.info("merge training job %d: %s", job_id, job.message)
+    return {"job_id": job_id, "status": "succeeded", **result}
+
+
+@app.task(bind=True, name="worker.merge_tasks.train_merge_classifier", acks_late=True, autoretry_for=TRANSIENT,
+          retry_backoff=True, retry_backoff_max=60, max_retries=3)
+def train_merge_classifier(self: Task, job_id: int) -> dict[str, Any]:
+    """Retrain the merge classifier from the judged candidates in the job's scope (see :func:`run_training`)."""
+    settings = get_settings()
+    url = settings.sqlalchemy_url
+    try:
+        params = _start(job_id, url)
+        return run_training(job_id, params, settings, JobProgressWriter(self, job_id, url))
+    except TRANSIENT:
+        raise  # Celery retries the task
+    except Exception as exc:  # noqa: BLE001 - recorded on the job, which is what the user sees
+        log.exception("merge training job %d failed", job_id)
+        _fail(job_id, url, f"{type(exc).__name__}: {exc}")
+        return {"job_id": job_id, "status": "failed", "error": str(exc)}
