@@ -110,18 +110,28 @@ def load_active_classifier(db: Session, blobs: BlobStore) -> tuple[MergeClassifi
         return load_default(), None
 
 
-def _original_pairs(base: MergeClassifier) -> MergeClassifier:
-    """``base`` with its training set cut back to the pairs it did not get from verdicts here, so
-    that retraining from the current verdicts counts each verdict once (and a changed or withdrawn
-    verdict really changes or leaves the training set)."""
-    keep = base.provenance.get("base_pairs")
+def _carried_pairs(base: MergeClassifier, scope_ids: set[int]) -> tuple[MergeClassifier, int, list[int]]:
+    """``base`` with the training rows it got from verdicts on candidates now in scope removed: the
+    current verdicts replace them, so each verdict counts once and a changed or withdrawn verdict
+    really changes the training set. Rows from verdicts outside the scope are carried over.
+
+    Returns the trimmed classifier, how many of its rows are original (not verdicts, e.g. the
+    shipped tuning pairs) and the candidate ids of the carried verdict rows, in row order."""
     ts = base.training_set or {}
-    if keep is None or not ts.get("x"):
-        return base
-    keep = int(keep)
+    x, y = list(ts.get("x", [])), list(ts.get("y", []))
+    original = min(int(base.provenance.get("base_pairs", len(y))), len(y))
+    verdict_ids = [int(c) for c in base.provenance.get("verdict_candidate_ids", [])]
+    if len(verdict_ids) != len(y) - original:  # provenance we cannot line up: keep every row
+        log.warning("merge classifier provenance lists %d verdicts for %d verdict rows; keeping all rows",
+                    len(verdict_ids), len(y) - original)
+        return base, len(y), []
+    keep = list(range(original)) + [original + k for k, c in enumerate(verdict_ids) if c not in scope_ids]
+    carried = [c for c in verdict_ids if c not in scope_ids]
+    if len(keep) == len(y):
+        return base, original, carried
     trimmed = MergeClassifier.from_dict(base.to_dict())
-    trimmed.training_set = {**ts, "x": ts["x"][:keep], "y": ts["y"][:keep]}
-    return trimmed
+    trimmed.training_set = {**ts, "x": [x[i] for i in keep], "y": [y[i] for i in keep]}
+    return trimmed, original, carried
 
 
 def run_training(job_id: int, params: dict[str, Any], settings: Settings, progress: Progress) -> dict[str, Any]:
@@ -135,18 +145,20 @@ def run_training(job_id: int, params: dict[str, Any], settings: Settings, progre
     want_active = bool(params.get("activate", True))
     with session_scope(url) as db:
         ids, x, y = merges.training_rows(db, study_id)
+        scope_ids = merges.candidate_ids(db, study_id)
         base, base_id = load_active_classifier(db, blobs)
     if not ids:
         scope = f" in study {study_id}" if study_id is not None else ""
         raise ValueError(f"no judged merge candidates{scope} to train on")
-    base = _original_pairs(base)
-    base_pairs = len((base.training_set or {}).get("y", []))
-    progress(0.1, f"retraining on {base_pairs} base pairs and {len(ids)} verdicts", force=True)
+    base, original, carried = _carried_pairs(base, scope_ids)
+    progress(0.1, f"retraining on {original} base pairs, {len(carried)} earlier verdicts and {len(ids)} verdicts",
+             force=True)
     model = retrain(base, x, y, max_fpr=max_fpr)
     model.provenance = jsonable({
         **model.provenance, "source": "researcher verdicts", "job_id": job_id, "study_id": study_id,
         "base_classifier_id": base_id, "base_source": base.provenance.get("base_source", base.provenance.get("source")),
-        "base_pairs": base_pairs, "verdicts": len(ids), "verdict_candidate_ids": ids})
+        "base_pairs": original, "verdicts": len(carried) + len(ids), "carried_verdicts": len(carried),
+        "verdict_candidate_ids": carried + ids})
     cv = jsonable(model.cv)
     allowed = float(cv["fpr"]) <= max_fpr
     activated = want_active and allowed
@@ -162,7 +174,8 @@ def run_training(job_id: int, params: dict[str, Any], settings: Settings, progre
     with session_scope(url) as db:
         row = MergeClassifierRow(blob_sha256=digest, version=merges.next_version(db),
                                  accept_threshold=float(model.accept_threshold), cv=cv,
-                                 params=jsonable(model.params), n_pairs=int(cv["n"]), n_verdicts=len(ids),
+                                 params=jsonable(model.params), n_pairs=int(cv["n"]),
+                                 n_verdicts=len(carried) + len(ids),
                                  study_id=study_id, active=False, job_id=job_id)
         job = db.get(Job, job_id)
         row.created_by = job.created_by
@@ -171,12 +184,13 @@ def run_training(job_id: int, params: dict[str, Any], settings: Settings, progre
         if activated:
             merges.activate(db, row)
         result = {"classifier_id": row.id, "version": row.version, "accuracy": cv["accuracy"], "fpr": cv["fpr"],
-                  "tpr": cv["tpr"], "cv": cv, "n_pairs": row.n_pairs, "n_verdicts": len(ids), "max_fpr": max_fpr,
+                  "tpr": cv["tpr"], "cv": cv, "n_pairs": row.n_pairs, "n_verdicts": row.n_verdicts,
+                  "new_verdicts": len(ids), "carried_verdicts": len(carried), "max_fpr": max_fpr,
                   "activated": activated, "not_activated_because": reason, "base_classifier_id": base_id,
                   "depth": model.depth}
         job.status, job.progress, job.finished_at, job.result = JobStatus.succeeded, 1.0, utcnow(), result
         job.message = (f"classifier v{row.version}: cv accuracy {cv['accuracy']:.3f}, fpr {cv['fpr']:.3f} on "
-                       f"{row.n_pairs} pairs ({len(ids)} verdicts); " + ("activated" if activated else "not activated"))
+                       f"{row.n_pairs} pairs ({row.n_verdicts} verdicts); " + ("activated" if activated else "not activated"))
     progress(1.0, job.message, force=True)
     log.info("merge training job %d: %s", job_id, job.message)
     return {"job_id": job_id, "status": "succeeded", **result}

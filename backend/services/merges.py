@@ -197,6 +197,12 @@ def judged_count(db: Session, study_id: int | None = None) -> int:
     return db.scalar(select(func.count()).select_from(query.subquery())) or 0
 
 
+def candidate_ids(db: Session, study_id: int | None = None) -> set[int]:
+    """The ids of every candidate in scope (one study, or all), judged or not."""
+    query = candidate_query(study_id=study_id).with_only_columns(MergeCandidate.id)
+    return set(db.scalars(query))
+
+
 def training_rows(db: Session, study_id: int | None = None) -> tuple[list[int], list[list[float]], list[int]]:
     """Every judged candidate in scope as (candidate ids, metric rows in METRIC_NAMES order with NaN
     where a metric is missing, labels 1 = merge / 0 = reject), oldest first."""

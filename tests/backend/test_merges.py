@@ -297,13 +297,17 @@ def test_train_and_activate_merge_classifiers(api: Api, world: tuple[World, str,
 
     # retraining from the active one counts each verdict once (a changed verdict replaces the old one)
     assert api.put(f"/merges/{ids[0]}/verdict", w.researcher, json={"merge": True}).status_code == 200
+    elsewhere = _judge_training_pairs(api, w, grasps, 2, None)  # two verdicts outside the study
     second = _train_in_process(api, {"study_id": None, "max_fpr": 0.03, "activate": False}, w.researcher)["result"]
-    assert second["n_pairs"] == result["n_pairs"] and second["base_classifier_id"] == row_id
+    assert second["n_pairs"] == result["n_pairs"] + 2 and second["base_classifier_id"] == row_id
+    assert second["n_verdicts"] == second["new_verdicts"] == 14 and second["carried_verdicts"] == 0
     assert not second["activated"] and "activate=false" in second["not_activated_because"]
     with api.session() as db:
         assert merges.active_classifier_row(db).id == row_id
+    assert api.post(f"/merge-classifiers/{second['classifier_id']}/activate", w.researcher).json()["active"]
 
-    # over its false-positive bound: stored, not activated, and manual activation needs force
+    # over its false-positive bound: stored, not activated, and manual activation needs force;
+    # trained on the study's verdicts from a base that also learnt two others, it carries those over
     real_retrain = merge_tasks.retrain
 
     def loose(*args: object, **kwargs: object):  # noqa: ANN202
@@ -314,6 +318,10 @@ def test_train_and_activate_merge_classifiers(api: Api, world: tuple[World, str,
     monkeypatch.setattr(merge_tasks, "retrain", loose)
     third = _train_in_process(api, {"study_id": study, "max_fpr": 0.05, "activate": True}, w.researcher)["result"]
     assert not third["activated"] and "above max_fpr 0.050" in third["not_activated_because"] and third["version"] == 3
+    assert third["carried_verdicts"] == 2 and third["new_verdicts"] == 12 and third["n_pairs"] == second["n_pairs"]
+    with api.session() as db:
+        third_model = merges.load_classifier(BlobStore(api.settings.blob_root), db.get(MergeClassifierRow, third["classifier_id"]))
+    assert third_model.provenance["verdict_candidate_ids"] == elsewhere + ids
     refused = api.post(f"/merge-classifiers/{third['classifier_id']}/activate", w.researcher)
     assert refused.status_code == 409 and "force=true" in refused.json()["detail"]
     forced = api.post(f"/merge-classifiers/{third['classifier_id']}/activate?force=true", w.researcher)
