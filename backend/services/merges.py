@@ -86,9 +86,22 @@ def _views(views: Sequence[dict[str, Any]]) -> tuple[list[str], list[list[list[f
     return (ids, transforms) if ids else None
 
 
-@lru_cache(maxsize=1)
-def _default_document() -> dict[str, Any]:
+@lru_cache(maxsize=2)
+def _read_default(_stamp: tuple[int, int]) -> dict[str, Any]:
     return json.loads(DEFAULT_CLASSIFIER_PATH.read_text())
+
+
+def _default_document() -> dict[str, Any]:
+    """The shipped classifier's JSON, read again whenever the file changes (it is retrained in place
+    by ``python -m worker.training``). 503 when it cannot be read: the install is broken."""
+    try:
+        stat = DEFAULT_CLASSIFIER_PATH.stat()
+        document = _read_default((stat.st_mtime_ns, stat.st_size))
+        float(document["accept_threshold"])
+        return document
+    except (OSError, ValueError, KeyError, TypeError) as exc:
+        log.error("the shipped merge classifier %s is unreadable: %s", DEFAULT_CLASSIFIER_PATH, exc)
+        raise ServiceError(503, "the shipped merge classifier file is unreadable on this server") from exc
 
 
 def default_accept_threshold() -> float:

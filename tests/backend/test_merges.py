@@ -27,6 +27,8 @@ CLOUDS = REALDATA / "mosd_dev" / "clouds"
 VIEWS = ("cookie_tin_00.pcd", "cookie_tin_01.pcd", "cookie_tin_02.pcd", "pringles_can_00.pcd")
 DEFAULT = load_default()
 EYE = np.eye(4).tolist()
+NEAR = DEFAULT.accept_threshold - 0.02  # a P(success) the classifier was unsure about
+FAR = min(1.0, DEFAULT.accept_threshold + 0.37)
 
 
 def _rot_z(degrees: float, shift: tuple[float, float, float] = (0.0, 0.0, 0.0)) -> list[list[float]]:
@@ -99,8 +101,8 @@ def test_record_list_filter_and_order_candidates(api: Api, world: tuple[World, s
     decisions = [
         _decision("cookie_tin", [(g[0], EYE)], [(g[1], EYE)], real["metrics"], real["p_success"],
                   real["transformation"]),
-        _decision("cookie_tin", [(g[0], EYE), (g[1], _rot_z(30))], [(g[2], EYE)], near, 0.58),  # nearest to 0.6
-        _decision("cookie_tin", [(g[1], EYE)], [(g[2], EYE)], {**near, "c_err": float("nan")}, 0.97),
+        _decision("cookie_tin", [(g[0], EYE), (g[1], _rot_z(30))], [(g[2], EYE)], near, NEAR),  # nearest the threshold
+        _decision("cookie_tin", [(g[1], EYE)], [(g[2], EYE)], {**near, "c_err": float("nan")}, FAR),
         _decision("pringles_can", [(g[3], EYE)], [(g[0], EYE)], near, float("nan")),  # undecided: last
         _decision("mug", [("mug_00.pcd", EYE)], [("mug_01.pcd", EYE)], near, 0.6),  # a dataset-folder build
         {"label": "cookie_tin", "base_views": [{"view_id": "1", "transform": [[1, 0], [0, 1]]}],
@@ -114,10 +116,10 @@ def test_record_list_filter_and_order_candidates(api: Api, world: tuple[World, s
     assert page["total"] == 5 and page["limit"] == 50 and page["offset"] == 0
     ids = [c["id"] for c in page["items"]]
     first = page["items"][0]
-    assert first["p_success"] == pytest.approx(0.58) and first["accept_threshold"] == pytest.approx(DEFAULT.accept_threshold)
+    assert first["p_success"] == pytest.approx(NEAR) and first["accept_threshold"] == pytest.approx(DEFAULT.accept_threshold)
     margins = [abs(c["p_success"] - c["accept_threshold"]) for c in page["items"] if c["p_success"] is not None]
     assert margins == sorted(margins) and page["items"][-1]["p_success"] is None
-    colourless = next(c for c in page["items"] if c["p_success"] == pytest.approx(0.97))
+    colourless = next(c for c in page["items"] if c["p_success"] == pytest.approx(FAR))
     assert colourless["metrics"]["c_err"] is None and set(colourless["metrics"]) == set(merges.METRIC_NAMES)
     assert colourless["accepted"] and colourless["verdict"] is None and colourless["classifier_id"] is None
     with_real = next(c for c in page["items"] if c["label"] == "cookie_tin" and c["base_view_ids"] == [str(g[0])]
