@@ -7,8 +7,12 @@ registration (``candidate_merge``) or from the shipped classifier's training pai
 
 from __future__ import annotations
 
+import os
+import subprocess
+import sys
 import time
 from collections.abc import Iterator
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -18,8 +22,7 @@ from backend.models import Grasp, Job, JobKind, MergeCandidate, MergeClassifierR
 from backend.services import merges
 from tests.backend.conftest import Api, World, register
 from tests.backend.test_grasps import live_world, metadata, upload
-from tests.backend.test_perception_jobs import worker_api  # noqa: F401 - the real Celery worker fixture
-from tests.conftest import REALDATA
+from tests.conftest import REALDATA, REDIS_URL
 from worker.perception.classifier import load_default
 from worker.perception.io import read_cloud
 
@@ -360,6 +363,29 @@ def test_train_and_activate_merge_classifiers(api: Api, world: tuple[World, str,
 
 
 # --- end to end: a real Celery worker on Redis and PostgreSQL ----------------------------------------
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+@pytest.fixture
+def worker_api(api: Api, database_url: str) -> Iterator[Api]:
+    """A real Celery worker process on Redis and the test database (as in test_perception_jobs)."""
+    api.settings.broker_url = REDIS_URL
+    api.settings.result_backend = REDIS_URL
+    env = {**os.environ, "CROWDGRASP_DATA_DIR": str(api.settings.data_dir), "CROWDGRASP_DATABASE_URL": database_url,
+           "CROWDGRASP_BROKER_URL": REDIS_URL, "CROWDGRASP_RESULT_BACKEND": REDIS_URL}
+    worker = subprocess.Popen([sys.executable, "-m", "crowdgrasp.cli", "worker", "--concurrency", "1",
+                               "--loglevel", "WARNING"], cwd=ROOT, env=env, stdout=subprocess.DEVNULL,
+                              stderr=subprocess.PIPE)
+    try:
+        deadline = time.time() + 60
+        while api.get("/health?workers=true").json().get("workers") != "ok":
+            assert time.time() < deadline and worker.poll() is None, worker.stderr.read().decode()[-3000:]
+        yield api
+    finally:
+        worker.terminate()
+        worker.wait(timeout=30)
+
 
 def _wait(api: Api, token: str, job_id: int, limit_s: float = 120) -> dict:
     deadline = time.time() + limit_s
