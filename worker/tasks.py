@@ -22,7 +22,7 @@ from sqlalchemy import select
 from sqlalchemy.exc import OperationalError
 
 from backend.core.blobstore import BlobStore
-from backend.core.celery_app import get_celery
+from backend.core.celery_app import QUEUE_BUILDS, QUEUE_REGISTRATION, get_celery
 from backend.core.config import Settings, get_settings
 from backend.core.db import session_scope, utcnow
 from backend.models import CanonicalObject, Grasp, Job, JobStatus, ObjectModelRow
@@ -157,19 +157,12 @@ def collect_views(db, blobs: BlobStore, params: dict[str, Any], exclude_view_ids
 
 
 # --- model builds ---------------------------------------------------------------------------------
-
-@app.task(bind=True, name="worker.tasks.build_models", acks_late=True, autoretry_for=TRANSIENT,
-          retry_backoff=True, retry_backoff_max=60, max_retries=3)
-def build_models(self: Task, job_id: int) -> dict[str, Any]:
-    """Build object models from the grasp records in the job's scope (Algorithm 1).
-
-    ``params``: ``study_id`` (None: every grasp), ``object_ids``, ``mode`` ``incremental`` (new views
-    merge into the active models, the paper's way) or ``full`` (rebuild from all views).
-    """
-    settings = get_settings()
-    return _run_job(job_id, settings, lambda params: run_build(
-        job_id, params, settings, JobProgress(self, job_id, settings.sqlalchemy_url)))
-
+#
+# A build runs in three stages: ``build_models`` plans it (which views and existing models each
+# object label gets), one ``build_label`` task per label runs Algorithm 1 for that label, spread over
+# every worker as a chord, and ``finish_build`` stores all the labels' models in one transaction.
+# Labels are independent graphs, so this is where the pairwise registrations parallelise; a label's
+# own pair tests stay in one task because each merge decides which pairs are tested next.
 
 def _run_job(job_id: int, settings: Settings, work: Callable[[dict[str, Any]], dict[str, Any]]) -> dict[str, Any]:
     """Mark the job running and do its work; a transient fault propagates (Celery retries the task),
@@ -191,66 +184,329 @@ def _active_models(db, study_id: int | None):  # noqa: ANN001, ANN202
     return list(db.scalars(query))
 
 
-def run_build(job_id: int, params: dict[str, Any], settings: Settings, progress: JobProgress,
-              dataset_views: CollectedViews | None = None) -> dict[str, Any]:
-    """Build models for a running job and store them (the task and ``crowdgrasp models build``).
+@dataclass
+class LabelWork:
+    """One label's share of a build: the grasp views to add and the active models they may merge into."""
 
-    The views come from the grasp records in scope, or, for a dataset folder, from ``dataset_views``
-    (which then replace the global models).
+    label: str
+    view_ids: list[int]
+    existing_model_ids: list[int]
+
+    @property
+    def pairs(self) -> int:
+        n = len(self.view_ids) + len(self.existing_model_ids)
+        return max(1, n * (n - 1) // 2)
+
+    def to_json(self) -> dict[str, Any]:
+        return {"label": self.label, "view_ids": self.view_ids, "existing_model_ids": self.existing_model_ids}
+
+    @classmethod
+    def from_json(cls, doc: dict[str, Any]) -> "LabelWork":
+        return cls(str(doc["label"]), [int(v) for v in doc["view_ids"]], [int(m) for m in doc["existing_model_ids"]])
+
+
+@dataclass
+class BuildPlan:
+    labels: list[LabelWork]
+    skipped: list[tuple[str, str]]
+    incremental: bool
+
+    @property
+    def pairs(self) -> int:
+        return sum(w.pairs for w in self.labels)
+
+
+def plan_build(params: dict[str, Any], settings: Settings) -> BuildPlan:
+    """Which grasp views and active models each label's Algorithm 1 run takes (no clouds are read here)."""
+    study_id = params.get("study_id")
+    incremental = params.get("mode", "incremental") == "incremental"
+    with session_scope(settings.sqlalchemy_url) as db:
+        objects = dict(db.execute(select(CanonicalObject.id, CanonicalObject.name)).all())
+        old_rows = _active_models(db, study_id) if incremental else []
+        already = {str(v["view_id"]) for r in old_rows for v in r.views}
+        query = select(Grasp.id, Grasp.object_id, Grasp.raw_label).where(Grasp.success.is_(True)).order_by(Grasp.id)
+        if study_id is not None:
+            query = query.where(Grasp.study_id == study_id)
+        if params.get("object_ids"):
+            query = query.where(Grasp.object_id.in_(params["object_ids"]))
+        views: dict[str, list[int]] = {}
+        skipped: list[tuple[str, str]] = []
+        for grasp_id, object_id, raw_label in db.execute(query):
+            label = objects.get(object_id) if object_id is not None else None
+            label = label or (raw_label or "").strip() or None
+            if label is None:
+                skipped.append((str(grasp_id), "no label yet"))
+                continue
+            views.setdefault(label, [])
+            if str(grasp_id) not in already:
+                views[label].append(int(grasp_id))
+        existing: dict[str, list[int]] = {}
+        for row in old_rows:
+            if row.label in views:
+                existing.setdefault(row.label, []).append(row.id)
+    # a label with nothing new keeps its models as they are
+    labels = [LabelWork(label, ids, existing.get(label, [])) for label, ids in sorted(views.items()) if ids]
+    return BuildPlan(labels, skipped, incremental)
+
+
+def _view_items(db, blobs: BlobStore, grasp_ids: list[int], label: str) -> tuple[list[Any], list[tuple[str, str]]]:  # noqa: ANN001
+    from worker.perception.builder import ViewItem
+    from worker.perception.errors import CloudError
+    from worker.perception.grasps import Grasp as ModelGrasp
+    from worker.perception.io import read_cloud
+
+    items, skipped = [], []
+    for row in db.scalars(select(Grasp).where(Grasp.id.in_(grasp_ids)).order_by(Grasp.id)):
+        view_id = str(row.id)
+        try:
+            cloud = read_cloud(blobs.get(row.cloud_sha256), name=f"grasp-{row.id}.{row.cloud_format}")
+        except (FileNotFoundError, CloudError, ValueError) as exc:
+            skipped.append((view_id, f"cloud unreadable: {exc}"))
+            continue
+        pose = pose_of(row)
+        grasps = (ModelGrasp(pose, 1, 1, grasp_id=view_id, source_view=view_id),) if pose is not None else ()
+        items.append(ViewItem(cloud, label, grasps, view_id))
+    return items, skipped
+
+
+def build_label_models(work: LabelWork, settings: Settings, progress: Callable[[int], None] | None = None,
+                       items: list[Any] | None = None) -> dict[str, Any]:
+    """Algorithm 1 for one label; the models go to the blob store, their rows are written by ``finish_build``.
+
+    ``items`` (a dataset folder's views) replace the grasp views of ``work``. ``progress`` is called with
+    the running count of pair tests.
     """
     from worker.perception.builder import build_models as build
     from worker.perception.store import model_from_bytes, model_to_bytes, model_to_dict
 
-    url = settings.sqlalchemy_url
     blobs = BlobStore(settings.blob_root)
+    skipped: list[tuple[str, str]] = []
+    with session_scope(settings.sqlalchemy_url) as db:
+        if items is None:
+            items, skipped = _view_items(db, blobs, work.view_ids, work.label)
+        rows = [db.get(ObjectModelRow, model_id) for model_id in work.existing_model_ids]
+        existing = []
+        for row in rows:
+            if row is None:
+                continue
+            model = model_from_bytes(blobs.get(row.blob_sha256))
+            model.model_id = str(row.id)
+            existing.append(model)
+        classifier = None  # the builder's default
+    report = build(items, classifier, existing=existing, progress=progress, keep_decisions=True)
+    models = []
+    for model in report.models:
+        meta = model_to_dict(model)
+        models.append({"blob_sha256": blobs.put(model_to_bytes(model)), "points": len(model.cloud),
+                       "views": meta["views"], "grasps": meta["grasps"]})
+    return jsonable({"label": work.label, "models": models, "new_views": len(items), "pairs_tested": report.pairs_tested,
+                     "merges": report.merges, "seconds": report.seconds, "replaces": work.existing_model_ids,
+                     "skipped": [{"view": v, "reason": r} for v, r in skipped + list(report.skipped)],
+                     "decisions": report.decisions})
+
+
+def finish_build(job_id: int, params: dict[str, Any], settings: Settings, results: list[dict[str, Any]],
+                 skipped: list[dict[str, str]], progress: JobProgress | None = None) -> dict[str, Any]:
+    """Store every label's models and retire the ones they replace, in one transaction.
+
+    A label whose build failed keeps its old models; its views are reported as skipped, with why.
+    """
+    url = settings.sqlalchemy_url
     study_id = params.get("study_id")
-    incremental = params.get("mode", "incremental") == "incremental" and dataset_views is None
+    incremental = params.get("mode", "incremental") == "incremental" and not params.get("dataset")
+    skipped = list(skipped)
+    built = [r for r in results if "error" not in r]
+    for failed in (r for r in results if "error" in r):
+        skipped.append({"view": f"label {failed['label']}", "reason": f"model build failed: {failed['error']}"})
+    for r in built:
+        skipped.extend(r["skipped"])
+    built_labels = {r["label"] for r in built}
+    if results and not built:  # nothing could be built: the job failed, and every old model stays
+        error = "; ".join(f"{r['label']}: {r['error']}" for r in results)
+        _fail(job_id, url, f"every label failed: {error}")
+        return {"job_id": job_id, "status": "failed", "error": error}
     with session_scope(url) as db:
-        old_rows = _active_models(db, study_id) if incremental else []
-        existing = [model_from_bytes(blobs.get(r.blob_sha256)) for r in old_rows]
-        already = {v["view_id"] for r in old_rows for v in r.views}
-        views = dataset_views or collect_views(db, blobs, params, exclude_view_ids=already)
-    if params.get("object_ids"):
-        existing = [m for m in existing if m.label in views.labels]
-    by_label: dict[str, int] = {}
-    for item in views.items:
-        by_label[item.label] = by_label.get(item.label, 0) + 1
-    for m in existing:
-        by_label[m.label] = by_label.get(m.label, 0) + 1
-    pair_budget = max(1, sum(n * (n - 1) // 2 for n in by_label.values()))
-    progress(0.02, f"building models from {len(views.items)} new views of {len(views.labels)} objects", force=True)
-    report = build(views.items, existing=existing,
-                   progress=lambda done: progress(0.05 + 0.9 * min(done / pair_budget, 1.0),
-                                                  f"{done} pairwise registrations tested"))
-    skipped = views.skipped + list(report.skipped)
-    progress(0.97, "storing the models", force=True)
-    with session_scope(url) as db:
+        job = db.get(Job, job_id)
+        if job is None:
+            raise LookupError(f"job {job_id} does not exist")
+        if job.status == JobStatus.succeeded:  # a redelivered finish: already stored
+            return {"job_id": job_id, "status": "succeeded", **(job.result or {})}
         objects_by_name = {o.name: o.id for o in db.scalars(select(CanonicalObject))}
-        built_labels = {m.label for m in report.models}
-        # One transaction: the new models appear and the ones they replace retire together.
+        failed_labels = {r["label"] for r in results if "error" in r}
+        # The new models appear and the ones they replace retire together.
         for row in _active_models(db, study_id):
-            if not incremental or row.label in built_labels:
+            whole_scope = not incremental and not params.get("object_ids")
+            if row.label in built_labels or (whole_scope and row.label not in failed_labels):
                 row.active = False
         ids = []
-        for model in report.models:
-            meta = model_to_dict(model)
-            row = ObjectModelRow(job_id=job_id, study_id=study_id, label=model.label,
-                                 object_id=objects_by_name.get(model.label), blob_sha256=blobs.put(model_to_bytes(model)),
-                                 points=len(model.cloud), views=jsonable(meta["views"]), grasps=jsonable(meta["grasps"]),
-                                 active=True)
-            db.add(row)
-            db.flush()
-            ids.append(row.id)
-        result = jsonable({"models": len(report.models), "model_ids": ids, "objects": len(built_labels),
-                  "new_views": len(views.items), "pairs_tested": report.pairs_tested, "merges": report.merges,
-                  "seconds": report.seconds, "skipped": [{"view": v, "reason": r} for v, r in skipped]})
-        job = db.get(Job, job_id)
+        for r in built:
+            for model in r["models"]:
+                row = ObjectModelRow(job_id=job_id, study_id=study_id, label=r["label"],
+                                     object_id=objects_by_name.get(r["label"]), blob_sha256=model["blob_sha256"],
+                                     points=model["points"], views=model["views"], grasps=model["grasps"], active=True)
+                db.add(row)
+                db.flush()
+                ids.append(row.id)
+        result = jsonable({"models": len(ids), "model_ids": ids, "objects": len(built_labels),
+                           "new_views": sum(r["new_views"] for r in built),
+                           "pairs_tested": sum(r["pairs_tested"] for r in built),
+                           "merges": sum(r["merges"] for r in built),
+                           "seconds": sum(r["seconds"] for r in built), "skipped": skipped})
         job.status, job.progress, job.finished_at, job.result = JobStatus.succeeded, 1.0, utcnow(), result
-        job.message = (f"built {len(report.models)} models of {len(built_labels)} objects"
-                       + (f"; skipped {len(skipped)} views" if skipped else ""))
-    progress(1.0, job.message, force=True)
-    log.info("model build job %d: %s", job_id, result)
+        failures = len(results) - len(built)
+        job.message = (f"built {len(ids)} models of {len(built_labels)} objects"
+                       + (f"; {failures} of {len(results)} objects failed and keep their models" if failures else "")
+                       + (f"; skipped {len(skipped) - failures} views" if len(skipped) > failures else ""))
+        message = job.message
+    if progress is not None:
+        progress(1.0, message, force=True)
+    log.info("model build job %d: %s", job_id, {k: v for k, v in result.items() if k != "skipped"})
     return {"job_id": job_id, "status": "succeeded", **result}
+
+
+def run_build(job_id: int, params: dict[str, Any], settings: Settings, progress: JobProgress,
+              dataset_views: CollectedViews | None = None) -> dict[str, Any]:
+    """A whole build in this process, label after label (``crowdgrasp models build``).
+
+    The views come from the grasp records in scope, or, for a dataset folder, from ``dataset_views``
+    (which then replace the global models).
+    """
+    if dataset_views is not None:
+        by_label: dict[str, list[Any]] = {}
+        for item in dataset_views.items:
+            by_label.setdefault(item.label, []).append(item)
+        work = [(LabelWork(label, [], []), items) for label, items in sorted(by_label.items())]
+        skipped = [{"view": v, "reason": r} for v, r in dataset_views.skipped]
+        params = {**params, "mode": "full"}
+    else:
+        plan = plan_build(params, settings)
+        work = [(w, None) for w in plan.labels]
+        skipped = [{"view": v, "reason": r} for v, r in plan.skipped]
+    budget = sum(max(1, len(items) * (len(items) - 1) // 2) if items else w.pairs for w, items in work) or 1
+    views = sum(len(items) if items else len(w.view_ids) for w, items in work)
+    progress(0.02, f"building models from {views} new views of {len(work)} objects", force=True)
+    results, done_before = [], 0
+    for w, items in work:
+        def tick(done: int, base: int = done_before) -> None:
+            progress(0.05 + 0.9 * min((base + done) / budget, 1.0), f"{w.label}: {base + done} pairwise registrations tested")
+        try:
+            results.append(build_label_models(w, settings, tick, items))
+        except TRANSIENT:
+            raise
+        except Exception as exc:  # noqa: BLE001 - one label failing must not lose the others
+            log.exception("model build job %d: label %s failed", job_id, w.label)
+            results.append({"label": w.label, "error": f"{type(exc).__name__}: {exc}"})
+        done_before += max(1, len(items) * (len(items) - 1) // 2) if items else w.pairs
+    progress(0.97, "storing the models", force=True)
+    return finish_build(job_id, params, settings, results, skipped, progress)
+
+
+class SharedProgress:
+    """Progress of one label task, added to the job's shared progress (many tasks write it at once)."""
+
+    def __init__(self, task: Task, job_id: int, url: str, share: float, label: str, pairs: int) -> None:
+        self.task, self.job_id, self.url, self.share, self.label, self.pairs = task, job_id, url, share, label, pairs
+        self._reported = 0.0
+        self._last = 0.0
+
+    def __call__(self, done: int, final: bool = False) -> None:
+        now = time.monotonic()
+        if not final and now - self._last < PROGRESS_EVERY_S:
+            return
+        self._last = now
+        fraction = 1.0 if final else min(done / self.pairs, 1.0)
+        delta = self.share * fraction - self._reported
+        if delta > 0:
+            self._reported += delta
+            add_progress(self.url, self.job_id, delta, f"{self.label}: {done} pairwise registrations tested")
+        if self.task.request.id:
+            self.task.update_state(state="PROGRESS", meta={"job_id": self.job_id, "label": self.label,
+                                                           "progress": fraction})
+
+
+def add_progress(url: str, job_id: int, delta: float, message: str) -> None:
+    """Add to a job's progress atomically (label tasks of one build run on several workers at once)."""
+    from sqlalchemy import case, update
+
+    raised = Job.progress + delta
+    with session_scope(url) as db:
+        db.execute(update(Job).where(Job.id == job_id, Job.status == JobStatus.running)
+                   .values(progress=case((raised > 0.95, 0.95), else_=raised), message=message))
+
+
+@app.task(bind=True, name="worker.tasks.build_models", acks_late=True, autoretry_for=TRANSIENT,
+          retry_backoff=True, retry_backoff_max=60, max_retries=3)
+def build_models(self: Task, job_id: int) -> dict[str, Any]:
+    """Build object models from the grasp records in the job's scope (Algorithm 1), one task per label.
+
+    ``params``: ``study_id`` (None: every grasp), ``object_ids``, ``mode`` ``incremental`` (new views
+    merge into the active models, the paper's way) or ``full`` (rebuild from all views).
+    """
+    from celery import chord
+
+    settings = get_settings()
+    url = settings.sqlalchemy_url
+
+    def work(params: dict[str, Any]) -> dict[str, Any]:
+        with session_scope(url) as db:
+            job = db.get(Job, job_id)
+            launched = (job.result or {}).get("finish_task")
+        if launched:  # a redelivered plan task: the label tasks are already on their way
+            return {"job_id": job_id, "status": "running", "finish_task": launched}
+        plan = plan_build(params, settings)
+        skipped = [{"view": v, "reason": r} for v, r in plan.skipped]
+        progress = JobProgress(self, job_id, url)
+        if not plan.labels:
+            return finish_build(job_id, params, settings, [], skipped, progress)
+        views = sum(len(w.view_ids) for w in plan.labels)
+        progress(0.02, f"building models from {views} new views of {len(plan.labels)} objects "
+                       f"in {len(plan.labels)} parallel tasks", force=True)
+        header = [build_label.s(job_id, w.to_json(), 0.93 * w.pairs / plan.pairs).set(queue=QUEUE_REGISTRATION)
+                  for w in plan.labels]
+        finish = chord(header)(finish_build_task.s(job_id, params, skipped).set(queue=QUEUE_BUILDS))
+        with session_scope(url) as db:
+            db.get(Job, job_id).result = {"finish_task": finish.id, "labels": len(plan.labels)}
+        return {"job_id": job_id, "status": "running", "finish_task": finish.id}
+
+    return _run_job(job_id, settings, work)
+
+
+@app.task(bind=True, name="worker.tasks.build_label", acks_late=True, autoretry_for=TRANSIENT,
+          retry_backoff=True, retry_backoff_max=60, max_retries=3)
+def build_label(self: Task, job_id: int, work: dict[str, Any], share: float) -> dict[str, Any]:
+    """Algorithm 1 for one label of a build (a chord member: it always answers, so the chord completes)."""
+    settings = get_settings()
+    label_work = LabelWork.from_json(work)
+    progress = SharedProgress(self, job_id, settings.sqlalchemy_url, share, label_work.label, label_work.pairs)
+    try:
+        result = build_label_models(label_work, settings, progress)
+        progress(label_work.pairs, final=True)
+        return result
+    except TRANSIENT as exc:
+        if self.request.retries < (self.max_retries or 0):
+            raise
+        log.error("model build job %d: label %s failed after %d retries: %s", job_id, label_work.label,
+                  self.request.retries, exc)
+        return {"label": label_work.label, "error": f"{type(exc).__name__}: {exc}"}
+    except Exception as exc:  # noqa: BLE001 - reported on the job; the other labels still build
+        log.exception("model build job %d: label %s failed", job_id, label_work.label)
+        return {"label": label_work.label, "error": f"{type(exc).__name__}: {exc}"}
+
+
+@app.task(bind=True, name="worker.tasks.finish_build", acks_late=True, autoretry_for=TRANSIENT,
+          retry_backoff=True, retry_backoff_max=60, max_retries=5)
+def finish_build_task(self: Task, results: list[dict[str, Any]], job_id: int, params: dict[str, Any],
+                      skipped: list[dict[str, str]]) -> dict[str, Any]:
+    """The chord's callback: every label's models stored in one transaction."""
+    settings = get_settings()
+    try:
+        return finish_build(job_id, params, settings, results, skipped, JobProgress(self, job_id, settings.sqlalchemy_url))
+    except TRANSIENT:
+        raise
+    except Exception as exc:  # noqa: BLE001 - what the user sees on the job
+        log.exception("model build job %d: storing the models failed", job_id)
+        _fail(job_id, settings.sqlalchemy_url, f"{type(exc).__name__}: {exc}")
+        return {"job_id": job_id, "status": "failed", "error": str(exc)}
 
 
 # --- recognition ----------------------------------------------------------------------------------

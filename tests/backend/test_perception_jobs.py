@@ -9,6 +9,7 @@ import subprocess
 import sys
 import time
 from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 
 import pytest
@@ -26,12 +27,9 @@ OBJECTS = ("cookie_tin", "pringles_can", "white_bowl")
 TRAIN_VIEWS = 5  # per object: enough for merged models, small enough to build in seconds
 
 
-@pytest.fixture
-def worker_api(api: Api, database_url: str) -> Iterator[Api]:
-    api.settings.broker_url = REDIS_URL
-    api.settings.result_backend = REDIS_URL
-    env = {**os.environ, "CROWDGRASP_DATA_DIR": str(api.settings.data_dir), "CROWDGRASP_DATABASE_URL": database_url,
-           "CROWDGRASP_BROKER_URL": REDIS_URL, "CROWDGRASP_RESULT_BACKEND": REDIS_URL}
+@contextmanager
+def running_worker(api: Api, env: dict[str, str]) -> Iterator[None]:
+    """A real ``crowdgrasp worker`` process for the test's platform, until the block ends."""
     worker = subprocess.Popen([sys.executable, "-m", "crowdgrasp.cli", "worker", "--concurrency", "1",
                                "--loglevel", "WARNING"], cwd=ROOT, env=env, stdout=subprocess.DEVNULL,
                               stderr=subprocess.PIPE)
@@ -39,13 +37,23 @@ def worker_api(api: Api, database_url: str) -> Iterator[Api]:
         deadline = time.time() + 60
         while api.get("/health?workers=true").json().get("workers") != "ok":
             assert time.time() < deadline and worker.poll() is None, worker.stderr.read().decode()[-3000:]
-        yield api
+        yield
     finally:
         worker.terminate()
         worker.wait(timeout=30)
 
 
-def _split(tmp_path: Path) -> tuple[Path, dict[str, Path]]:
+@pytest.fixture
+def worker_api(api: Api, database_url: str) -> Iterator[Api]:
+    api.settings.broker_url = REDIS_URL
+    api.settings.result_backend = REDIS_URL
+    env = {**os.environ, "CROWDGRASP_DATA_DIR": str(api.settings.data_dir), "CROWDGRASP_DATABASE_URL": database_url,
+           "CROWDGRASP_BROKER_URL": REDIS_URL, "CROWDGRASP_RESULT_BACKEND": REDIS_URL}
+    with running_worker(api, env):
+        yield api
+
+
+def _split(tmp_path: Path, objects: tuple[str, ...] = OBJECTS, views: int = TRAIN_VIEWS) -> tuple[Path, dict[str, Path]]:
     """The chosen objects' views minus one held out per object, as a dataset folder."""
     rows = list(csv.DictReader((MOSD / "manifest.csv").open()))
     train_dir = tmp_path / "train"
@@ -53,12 +61,12 @@ def _split(tmp_path: Path) -> tuple[Path, dict[str, Path]]:
     held_out: dict[str, Path] = {}
     kept = []
     for row in rows:
-        if row["label"] not in OBJECTS:
+        if row["label"] not in objects:
             continue
         if row["label"] not in held_out:
             held_out[row["label"]] = MOSD / row["cloud"]
             continue
-        if sum(r["label"] == row["label"] for r in kept) >= TRAIN_VIEWS:
+        if sum(r["label"] == row["label"] for r in kept) >= views:
             continue
         shutil.copy(MOSD / row["cloud"], train_dir / row["cloud"])
         kept.append(row)
@@ -146,12 +154,32 @@ def test_build_models_then_recognise_held_out_views(worker_api: Api, tmp_path: P
     assert done["result"]["confusion"]["labels"] == sorted(OBJECTS) and "recognize_ms_p95" in done["result"]["timing"]
     assert api.get(f"/evaluations/{started.json()['id']}", w.researcher).status_code == 404  # a build, not an evaluation
 
-    # a build that fails half-way (an active model's blob is damaged) changes no model
+    # new views of every object merge into the active models, one task per object; an object whose
+    # model cannot be read (its blob damaged) fails alone and keeps its models, the others build
     _corrupt_a_model_blob(api, active[0])
-    failed = _wait(api, w.researcher, api.post("/model-builds", w.researcher,
-                                               json={"study_id": w.study["id"]}).json()["id"])
-    assert failed["status"] == "failed" and "corrupt" in failed["error"]
-    assert api.get(f"/models?study_id={w.study['id']}", w.researcher).json() == active
+    new_dir = tmp_path / "new"
+    (new_dir / "clouds").mkdir(parents=True)
+    with (new_dir / "manifest.csv").open("w", newline="") as handle:
+        writer = csv.DictWriter(handle, fieldnames=["cloud", "label"])
+        writer.writeheader()
+        for label, path in held_out.items():
+            shutil.copy(path, new_dir / "clouds" / path.name)
+            writer.writerow({"cloud": f"clouds/{path.name}", "label": label})
+    with api.session() as db:
+        datasets.import_folder(db, BlobStore(api.settings.blob_root), new_dir, api.settings, w.study["id"])
+        db.commit()
+    partial = _wait(api, w.researcher, api.post("/model-builds", w.researcher,
+                                                json={"study_id": w.study["id"]}).json()["id"])
+    assert partial["status"] == "succeeded", partial
+    broken = active[0]["label"]
+    failures = [s for s in partial["result"]["skipped"] if s["view"] == f"label {broken}"]
+    assert len(failures) == 1 and "corrupt" in failures[0]["reason"], partial["result"]["skipped"]
+    assert partial["result"]["objects"] == len(OBJECTS) - 1 and f"1 of {len(OBJECTS)} objects failed" in partial["message"]
+    after = api.get(f"/models?study_id={w.study['id']}", w.researcher).json()
+    assert {m["id"] for m in after if m["label"] == broken} == {m["id"] for m in active if m["label"] == broken}
+    for label in set(OBJECTS) - {broken}:
+        views = [v["view_id"] for m in after if m["label"] == label for v in m["views"]]
+        assert len(views) == TRAIN_VIEWS + 1, (label, views)  # the old views and the new one
 
 
 def test_jobs_are_researcher_only_and_validated(api: Api) -> None:
@@ -173,3 +201,22 @@ def _corrupt_a_model_blob(api: Api, model: dict) -> None:
     with api.session() as db:
         sha = db.get(ObjectModelRow, model["id"]).blob_sha256
     BlobStore(api.settings.blob_root).path_for(sha).write_bytes(b"not a model any more")
+
+
+@pytest.mark.parametrize("database_url", ["sqlite"], indirect=True)
+def test_a_build_fans_out_on_the_embedded_transport(api: Api, database_url: str, tmp_path: Path) -> None:
+    """``crowdgrasp serve``'s default: SQLite broker and results, one worker running one task at a time.
+    The per-object tasks and the chord that stores them must still complete there."""
+    env = {k: v for k, v in os.environ.items() if k not in ("CROWDGRASP_BROKER_URL", "CROWDGRASP_RESULT_BACKEND")}
+    env |= {"CROWDGRASP_DATA_DIR": str(api.settings.data_dir), "CROWDGRASP_DATABASE_URL": database_url}
+    w = make_world(api)
+    train_dir, _ = _split(tmp_path, OBJECTS[:2], 3)
+    with api.session() as db:
+        datasets.import_folder(db, BlobStore(api.settings.blob_root), train_dir, api.settings, w.study["id"])
+        db.commit()
+    with running_worker(api, env):
+        job = _wait(api, w.researcher, api.post("/model-builds", w.researcher,
+                                                json={"study_id": w.study["id"], "mode": "full"}).json()["id"])
+    assert job["status"] == "succeeded", job
+    assert job["result"]["objects"] == 2 and job["result"]["new_views"] == 6
+    assert {m["label"] for m in api.get(f"/models?study_id={w.study['id']}", w.researcher).json()} == set(OBJECTS[:2])
