@@ -104,3 +104,23 @@ def test_progress_reports_a_running_total(views):
     seen: list[int] = []
     build_models(items, REJECT_ALL, BuildConfig(), progress=seen.append)
     assert seen == [1, 2, 3]
+
+
+def test_decisions_describe_each_candidate_merge_so_it_can_be_rebuilt(views):
+    """What a researcher judges: each node's views with their view → node transforms and the registration."""
+    items, moves = views
+    report = build_models(items, ACCEPT_ALL, BuildConfig(), keep_decisions=True)
+    assert len(report.decisions) == report.pairs_tested == 4  # three first pairs, then the merged node re-tested
+    probe = np.array([0.0, 0.1, 0.7, 1.0])
+    for d in report.decisions:
+        assert d["label"] == "cookie_tin" and set(d["metrics"]) >= {"overlap", "d_err", "spread"}
+        assert d["base"] == d["base_views"][0]["view_id"] and d["target"] == d["target_views"][0]["view_id"]
+        # the same physical point, through each node's views and the registration, lands in one place
+        registration = np.asarray(d["transformation"])
+        in_base = [np.asarray(v["transform"]) @ moves[int(v["view_id"][1])] @ probe for v in d["base_views"]]
+        in_target = [registration @ np.asarray(v["transform"]) @ moves[int(v["view_id"][1])] @ probe
+                     for v in d["target_views"]]
+        for p in in_base + in_target:
+            assert np.linalg.norm(p[:3] - in_base[0][:3]) < 0.01
+    merged = [d for d in report.decisions if len(d["base_views"]) + len(d["target_views"]) == 3]
+    assert len(merged) == 1
