@@ -26,6 +26,7 @@ from backend.core.celery_app import QUEUE_BUILDS, QUEUE_REGISTRATION, get_celery
 from backend.core.config import Settings, get_settings
 from backend.core.db import session_scope, utcnow
 from backend.models import CanonicalObject, Grasp, Job, JobStatus, ObjectModelRow
+from backend.services.merges import record_candidates
 
 log = logging.getLogger(__name__)
 app = get_celery()
@@ -276,6 +277,7 @@ def build_label_models(work: LabelWork, settings: Settings, progress: Callable[[
     ``items`` (a dataset folder's views) replace the grasp views of ``work``. ``progress`` is called with
     the running count of pair tests.
     """
+    from worker.merge_tasks import load_active_classifier
     from worker.perception.builder import build_models as build
     from worker.perception.store import model_from_bytes, model_to_bytes, model_to_dict
 
@@ -292,7 +294,7 @@ def build_label_models(work: LabelWork, settings: Settings, progress: Callable[[
             model = model_from_bytes(blobs.get(row.blob_sha256))
             model.model_id = str(row.id)
             existing.append(model)
-        classifier = None  # the builder's default
+        classifier, classifier_id = load_active_classifier(db, blobs)
     report = build(items, classifier, existing=existing, progress=progress, keep_decisions=True)
     models = []
     for model in report.models:
@@ -302,7 +304,7 @@ def build_label_models(work: LabelWork, settings: Settings, progress: Callable[[
     return jsonable({"label": work.label, "models": models, "new_views": len(items), "pairs_tested": report.pairs_tested,
                      "merges": report.merges, "seconds": report.seconds, "replaces": work.existing_model_ids,
                      "skipped": [{"view": v, "reason": r} for v, r in skipped + list(report.skipped)],
-                     "decisions": report.decisions})
+                     "decisions": report.decisions, "classifier_id": classifier_id})
 
 
 def finish_build(job_id: int, params: dict[str, Any], settings: Settings, results: list[dict[str, Any]],
@@ -347,7 +349,11 @@ def finish_build(job_id: int, params: dict[str, Any], settings: Settings, result
                 db.add(row)
                 db.flush()
                 ids.append(row.id)
+        # every pair test becomes a candidate merge researchers can judge, stored with the models
+        candidates = sum(record_candidates(db, job_id, study_id, r.get("decisions", []), r.get("classifier_id"))
+                         for r in built)
         result = jsonable({"models": len(ids), "model_ids": ids, "objects": len(built_labels),
+                           "merge_candidates": candidates,
                            "new_views": sum(r["new_views"] for r in built),
                            "pairs_tested": sum(r["pairs_tested"] for r in built),
                            "merges": sum(r["merges"] for r in built),
