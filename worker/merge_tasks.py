@@ -14,13 +14,9 @@ from __future__ import annotations
 
 import json
 import logging
-import time
-from collections.abc import Callable
 from typing import Any
 
-import numpy as np
 from celery import Task
-from sqlalchemy.exc import OperationalError
 from sqlalchemy.orm import Session
 
 from backend.core.blobstore import BlobStore
@@ -30,70 +26,13 @@ from backend.core.db import session_scope, utcnow
 from backend.models import Job, JobStatus, MergeClassifierRow
 from backend.services import merges
 from backend.services.errors import ServiceError
+from worker.jobs import TRANSIENT, JobProgress, jsonable, run_job
 from worker.perception.classifier import MergeClassifier, load_default, retrain
 
 log = logging.getLogger(__name__)
 app = get_celery()
 
 DEFAULT_MAX_FPR = 0.03
-# Transient faults worth a retry: the database or the blob volume briefly unavailable.
-TRANSIENT = (OperationalError, ConnectionError, TimeoutError)
-PROGRESS_EVERY_S = 0.5
-
-Progress = Callable[..., None]
-
-
-def jsonable(value: Any) -> Any:
-    """Plain JSON values: NumPy scalars and arrays become Python ones."""
-    if isinstance(value, dict):
-        return {str(k): jsonable(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [jsonable(v) for v in value]
-    if isinstance(value, np.ndarray):
-        return jsonable(value.tolist())
-    if isinstance(value, np.generic):
-        return value.item()
-    return value
-
-
-class JobProgressWriter:
-    """Writes a job's progress and message (at most every PROGRESS_EVERY_S unless forced) in its own
-    short transaction, and mirrors it into the Celery task state."""
-
-    def __init__(self, task: Task | None, job_id: int, url: str) -> None:
-        self.task, self.job_id, self.url = task, job_id, url
-        self._last = 0.0
-
-    def __call__(self, fraction: float, message: str, force: bool = False) -> None:
-        now = time.monotonic()
-        if not force and now - self._last < PROGRESS_EVERY_S:
-            return
-        self._last = now
-        fraction = float(min(max(fraction, 0.0), 1.0))
-        with session_scope(self.url) as db:
-            job = db.get(Job, self.job_id)
-            if job is not None and job.status == JobStatus.running:
-                job.progress, job.message = fraction, message
-        if self.task is not None and self.task.request.id:
-            self.task.update_state(state="PROGRESS", meta={"job_id": self.job_id, "progress": fraction,
-                                                           "message": message})
-
-
-def _start(job_id: int, url: str) -> dict[str, Any]:
-    with session_scope(url) as db:
-        job = db.get(Job, job_id)
-        if job is None:
-            raise LookupError(f"job {job_id} does not exist")
-        job.status, job.started_at, job.progress, job.error = JobStatus.running, utcnow(), 0.0, None
-        return dict(job.params or {})
-
-
-def _fail(job_id: int, url: str, error: str) -> None:
-    with session_scope(url) as db:
-        job = db.get(Job, job_id)
-        if job is not None:
-            job.status, job.error, job.finished_at = JobStatus.failed, error, utcnow()
-            job.message = f"failed: {error}"
 
 
 def load_active_classifier(db: Session, blobs: BlobStore) -> tuple[MergeClassifier, int | None]:
@@ -134,7 +73,7 @@ def _carried_pairs(base: MergeClassifier, scope_ids: set[int]) -> tuple[MergeCla
     return trimmed, original, carried
 
 
-def run_training(job_id: int, params: dict[str, Any], settings: Settings, progress: Progress) -> dict[str, Any]:
+def run_training(job_id: int, params: dict[str, Any], settings: Settings, progress: JobProgress) -> dict[str, Any]:
     """Retrain the merge classifier for a running job and store it; activate it when asked and its
     cross-validated false-positive rate is within ``max_fpr``. ``params``: ``study_id`` (None: every
     verdict), ``max_fpr`` (default 0.03), ``activate`` (default true)."""
@@ -201,13 +140,5 @@ def run_training(job_id: int, params: dict[str, Any], settings: Settings, progre
 def train_merge_classifier(self: Task, job_id: int) -> dict[str, Any]:
     """Retrain the merge classifier from the judged candidates in the job's scope (see :func:`run_training`)."""
     settings = get_settings()
-    url = settings.sqlalchemy_url
-    try:
-        params = _start(job_id, url)
-        return run_training(job_id, params, settings, JobProgressWriter(self, job_id, url))
-    except TRANSIENT:
-        raise  # Celery retries the task
-    except Exception as exc:  # noqa: BLE001 - recorded on the job, which is what the user sees
-        log.exception("merge training job %d failed", job_id)
-        _fail(job_id, url, f"{type(exc).__name__}: {exc}")
-        return {"job_id": job_id, "status": "failed", "error": str(exc)}
+    return run_job(job_id, settings, lambda params: run_training(
+        job_id, params, settings, JobProgress(self, job_id, settings.sqlalchemy_url)))

@@ -19,7 +19,6 @@ from typing import Any
 import numpy as np
 from celery import Task
 from sqlalchemy import select
-from sqlalchemy.exc import OperationalError
 
 from backend.core.blobstore import BlobStore
 from backend.core.celery_app import QUEUE_BUILDS, QUEUE_REGISTRATION, get_celery
@@ -27,13 +26,11 @@ from backend.core.config import Settings, get_settings
 from backend.core.db import session_scope, utcnow
 from backend.models import CanonicalObject, Grasp, Job, JobStatus, ObjectModelRow
 from backend.services.merges import record_candidates
+from worker.jobs import PROGRESS_EVERY_S, TRANSIENT, JobProgress, fail_job, jsonable, run_job
 
 log = logging.getLogger(__name__)
 app = get_celery()
 
-# Transient faults worth a retry: the database or the blob volume briefly unavailable.
-TRANSIENT = (OperationalError, ConnectionError, TimeoutError)
-PROGRESS_EVERY_S = 0.5
 
 
 @app.task(name="worker.tasks.ping")
@@ -43,19 +40,6 @@ def ping() -> dict[str, object]:
 
 
 # --- shared glue ----------------------------------------------------------------------------------
-
-def jsonable(value: Any) -> Any:
-    """Results travel as JSON (Celery, the job row): NumPy scalars and arrays become plain values."""
-    if isinstance(value, dict):
-        return {str(k): jsonable(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [jsonable(v) for v in value]
-    if isinstance(value, np.ndarray):
-        return value.tolist()
-    if isinstance(value, np.generic):
-        return value.item()
-    return value
-
 
 def grasp_label(grasp: Grasp, objects: dict[int, str]) -> str | None:
     """Models are built per canonical object when the crowd label is mapped, else per label."""
@@ -72,48 +56,6 @@ def pose_of(grasp: Grasp) -> np.ndarray | None:
     if "position" not in pose or "orientation" not in pose:
         return None
     return pose_matrix(pose["position"], pose["orientation"])
-
-
-class JobProgress:
-    """Writes a job's progress at most every PROGRESS_EVERY_S, in its own short transaction, and
-    mirrors it into the Celery task state (from a task) or a callback (the CLI's progress bar)."""
-
-    def __init__(self, task: Task | None, job_id: int, url: str,
-                 echo: Callable[[float, str], None] | None = None) -> None:
-        self.task, self.job_id, self.url, self.echo = task, job_id, url, echo
-        self._last = 0.0
-
-    def __call__(self, fraction: float, message: str, force: bool = False) -> None:
-        now = time.monotonic()
-        if not force and now - self._last < PROGRESS_EVERY_S:
-            return
-        self._last = now
-        fraction = float(min(max(fraction, 0.0), 1.0))
-        with session_scope(self.url) as db:
-            job = db.get(Job, self.job_id)
-            if job is not None:
-                job.progress, job.message = fraction, message
-        if self.echo is not None:
-            self.echo(fraction, message)
-        if self.task is not None and self.task.request.id:
-            self.task.update_state(state="PROGRESS", meta={"job_id": self.job_id, "progress": fraction,
-                                                           "message": message})
-
-
-def _start(job_id: int, url: str) -> dict[str, Any]:
-    with session_scope(url) as db:
-        job = db.get(Job, job_id)
-        if job is None:
-            raise LookupError(f"job {job_id} does not exist")
-        job.status, job.started_at, job.progress, job.error = JobStatus.running, utcnow(), 0.0, None
-        return dict(job.params or {})
-
-
-def _fail(job_id: int, url: str, error: str) -> None:
-    with session_scope(url) as db:
-        job = db.get(Job, job_id)
-        if job is not None:
-            job.status, job.error, job.finished_at = JobStatus.failed, error, utcnow()
 
 
 @dataclass
@@ -164,20 +106,6 @@ def collect_views(db, blobs: BlobStore, params: dict[str, Any], exclude_view_ids
 # every worker as a chord, and ``finish_build`` stores all the labels' models in one transaction.
 # Labels are independent graphs, so this is where the pairwise registrations parallelise; a label's
 # own pair tests stay in one task because each merge decides which pairs are tested next.
-
-def _run_job(job_id: int, settings: Settings, work: Callable[[dict[str, Any]], dict[str, Any]]) -> dict[str, Any]:
-    """Mark the job running and do its work; a transient fault propagates (Celery retries the task),
-    any other failure is recorded on the job, which is what the user sees."""
-    url = settings.sqlalchemy_url
-    try:
-        return work(_start(job_id, url))
-    except TRANSIENT:
-        raise
-    except Exception as exc:
-        log.exception("job %d failed", job_id)
-        _fail(job_id, url, f"{type(exc).__name__}: {exc}")
-        return {"job_id": job_id, "status": "failed", "error": str(exc)}
-
 
 def _active_models(db, study_id: int | None):  # noqa: ANN001, ANN202
     query = select(ObjectModelRow).where(ObjectModelRow.active.is_(True))
@@ -325,7 +253,7 @@ def finish_build(job_id: int, params: dict[str, Any], settings: Settings, result
     built_labels = {r["label"] for r in built}
     if results and not built:  # nothing could be built: the job failed, and every old model stays
         error = "; ".join(f"{r['label']}: {r['error']}" for r in results)
-        _fail(job_id, url, f"every label failed: {error}")
+        fail_job(job_id, url, f"every label failed: {error}")
         return {"job_id": job_id, "status": "failed", "error": error}
     with session_scope(url) as db:
         job = db.get(Job, job_id)
@@ -474,7 +402,7 @@ def build_models(self: Task, job_id: int) -> dict[str, Any]:
             db.get(Job, job_id).result = {"finish_task": finish.id, "labels": len(plan.labels)}
         return {"job_id": job_id, "status": "running", "finish_task": finish.id}
 
-    return _run_job(job_id, settings, work)
+    return run_job(job_id, settings, work)
 
 
 @app.task(bind=True, name="worker.tasks.build_label", acks_late=True, autoretry_for=TRANSIENT,
@@ -511,7 +439,7 @@ def finish_build_task(self: Task, results: list[dict[str, Any]], job_id: int, pa
         raise
     except Exception as exc:  # noqa: BLE001 - what the user sees on the job
         log.exception("model build job %d: storing the models failed", job_id)
-        _fail(job_id, settings.sqlalchemy_url, f"{type(exc).__name__}: {exc}")
+        fail_job(job_id, settings.sqlalchemy_url, f"{type(exc).__name__}: {exc}")
         return {"job_id": job_id, "status": "failed", "error": str(exc)}
 
 
@@ -606,4 +534,4 @@ def evaluate(self: Task, job_id: int) -> dict[str, Any]:
             job.message = f"accuracy {result['accuracy_mean']:.3f} ± {result['accuracy_std']:.3f}"
         return {"job_id": job_id, "status": "succeeded"}
 
-    return _run_job(job_id, settings, work)
+    return run_job(job_id, settings, work)

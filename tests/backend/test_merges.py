@@ -23,6 +23,7 @@ from backend.services import merges
 from tests.backend.conftest import Api, World, register
 from tests.backend.test_grasps import live_world, metadata, upload
 from tests.conftest import REALDATA, REDIS_URL
+from worker.jobs import start_job
 from worker.perception.classifier import load_default
 from worker.perception.io import read_cloud
 
@@ -239,7 +240,7 @@ def _train_in_process(api: Api, params: dict, user_token: str) -> dict:
         db.add(job)
         db.commit()
         job_id = job.id
-    merge_tasks._start(job_id, api.settings.sqlalchemy_url)
+    start_job(job_id, api.settings.sqlalchemy_url)
     merge_tasks.run_training(job_id, params, api.settings, lambda *a, **k: None)
     return api.get(f"/jobs/{job_id}", user_token).json()
 
