@@ -435,7 +435,9 @@ class EvaluationIn(BaseModel):
 class RecognitionOut(BaseModel):
     model_config = ConfigDict(extra="allow")
 
-    label: str | None = Field(None, description='The object, or "unknown" below the confidence bar.')
+    label: str | None = Field(None, description='The object, or "unknown" when the cloud resembles no model '
+                                                '(with `open_set`, the default).')
+    reason: str | None = Field(None, description='Why the answer is "unknown", when it is.')
     object_id: int | None = None
     model_id: int | None = None
     score: float | None = None

@@ -11,7 +11,9 @@
 3. runs the paper's plain baseline in the same run (every training view its own model,
    brute-force registration against all of them; on a random subset of queries, as it is slow);
 4. measures the shipped merge classifier on labelled pairs of the untuned objects;
-5. prints accuracy mean ± std, the confusion matrices (also written as PNG heatmaps), merge
+5. measures "unknown" (open set): models of half the objects, queries from the others too, on the
+   10 untuned rendered objects and on mosd_dev;
+6. prints accuracy mean ± std, the confusion matrices (also written as PNG heatmaps), merge
    classifier accuracy and false-positive rate, models per object, build time, recognition
    latency p50/p95 and the speed-up over the baseline; writes everything to ``bench.json``.
 """
@@ -28,7 +30,7 @@ from pathlib import Path
 import numpy as np
 
 from .datasets import EVAL10_OBJECTS, TUNING_OBJECTS, load_dataset
-from .evaluate import EvalConfig, evaluate
+from .evaluate import EvalConfig, evaluate, evaluate_open_set
 from .perception.classifier import load_default
 from .render import list_objects, render_dataset
 
@@ -103,6 +105,14 @@ def summary_line(name: str, r: dict) -> str:
             f"p50 {t['recognize_ms_p50']:7.1f} ms  p95 {t['recognize_ms_p95']:7.1f} ms  ({t['queries']} queries)")
 
 
+def open_set_line(name: str, o: dict) -> str:
+    d, sc = o["descriptor_bar"], o["score_bar"]
+    return (f"{name:<28} descriptor bar {d['max_distance']}: known recognised {100 * d['known_recognised']:.1f}%, "
+            f"strangers unknown {100 * d['strangers_unknown']:.1f}%   (score bar {sc['min_score']}: "
+            f"{100 * sc['known_recognised']:.1f}% / {100 * sc['strangers_unknown']:.1f}%; no bar: "
+            f"{100 * o['no_bar']['known_recognised']:.1f}% / 0%)")
+
+
 def markdown(res: dict) -> str:
     """The benchmark's figures as a Markdown table (what docs/perception.md shows)."""
     names = {"sim10": "10 rendered objects (none tuned on)", "sim30": "30 rendered objects",
@@ -135,6 +145,15 @@ def markdown(res: dict) -> str:
         lines.append(f"| shipped tree on the 10 untuned objects' pairs | {cu['pairs']} | {100 * cu['accuracy']:.1f}% "
                      f"(always-reject: {100 * cu['always_reject_accuracy']:.1f}%) | {100 * cu['fpr']:.1f}% | "
                      f"{100 * cu['tpr']:.1f}% |")
+    if res.get("open_set"):
+        lines += ["", "| unknown objects (half the objects modelled) | bar | known queries recognised | strangers answered unknown | queries (known / strangers) |",
+                  "|---|---|---|---|---|"]
+        for name, o in res["open_set"].items():
+            for key, bar in (("descriptor_bar", f"descriptor distance > {o['descriptor_bar']['max_distance']} (default)"),
+                             ("score_bar", f"score < {o['score_bar']['min_score']}"), ("no_bar", "none")):
+                r = o[key]
+                lines.append(f"| {names.get(name, name)} | {bar} | {100 * r['known_recognised']:.1f}% | "
+                             f"{100 * r['strangers_unknown']:.1f}% | {r['known_queries']} / {r['stranger_queries']} |")
     return "\n".join(lines)
 
 
@@ -148,7 +167,7 @@ def main(argv: list[str] | None = None) -> dict:
                     help="queries per baseline iteration (half that on the 30-object set)")
     ap.add_argument("--baseline-iterations", type=int, default=1)
     ap.add_argument("--quick", action="store_true", help="2 iterations, fewer baseline queries and pairs")
-    ap.add_argument("--skip", default="", help="comma-separated parts to skip: sim10,sim30,mosd,baseline,classifier")
+    ap.add_argument("--skip", default="", help="comma-separated parts to skip: sim10,sim30,mosd,baseline,classifier,openset")
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
     import open3d as o3d
@@ -198,6 +217,18 @@ def main(argv: list[str] | None = None) -> dict:
             u = entry["untuned20"]
             print(f"{'':<28} on the 20 untuned objects: {100 * u['accuracy_mean']:.1f}% ± {100 * u['accuracy_std']:.1f}%")
         (out / "bench.json").write_text(json.dumps(res, indent=1, default=float))
+    if "openset" not in skip:
+        open_sets = [("sim10", data, set(EVAL10_OBJECTS))]
+        if (REALDATA / "mosd_dev" / "manifest.csv").exists():
+            open_sets.append(("mosd_dev", REALDATA / "mosd_dev", None))
+        res["open_set"] = {}
+        for name, directory, labels in open_sets:
+            print(f"\n== unknown objects ({name}): models of half the objects, queries from all", flush=True)
+            o = evaluate_open_set(_items(directory, labels), EvalConfig(iterations=args.iterations, seed=args.seed), clf)
+            o.pop("queries")
+            res["open_set"][name] = o
+            print(open_set_line(name, o), flush=True)
+        (out / "bench.json").write_text(json.dumps(res, indent=1, default=float))
     if "classifier" not in skip:
         print("\n== merge classifier on pairs of the 10 untuned objects", flush=True)
         res["classifier_untuned"] = classifier_on_untuned(data, EVAL10_OBJECTS, 12 if args.quick else 30, args.seed)
@@ -217,6 +248,8 @@ def main(argv: list[str] | None = None) -> dict:
         print(f"merge classifier on {cu['pairs']} pairs of untuned objects: accuracy {100 * cu['accuracy']:.1f}%, "
               f"false positives {100 * cu['fpr']:.1f}%, true positives {100 * cu['tpr']:.1f}% "
               f"(always-reject would score {100 * cu['always_reject_accuracy']:.1f}%)")
+    for name, o in res.get("open_set", {}).items():
+        print(open_set_line(name, o))
     (out / "bench.md").write_text(markdown(res) + "\n")
     print("\n" + markdown(res))
     print(f"\nwrote {out / 'bench.json'}, {out / 'bench.md'} and the confusion heatmaps")

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import logging
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -19,7 +20,8 @@ from .perception.builder import BuildConfig, ViewItem, build_models
 from .perception.classifier import MergeClassifier
 from .perception.cloud import Cloud, validate
 from .perception.errors import CloudError
-from .perception.recognition import DEFAULT_MARGIN, DEFAULT_MIN_SCORE, DEFAULT_RANSAC_ITERATIONS, DEFAULT_SHORTLIST, UNKNOWN, build_index, recognize
+from .perception.recognition import (DEFAULT_MARGIN, DEFAULT_MAX_DISTANCE, DEFAULT_MIN_SCORE, DEFAULT_RANSAC_ITERATIONS,
+                                     DEFAULT_SHORTLIST, UNKNOWN, build_index, recognize)
 
 log = logging.getLogger(__name__)
 
@@ -34,6 +36,8 @@ class EvalConfig:
     shortlist: int = DEFAULT_SHORTLIST
     margin: float = DEFAULT_MARGIN
     min_score: float = DEFAULT_MIN_SCORE
+    # the deployed "unknown" bar: an answer of "unknown" counts as wrong (the baseline has no bar)
+    max_distance: float | None = DEFAULT_MAX_DISTANCE
     voxel: float = 0.004
     ransac_iterations: int = DEFAULT_RANSAC_ITERATIONS
     max_queries: int | None = None  # per iteration, a random subset of the test views (for slow baselines)
@@ -90,7 +94,8 @@ def evaluate(items: list[tuple[str, str, Cloud]], config: EvalConfig | None = No
             vid, lab, c = clean[i]
             r = recognize(c, index, alpha=cfg.alpha, shortlist_size=0 if cfg.baseline else cfg.shortlist,
                           margin=float("inf") if cfg.baseline else cfg.margin,
-                          min_score=cfg.min_score, seed=cfg.seed, validated=True,
+                          min_score=cfg.min_score, max_distance=None if cfg.baseline else cfg.max_distance,
+                          seed=cfg.seed, validated=True,
                           ransac_iterations=cfg.ransac_iterations)
             latencies.append(r.seconds * 1000)
             queries.append({"iteration": it, "view": vid, "label": lab, "predicted": r.label,
@@ -125,3 +130,67 @@ def evaluate(items: list[tuple[str, str, Cloud]], config: EvalConfig | None = No
         "queries": queries,
         "views": len(clean), "objects": len(labels_all), "skipped": skipped,
     }
+
+
+#: The score bar the recogniser used before the descriptor bar, reported for comparison.
+SCORE_BAR = 0.25
+
+
+def evaluate_open_set(items: list[tuple[str, str, Cloud]], config: EvalConfig | None = None,
+                      classifier: MergeClassifier | None = None, known_fraction: float = 0.5,
+                      strangers_per_object: int = 6, progress: bool = True) -> dict:
+    """How "unknown" works: models of some objects, queries from them and from objects not in the database.
+
+    Each iteration picks a random ``known_fraction`` of the objects, builds models from half of
+    their views (as :func:`evaluate`) and queries the other half plus ``strangers_per_object``
+    views of every other object. A known query counts as recognised when the answer is its label;
+    a stranger should be answered "unknown". Reported for the descriptor bar ``config.max_distance``
+    (the default) and, for comparison, for a score bar at :data:`SCORE_BAR`.
+    """
+    cfg = config or EvalConfig()
+    rng = np.random.default_rng(cfg.seed + 1000)
+    clean = []
+    for vid, lab, c in items:
+        try:
+            clean.append((vid, lab, validate(c, name=vid)))
+        except CloudError:
+            continue
+    labels = sorted({lab for _, lab, _ in clean})
+    if len(labels) < 2:
+        raise ValueError("an open-set evaluation needs at least two objects")
+    queries = []
+    for it in tqdm(range(cfg.iterations), desc="open set", unit="iter", disable=not progress):
+        n_known = min(max(1, int(round(len(labels) * known_fraction))), len(labels) - 1)
+        known = set(rng.choice(labels, n_known, replace=False).tolist())
+        known_idx = [i for i, (_, lab, _) in enumerate(clean) if lab in known]
+        train_local, test_local = split([clean[i][1] for i in known_idx], cfg.train_fraction, rng)
+        train = [known_idx[i] for i in train_local]
+        test = [known_idx[i] for i in test_local]
+        for lab in sorted(set(labels) - known):
+            idx = [i for i, (_, other, _) in enumerate(clean) if other == lab]
+            test += rng.permutation(idx)[:strangers_per_object].tolist()
+        report = build_models([ViewItem(clean[i][2], clean[i][1], (), clean[i][0]) for i in train], classifier,
+                              BuildConfig(voxel=cfg.voxel, seed=cfg.seed + it))
+        index = build_index(report.models, cfg.voxel)
+        for i in test:
+            vid, lab, c = clean[i]
+            # closed set here; both bars are applied to the answer below
+            r = recognize(c, index, alpha=cfg.alpha, shortlist_size=cfg.shortlist, margin=cfg.margin,
+                          min_score=0.0, max_distance=None, seed=cfg.seed, validated=True,
+                          ransac_iterations=cfg.ransac_iterations)
+            queries.append({"iteration": it, "label": lab, "known": lab in known, "best_label": r.label,
+                            "score": r.score, "distance": min(cand.shortlist_distance for cand in r.candidates)})
+
+    def rates(unknown: Callable[[dict], bool]) -> dict:
+        k = [q for q in queries if q["known"]]
+        s = [q for q in queries if not q["known"]]
+        return {"known_recognised": float(np.mean([q["best_label"] == q["label"] and not unknown(q) for q in k])),
+                "known_answered_unknown": float(np.mean([unknown(q) for q in k])),
+                "strangers_unknown": float(np.mean([unknown(q) for q in s])),
+                "known_queries": len(k), "stranger_queries": len(s)}
+
+    bar = cfg.max_distance if cfg.max_distance is not None else float("inf")
+    return {"objects": len(labels), "known_fraction": known_fraction, "iterations": cfg.iterations,
+            "descriptor_bar": {"max_distance": cfg.max_distance, **rates(lambda q: q["distance"] > bar)},
+            "score_bar": {"min_score": SCORE_BAR, **rates(lambda q: q["score"] < SCORE_BAR)},
+            "no_bar": rates(lambda q: False), "queries": queries}

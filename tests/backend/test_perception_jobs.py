@@ -131,6 +131,17 @@ def test_build_models_then_recognise_held_out_views(worker_api: Api, tmp_path: P
         assert answer["label"] == label, (label, answer["label"], answer["candidates"][:3])
         assert answer["model_id"] in {m["id"] for m in models} and answer["ms"] > 0
 
+    # an object with no model resembles none of them: "unknown", with why; closed set: the nearest model
+    stranger = (MOSD / "clouds" / "teekanne_tea_box_03.pcd").read_bytes()
+    for open_set, expected in (("true", {"unknown"}), ("false", set(OBJECTS))):
+        response = api.client.post("/api/v1/recognitions", headers={"Authorization": f"Bearer {w.researcher}"},
+                                   files={"cloud": ("tea.pcd", stranger)},
+                                   data={"study_id": str(w.study["id"]), "open_set": open_set})
+        assert response.status_code == 200 and response.json()["label"] in expected, response.text
+    unknown = api.client.post("/api/v1/recognitions", headers={"Authorization": f"Bearer {w.researcher}"},
+                              files={"cloud": ("tea.pcd", stranger)}, data={"study_id": str(w.study["id"])}).json()
+    assert "resembles no model" in unknown["reason"] and unknown["model_id"] is None and unknown["grasps"] == []
+
     scene = api.client.post("/api/v1/recognitions", headers={"Authorization": f"Bearer {w.researcher}"},
                             files={"cloud": ("scene.pcd", (REALDATA / "milk_cartoon_all_small_clorox.pcd").read_bytes())},
                             data={"study_id": str(w.study["id"]), "segment": "true"})

@@ -17,3 +17,23 @@ def test_heatmap_and_markdown(tmp_path):
     md = markdown(res)
     assert "| 10 rendered objects (none tuned on) | Algorithm 1 + shortlist (1 it.) | 90.0% ± 1.0% |" in md
     assert "12×" in md and "| 5-fold CV, tuning objects | 100 | 90.0% | 2.0% | 70.0% |" in md
+
+
+def test_open_set_evaluation_on_real_views(realdata):
+    """Strangers (objects without a model) look farther from every model than the known objects do."""
+    from worker.datasets import load_dataset
+    from worker.evaluate import EvalConfig, evaluate_open_set
+
+    data, _ = load_dataset(realdata / "mosd_dev", {"cookie_tin", "pringles_can", "white_bowl", "teekanne_tea_box"})
+    items = [(e.path.name, e.label, c) for e, c in data]
+    o = evaluate_open_set(items, EvalConfig(iterations=1, seed=3), strangers_per_object=4, progress=False)
+    known = [q for q in o["queries"] if q["known"]]
+    strangers = [q for q in o["queries"] if not q["known"]]
+    assert len({q["label"] for q in known}) == 2 and len(strangers) == 8
+    assert o["descriptor_bar"]["known_queries"] == len(known) == 10
+    assert o["no_bar"]["strangers_unknown"] == 0.0 and o["no_bar"]["known_recognised"] >= 0.9
+    assert o["descriptor_bar"]["known_recognised"] >= 0.8
+    assert min(q["distance"] for q in strangers) > sorted(q["distance"] for q in known)[len(known) // 2]
+    md = markdown({"runs": {}, "classifier_cv": {"n": 1, "accuracy": 1, "fpr": 0, "tpr": 1},
+                   "open_set": {"mosd_dev": {k: v for k, v in o.items() if k != "queries"}}})
+    assert "descriptor distance > 0.5 (default)" in md

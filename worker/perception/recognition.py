@@ -11,9 +11,18 @@ model-building pipeline; (3) scores each registration by
 where ``d_err`` and ``c_err`` are eqs. 2 and 3 taken over the query's points (each registered
 query point against its nearest model point), ``norm(d_err) = min(d_err / (D_SCALE·v), 1)`` and
 ``norm(c_err) = min(c_err / C_SCALE, 1)``: fixed scales, so a score means the same whatever the
-candidate set. The lowest ``s_err`` wins; ``score = 1 − s_err`` and below ``min_score`` the
-answer is ``"unknown"`` (after a retry: see :func:`recognize`). The winning model's grasps are returned in the query cloud's frame,
-best success rate first.
+candidate set. The lowest ``s_err`` wins, ``score = 1 − s_err``. The winning model's grasps are
+returned in the query cloud's frame, best success rate first.
+
+**"unknown"**: a query whose descriptor is farther than ``max_distance`` from every source view of
+every model resembles nothing in the database and is answered "unknown" without registering it;
+so is a winner scoring below ``min_score`` (after a retry: see :func:`recognize`). Measured with
+models of five objects and queries from held-out views of them and from five strangers (two
+random half splits; ``make bench`` prints the same on untuned objects and on real data), on the
+tuning objects: the descriptor bar at 0.5 kept 98% of the known queries right and answered
+"unknown" to 77% of the strangers, while a score bar at 0.25 cost 4% of the known queries and
+caught only 15% of the strangers — at Kinect noise a wrong model registers almost as well as the
+right one. So the default bar is the descriptor distance, and ``min_score`` is off (0).
 
 Why the shortlist is narrow: on the tuning objects (rendered Kinect views at ~1.3 m, depth noise
 ≈ 3 mm), choosing by ``s_err`` among the ten descriptor-nearest models was right 92–93% of the
@@ -45,7 +54,11 @@ log = logging.getLogger(__name__)
 UNKNOWN = "unknown"
 D_SCALE = 5.0  # norm(d_err) reaches 1 at 5 v
 C_SCALE = 0.3  # norm(c_err) reaches 1 at an RGB distance of 0.3
-DEFAULT_MIN_SCORE = 0.25
+DEFAULT_MIN_SCORE = 0.0
+#: Farther than this (descriptor distance) from every model's source views: "unknown".
+DEFAULT_MAX_DISTANCE = 0.5
+#: A winner scoring below this is more often a failed registration than a stranger: retry it.
+RETRY_BELOW_SCORE = 0.25
 DEFAULT_SHORTLIST = 3
 DEFAULT_MARGIN = 0.02
 #: Models (and, against them, queries) are registered at the voxel ``v_m = v · 1.25^k`` that
@@ -158,14 +171,16 @@ def score_candidate(query: Prepared, im: IndexedModel, alpha: float, seed: int =
 
 def recognize(cloud: Cloud, index: ModelIndex, *, alpha: float = 0.5, shortlist_size: int = DEFAULT_SHORTLIST,
               margin: float = DEFAULT_MARGIN,
-              min_score: float = DEFAULT_MIN_SCORE, viewpoint: np.ndarray | None = None, seed: int = 0,
+              min_score: float = DEFAULT_MIN_SCORE, max_distance: float | None = DEFAULT_MAX_DISTANCE,
+              viewpoint: np.ndarray | None = None, seed: int = 0,
               method: str = "ransac", validated: bool = False,
               ransac_iterations: int = DEFAULT_RANSAC_ITERATIONS, fallback: int = 2) -> Recognition:
     """Recognise one segmented cloud.
 
     ``shortlist_size`` ≤ 0 with ``margin=inf`` registers against every model (brute force).
-    When the best score is below ``min_score``, the nearest model is registered again with
-    another RANSAC seed and ``fallback`` more models are tried before answering "unknown".
+    ``max_distance=None`` turns the descriptor bar off (closed set: always the best model).
+    When the best score is below ``RETRY_BELOW_SCORE`` (or ``min_score``), the nearest model is
+    registered again with another RANSAC seed and ``fallback`` more models are tried.
     """
     t0 = time.perf_counter()
     if not validated:
@@ -175,6 +190,11 @@ def recognize(cloud: Cloud, index: ModelIndex, *, alpha: float = 0.5, shortlist_
     small = remove_outliers(voxel_downsample(Cloud(cloud.points, cloud.colors), index.voxel))
     desc = describe(small)
     short = shortlist(desc, index, shortlist_size, margin)
+    if max_distance is not None and short[0][0] > max_distance:
+        nearest = short[0][1].model
+        return Recognition(UNKNOWN, None, 0.0, [], [], None, time.perf_counter() - t0,
+                           {"best_label": nearest.label, "reason": f"resembles no model: descriptor distance "
+                            f"{short[0][0]:.3f} to the nearest ({nearest.label}) is over {max_distance:g}"})
     cands = []
     at_voxel: dict[float, Prepared] = {}
 
@@ -189,7 +209,7 @@ def recognize(cloud: Cloud, index: ModelIndex, *, alpha: float = 0.5, shortlist_
     for dist, im in short:
         score(dist, im, seed)
     cands.sort(key=lambda c: c.s_err)
-    if 1.0 - cands[0].s_err < min_score and fallback > 0:
+    if 1.0 - cands[0].s_err < max(min_score, RETRY_BELOW_SCORE) and fallback > 0:
         # a low score is often a failed registration rather than a stranger: retry the nearest
         # models with a fresh RANSAC seed before answering "unknown"
         tried = {c.model_id for c in cands}

@@ -104,6 +104,8 @@ async def recognise(
     segment: Annotated[bool, Form(description="Segment a whole scene and answer per object.")] = False,
     study_id: Annotated[int | None, Form(ge=1, le=2_147_483_647, description="Use this study's models instead of the global ones.")] = None,
     alpha: Annotated[float, Form(ge=0, le=1, description="Weight of the distance error in s_err.")] = 0.5,
+    open_set: Annotated[bool, Form(description='Answer "unknown" for a cloud that resembles no model (the default); '
+                                               "false: always the nearest model, as the paper's closed-set evaluation.")] = True,
 ) -> dict:
     """Recognise an object: its label (or "unknown"), the model, a score and the candidates, and the
     model's grasps transformed into the query cloud's frame, best success rate first: what a robot
@@ -116,7 +118,7 @@ async def recognise(
         raise ServiceError(413, f"cloud: larger than the {settings.max_upload_bytes} byte limit")
     validate_cloud(data, cloud.filename, settings)
     digest = blobs.put(data)
-    params = {"study_id": study_id, "segment": segment, "alpha": alpha}
+    params = {"study_id": study_id, "segment": segment, "alpha": alpha, "open_set": open_set}
     celery = get_celery(settings)
 
     def ask() -> dict:
