@@ -64,8 +64,9 @@ test-fast: install services
 
 bench: install
 	$(PY) -m backend.bench
-	@if [ -f worker/bench.py ]; then $(PY) -m worker.bench; fi
-	@if [ -f robot_bridge/bench.py ]; then $(PY) -m robot_bridge.bench; fi
+	$(PY) -m worker.bench
+	$(PY) -m worker.bench_build
+	$(PY) -m robot_bridge.bench
 
 clean:
 	rm -rf $(VENV) frontend/node_modules frontend/dist var
