@@ -67,11 +67,6 @@ class CollectedViews:
 
 def collect_views(db, blobs: BlobStore, params: dict[str, Any], exclude_view_ids: set[str] = frozenset()) -> CollectedViews:  # noqa: ANN001
     """Every successful, labelled grasp in scope as a view (cloud + its grasp, in the robot base frame)."""
-    from worker.perception.builder import ViewItem
-    from worker.perception.errors import CloudError
-    from worker.perception.grasps import Grasp as ModelGrasp
-    from worker.perception.io import read_cloud
-
     objects = dict(db.execute(select(CanonicalObject.id, CanonicalObject.name)).all())
     query = select(Grasp).where(Grasp.success.is_(True)).order_by(Grasp.id)
     if params.get("study_id") is not None:
@@ -88,15 +83,29 @@ def collect_views(db, blobs: BlobStore, params: dict[str, Any], exclude_view_ids
         labels.add(label)
         if view_id in exclude_view_ids:
             continue
-        try:
-            cloud = read_cloud(blobs.get(row.cloud_sha256), name=f"grasp-{row.id}.{row.cloud_format}")
-        except (FileNotFoundError, CloudError, ValueError) as exc:
-            skipped.append((view_id, f"cloud unreadable: {exc}"))
+        item, problem = view_item(row, label, blobs)
+        if item is None:
+            skipped.append((view_id, problem))
             continue
-        pose = pose_of(row)
-        grasps = (ModelGrasp(pose, 1, 1, grasp_id=view_id, source_view=view_id),) if pose is not None else ()
-        items.append(ViewItem(cloud, label, grasps, view_id))
+        items.append(item)
     return CollectedViews(items, skipped, labels)
+
+
+def view_item(row: Grasp, label: str, blobs: BlobStore) -> tuple[Any | None, str]:
+    """A grasp record as a view for the builder (cloud + its grasp, robot base frame), or why it can't be."""
+    from worker.perception.builder import ViewItem
+    from worker.perception.errors import CloudError
+    from worker.perception.grasps import Grasp as ModelGrasp
+    from worker.perception.io import read_cloud
+
+    view_id = str(row.id)
+    try:
+        cloud = read_cloud(blobs.get(row.cloud_sha256), name=f"grasp-{row.id}.{row.cloud_format}")
+    except (FileNotFoundError, CloudError, ValueError) as exc:
+        return None, f"cloud unreadable: {exc}"
+    pose = pose_of(row)
+    grasps = (ModelGrasp(pose, 1, 1, grasp_id=view_id, source_view=view_id),) if pose is not None else ()
+    return ViewItem(cloud, label, grasps, view_id), ""
 
 
 # --- model builds ---------------------------------------------------------------------------------
@@ -179,22 +188,13 @@ def plan_build(params: dict[str, Any], settings: Settings) -> BuildPlan:
 
 
 def _view_items(db, blobs: BlobStore, grasp_ids: list[int], label: str) -> tuple[list[Any], list[tuple[str, str]]]:  # noqa: ANN001
-    from worker.perception.builder import ViewItem
-    from worker.perception.errors import CloudError
-    from worker.perception.grasps import Grasp as ModelGrasp
-    from worker.perception.io import read_cloud
-
     items, skipped = [], []
     for row in db.scalars(select(Grasp).where(Grasp.id.in_(grasp_ids)).order_by(Grasp.id)):
-        view_id = str(row.id)
-        try:
-            cloud = read_cloud(blobs.get(row.cloud_sha256), name=f"grasp-{row.id}.{row.cloud_format}")
-        except (FileNotFoundError, CloudError, ValueError) as exc:
-            skipped.append((view_id, f"cloud unreadable: {exc}"))
-            continue
-        pose = pose_of(row)
-        grasps = (ModelGrasp(pose, 1, 1, grasp_id=view_id, source_view=view_id),) if pose is not None else ()
-        items.append(ViewItem(cloud, label, grasps, view_id))
+        item, problem = view_item(row, label, blobs)
+        if item is None:
+            skipped.append((str(row.id), problem))
+        else:
+            items.append(item)
     return items, skipped
 
 

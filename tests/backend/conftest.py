@@ -3,8 +3,12 @@
 from __future__ import annotations
 
 import os
+import subprocess
+import sys
+import time
 import uuid
 from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass
 from datetime import datetime, timedelta, timezone
 from pathlib import Path
@@ -19,7 +23,7 @@ from backend.core.config import Settings
 from backend.core.db import Base, engine_for
 from backend.core.migrate import upgrade
 from backend.main import create_app
-from tests.conftest import POSTGRES_URL
+from tests.conftest import POSTGRES_URL, REDIS_URL
 
 
 @pytest.fixture(scope="session", params=["sqlite", "postgres"])
@@ -203,3 +207,49 @@ def table_counts(api: Api) -> dict[str, int]:
     with api.session() as db:
         return {t.name: db.execute(text(f"SELECT COUNT(*) FROM {t.name}")).scalar_one() for t in Base.metadata.sorted_tables
                 if t.name != "login_attempts"}
+
+
+# --- a real Celery worker ----------------------------------------------------------------------------
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+@contextmanager
+def running_worker(api: "Api", env: dict[str, str]) -> Iterator[None]:
+    """A real ``crowdgrasp worker`` process for the test's platform, until the block ends."""
+    worker = subprocess.Popen([sys.executable, "-m", "crowdgrasp.cli", "worker", "--concurrency", "1",
+                               "--loglevel", "WARNING"], cwd=ROOT, env=env, stdout=subprocess.DEVNULL,
+                              stderr=subprocess.PIPE)
+    try:
+        deadline = time.time() + 60
+        while api.get("/health?workers=true").json().get("workers") != "ok":
+            assert time.time() < deadline and worker.poll() is None, worker.stderr.read().decode()[-3000:]
+        yield
+    finally:
+        worker.terminate()
+        worker.wait(timeout=30)
+
+
+@pytest.fixture
+def worker_api(api: "Api", database_url: str) -> Iterator["Api"]:
+    """The platform with a real Celery worker on Redis and the test database."""
+    api.settings.broker_url = REDIS_URL
+    api.settings.result_backend = REDIS_URL
+    env = {**os.environ, "CROWDGRASP_DATA_DIR": str(api.settings.data_dir), "CROWDGRASP_DATABASE_URL": database_url,
+           "CROWDGRASP_BROKER_URL": REDIS_URL, "CROWDGRASP_RESULT_BACKEND": REDIS_URL}
+    with running_worker(api, env):
+        yield api
+
+
+def wait_for_job(api: "Api", token: str, job_id: int, limit_s: float = 240) -> dict:
+    """Poll ``GET /jobs/{id}`` until the job ends; the job, with the progress values seen on the way."""
+    deadline = time.time() + limit_s
+    seen_progress = set()
+    while time.time() < deadline:
+        job = api.get(f"/jobs/{job_id}", token).json()
+        seen_progress.add(round(job["progress"], 2))
+        if job["status"] in ("succeeded", "failed"):
+            job["seen_progress"] = sorted(seen_progress)
+            return job
+        time.sleep(0.3)
+    raise AssertionError(f"job {job_id} still {job['status']} after {limit_s} s: {job}")

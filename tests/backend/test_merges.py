@@ -7,12 +7,7 @@ registration (``candidate_merge``) or from the shipped classifier's training pai
 
 from __future__ import annotations
 
-import os
-import subprocess
-import sys
-import time
 from collections.abc import Iterator
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -20,9 +15,9 @@ import pytest
 from backend.core.blobstore import BlobStore
 from backend.models import Grasp, Job, JobKind, MergeCandidate, MergeClassifierRow
 from backend.services import merges
-from tests.backend.conftest import Api, World, register
+from tests.backend.conftest import Api, World, register, wait_for_job
 from tests.backend.test_grasps import live_world, metadata, upload
-from tests.conftest import REALDATA, REDIS_URL
+from tests.conftest import REALDATA
 from worker.jobs import start_job
 from worker.perception.classifier import load_default
 from worker.perception.io import read_cloud
@@ -365,39 +360,6 @@ def test_train_and_activate_merge_classifiers(api: Api, world: tuple[World, str,
 
 # --- end to end: a real Celery worker on Redis and PostgreSQL ----------------------------------------
 
-ROOT = Path(__file__).resolve().parents[2]
-
-
-@pytest.fixture
-def worker_api(api: Api, database_url: str) -> Iterator[Api]:
-    """A real Celery worker process on Redis and the test database (as in test_perception_jobs)."""
-    api.settings.broker_url = REDIS_URL
-    api.settings.result_backend = REDIS_URL
-    env = {**os.environ, "CROWDGRASP_DATA_DIR": str(api.settings.data_dir), "CROWDGRASP_DATABASE_URL": database_url,
-           "CROWDGRASP_BROKER_URL": REDIS_URL, "CROWDGRASP_RESULT_BACKEND": REDIS_URL}
-    worker = subprocess.Popen([sys.executable, "-m", "crowdgrasp.cli", "worker", "--concurrency", "1",
-                               "--loglevel", "WARNING"], cwd=ROOT, env=env, stdout=subprocess.DEVNULL,
-                              stderr=subprocess.PIPE)
-    try:
-        deadline = time.time() + 60
-        while api.get("/health?workers=true").json().get("workers") != "ok":
-            assert time.time() < deadline and worker.poll() is None, worker.stderr.read().decode()[-3000:]
-        yield api
-    finally:
-        worker.terminate()
-        worker.wait(timeout=30)
-
-
-def _wait(api: Api, token: str, job_id: int, limit_s: float = 120) -> dict:
-    deadline = time.time() + limit_s
-    while time.time() < deadline:
-        job = api.get(f"/jobs/{job_id}", token).json()
-        if job["status"] in ("succeeded", "failed"):
-            return job
-        time.sleep(0.3)
-    raise AssertionError(f"job {job_id} still {job['status']} after {limit_s} s: {job}")
-
-
 @pytest.mark.parametrize("database_url", ["postgres"], indirect=True)
 def test_retrain_from_verdicts_with_a_real_worker(worker_api: Api) -> None:
     from worker.merge_tasks import load_active_classifier
@@ -411,7 +373,7 @@ def test_retrain_from_verdicts_with_a_real_worker(worker_api: Api) -> None:
     started = api.post("/merge-classifiers", w.researcher, json={"study_id": w.study["id"]})
     assert started.status_code == 202, started.text
     assert started.json()["kind"] == "merge_training" and started.json()["params"]["max_fpr"] == 0.03
-    job = _wait(api, w.researcher, started.json()["id"])
+    job = wait_for_job(api, w.researcher, started.json()["id"])
     assert job["status"] == "succeeded", job
     result = job["result"]
     assert result["n_verdicts"] == 20 and result["n_pairs"] == len(DEFAULT.training_set["y"]) + 20
@@ -428,7 +390,7 @@ def test_retrain_from_verdicts_with_a_real_worker(worker_api: Api) -> None:
     assert active_id == (result["classifier_id"] if result["activated"] else None)
 
     # asked not to activate: stored, inactive, and the job says why
-    again = _wait(api, w.researcher, api.post("/merge-classifiers", w.researcher, json={"activate": False}).json()["id"])
+    again = wait_for_job(api, w.researcher, api.post("/merge-classifiers", w.researcher, json={"activate": False}).json()["id"])
     assert again["status"] == "succeeded" and not again["result"]["activated"]
     assert "activate=false" in again["result"]["not_activated_because"]
     listing = api.get("/merge-classifiers", w.researcher).json()

@@ -5,11 +5,6 @@ from __future__ import annotations
 import csv
 import os
 import shutil
-import subprocess
-import sys
-import time
-from collections.abc import Iterator
-from contextlib import contextmanager
 from pathlib import Path
 
 import pytest
@@ -17,40 +12,13 @@ import pytest
 from backend.core.blobstore import BlobStore
 from worker.perception.io import read_cloud
 from backend.services import datasets
-from tests.backend.conftest import Api, make_world
-from tests.conftest import REALDATA, REDIS_URL
+from tests.backend.conftest import Api, make_world, running_worker, wait_for_job
+from tests.conftest import REALDATA
 
 pytestmark = pytest.mark.slow
-ROOT = Path(__file__).resolve().parents[2]
 MOSD = REALDATA / "mosd_dev"
 OBJECTS = ("cookie_tin", "pringles_can", "white_bowl")
 TRAIN_VIEWS = 5  # per object: enough for merged models, small enough to build in seconds
-
-
-@contextmanager
-def running_worker(api: Api, env: dict[str, str]) -> Iterator[None]:
-    """A real ``crowdgrasp worker`` process for the test's platform, until the block ends."""
-    worker = subprocess.Popen([sys.executable, "-m", "crowdgrasp.cli", "worker", "--concurrency", "1",
-                               "--loglevel", "WARNING"], cwd=ROOT, env=env, stdout=subprocess.DEVNULL,
-                              stderr=subprocess.PIPE)
-    try:
-        deadline = time.time() + 60
-        while api.get("/health?workers=true").json().get("workers") != "ok":
-            assert time.time() < deadline and worker.poll() is None, worker.stderr.read().decode()[-3000:]
-        yield
-    finally:
-        worker.terminate()
-        worker.wait(timeout=30)
-
-
-@pytest.fixture
-def worker_api(api: Api, database_url: str) -> Iterator[Api]:
-    api.settings.broker_url = REDIS_URL
-    api.settings.result_backend = REDIS_URL
-    env = {**os.environ, "CROWDGRASP_DATA_DIR": str(api.settings.data_dir), "CROWDGRASP_DATABASE_URL": database_url,
-           "CROWDGRASP_BROKER_URL": REDIS_URL, "CROWDGRASP_RESULT_BACKEND": REDIS_URL}
-    with running_worker(api, env):
-        yield api
 
 
 def _split(tmp_path: Path, objects: tuple[str, ...] = OBJECTS, views: int = TRAIN_VIEWS) -> tuple[Path, dict[str, Path]]:
@@ -77,19 +45,6 @@ def _split(tmp_path: Path, objects: tuple[str, ...] = OBJECTS, views: int = TRAI
     return train_dir, held_out
 
 
-def _wait(api: Api, token: str, job_id: int, limit_s: float = 240) -> dict:
-    deadline = time.time() + limit_s
-    seen_progress = set()
-    while time.time() < deadline:
-        job = api.get(f"/jobs/{job_id}", token).json()
-        seen_progress.add(round(job["progress"], 2))
-        if job["status"] in ("succeeded", "failed"):
-            job["seen_progress"] = sorted(seen_progress)
-            return job
-        time.sleep(0.5)
-    raise AssertionError(f"job {job_id} still {job['status']} after {limit_s} s: {job}")
-
-
 @pytest.mark.parametrize("database_url", ["postgres"], indirect=True)
 def test_build_models_then_recognise_held_out_views(worker_api: Api, tmp_path: Path) -> None:
     api = worker_api
@@ -106,7 +61,7 @@ def test_build_models_then_recognise_held_out_views(worker_api: Api, tmp_path: P
 
     started = api.post("/model-builds", w.researcher, json={"study_id": w.study["id"], "mode": "full"})
     assert started.status_code == 202, started.text
-    job = _wait(api, w.researcher, started.json()["id"])
+    job = wait_for_job(api, w.researcher, started.json()["id"])
     assert job["status"] == "succeeded", job
     assert job["result"]["objects"] == 3 and job["result"]["new_views"] == report.imported
     models = api.get(f"/models?study_id={w.study['id']}", w.researcher).json()
@@ -154,7 +109,7 @@ def test_build_models_then_recognise_held_out_views(worker_api: Api, tmp_path: P
     assert garbage.status_code == 422 and garbage.json()["detail"].startswith("cloud:")
 
     # a second build retires the first models in the same transaction that adds the new ones
-    again = _wait(api, w.researcher, api.post("/model-builds", w.researcher,
+    again = wait_for_job(api, w.researcher, api.post("/model-builds", w.researcher,
                                               json={"study_id": w.study["id"], "mode": "full"}).json()["id"])
     assert again["status"] == "succeeded"
     active = api.get(f"/models?study_id={w.study['id']}", w.researcher).json()
@@ -165,7 +120,7 @@ def test_build_models_then_recognise_held_out_views(worker_api: Api, tmp_path: P
     # the paper's protocol on the same grasps, as a job
     evaluation = api.post("/evaluations", w.researcher, json={"study_id": w.study["id"], "iterations": 1, "seed": 1})
     assert evaluation.status_code == 202
-    _wait(api, w.researcher, evaluation.json()["id"])
+    wait_for_job(api, w.researcher, evaluation.json()["id"])
     done = api.get(f"/evaluations/{evaluation.json()['id']}", w.researcher).json()
     assert done["status"] == "succeeded", done
     assert 0.0 <= done["result"]["accuracy_mean"] <= 1.0 and len(done["result"]["iterations"]) == 1
@@ -186,7 +141,7 @@ def test_build_models_then_recognise_held_out_views(worker_api: Api, tmp_path: P
     with api.session() as db:
         datasets.import_folder(db, BlobStore(api.settings.blob_root), new_dir, api.settings, w.study["id"])
         db.commit()
-    partial = _wait(api, w.researcher, api.post("/model-builds", w.researcher,
+    partial = wait_for_job(api, w.researcher, api.post("/model-builds", w.researcher,
                                                 json={"study_id": w.study["id"]}).json()["id"])
     assert partial["status"] == "succeeded", partial
     broken = active[0]["label"]
@@ -233,7 +188,7 @@ def test_a_build_fans_out_on_the_embedded_transport(api: Api, database_url: str,
         datasets.import_folder(db, BlobStore(api.settings.blob_root), train_dir, api.settings, w.study["id"])
         db.commit()
     with running_worker(api, env):
-        job = _wait(api, w.researcher, api.post("/model-builds", w.researcher,
+        job = wait_for_job(api, w.researcher, api.post("/model-builds", w.researcher,
                                                 json={"study_id": w.study["id"], "mode": "full"}).json()["id"])
     assert job["status"] == "succeeded", job
     assert job["result"]["objects"] == 2 and job["result"]["new_views"] == 6
