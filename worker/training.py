@@ -5,7 +5,8 @@ object is known. A candidate merge (T registered onto B) is labelled *successful
 registered target lies on the object's true surface in B's frame: mean distance to the surface
 ≤ 1 v and 90th percentile ≤ 2.5 v (``v`` the voxel size). The surface comes from the object's
 mesh, so symmetric objects aligned up to their symmetry count as successes, as a person judging
-the merge would see them.
+the merge would see them. The metrics are those the builder computes
+(:func:`worker.perception.builder.evaluate_pair`: eqs. 1–7 over the smaller cloud's points).
 
 Bases are not only single views: to match what Algorithm 1 meets after a few merges, a base is
 the union of 1–4 views placed by their true poses. A share of pairs joins views of *different*
