@@ -58,17 +58,23 @@ def split(labels: list[str], fraction: float, rng: np.random.Generator) -> tuple
     return sorted(train), sorted(test)
 
 
-def evaluate(items: list[tuple[str, str, Cloud]], config: EvalConfig | None = None,
-             classifier: MergeClassifier | None = None, progress: bool = True) -> dict:
-    """Run the protocol on ``items`` = ``[(view_id, label, cloud), ...]``; returns the result document."""
-    cfg = config or EvalConfig()
-    rng = np.random.default_rng(cfg.seed)
+def validated(items: list[tuple[str, str, Cloud]]) -> tuple[list[tuple[str, str, Cloud]], list[dict]]:
+    """The items whose clouds pass validation, and the others as ``{"view", "reason"}``."""
     clean, skipped = [], []
     for vid, lab, c in items:
         try:
             clean.append((vid, lab, validate(c, name=vid)))
         except CloudError as exc:
             skipped.append({"view": vid, "reason": str(exc)})
+    return clean, skipped
+
+
+def evaluate(items: list[tuple[str, str, Cloud]], config: EvalConfig | None = None,
+             classifier: MergeClassifier | None = None, progress: bool = True) -> dict:
+    """Run the protocol on ``items`` = ``[(view_id, label, cloud), ...]``; returns the result document."""
+    cfg = config or EvalConfig()
+    rng = np.random.default_rng(cfg.seed)
+    clean, skipped = validated(items)
     labels_all = sorted({lab for _, lab, _ in clean})
     pos = {lab: i for i, lab in enumerate(labels_all + [UNKNOWN])}
     confusion = np.zeros((len(labels_all), len(labels_all) + 1), dtype=int)
@@ -149,12 +155,7 @@ def evaluate_open_set(items: list[tuple[str, str, Cloud]], config: EvalConfig | 
     """
     cfg = config or EvalConfig()
     rng = np.random.default_rng(cfg.seed + 1000)
-    clean = []
-    for vid, lab, c in items:
-        try:
-            clean.append((vid, lab, validate(c, name=vid)))
-        except CloudError:
-            continue
+    clean, _ = validated(items)
     labels = sorted({lab for _, lab, _ in clean})
     if len(labels) < 2:
         raise ValueError("an open-set evaluation needs at least two objects")

@@ -41,11 +41,11 @@ def ping() -> dict[str, object]:
 
 # --- shared glue ----------------------------------------------------------------------------------
 
-def grasp_label(grasp: Grasp, objects: dict[int, str]) -> str | None:
+def grasp_label(object_id: int | None, raw_label: str | None, objects: dict[int, str]) -> str | None:
     """Models are built per canonical object when the crowd label is mapped, else per label."""
-    if grasp.object_id is not None and grasp.object_id in objects:
-        return objects[grasp.object_id]
-    label = (grasp.raw_label or "").strip()
+    if object_id is not None and object_id in objects:
+        return objects[object_id]
+    label = (raw_label or "").strip()
     return label or None
 
 
@@ -76,7 +76,7 @@ def collect_views(db, blobs: BlobStore, params: dict[str, Any], exclude_view_ids
     items, skipped, labels = [], [], set()
     for row in db.scalars(query):
         view_id = str(row.id)
-        label = grasp_label(row, objects)
+        label = grasp_label(row.object_id, row.raw_label, objects)
         if label is None:
             skipped.append((view_id, "no label yet"))
             continue
@@ -122,6 +122,11 @@ def _active_models(db, study_id: int | None):  # noqa: ANN001, ANN202
     return list(db.scalars(query))
 
 
+def pair_count(views: int) -> int:
+    """Algorithm 1's first pass over ``views`` nodes: every pair (at least one, for progress shares)."""
+    return max(1, views * (views - 1) // 2)
+
+
 @dataclass
 class LabelWork:
     """One label's share of a build: the grasp views to add and the active models they may merge into."""
@@ -132,8 +137,7 @@ class LabelWork:
 
     @property
     def pairs(self) -> int:
-        n = len(self.view_ids) + len(self.existing_model_ids)
-        return max(1, n * (n - 1) // 2)
+        return pair_count(len(self.view_ids) + len(self.existing_model_ids))
 
     def to_json(self) -> dict[str, Any]:
         return {"label": self.label, "view_ids": self.view_ids, "existing_model_ids": self.existing_model_ids}
@@ -147,7 +151,6 @@ class LabelWork:
 class BuildPlan:
     labels: list[LabelWork]
     skipped: list[tuple[str, str]]
-    incremental: bool
 
     @property
     def pairs(self) -> int:
@@ -170,8 +173,7 @@ def plan_build(params: dict[str, Any], settings: Settings) -> BuildPlan:
         views: dict[str, list[int]] = {}
         skipped: list[tuple[str, str]] = []
         for grasp_id, object_id, raw_label in db.execute(query):
-            label = objects.get(object_id) if object_id is not None else None
-            label = label or (raw_label or "").strip() or None
+            label = grasp_label(object_id, raw_label, objects)
             if label is None:
                 skipped.append((str(grasp_id), "no label yet"))
                 continue
@@ -184,7 +186,7 @@ def plan_build(params: dict[str, Any], settings: Settings) -> BuildPlan:
                 existing.setdefault(row.label, []).append(row.id)
     # a label with nothing new keeps its models as they are
     labels = [LabelWork(label, ids, existing.get(label, [])) for label, ids in sorted(views.items()) if ids]
-    return BuildPlan(labels, skipped, incremental)
+    return BuildPlan(labels, skipped)
 
 
 def _view_items(db, blobs: BlobStore, grasp_ids: list[int], label: str) -> tuple[list[Any], list[tuple[str, str]]]:  # noqa: ANN001
@@ -243,9 +245,11 @@ def finish_build(job_id: int, params: dict[str, Any], settings: Settings, result
     """
     url = settings.sqlalchemy_url
     study_id = params.get("study_id")
-    incremental = params.get("mode", "incremental") == "incremental" and not params.get("dataset")
+    # a full build of the whole scope retires every model in it; otherwise only the rebuilt labels'
+    whole_scope = params.get("mode", "incremental") == "full" and not params.get("object_ids")
     skipped = list(skipped)
     built = [r for r in results if "error" not in r]
+    failed_labels = {r["label"] for r in results if "error" in r}
     for failed in (r for r in results if "error" in r):
         skipped.append({"view": f"label {failed['label']}", "reason": f"model build failed: {failed['error']}"})
     for r in built:
@@ -262,10 +266,8 @@ def finish_build(job_id: int, params: dict[str, Any], settings: Settings, result
         if job.status == JobStatus.succeeded:  # a redelivered finish: already stored
             return {"job_id": job_id, "status": "succeeded", **(job.result or {})}
         objects_by_name = {o.name: o.id for o in db.scalars(select(CanonicalObject))}
-        failed_labels = {r["label"] for r in results if "error" in r}
         # The new models appear and the ones they replace retire together.
         for row in _active_models(db, study_id):
-            whole_scope = not incremental and not params.get("object_ids")
             if row.label in built_labels or (whole_scope and row.label not in failed_labels):
                 row.active = False
         ids = []
@@ -287,7 +289,7 @@ def finish_build(job_id: int, params: dict[str, Any], settings: Settings, result
                            "merges": sum(r["merges"] for r in built),
                            "seconds": sum(r["seconds"] for r in built), "skipped": skipped})
         job.status, job.progress, job.finished_at, job.result = JobStatus.succeeded, 1.0, utcnow(), result
-        failures = len(results) - len(built)
+        failures = len(failed_labels)
         job.message = (f"built {len(ids)} models of {len(built_labels)} objects"
                        + (f"; {failures} of {len(results)} objects failed and keep their models" if failures else "")
                        + (f"; skipped {len(skipped) - failures} views" if len(skipped) > failures else ""))
@@ -316,11 +318,12 @@ def run_build(job_id: int, params: dict[str, Any], settings: Settings, progress:
         plan = plan_build(params, settings)
         work = [(w, None) for w in plan.labels]
         skipped = [{"view": v, "reason": r} for v, r in plan.skipped]
-    budget = sum(max(1, len(items) * (len(items) - 1) // 2) if items else w.pairs for w, items in work) or 1
+    pairs = [pair_count(len(items)) if items else w.pairs for w, items in work]
+    budget = sum(pairs) or 1
     views = sum(len(items) if items else len(w.view_ids) for w, items in work)
     progress(0.02, f"building models from {views} new views of {len(work)} objects", force=True)
     results, done_before = [], 0
-    for w, items in work:
+    for (w, items), label_pairs in zip(work, pairs):
         def tick(done: int, base: int = done_before) -> None:
             progress(0.05 + 0.9 * min((base + done) / budget, 1.0), f"{w.label}: {base + done} pairwise registrations tested")
         try:
@@ -330,7 +333,7 @@ def run_build(job_id: int, params: dict[str, Any], settings: Settings, progress:
         except Exception as exc:  # noqa: BLE001 - one label failing must not lose the others
             log.exception("model build job %d: label %s failed", job_id, w.label)
             results.append({"label": w.label, "error": f"{type(exc).__name__}: {exc}"})
-        done_before += max(1, len(items) * (len(items) - 1) // 2) if items else w.pairs
+        done_before += label_pairs
     progress(0.97, "storing the models", force=True)
     return finish_build(job_id, params, settings, results, skipped, progress)
 

@@ -91,7 +91,7 @@ def _read_default(_stamp: tuple[int, int]) -> dict[str, Any]:
     return json.loads(DEFAULT_CLASSIFIER_PATH.read_text())
 
 
-def _default_document() -> dict[str, Any]:
+def default_document() -> dict[str, Any]:
     """The shipped classifier's JSON, read again whenever the file changes (it is retrained in place
     by ``python -m worker.training``). 503 when it cannot be read: the install is broken."""
     try:
@@ -106,7 +106,7 @@ def _default_document() -> dict[str, Any]:
 
 def default_accept_threshold() -> float:
     """The shipped classifier's acceptance threshold on P(success)."""
-    return float(_default_document()["accept_threshold"])
+    return float(default_document()["accept_threshold"])
 
 
 def record_candidates(db: Session, job_id: int, study_id: int | None, decisions: list[dict],
@@ -310,11 +310,6 @@ def classifier_from_document(document: dict[str, Any], what: str) -> MergeClassi
 def load_classifier(blobs: BlobStore, row: MergeClassifierRow) -> MergeClassifier:
     """A stored classifier, ready to apply; 409 when its file is missing or invalid."""
     return classifier_from_document(classifier_document(blobs, row), f"merge classifier {row.id}")
-
-
-def default_document() -> dict[str, Any]:
-    """The shipped classifier's JSON."""
-    return _default_document()
 
 
 def activate(db: Session, row: MergeClassifierRow | None) -> None:

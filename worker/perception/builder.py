@@ -294,8 +294,9 @@ def build_models(items: Iterable[ViewItem], classifier: MergeClassifier | None =
         if cfg.merge and len(nodes) > 1:
             first = len(decisions) if decisions is not None else 0
             nodes, t, mg = graph_merge(nodes, classifier, cfg, decisions, tick)  # type: ignore[arg-type]
-            for d in (decisions or [])[first:]:
-                d["label"] = label
+            if decisions is not None:
+                for d in decisions[first:]:
+                    d["label"] = label
             tested += t
             merges += mg
         for i, n in enumerate(nodes):
