@@ -499,7 +499,7 @@ class MergeClassifierOut(BaseModel):
 
     id: int | None = Field(description="null for the shipped classifier.")
     source: Literal["trained", "shipped"] = Field(
-        description="`trained`: retrained here from researcher verdicts; `shipped`: worker/merge_classifier.json.")
+        description="`trained`: retrained here from researcher verdicts; `shipped`: worker/merge_classifier.json, the tree for upright registrations (every grasp record's).")
     version: int | None
     active: bool = Field(description="Whether model builds use this classifier now.")
     accept_threshold: float

@@ -10,7 +10,8 @@
    - the real Kinect views of ``shared/realdata/mosd_dev`` (never used for tuning);
 3. runs the paper's plain baseline in the same run (every training view its own model,
    brute-force registration against all of them; on a random subset of queries, as it is slow);
-4. measures the shipped merge classifier on labelled pairs of the untuned objects;
+4. measures the shipped merge classifiers (upright and free registrations) on labelled pairs of
+   the untuned objects;
 5. measures "unknown" (open set): models of half the objects, queries from the others too, on the
    10 untuned rendered objects and on mosd_dev;
 6. prints accuracy mean ± std, the confusion matrices (also written as PNG heatmaps), merge
@@ -31,7 +32,7 @@ import numpy as np
 
 from .datasets import EVAL10_OBJECTS, TUNING_OBJECTS, load_dataset
 from .evaluate import EvalConfig, evaluate, evaluate_open_set
-from .perception.classifier import load_default
+from .perception.classifier import load_default, load_free_default
 from .render import list_objects, render_dataset
 
 log = logging.getLogger(__name__)
@@ -72,7 +73,7 @@ def _items(directory: Path, labels: set[str] | None = None) -> list:
     data, bad = load_dataset(directory, labels)
     for p, r in bad:
         log.warning("unreadable %s: %s", p, r)
-    return [(e.path.name, e.label, c) for e, c in data]
+    return [(e.path.name, e.label, c, e.up) for e, c in data]
 
 
 def _accuracy_on(result: dict, labels: set[str]) -> dict:
@@ -84,13 +85,14 @@ def _accuracy_on(result: dict, labels: set[str]) -> dict:
     return {"accuracy_mean": float(accs.mean()), "accuracy_std": float(accs.std()), "objects": len(labels)}
 
 
-def classifier_on_untuned(data_dir: Path, objects: tuple[str, ...], pairs_per_object: int, seed: int) -> dict:
-    """Accuracy / FPR of the shipped merge classifier on labelled pairs of objects it never saw."""
+def classifier_on_untuned(data_dir: Path, objects: tuple[str, ...], pairs_per_object: int, seed: int,
+                          upright: bool) -> dict:
+    """Accuracy / FPR of a shipped merge classifier (upright or free) on labelled pairs of objects it never saw."""
     from .training import labelled_pairs, views_from_dataset
 
-    clf = load_default()
+    clf = load_default() if upright else load_free_default()
     views = views_from_dataset(data_dir, objects)
-    x, y, _ = labelled_pairs(views, pairs_per_object=pairs_per_object, seed=seed, progress=True)
+    x, y, _ = labelled_pairs(views, pairs_per_object=pairs_per_object, seed=seed, progress=True, upright=upright)
     pred = clf.predict(x)
     neg, pos = y == 0, y == 1
     return {"pairs": int(len(y)), "successful": int(pos.sum()), "accuracy": float((pred == y).mean()),
@@ -136,13 +138,13 @@ def markdown(res: dict) -> str:
                          f"{100 * u['accuracy_std']:.1f}% | | | | |")
         if "speedup_p50" in entry:
             lines.append(f"| — speed-up over the baseline (p50) | | {entry['speedup_p50']:.0f}× | | | | |")
-    cv = res["classifier_cv"]
-    lines += ["", "| merge classifier | pairs | accuracy | false positives | true positives |", "|---|---|---|---|---|",
-              f"| 5-fold CV, tuning objects | {cv['n']} | {100 * cv['accuracy']:.1f}% | {100 * cv['fpr']:.1f}% | "
-              f"{100 * cv.get('tpr', float('nan')):.1f}% |"]
-    if "classifier_untuned" in res:
-        cu = res["classifier_untuned"]
-        lines.append(f"| shipped tree on the 10 untuned objects' pairs | {cu['pairs']} | {100 * cu['accuracy']:.1f}% "
+    lines += ["", "| merge classifier | registration | pairs | accuracy | false positives | true positives |",
+              "|---|---|---|---|---|---|"]
+    for kind, cv in res["classifier_cv"].items():
+        lines.append(f"| 5-fold CV, tuning objects | {kind} | {cv['n']} | {100 * cv['accuracy']:.1f}% | "
+                     f"{100 * cv['fpr']:.1f}% | {100 * cv.get('tpr', float('nan')):.1f}% |")
+    for kind, cu in res.get("classifier_untuned", {}).items():
+        lines.append(f"| shipped tree on the 10 untuned objects' pairs | {kind} | {cu['pairs']} | {100 * cu['accuracy']:.1f}% "
                      f"(always-reject: {100 * cu['always_reject_accuracy']:.1f}%) | {100 * cu['fpr']:.1f}% | "
                      f"{100 * cu['tpr']:.1f}% |")
     if res.get("open_set"):
@@ -181,11 +183,12 @@ def main(argv: list[str] | None = None) -> dict:
     if not (data / "manifest.csv").exists():
         print(f"rendering 30 objects × 20 views into {data} ...", flush=True)
         render_dataset(data, list_objects(), 20, seed=1)
-    clf = load_default()
+    clf = None  # the shipped pair: the upright tree for views with an up direction, the free one otherwise
     res: dict = {"machine": {"platform": platform.platform(), "python": platform.python_version(),
                              "cpus": __import__("os").cpu_count()},
                  "started": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
-                 "args": vars(args), "classifier_cv": clf.cv, "runs": {}}
+                 "args": vars(args), "runs": {},
+                 "classifier_cv": {"upright": load_default().cv, "free": load_free_default().cv}}
     untuned = set(list_objects()) - set(TUNING_OBJECTS)
     sets = []
     if "sim10" not in skip:
@@ -230,8 +233,11 @@ def main(argv: list[str] | None = None) -> dict:
             print(open_set_line(name, o), flush=True)
         (out / "bench.json").write_text(json.dumps(res, indent=1, default=float))
     if "classifier" not in skip:
-        print("\n== merge classifier on pairs of the 10 untuned objects", flush=True)
-        res["classifier_untuned"] = classifier_on_untuned(data, EVAL10_OBJECTS, 12 if args.quick else 30, args.seed)
+        res["classifier_untuned"] = {}
+        for kind in ("upright", "free"):
+            print(f"\n== merge classifier ({kind} registrations) on pairs of the 10 untuned objects", flush=True)
+            res["classifier_untuned"][kind] = classifier_on_untuned(data, EVAL10_OBJECTS, 12 if args.quick else 30,
+                                                                    args.seed, upright=kind == "upright")
     res["finished"] = time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())
     (out / "bench.json").write_text(json.dumps(res, indent=1, default=float))
     print("\n== summary")
@@ -240,13 +246,12 @@ def main(argv: list[str] | None = None) -> dict:
         c = entry["graph"]["confusion"]
         from .cli import format_confusion
         print(format_confusion(c["labels"], c["predicted"], c["matrix"]))
-    cv = res["classifier_cv"]
-    print(f"merge classifier (cross-validated on the tuning objects' {cv['n']} pairs): accuracy "
-          f"{100 * cv['accuracy']:.1f}%, false positives {100 * cv['fpr']:.1f}%")
-    if "classifier_untuned" in res:
-        cu = res["classifier_untuned"]
-        print(f"merge classifier on {cu['pairs']} pairs of untuned objects: accuracy {100 * cu['accuracy']:.1f}%, "
-              f"false positives {100 * cu['fpr']:.1f}%, true positives {100 * cu['tpr']:.1f}% "
+    for kind, cv in res["classifier_cv"].items():
+        print(f"merge classifier, {kind} registrations (cross-validated on the tuning objects' {cv['n']} pairs): "
+              f"accuracy {100 * cv['accuracy']:.1f}%, false positives {100 * cv['fpr']:.1f}%")
+    for kind, cu in res.get("classifier_untuned", {}).items():
+        print(f"merge classifier, {kind} registrations, on {cu['pairs']} pairs of untuned objects: accuracy "
+              f"{100 * cu['accuracy']:.1f}%, false positives {100 * cu['fpr']:.1f}%, true positives {100 * cu['tpr']:.1f}% "
               f"(always-reject would score {100 * cu['always_reject_accuracy']:.1f}%)")
     for name, o in res.get("open_set", {}).items():
         print(open_set_line(name, o))

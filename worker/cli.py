@@ -16,7 +16,7 @@ def _load_items(directory: str) -> tuple[list, list]:
     from .datasets import load_dataset
 
     data, bad = load_dataset(directory)
-    return [(str(e.path.relative_to(Path(directory))), e.label, c) for e, c in data], bad
+    return [(str(e.path.relative_to(Path(directory))), e.label, c, e.up) for e, c in data], bad
 
 
 def format_confusion(labels: list[str], predicted: list[str], matrix: list[list[int]]) -> str:
@@ -36,7 +36,7 @@ def format_confusion(labels: list[str], predicted: list[str], matrix: list[list[
 @click.option("--seed", default=0, show_default=True, type=int)
 @click.option("--json", "json_out", type=click.Path(dir_okay=False), help="Write the full result document here.")
 @click.option("--baseline", is_flag=True, help="The paper's plain baseline: every training view its own model, brute force.")
-@click.option("--classifier", type=click.Path(exists=True, dir_okay=False), help="Merge classifier JSON (default: the shipped one).")
+@click.option("--classifier", type=click.Path(exists=True, dir_okay=False), help="Merge classifier JSON for every pair (default: the shipped upright and free trees).")
 @click.option("--alpha", default=0.5, show_default=True, help="Weight of distance error against colour error in s_err.")
 def evaluate(directory: str, iterations: int, train_fraction: float, seed: int, json_out: str | None,
              baseline: bool, classifier: str | None, alpha: float) -> None:
@@ -47,14 +47,14 @@ def evaluate(directory: str, iterations: int, train_fraction: float, seed: int, 
     models per object and timings.
     """
     from .evaluate import EvalConfig, evaluate as run
-    from .perception.classifier import MergeClassifier, load_default
+    from .perception.classifier import MergeClassifier
     from .perception.errors import PerceptionError
 
     if not 0 < train_fraction < 1:
         raise click.BadParameter("must be between 0 and 1", param_hint="--train-fraction")
     try:
         items, bad = _load_items(directory)
-        clf = MergeClassifier.load(classifier) if classifier else load_default()
+        clf = MergeClassifier.load(classifier) if classifier else None  # None: the shipped pair
     except PerceptionError as exc:
         raise click.ClickException(str(exc)) from exc
     for path, reason in bad:

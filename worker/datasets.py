@@ -39,8 +39,39 @@ class Entry:
 
     @property
     def object_pose(self) -> np.ndarray | None:
-        s = self.row.get("object_pose")
-        return np.array([float(v) for v in s.split()]).reshape(4, 4) if s else None
+        return _matrix(self.row.get("object_pose"), self.path, "object_pose")
+
+    @property
+    def camera_pose(self) -> np.ndarray | None:
+        return _matrix(self.row.get("camera_pose"), self.path, "camera_pose")
+
+    @property
+    def up(self) -> np.ndarray | None:
+        """The up direction in the cloud's frame: the ``up`` column (3 numbers), else from
+        ``camera_pose`` (cloud frame → a world frame with +z up), else None (unknown)."""
+        s = (self.row.get("up") or "").strip()
+        if s:
+            try:
+                u = np.array([float(v) for v in s.split()])
+            except ValueError:
+                u = np.zeros(0)
+            if u.shape != (3,) or not np.all(np.isfinite(u)) or np.linalg.norm(u) < 1e-9:
+                raise CloudError(f"{self.path}: the up column must be three numbers, not all zero (got {s!r})", "bad_up")
+            return u / np.linalg.norm(u)
+        pose = self.camera_pose
+        return None if pose is None else pose[:3, :3].T @ np.array([0.0, 0.0, 1.0])
+
+
+def _matrix(text: str | None, path: Path, column: str) -> np.ndarray | None:
+    if not text or not text.strip():
+        return None
+    try:
+        m = np.array([float(v) for v in text.split()])
+    except ValueError:
+        m = np.zeros(0)
+    if m.shape != (16,) or not np.all(np.isfinite(m)):
+        raise CloudError(f"{path}: the {column} column must be 16 numbers (a row-major 4×4 matrix)", "bad_pose")
+    return m.reshape(4, 4)
 
 
 def read_manifest(directory: str | Path) -> list[Entry]:
@@ -63,6 +94,7 @@ def load_dataset(directory: str | Path, labels: set[str] | None = None) -> tuple
         if labels is not None and e.label not in labels:
             continue
         try:
+            _ = e.up  # a malformed pose column is this entry's error, reported with its path
             out.append((e, read_cloud(e.path)))
         except CloudError as exc:
             log.warning("%s", exc)

@@ -58,36 +58,42 @@ def split(labels: list[str], fraction: float, rng: np.random.Generator) -> tuple
     return sorted(train), sorted(test)
 
 
-def validated(items: list[tuple[str, str, Cloud]]) -> tuple[list[tuple[str, str, Cloud]], list[dict]]:
-    """The items whose clouds pass validation, and the others as ``{"view", "reason"}``."""
+#: An evaluation item: ``(view_id, label, cloud)`` or ``(view_id, label, cloud, up)``, ``up`` the
+#: view's up direction in its frame (None if unknown; see :class:`worker.perception.builder.ViewItem`).
+Item = tuple
+
+
+def validated(items: list[Item]) -> tuple[list[tuple[str, str, Cloud, np.ndarray | None]], list[dict]]:
+    """The items whose clouds pass validation (as 4-tuples), and the others as ``{"view", "reason"}``."""
     clean, skipped = [], []
-    for vid, lab, c in items:
+    for item in items:
+        vid, lab, c = item[:3]
         try:
-            clean.append((vid, lab, validate(c, name=vid)))
+            clean.append((vid, lab, validate(c, name=vid), item[3] if len(item) > 3 else None))
         except CloudError as exc:
             skipped.append({"view": vid, "reason": str(exc)})
     return clean, skipped
 
 
-def evaluate(items: list[tuple[str, str, Cloud]], config: EvalConfig | None = None,
+def evaluate(items: list[Item], config: EvalConfig | None = None,
              classifier: MergeClassifier | None = None, progress: bool = True) -> dict:
     """Run the protocol on ``items`` = ``[(view_id, label, cloud), ...]``; returns the result document."""
     cfg = config or EvalConfig()
     rng = np.random.default_rng(cfg.seed)
     clean, skipped = validated(items)
-    labels_all = sorted({lab for _, lab, _ in clean})
+    labels_all = sorted({lab for _, lab, *_ in clean})
     pos = {lab: i for i, lab in enumerate(labels_all + [UNKNOWN])}
     confusion = np.zeros((len(labels_all), len(labels_all) + 1), dtype=int)
     iterations, build_s, latencies, models_per_object, queries = [], [], [], [], []
     bar_total = cfg.iterations
     outer = tqdm(range(cfg.iterations), desc="evaluate", unit="iter", disable=not progress, total=bar_total)
     for it in outer:
-        train, test = split([lab for _, lab, _ in clean], cfg.train_fraction, rng)
+        train, test = split([lab for _, lab, *_ in clean], cfg.train_fraction, rng)
         if cfg.max_queries is not None and len(test) > cfg.max_queries:
             test = sorted(rng.choice(test, cfg.max_queries, replace=False).tolist())
         t0 = time.perf_counter()
         with tqdm(desc=f"build {it + 1}/{cfg.iterations}", unit="pair", leave=False, disable=not progress) as bar:
-            report = build_models([ViewItem(clean[i][2], clean[i][1], (), clean[i][0]) for i in train], classifier,
+            report = build_models([ViewItem(clean[i][2], clean[i][1], (), clean[i][0], up=clean[i][3]) for i in train], classifier,
                                   BuildConfig(voxel=cfg.voxel, seed=cfg.seed + it, merge=not cfg.baseline),
                                   progress=lambda done: bar.update(done - bar.n))
         index = build_index(report.models, cfg.voxel)
@@ -97,7 +103,7 @@ def evaluate(items: list[tuple[str, str, Cloud]], config: EvalConfig | None = No
         correct = 0
         it_conf = np.zeros_like(confusion)
         for i in tqdm(test, desc=f"recognise {it + 1}/{cfg.iterations}", unit="view", leave=False, disable=not progress):
-            vid, lab, c = clean[i]
+            vid, lab, c, _ = clean[i]
             r = recognize(c, index, alpha=cfg.alpha, shortlist_size=0 if cfg.baseline else cfg.shortlist,
                           margin=float("inf") if cfg.baseline else cfg.margin,
                           min_score=cfg.min_score, max_distance=None if cfg.baseline else cfg.max_distance,
@@ -142,7 +148,7 @@ def evaluate(items: list[tuple[str, str, Cloud]], config: EvalConfig | None = No
 SCORE_BAR = 0.25
 
 
-def evaluate_open_set(items: list[tuple[str, str, Cloud]], config: EvalConfig | None = None,
+def evaluate_open_set(items: list[Item], config: EvalConfig | None = None,
                       classifier: MergeClassifier | None = None, known_fraction: float = 0.5,
                       strangers_per_object: int = 6, progress: bool = True) -> dict:
     """How "unknown" works: models of some objects, queries from them and from objects not in the database.
@@ -156,25 +162,25 @@ def evaluate_open_set(items: list[tuple[str, str, Cloud]], config: EvalConfig | 
     cfg = config or EvalConfig()
     rng = np.random.default_rng(cfg.seed + 1000)
     clean, _ = validated(items)
-    labels = sorted({lab for _, lab, _ in clean})
+    labels = sorted({lab for _, lab, *_ in clean})
     if len(labels) < 2:
         raise ValueError("an open-set evaluation needs at least two objects")
     queries = []
     for it in tqdm(range(cfg.iterations), desc="open set", unit="iter", disable=not progress):
         n_known = min(max(1, int(round(len(labels) * known_fraction))), len(labels) - 1)
         known = set(rng.choice(labels, n_known, replace=False).tolist())
-        known_idx = [i for i, (_, lab, _) in enumerate(clean) if lab in known]
+        known_idx = [i for i, (_, lab, *_) in enumerate(clean) if lab in known]
         train_local, test_local = split([clean[i][1] for i in known_idx], cfg.train_fraction, rng)
         train = [known_idx[i] for i in train_local]
         test = [known_idx[i] for i in test_local]
         for lab in sorted(set(labels) - known):
-            idx = [i for i, (_, other, _) in enumerate(clean) if other == lab]
+            idx = [i for i, (_, other, *_) in enumerate(clean) if other == lab]
             test += rng.permutation(idx)[:strangers_per_object].tolist()
-        report = build_models([ViewItem(clean[i][2], clean[i][1], (), clean[i][0]) for i in train], classifier,
+        report = build_models([ViewItem(clean[i][2], clean[i][1], (), clean[i][0], up=clean[i][3]) for i in train], classifier,
                               BuildConfig(voxel=cfg.voxel, seed=cfg.seed + it))
         index = build_index(report.models, cfg.voxel)
         for i in test:
-            vid, lab, c = clean[i]
+            vid, lab, c, _ = clean[i]
             # closed set here; both bars are applied to the answer below
             r = recognize(c, index, alpha=cfg.alpha, shortlist_size=cfg.shortlist, margin=cfg.margin,
                           min_score=0.0, max_distance=None, seed=cfg.seed, validated=True,

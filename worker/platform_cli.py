@@ -29,7 +29,7 @@ def _dataset_views(directory: Path):  # noqa: ANN202 - worker.tasks.CollectedVie
 
     entries, bad = load_dataset(directory)
     items = [ViewItem(cloud, entry.label, (), str(entry.path.relative_to(directory.resolve())
-                                                   if entry.path.is_absolute() else entry.path))
+                                                   if entry.path.is_absolute() else entry.path), up=entry.up)
              for entry, cloud in entries]
     return CollectedViews(items, bad, {entry.label for entry, _ in entries})
 

@@ -30,7 +30,8 @@ from worker.jobs import PROGRESS_EVERY_S, TRANSIENT, JobProgress, fail_job, json
 
 log = logging.getLogger(__name__)
 app = get_celery()
-
+#: A grasp record's cloud is in the robot base frame, whose +z points up.
+BASE_FRAME_UP = np.array([0.0, 0.0, 1.0])
 
 
 @app.task(name="worker.tasks.ping")
@@ -105,7 +106,10 @@ def view_item(row: Grasp, label: str, blobs: BlobStore) -> tuple[Any | None, str
         return None, f"cloud unreadable: {exc}"
     pose = pose_of(row)
     grasps = (ModelGrasp(pose, 1, 1, grasp_id=view_id, source_view=view_id),) if pose is not None else ()
-    return ViewItem(cloud, label, grasps, view_id), ""
+    camera = (row.camera_pose or {}).get("position")
+    viewpoint = np.asarray(camera, dtype=np.float64) if camera is not None and len(camera) == 3 else None
+    # grasp-record clouds are in the robot base frame, +z up: the builder registers them upright
+    return ViewItem(cloud, label, grasps, view_id, viewpoint=viewpoint, up=BASE_FRAME_UP), ""
 
 
 # --- model builds ---------------------------------------------------------------------------------
@@ -209,6 +213,7 @@ def build_label_models(work: LabelWork, settings: Settings, progress: Callable[[
     """
     from worker.merge_tasks import load_active_classifier
     from worker.perception.builder import build_models as build
+    from worker.perception.classifier import load_free_default
     from worker.perception.store import model_from_bytes, model_to_bytes, model_to_dict
 
     blobs = BlobStore(settings.blob_root)
@@ -225,7 +230,10 @@ def build_label_models(work: LabelWork, settings: Settings, progress: Callable[[
             model.model_id = str(row.id)
             existing.append(model)
         classifier, classifier_id = load_active_classifier(db, blobs)
-    report = build(items, classifier, existing=existing, progress=progress, keep_decisions=True)
+    # the active (or shipped) classifier decides upright pairs, which every grasp record's are;
+    # views without an up direction (some dataset folders) are decided by the shipped free tree
+    report = build(items, classifier, existing=existing, progress=progress, keep_decisions=True,
+                   free_classifier=load_free_default())
     models = []
     for model in report.models:
         meta = model_to_dict(model)
@@ -531,7 +539,7 @@ def evaluate(self: Task, job_id: int) -> dict[str, Any]:
         progress(0.05, f"evaluating on {len(views.items)} views of {len(views.labels)} objects", force=True)
         config = EvalConfig(iterations=int(params.get("iterations", 5)),
                             train_fraction=float(params.get("train_fraction", 0.5)), seed=int(params.get("seed", 0)))
-        result = jsonable(run_protocol([(i.view_id, i.label, i.cloud) for i in views.items], config, progress=False))
+        result = jsonable(run_protocol([(i.view_id, i.label, i.cloud, i.up) for i in views.items], config, progress=False))
         result["skipped_views"] = [{"view": v, "reason": r} for v, r in views.skipped]
         with session_scope(url) as db:
             job = db.get(Job, job_id)

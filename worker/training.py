@@ -12,8 +12,13 @@ Bases are not only single views: to match what Algorithm 1 meets after a few mer
 the union of 1–4 views placed by their true poses. A share of pairs joins views of *different*
 objects (always failures), for the case of a mislabelled view.
 
-Run ``python -m worker.training`` to regenerate ``worker/merge_classifier.json`` (it renders
-the tuning objects' views first if ``--dataset`` is not given).
+With ``upright=True`` (the views' up directions known, as for grasp records) the pairs are
+registered upright, as the builder does then, and a base's views share one rest pose (upright
+merges never join two rest poses); the target is any other view of the object.
+
+Run ``python -m worker.training`` to regenerate the two shipped trees, ``worker/merge_classifier.json``
+(upright registrations) and ``worker/merge_classifier_free.json`` (six degrees of freedom); it
+renders the tuning objects' views first if ``--dataset`` is not given.
 """
 
 from __future__ import annotations
@@ -50,28 +55,59 @@ def surface_samples(name: str, n: int = 30000, objects_dir: Path = OBJECTS_DIR) 
     return (1 - r1)[:, None] * a[tri] + (r1 * (1 - r2))[:, None] * b[tri] + (r1 * r2)[:, None] * c[tri]
 
 
-def labelled_pairs(views: dict[str, list[tuple[Cloud, np.ndarray]]], voxel: float = DEFAULT_VOXEL,
-                   pairs_per_object: int = 60, cross_fraction: float = 0.2, seed: int = 0,
-                   objects_dir: Path = OBJECTS_DIR, progress: bool = True) -> tuple[np.ndarray, np.ndarray, list[dict]]:
-    """Metric rows, labels and pair descriptions from ``views[label] = [(cloud, object_pose), ...]``."""
-    rng = np.random.default_rng(seed)
+#: Two views share a rest pose when their up directions, seen from the object, are this close.
+REST_POSE_DEGREES = 8.0
+
+
+def rest_poses(views: list[tuple[Cloud, np.ndarray, np.ndarray | None]]) -> np.ndarray:
+    """A rest-pose group id per view (from the up direction in the object's frame)."""
+    ups = [pose[:3, :3].T @ up for _, pose, up in views]
+    group = -np.ones(len(ups), dtype=int)
+    bound = np.cos(np.radians(REST_POSE_DEGREES))
+    for i in range(len(ups)):
+        if group[i] < 0:
+            group[i] = i
+            for j in range(i + 1, len(ups)):
+                if group[j] < 0 and float(np.dot(ups[i], ups[j])) > bound:
+                    group[j] = i
+    return group
+
+
+def _pair_jobs(views: dict[str, list[tuple[Cloud, np.ndarray, np.ndarray | None]]], pairs_per_object: int,
+               cross_fraction: float, upright: bool, rng: np.random.Generator) -> list[tuple[str, list[int], str, int]]:
     labels = sorted(views)
-    surfaces = {lab: surface_samples(lab, objects_dir=objects_dir) for lab in labels}
-    prepared = {lab: [prepare(validate(c, name=lab), voxel) for c, _ in views[lab]] for lab in labels}
-    rows, ys, info = [], [], []
     jobs = []
     for lab in labels:
         n = len(views[lab])
+        groups = rest_poses(views[lab]) if upright else np.zeros(n, dtype=int)
         for _ in range(pairs_per_object):
             if rng.random() < cross_fraction:
                 other = labels[int(rng.integers(len(labels)))]
                 if other == lab:
                     continue
                 jobs.append((lab, [int(rng.integers(n))], other, int(rng.integers(len(views[other])))))
-            else:
-                k = int(rng.integers(1, 5))
-                members = rng.choice(n, size=min(k + 1, n), replace=False).tolist()
-                jobs.append((lab, members[:-1], lab, members[-1]))
+                continue
+            first = int(rng.integers(n))
+            pool = [i for i in rng.permutation(n).tolist() if i != first and groups[i] == groups[first]]
+            base = [first] + pool[:int(rng.integers(0, 4))]
+            rest = [i for i in range(n) if i not in base]
+            jobs.append((lab, base, lab, int(rng.choice(rest))))
+    return jobs
+
+
+def labelled_pairs(views: dict[str, list[tuple[Cloud, np.ndarray, np.ndarray | None]]], voxel: float = DEFAULT_VOXEL,
+                   pairs_per_object: int = 60, cross_fraction: float = 0.2, seed: int = 0,
+                   objects_dir: Path = OBJECTS_DIR, progress: bool = True,
+                   upright: bool = False) -> tuple[np.ndarray, np.ndarray, list[dict]]:
+    """Metric rows, labels and pair descriptions from ``views[label] = [(cloud, object_pose, up), ...]``."""
+    rng = np.random.default_rng(seed)
+    labels = sorted(views)
+    if upright and any(up is None for lab in labels for _, _, up in views[lab]):
+        raise ValueError("upright pairs need every view's up direction (a camera_pose column)")
+    surfaces = {lab: surface_samples(lab, objects_dir=objects_dir) for lab in labels}
+    prepared = {lab: [prepare(validate(c, name=lab), voxel) for c, _, _ in views[lab]] for lab in labels}
+    rows, ys, info = [], [], []
+    jobs = _pair_jobs(views, pairs_per_object, cross_fraction, upright, rng)
     for lab, base_ids, tlab, tid in tqdm(jobs, desc="pairs", disable=not progress):
         pose0 = views[lab][base_ids[0]][1]
         if len(base_ids) == 1:
@@ -80,7 +116,8 @@ def labelled_pairs(views: dict[str, list[tuple[Cloud, np.ndarray]]], voxel: floa
             parts = [prepared[lab][i].cloud.transformed(pose0 @ np.linalg.inv(views[lab][i][1])) for i in base_ids]
             base = prepare(voxel_downsample(concatenate(parts), voxel), voxel, outliers=False)
         target = prepared[tlab][tid]
-        reg, m, _ = evaluate_pair(target, base, None, DELTA_FACTOR * voxel, seed=int(rng.integers(1 << 30)))
+        ups = (views[tlab][tid][2], views[lab][base_ids[0]][2]) if upright else None
+        reg, m, _ = evaluate_pair(target, base, None, DELTA_FACTOR * voxel, seed=int(rng.integers(1 << 30)), ups=ups)
         if tlab != lab:
             ok, mean_d, p90 = False, float("nan"), float("nan")
         else:
@@ -95,22 +132,37 @@ def labelled_pairs(views: dict[str, list[tuple[Cloud, np.ndarray]]], voxel: floa
     return np.array(rows), np.array(ys), info
 
 
-def views_from_dataset(directory: str | Path, objects: tuple[str, ...] | None = None) -> dict[str, list[tuple[Cloud, np.ndarray]]]:
+def views_from_dataset(directory: str | Path, objects: tuple[str, ...] | None = None) -> dict[str, list[tuple[Cloud, np.ndarray, np.ndarray | None]]]:
+    """``views[label] = [(cloud, object_pose, up), ...]`` of a rendered dataset folder."""
     data, _ = load_dataset(directory, set(objects) if objects else None)
-    out: dict[str, list[tuple[Cloud, np.ndarray]]] = {}
+    out: dict[str, list[tuple[Cloud, np.ndarray, np.ndarray | None]]] = {}
     for e, c in data:
         pose = e.object_pose
         if pose is None:
             raise ValueError(f"{e.path}: the manifest has no object_pose column (render the dataset)")
-        out.setdefault(e.label, []).append((c, pose))
+        out.setdefault(e.label, []).append((c, pose, e.up))
     return out
 
 
+def train_default(views: dict[str, list[tuple[Cloud, np.ndarray, np.ndarray | None]]], upright: bool,
+                  pairs_per_object: int = 120, max_fpr: float = 0.03, seed: int = 0) -> clf_mod.MergeClassifier:
+    """A merge classifier for upright or free registrations, trained on the tuning objects' pairs."""
+    x, y, info = labelled_pairs(views, pairs_per_object=pairs_per_object, seed=seed, upright=upright)
+    kind = "upright" if upright else "free"
+    log.info("%s registrations: %d pairs, %d successful", kind, len(y), int(y.sum()))
+    return clf_mod.train(x, y, max_fpr=max_fpr, seed=seed,
+                         provenance={"source": "rendered views of the tuning objects (worker.datasets.TUNING_OBJECTS)",
+                                     "registration": kind, "objects": list(TUNING_OBJECTS), "render_seed": 100,
+                                     "views_per_object": 20, "voxel": DEFAULT_VOXEL,
+                                     "label_rule": "surface mean <= 1 v and p90 <= 2.5 v", "pairs": info})
+
+
 def main(argv: list[str] | None = None) -> None:
-    ap = argparse.ArgumentParser(description="Train the default merge classifier from rendered tuning objects.")
+    ap = argparse.ArgumentParser(description="Train the shipped merge classifiers from rendered tuning objects.")
     ap.add_argument("--dataset", help="a rendered dataset folder of the tuning objects (rendered if absent)")
-    ap.add_argument("--out", default=str(clf_mod.DEFAULT_PATH))
-    ap.add_argument("--pairs-per-object", type=int, default=60)
+    ap.add_argument("--registration", choices=("upright", "free", "both"), default="both",
+                    help="which tree to train: upright -> merge_classifier.json, free -> merge_classifier_free.json")
+    ap.add_argument("--pairs-per-object", type=int, default=120)
     ap.add_argument("--max-fpr", type=float, default=0.03)
     ap.add_argument("--seed", type=int, default=0)
     args = ap.parse_args(argv)
@@ -121,16 +173,15 @@ def main(argv: list[str] | None = None) -> None:
         ds = ds or "/tmp/crowdgrasp-tuning"
         render_dataset(ds, list(TUNING_OBJECTS), 20, seed=100)
     views = views_from_dataset(ds, TUNING_OBJECTS)
-    x, y, info = labelled_pairs(views, pairs_per_object=args.pairs_per_object, seed=args.seed)
-    log.info("%d pairs, %d successful", len(y), int(y.sum()))
-    model = clf_mod.train(x, y, max_fpr=args.max_fpr, seed=args.seed,
-                          provenance={"source": "rendered views of the tuning objects (worker.datasets.TUNING_OBJECTS)",
-                                      "objects": list(TUNING_OBJECTS), "render_seed": 100, "views_per_object": 20,
-                                      "voxel": DEFAULT_VOXEL, "label_rule": "surface mean <= 1 v and p90 <= 2.5 v",
-                                      "pairs": info})
-    model.save(args.out)
-    print(model.describe())
-    print(f"cv accuracy {model.cv['accuracy']:.3f}  fpr {model.cv['fpr']:.3f}  tpr {model.cv['tpr']:.3f}  n {len(y)}")
+    kinds = ("upright", "free") if args.registration == "both" else (args.registration,)
+    for kind in kinds:
+        model = train_default(views, kind == "upright", args.pairs_per_object, args.max_fpr, args.seed)
+        path = clf_mod.DEFAULT_PATH if kind == "upright" else clf_mod.FREE_PATH
+        model.save(path)
+        print(f"{kind} registrations -> {path}")
+        print(model.describe())
+        cv = model.cv
+        print(f"cv accuracy {cv['accuracy']:.3f}  fpr {cv['fpr']:.3f}  tpr {cv['tpr']:.3f}  n {cv['n']}")
 
 
 if __name__ == "__main__":

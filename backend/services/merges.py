@@ -36,7 +36,7 @@ log = logging.getLogger(__name__)
 
 #: The seven merge metrics, in the classifier's feature order (worker.perception.metrics.METRIC_NAMES).
 METRIC_NAMES: tuple[str, ...] = ("overlap", "d_err", "c_err", "c_avg", "c_dev", "size", "spread")
-#: The classifier shipped with the worker (worker.perception.classifier.DEFAULT_PATH).
+#: The classifier shipped with the worker for upright registrations (worker.perception.classifier.DEFAULT_PATH).
 DEFAULT_CLASSIFIER_PATH = Path(__file__).resolve().parents[2] / "worker" / "merge_classifier.json"
 #: Tints of the candidate cloud (``tint=true``): base views blue-ish, registered target views orange-ish.
 BASE_TINT = (0.15, 0.45, 1.0)
@@ -114,17 +114,13 @@ def record_candidates(db: Session, job_id: int, study_id: int | None, decisions:
     """Add one :class:`MergeCandidate` per pair decision of a model build to ``db`` (not committed:
     the caller commits it with the models). ``decisions`` are ``build_models(..., keep_decisions=True)``'s
     dicts; those whose views are not grasp records (dataset-folder builds) or that are malformed are
-    skipped. ``classifier_id``: the merge classifier row that decided (None: the shipped one).
+    skipped. ``classifier_id``: the merge classifier row that decided (None: the shipped one); each
+    decision carries the threshold it was decided at (older ones fall back to the shipped tree's).
     Returns how many candidates were added."""
-    if classifier_id is not None:
-        row = db.get(MergeClassifierRow, classifier_id)
-        threshold = row.accept_threshold if row is not None else default_accept_threshold()
-        if row is None:
-            log.warning("job %d: merge classifier %d does not exist; candidates recorded without it", job_id,
-                        classifier_id)
-            classifier_id = None
-    else:
-        threshold = default_accept_threshold()
+    if classifier_id is not None and db.get(MergeClassifierRow, classifier_id) is None:
+        log.warning("job %d: merge classifier %d does not exist; candidates recorded without it", job_id, classifier_id)
+        classifier_id = None
+    fallback: float | None = None
     added = skipped = 0
     for decision in decisions:
         try:
@@ -134,6 +130,10 @@ def record_candidates(db: Session, job_id: int, study_id: int | None, decisions:
                 skipped += 1
                 continue
             metrics = decision.get("metrics") or {}
+            threshold = _finite(decision.get("accept_threshold"))
+            if threshold is None:
+                fallback = default_accept_threshold() if fallback is None else fallback
+                threshold = fallback
             candidate = MergeCandidate(
                 job_id=job_id, study_id=study_id, label=str(decision.get("label", ""))[:200],
                 base_view_ids=base[0], base_transforms=base[1], target_view_ids=target[0], target_transforms=target[1],

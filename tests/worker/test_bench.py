@@ -11,12 +11,14 @@ def _result(acc: float) -> dict:
 
 def test_heatmap_and_markdown(tmp_path):
     res = {"runs": {"sim10": {"graph": _result(0.9), "baseline": _result(0.8), "speedup_p50": 12.0}},
-           "classifier_cv": {"n": 100, "accuracy": 0.9, "fpr": 0.02, "tpr": 0.7}}
+           "classifier_cv": {"upright": {"n": 100, "accuracy": 0.9, "fpr": 0.02, "tpr": 0.7},
+                             "free": {"n": 80, "accuracy": 0.8, "fpr": 0.03, "tpr": 0.4}}}
     heatmap(res["runs"]["sim10"]["graph"], tmp_path / "c.png", "sim10")
     assert (tmp_path / "c.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     md = markdown(res)
     assert "| 10 rendered objects (none tuned on) | Algorithm 1 + shortlist (1 it.) | 90.0% ± 1.0% |" in md
-    assert "12×" in md and "| 5-fold CV, tuning objects | 100 | 90.0% | 2.0% | 70.0% |" in md
+    assert "12×" in md and "| 5-fold CV, tuning objects | upright | 100 | 90.0% | 2.0% | 70.0% |" in md
+    assert "| 5-fold CV, tuning objects | free | 80 | 80.0% | 3.0% | 40.0% |" in md
 
 
 def test_open_set_evaluation_on_real_views(realdata):
@@ -34,6 +36,6 @@ def test_open_set_evaluation_on_real_views(realdata):
     assert o["no_bar"]["strangers_unknown"] == 0.0 and o["no_bar"]["known_recognised"] >= 0.9
     assert o["descriptor_bar"]["known_recognised"] >= 0.8
     assert min(q["distance"] for q in strangers) > sorted(q["distance"] for q in known)[len(known) // 2]
-    md = markdown({"runs": {}, "classifier_cv": {"n": 1, "accuracy": 1, "fpr": 0, "tpr": 1},
+    md = markdown({"runs": {}, "classifier_cv": {"free": {"n": 1, "accuracy": 1, "fpr": 0, "tpr": 1}},
                    "open_set": {"mosd_dev": {k: v for k, v in o.items() if k != "queries"}}})
     assert "descriptor distance > 0.5 (default)" in md

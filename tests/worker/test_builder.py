@@ -5,8 +5,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from worker.perception.builder import BuildConfig, ViewItem, build_models
-from worker.perception.classifier import MergeClassifier
+from dataclasses import replace
+
+from worker.perception.builder import BuildConfig, Deciders, ViewItem, build_models
+from worker.perception.classifier import MergeClassifier, load_default, load_free_default
 from worker.perception.cloud import Cloud
 from worker.perception.grasps import Grasp, pose_matrix
 from worker.perception.io import read_cloud
@@ -124,3 +126,55 @@ def test_decisions_describe_each_candidate_merge_so_it_can_be_rebuilt(views):
             assert np.linalg.norm(p[:3] - in_base[0][:3]) < 0.01
     merged = [d for d in report.decisions if len(d["base_views"]) + len(d["target_views"]) == 3]
     assert len(merged) == 1
+
+
+# the fixture's views differ by turns about the y axis, so +y is "up" in every view's frame
+UP_Y = np.array([0.0, 1.0, 0.0])
+
+
+def test_views_that_know_up_are_registered_upright_and_models_keep_it(views):
+    items, moves = views
+    upright = [replace(item, up=UP_Y) for item in items]
+    report = build_models(upright, ACCEPT_ALL, BuildConfig(), keep_decisions=True)
+    assert {d["registration"] for d in report.decisions} == {"upright"}
+    (model,) = report.models
+    np.testing.assert_allclose(model.meta["up"], UP_Y)
+    probe = np.array([0.0, 0.1, 0.7, 1.0])  # one physical point, through every view's transform
+    placed = [np.asarray(v.transform) @ moves[int(v.view_id[1])] @ probe for v in model.views]
+    for p in placed:
+        assert np.linalg.norm(p[:3] - placed[0][:3]) < 0.01
+    # a later build registers new upright views onto the stored model upright too
+    first = build_models(upright[:2], ACCEPT_ALL, BuildConfig())
+    stored = model_from_bytes(model_to_bytes(first.models[0]))
+    second = build_models(upright[2:], ACCEPT_ALL, BuildConfig(), existing=[stored], keep_decisions=True)
+    assert [d["registration"] for d in second.decisions] == ["upright"] and len(second.models) == 1
+
+
+def test_a_pair_without_an_up_direction_is_registered_in_six_degrees_of_freedom(views):
+    items, _ = views
+    mixed = [replace(items[0], up=UP_Y), items[1]]
+    report = build_models(mixed, ACCEPT_ALL, BuildConfig(), keep_decisions=True)
+    assert report.decisions[0]["registration"].startswith("ransac")
+    # the merged model keeps the one known up direction, carried into the model frame
+    np.testing.assert_allclose(report.models[0].meta["up"], UP_Y, atol=0.05)
+    plain = build_models([replace(i, up=UP_Y) for i in items[:2]], ACCEPT_ALL, BuildConfig(upright=False),
+                         keep_decisions=True)
+    assert plain.decisions[0]["registration"].startswith("ransac")
+
+
+def test_an_unusable_up_direction_skips_that_view(views):
+    items, _ = views
+    bad = [replace(items[0], view_id="zero-up", up=np.zeros(3)), replace(items[1], view_id="short-up", up=np.ones(2))]
+    report = build_models(bad + items[2:], REJECT_ALL, BuildConfig())
+    reasons = dict(report.skipped)
+    assert set(reasons) == {"zero-up", "short-up"} and all("up direction" in r for r in reasons.values())
+    assert [m.view_ids for m in report.models] == [["v2"]]
+
+
+def test_each_kind_of_registration_has_its_classifier():
+    shipped = Deciders.of(None)
+    assert shipped.upright.provenance["registration"] == "upright"
+    assert shipped.free.cv == load_free_default().cv and shipped.upright.cv == load_default().cv
+    mine = Deciders.of(ACCEPT_ALL)
+    assert mine.upright is ACCEPT_ALL and mine.free is ACCEPT_ALL
+    assert Deciders.of(ACCEPT_ALL, REJECT_ALL).free is REJECT_ALL

@@ -7,7 +7,7 @@ import pytest
 
 from worker.perception.io import read_cloud
 from worker.perception.preprocess import prepare
-from worker.perception.registration import register
+from worker.perception.registration import register, register_upright, rotation_to_z
 
 
 def _rotation(rng: np.random.Generator, angle: float) -> np.ndarray:
@@ -50,3 +50,39 @@ def test_known_transform_is_recovered(realdata, rng):
                          - target.cloud.transformed(truth).points, axis=1).mean()
     assert err < 0.004
     assert r.method == "ransac+colored_icp"
+
+
+@pytest.mark.parametrize("up", [[0.0, 0.0, 1.0], [0.0, 0.0, -1.0], [0.3, -0.9, 0.2], [1.0, 0.0, 0.0]])
+def test_rotation_to_z_takes_up_onto_z(up):
+    r = rotation_to_z(np.array(up))
+    np.testing.assert_allclose(r @ (np.array(up) / np.linalg.norm(up)), [0, 0, 1], atol=1e-12)
+    np.testing.assert_allclose(r @ r.T, np.eye(3), atol=1e-12)
+    assert np.linalg.det(r) == pytest.approx(1.0)
+
+
+def _about(axis: np.ndarray, degrees: float) -> np.ndarray:
+    k = axis / np.linalg.norm(axis)
+    kx = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
+    a = np.radians(degrees)
+    return np.eye(3) + np.sin(a) * kx + (1 - np.cos(a)) * kx @ kx
+
+
+def test_upright_registration_recovers_a_turn_about_the_vertical(realdata):
+    """A real Kinect view, turned 120° about its up direction, moved, and seen in another frame."""
+    cloud = read_cloud(realdata / "mosd_dev" / "clouds" / "cookie_tin_00.pcd")
+    up = np.array([0.0, -0.8, -0.6])  # the optical frame's up for a head camera tilted down
+    truth = np.eye(4)
+    truth[:3, :3], truth[:3, 3] = _about(up, 120), [0.25, -0.1, 0.05]
+    tilt = np.eye(4)  # the target's own frame differs by an arbitrary rotation as well
+    tilt[:3, :3] = _about(np.array([1.0, 0.2, 0.0]), 35)
+    to_target = tilt @ np.linalg.inv(truth)  # base frame -> target frame
+    base = prepare(cloud, 0.004)
+    target = prepare(cloud.transformed(to_target), 0.004, viewpoint=to_target[:3, 3])
+    r = register_upright(target, base, tilt[:3, :3] @ up, up)
+    moved = target.cloud.transformed(r.transformation).points
+    expected = target.cloud.transformed(np.linalg.inv(to_target)).points
+    assert np.linalg.norm(moved - expected, axis=1).mean() < 0.004
+    assert r.method == "upright" and r.fitness > 0.9
+    # the registration keeps the vertical: the target's up lands on the base's up
+    np.testing.assert_allclose(r.transformation[:3, :3] @ tilt[:3, :3] @ up / np.linalg.norm(up),
+                               up / np.linalg.norm(up), atol=1e-9)

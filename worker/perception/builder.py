@@ -9,6 +9,12 @@ remaining nodes for new edges, until no edge is left. Each remaining node is a m
 
 Every model keeps, for each source view, the 4×4 transform from that view's frame into the model
 frame, and carries the views' grasps through those transforms.
+
+A view that knows which way is up (``ViewItem.up``: +z for a grasp record's cloud, which is in the
+robot base frame) is registered *upright* onto another such node: a turn about the vertical and a
+translation (:func:`worker.perception.registration.register_upright`). Merges then keep the up
+direction, so a model's views all share one rest pose and a model keeps its ``up`` in
+``meta["up"]``. A pair where either side has no up direction is registered in six degrees of freedom.
 """
 
 from __future__ import annotations
@@ -27,7 +33,7 @@ from .errors import CloudError
 from .grasps import Grasp
 from .metrics import DELTA_FACTOR, MergeMetrics, merge_metrics
 from .preprocess import DEFAULT_VOXEL, Prepared, prepare, voxel_downsample
-from .registration import RANSAC_MAX_ITERATIONS, Registration, register
+from .registration import RANSAC_MAX_ITERATIONS, Registration, register, register_upright
 
 log = logging.getLogger(__name__)
 
@@ -45,6 +51,8 @@ class ViewItem:
     grasps: tuple[Grasp, ...] = ()
     view_id: str = ""
     viewpoint: np.ndarray | None = None
+    #: The up direction (against gravity) in the view's frame, if known.
+    up: np.ndarray | None = None
 
 
 @dataclass
@@ -83,6 +91,7 @@ class PairDecision:
     metrics: MergeMetrics
     p_success: float
     accepted: bool
+    accept_threshold: float = 0.5
 
 
 @dataclass
@@ -97,6 +106,9 @@ class BuildConfig:
     #: Pairs whose global descriptors differ by more than this are rejected without registering
     #: them (None: test every pair, as the paper). Chosen on the tuning objects' pair tests.
     prefilter: float | None = None
+    #: Register nodes that both know their up direction by yaw and translation only (False: always
+    #: in six degrees of freedom, as the paper).
+    upright: bool = True
 
 
 @dataclass
@@ -117,6 +129,7 @@ class _Node:
     grasps: list[Grasp]
     model_id: str | None = None
     meta: dict = field(default_factory=dict)
+    up: np.ndarray | None = None
 
 
 def _prepared_view(item: ViewItem, voxel: float) -> Prepared:
@@ -132,9 +145,12 @@ def _cap(cloud: Cloud, voxel: float) -> Cloud:
 
 
 def evaluate_pair(target: Prepared, base: Prepared, classifier: MergeClassifier | None, delta: float,
-                  method: str = "ransac", seed: int = 0,
-                  max_iterations: int = RANSAC_MAX_ITERATIONS) -> tuple[Registration, MergeMetrics, float]:
+                  method: str = "ransac", seed: int = 0, max_iterations: int = RANSAC_MAX_ITERATIONS,
+                  ups: tuple[np.ndarray, np.ndarray] | None = None) -> tuple[Registration, MergeMetrics, float]:
     """Register ``target`` onto ``base``, compute eqs. 1–7 and the classifier's P(success).
+
+    With ``ups`` (the up directions of target and base, each in its own frame) the registration is
+    upright (yaw and translation only); otherwise ``method`` in six degrees of freedom.
 
     The paper leaves open which of the two clouds is B in eqs. 1–7. Here B is the smaller one
     (with both in ``base``'s frame after the registration): the metrics then ask how much of the
@@ -142,7 +158,10 @@ def evaluate_pair(target: Prepared, base: Prepared, classifier: MergeClassifier 
     than the reverse (cross-validated on the tuning pairs at ≤ 3% false positives: 84% accuracy
     against 76% with B the larger cloud).
     """
-    r = register(target, base, method=method, seed=seed, max_iterations=max_iterations)
+    if ups is not None:
+        r = register_upright(target, base, ups[0], ups[1], seed=seed)
+    else:
+        r = register(target, base, method=method, seed=seed, max_iterations=max_iterations)
     moved = target.cloud.transformed(r.transformation)
     if len(target.cloud) <= len(base.cloud):
         m = merge_metrics(moved, base.cloud, delta)
@@ -157,14 +176,37 @@ def _descriptor_gap(x: _Node, y: _Node) -> float:
                if p.descriptor is not None and q.descriptor is not None)
 
 
-def _test(nodes: dict[int, _Node], a: int, b: int, classifier: MergeClassifier, cfg: BuildConfig) -> PairDecision | None:
+def _ups(target: _Node, base: _Node) -> tuple[np.ndarray, np.ndarray] | None:
+    return (target.up, base.up) if target.up is not None and base.up is not None else None
+
+
+@dataclass(frozen=True)
+class Deciders:
+    """The merge classifiers of a build: one for upright registrations, one for free (6-DoF) ones."""
+
+    upright: MergeClassifier
+    free: MergeClassifier
+
+    @classmethod
+    def of(cls, classifier: MergeClassifier | None, free_classifier: MergeClassifier | None = None) -> "Deciders":
+        """``classifier`` for upright pairs (default: the shipped upright tree) and ``free_classifier``
+        for free ones (default: ``classifier`` if one was given, else the shipped free tree)."""
+        from .classifier import load_default, load_free_default
+        if classifier is None:
+            return cls(load_default(), free_classifier or load_free_default())
+        return cls(classifier, free_classifier or classifier)
+
+
+def _test(nodes: dict[int, _Node], a: int, b: int, deciders: Deciders, cfg: BuildConfig) -> PairDecision | None:
     if cfg.prefilter is not None and _descriptor_gap(nodes[a], nodes[b]) > cfg.prefilter:
         return None
     # the smaller node is registered onto the larger (the larger has more to match against)
     base, target = (a, b) if len(nodes[a].prepared) >= len(nodes[b].prepared) else (b, a)
+    ups = _ups(nodes[target], nodes[base]) if cfg.upright else None
+    classifier = deciders.upright if ups is not None else deciders.free
     r, m, p = evaluate_pair(nodes[target].prepared, nodes[base].prepared, classifier,
-                            cfg.delta_factor * cfg.voxel, cfg.method, cfg.seed, cfg.ransac_iterations)
-    return PairDecision(base, target, r, m, p, p >= classifier.accept_threshold)
+                            cfg.delta_factor * cfg.voxel, cfg.method, cfg.seed, cfg.ransac_iterations, ups)
+    return PairDecision(base, target, r, m, p, p >= classifier.accept_threshold, classifier.accept_threshold)
 
 
 def _merge(b: _Node, t: _Node, reg: Registration, voxel: float) -> _Node:
@@ -173,14 +215,23 @@ def _merge(b: _Node, t: _Node, reg: Registration, voxel: float) -> _Node:
     merged = _cap(voxel_downsample(union, voxel), voxel)
     views = b.views + [ModelView(v.view_id, tr @ v.transform, v.descriptor) for v in t.views]
     grasps = b.grasps + [g.transformed(tr) for g in t.grasps]
-    return _Node(merged, prepare(merged, voxel, outliers=False), views, grasps, b.model_id or t.model_id)
+    up = b.up if b.up is not None else (tr[:3, :3] @ t.up if t.up is not None else None)
+    return _Node(merged, prepare(merged, voxel, outliers=False), views, grasps, b.model_id or t.model_id,
+                 _meta_with_up(b.meta, up), up)
+
+
+def _meta_with_up(meta: dict, up: np.ndarray | None) -> dict:
+    out = {k: v for k, v in meta.items() if k != "up"}
+    if up is not None:
+        out["up"] = [float(x) for x in up]
+    return out
 
 
 def _view_record(view: ModelView) -> dict:
     return {"view_id": view.view_id, "transform": np.asarray(view.transform).tolist()}
 
 
-def graph_merge(nodes: list[_Node], classifier: MergeClassifier, cfg: BuildConfig,
+def graph_merge(nodes: list[_Node], deciders: Deciders, cfg: BuildConfig,
                 decisions: list[dict] | None = None, progress: Callable[[int], None] | None = None) -> tuple[list[_Node], int, int]:
     """Algorithm 1 on ``nodes``; returns the final nodes, pairs tested and merges made.
 
@@ -201,13 +252,15 @@ def graph_merge(nodes: list[_Node], classifier: MergeClassifier, cfg: BuildConfi
                               "base_views": [_view_record(v) for v in base.views],
                               "target_views": [_view_record(v) for v in target.views],
                               "transformation": np.asarray(d.registration.transformation).tolist(),
+                              "registration": d.registration.method,
                               "metrics": d.metrics.to_dict(), "p_success": d.p_success, "accepted": d.accepted,
+                              "accept_threshold": d.accept_threshold,
                               "fitness": d.registration.fitness, "descriptor_gap": _descriptor_gap(base, target)})
 
     def consider(a: int, b: int) -> None:
         """Test the pair (a, b) and keep it as an edge if the classifier accepts the merge."""
         nonlocal tested
-        d = _test(live, a, b, classifier, cfg)
+        d = _test(live, a, b, deciders, cfg)
         if progress:
             progress(1)
         if d is None:
@@ -242,22 +295,34 @@ def graph_merge(nodes: list[_Node], classifier: MergeClassifier, cfg: BuildConfi
 
 
 def _node_from_model(m: ObjectModel) -> _Node:
-    return _Node(m.cloud, prepare(m.cloud, m.voxel, outliers=False), list(m.views), list(m.grasps), m.model_id, dict(m.meta))
+    up = np.asarray(m.meta["up"], dtype=np.float64) if m.meta.get("up") is not None else None
+    return _Node(m.cloud, prepare(m.cloud, m.voxel, outliers=False), list(m.views), list(m.grasps), m.model_id,
+                 dict(m.meta), up)
+
+
+def _unit(up: np.ndarray, name: str) -> np.ndarray:
+    u = np.asarray(up, dtype=np.float64).reshape(-1)
+    norm = float(np.linalg.norm(u)) if u.shape == (3,) else 0.0
+    if not np.isfinite(norm) or norm < 1e-9:
+        raise CloudError(f"{name}: the up direction must be a non-zero 3-vector, got {np.asarray(up).tolist()}", "bad_up")
+    return u / norm
 
 
 def build_models(items: Iterable[ViewItem], classifier: MergeClassifier | None = None,
                  config: BuildConfig | None = None, existing: Iterable[ObjectModel] = (),
-                 progress: Callable[[int], None] | None = None, keep_decisions: bool = False) -> BuildReport:
+                 progress: Callable[[int], None] | None = None, keep_decisions: bool = False,
+                 free_classifier: MergeClassifier | None = None) -> BuildReport:
     """Build object models per label from ``items`` (merging into ``existing`` models of the same label).
+
+    ``classifier`` decides upright pairs and ``free_classifier`` six-degree-of-freedom ones
+    (see :meth:`Deciders.of` for the defaults).
 
     Views that fail validation are skipped and listed in ``report.skipped`` as ``(view_id, reason)``;
     the other views still build. ``progress`` is called with the running total of pair tests done
     (all pairs of a label first, ``n(n−1)/2``, then the re-tests after each merge).
     """
     cfg = config or BuildConfig()
-    if cfg.merge and classifier is None:
-        from .classifier import load_default
-        classifier = load_default()
+    deciders = Deciders.of(classifier, free_classifier) if cfg.merge else None
     t0 = time.perf_counter()
     skipped: list[tuple[str, str]] = []
     by_label: dict[str, list[_Node]] = {}
@@ -265,6 +330,7 @@ def build_models(items: Iterable[ViewItem], classifier: MergeClassifier | None =
         vid = item.view_id or f"view{k}"
         try:
             cloud = validate(item.cloud, name=vid)
+            up = _unit(item.up, vid) if item.up is not None else None
             prep = prepare(cloud, cfg.voxel, viewpoint=item.viewpoint)
             if len(prep) < 10:
                 raise CloudError(f"{vid}: only {len(prep)} points after downsampling to {cfg.voxel} m", "too_few")
@@ -274,7 +340,8 @@ def build_models(items: Iterable[ViewItem], classifier: MergeClassifier | None =
             continue
         desc = describe(prep.cloud)
         node = _Node(prep.cloud, prep, [ModelView(vid, np.eye(4), desc)],
-                     [Grasp(g.pose, g.attempts, g.successes, g.grasp_id, g.source_view or vid, g.meta) for g in item.grasps])
+                     [Grasp(g.pose, g.attempts, g.successes, g.grasp_id, g.source_view or vid, g.meta) for g in item.grasps],
+                     meta=_meta_with_up({}, up), up=up)
         by_label.setdefault(item.label, []).append(node)
     for m in existing:
         by_label.setdefault(m.label, []).insert(0, _node_from_model(m))
@@ -293,7 +360,7 @@ def build_models(items: Iterable[ViewItem], classifier: MergeClassifier | None =
         nodes = by_label[label]
         if cfg.merge and len(nodes) > 1:
             first = len(decisions) if decisions is not None else 0
-            nodes, t, mg = graph_merge(nodes, classifier, cfg, decisions, tick)  # type: ignore[arg-type]
+            nodes, t, mg = graph_merge(nodes, deciders, cfg, decisions, tick)  # type: ignore[arg-type]
             if decisions is not None:
                 for d in decisions[first:]:
                     d["label"] = label
@@ -309,18 +376,22 @@ def build_models(items: Iterable[ViewItem], classifier: MergeClassifier | None =
 
 
 def candidate_merge(base: Cloud, target: Cloud, voxel: float = DEFAULT_VOXEL,
-                    classifier: MergeClassifier | None = None, seed: int = 0) -> dict:
+                    classifier: MergeClassifier | None = None, seed: int = 0,
+                    ups: tuple[np.ndarray, np.ndarray] | None = None) -> dict:
     """Register ``target`` onto ``base`` and describe the candidate merge for a researcher to judge.
+
+    With ``ups`` (target's and base's up directions) the registration is upright and the default
+    classifier the upright one; otherwise six degrees of freedom and the free classifier.
 
     Returns the transformation (target frame → base frame), fitness, inlier RMSE, the seven
     metrics, the classifier's P(success) and verdict. The metrics row is what
     :func:`worker.perception.classifier.retrain` takes with the researcher's verdict.
     """
     if classifier is None:
-        from .classifier import load_default
-        classifier = load_default()
+        from .classifier import load_default, load_free_default
+        classifier = load_default() if ups is not None else load_free_default()
     b = prepare(validate(base, name="base"), voxel)
     t = prepare(validate(target, name="target"), voxel)
-    r, m, p = evaluate_pair(t, b, classifier, DELTA_FACTOR * voxel, seed=seed)
+    r, m, p = evaluate_pair(t, b, classifier, DELTA_FACTOR * voxel, seed=seed, ups=ups)
     return {"transformation": r.transformation.tolist(), "fitness": r.fitness, "inlier_rmse": r.inlier_rmse,
             "metrics": m.to_dict(), "p_success": p, "accepted": p >= classifier.accept_threshold}

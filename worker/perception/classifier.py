@@ -9,6 +9,12 @@ accepting a bad merge corrupts a model, so false positives cost more than misses
 
 A classifier file holds the tree, the threshold, the training set, the cross-validated figures,
 the format version and free-form provenance.
+
+Two trees ship, one per kind of registration, because the metrics of the two kinds of candidate
+merge are distributed differently (a tree trained on one accepts too many bad merges of the other):
+``merge_classifier.json`` decides *upright* registrations (views whose up direction is known, as
+every grasp record's is), ``merge_classifier_free.json`` six-degree-of-freedom ones (views in an
+unknown frame, such as a dataset folder without camera poses).
 """
 
 from __future__ import annotations
@@ -29,6 +35,7 @@ log = logging.getLogger(__name__)
 FORMAT = "crowdgrasp.merge_classifier"
 VERSION = 1
 DEFAULT_PATH = Path(__file__).resolve().parent.parent / "merge_classifier.json"
+FREE_PATH = Path(__file__).resolve().parent.parent / "merge_classifier_free.json"
 #: Stand-ins for colour metrics of colourless clouds: the worst values possible.
 NAN_FILL = {"c_err": float(np.sqrt(3.0)), "c_avg": 3.0, "c_dev": 3.0}
 
@@ -138,8 +145,13 @@ class MergeClassifier:
 
 
 def load_default() -> MergeClassifier:
-    """The classifier shipped in ``worker/merge_classifier.json``."""
+    """The classifier shipped for upright registrations (``worker/merge_classifier.json``)."""
     return MergeClassifier.load(DEFAULT_PATH)
+
+
+def load_free_default() -> MergeClassifier:
+    """The classifier shipped for six-degree-of-freedom registrations (``worker/merge_classifier_free.json``)."""
+    return MergeClassifier.load(FREE_PATH)
 
 
 def _from_sklearn(tree, accept_threshold: float) -> MergeClassifier:

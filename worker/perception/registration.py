@@ -13,6 +13,25 @@ FGR maximum correspondence         1.5 v
 coarse ICP maximum correspondence  3 v     point-to-plane, widens the basin
 ICP maximum correspondence         1.5 v   final (coloured) refinement
 =================================  ======  =====================================
+
+**Upright registration** (:func:`register_upright`). When both clouds know which way is up (a
+grasp record's cloud is in the robot base frame; a rendered view carries its camera pose), two
+views of an object resting on a table in the same rest pose differ only by a turn about the
+vertical and a translation. Searching those four degrees of freedom, instead of six, rules out
+the alignments that tip a partial view over onto a similar-looking face, which are the wrong
+registrations that fit best (and so the false merges the merge metrics cannot see). Views in
+different rest poses do not register this way and stay apart as separate models of the object.
+
+=================================  ======  =====================================
+parameter                          value   role
+=================================  ======  =====================================
+hypotheses                         4000    pairs of FPFH correspondences
+correspondence inlier bound        1.5 v   scores a hypothesis
+pair length / height agreement     1.5 v   a pair must be rigid and level
+shortest pair (horizontal)         4 v     shorter pairs fix the turn poorly
+upright ICP maximum correspondence 2 v     point-to-plane, yaw + translation only
+upright ICP Tukey width            1 v     robust to the unshared parts
+=================================  ======  =====================================
 """
 
 from __future__ import annotations
@@ -22,6 +41,7 @@ from dataclasses import dataclass
 
 import numpy as np
 import open3d as o3d
+from scipy.spatial import cKDTree
 
 from .preprocess import Prepared
 
@@ -34,6 +54,13 @@ ICP_DISTANCE_FACTOR = 1.5
 COARSE_ICP_DISTANCE_FACTOR = 3.0
 RANSAC_MAX_ITERATIONS = 20_000
 RANSAC_CONFIDENCE = 0.999
+UPRIGHT_HYPOTHESES = 4000
+UPRIGHT_INLIER_FACTOR = 1.5
+UPRIGHT_PAIR_TOLERANCE_FACTOR = 1.5
+UPRIGHT_MIN_PAIR_FACTOR = 4.0
+UPRIGHT_ICP_DISTANCE_FACTOR = 2.0
+UPRIGHT_ICP_TUKEY_FACTOR = 1.0
+UPRIGHT_ICP_ITERATIONS = 40
 
 
 @dataclass(frozen=True)
@@ -125,3 +152,111 @@ def register(target: Prepared, base: Prepared, method: str = "ransac", use_color
     result = refine(target, base, init, use_color=use_color)
     return Registration(result.transformation, result.fitness, result.inlier_rmse,
                         f"{method}+{result.method}" if init is not None else result.method)
+
+
+# --- upright (4-DoF) registration ----------------------------------------------------------------
+
+def rotation_to_z(up: np.ndarray) -> np.ndarray:
+    """The smallest rotation (3×3) taking the unit vector ``up`` onto +z."""
+    u = np.asarray(up, dtype=np.float64)
+    u = u / np.linalg.norm(u)
+    z = np.array([0.0, 0.0, 1.0])
+    axis = np.cross(u, z)
+    s, c = float(np.linalg.norm(axis)), float(np.dot(u, z))
+    if s < 1e-12:
+        return np.eye(3) if c > 0 else np.diag([1.0, -1.0, -1.0])
+    k = axis / s
+    kx = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
+    return np.eye(3) + s * kx + (1 - c) * kx @ kx
+
+
+def _yaw(theta: float) -> np.ndarray:
+    c, s = np.cos(theta), np.sin(theta)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+def upright_ransac(target_pts: np.ndarray, base_pts: np.ndarray, target_fpfh: np.ndarray, base_fpfh: np.ndarray,
+                   voxel: float, hypotheses: int = UPRIGHT_HYPOTHESES, seed: int = 0) -> tuple[float, np.ndarray]:
+    """Yaw and translation taking ``target_pts`` onto ``base_pts`` (both with +z up), by RANSAC.
+
+    Each target point is matched to the base point of nearest FPFH; a hypothesis comes from two
+    matches that are rigid and level (equal length and height difference within ``1.5 v``), and
+    scores the matches it brings within ``1.5 v``. Returns ``(yaw, translation)``.
+    """
+    rng = np.random.default_rng(seed)
+    _, nn = cKDTree(base_fpfh).query(target_fpfh, k=1)
+    a, b = target_pts, base_pts[nn]
+
+    n = len(a)
+    i, j = rng.integers(n, size=hypotheses), rng.integers(n, size=hypotheses)
+    da, db = a[j] - a[i], b[j] - b[i]
+    la, lb = np.hypot(da[:, 0], da[:, 1]), np.hypot(db[:, 0], db[:, 1])
+    tol = UPRIGHT_PAIR_TOLERANCE_FACTOR * voxel
+    keep = np.nonzero((np.abs(la - lb) < tol) & (la > UPRIGHT_MIN_PAIR_FACTOR * voxel)
+                      & (np.abs(da[:, 2] - db[:, 2]) < tol))[0]
+    if len(keep) == 0:
+        return 0.0, (b.mean(axis=0) - a.mean(axis=0))
+    theta = np.arctan2(db[keep, 1], db[keep, 0]) - np.arctan2(da[keep, 1], da[keep, 0])
+    c, s = np.cos(theta), np.sin(theta)
+    ma, mb = (a[i[keep]] + a[j[keep]]) / 2, (b[i[keep]] + b[j[keep]]) / 2
+    t = mb - np.stack([c * ma[:, 0] - s * ma[:, 1], s * ma[:, 0] + c * ma[:, 1], ma[:, 2]], axis=1)
+    bound2 = (UPRIGHT_INLIER_FACTOR * voxel) ** 2
+    best, best_k = -1, 0
+    for lo in range(0, len(keep), 256):  # score hypotheses in blocks (memory ~ 256 × n)
+        cc, ss, tt = c[lo:lo + 256, None], s[lo:lo + 256, None], t[lo:lo + 256]
+        dx = cc * a[None, :, 0] - ss * a[None, :, 1] + tt[:, 0:1] - b[None, :, 0]
+        dy = ss * a[None, :, 0] + cc * a[None, :, 1] + tt[:, 1:2] - b[None, :, 1]
+        dz = a[None, :, 2] + tt[:, 2:3] - b[None, :, 2]
+        score = ((dx * dx + dy * dy + dz * dz) < bound2).sum(axis=1)
+        k = int(score.argmax())
+        if score[k] > best:
+            best, best_k = int(score[k]), lo + k
+    return float(theta[best_k]), t[best_k].copy()
+
+
+def upright_icp(target_pts: np.ndarray, base_pts: np.ndarray, base_normals: np.ndarray, voxel: float,
+                yaw: float, translation: np.ndarray, iterations: int = UPRIGHT_ICP_ITERATIONS) -> tuple[float, np.ndarray]:
+    """Point-to-plane ICP over yaw and translation only (Tukey-weighted, width ``1 v``)."""
+    tree = cKDTree(base_pts)
+    theta, t = float(yaw), np.asarray(translation, dtype=np.float64).copy()
+    width = UPRIGHT_ICP_TUKEY_FACTOR * voxel
+    for _ in range(iterations):
+        p = target_pts @ _yaw(theta).T + t
+        d, idx = tree.query(p, distance_upper_bound=UPRIGHT_ICP_DISTANCE_FACTOR * voxel)
+        ok = np.isfinite(d)
+        if ok.sum() < 10:
+            break
+        pp, q, nrm = p[ok], base_pts[idx[ok]], base_normals[idx[ok]]
+        r = ((pp - q) * nrm).sum(axis=1)
+        w = np.where(np.abs(r) < width, (1 - (r / width) ** 2) ** 2, 0.0)
+        jac = np.column_stack([nrm[:, 1] * pp[:, 0] - nrm[:, 0] * pp[:, 1], nrm])
+        step = np.linalg.solve((jac * w[:, None]).T @ jac + 1e-12 * np.eye(4), -(jac * w[:, None]).T @ r)
+        # the step turns the current points about the origin, then moves them
+        theta += step[0]
+        t = _yaw(step[0]) @ t + step[1:]
+        if np.abs(step).max() < 1e-7:
+            break
+    return theta, t
+
+
+def register_upright(target: Prepared, base: Prepared, up_target: np.ndarray, up_base: np.ndarray,
+                     seed: int | None = 0, hypotheses: int = UPRIGHT_HYPOTHESES) -> Registration:
+    """Register ``target`` onto ``base`` by a turn about the vertical and a translation.
+
+    ``up_target`` and ``up_base`` are each cloud's up direction in its own frame. The returned
+    transformation maps T's frame into B's, like :func:`register`.
+    """
+    v = base.voxel
+    ut, ub = rotation_to_z(up_target), rotation_to_z(up_base)
+    tp, bp = target.cloud.points @ ut.T, base.cloud.points @ ub.T
+    bn = base.cloud.normals @ ub.T if base.cloud.normals is not None else np.asarray(base.pcd.normals) @ ub.T
+    yaw, t = upright_ransac(tp, bp, np.asarray(target.fpfh.data).T, np.asarray(base.fpfh.data).T, v,
+                           hypotheses, 0 if seed is None else int(seed))
+    yaw, t = upright_icp(tp, bp, bn, v, yaw, t)
+    aligned = np.eye(4)
+    aligned[:3, :3], aligned[:3, 3] = _yaw(yaw), t
+    to_z_t, from_z_b = np.eye(4), np.eye(4)
+    to_z_t[:3, :3], from_z_b[:3, :3] = ut, ub.T
+    transformation = from_z_b @ aligned @ to_z_t
+    ev = reg.evaluate_registration(target.pcd, base.pcd, ICP_DISTANCE_FACTOR * v, transformation)
+    return Registration(transformation, float(ev.fitness), float(ev.inlier_rmse), "upright")

@@ -157,7 +157,8 @@ def list_merge_classifiers(_: ResearcherUser, db: SessionDep) -> MergeClassifier
 
 @router.get("/merge-classifiers/default", response_model=MergeClassifierDetail)
 def read_default_merge_classifier(_: ResearcherUser, db: SessionDep) -> MergeClassifierDetail:
-    """The shipped classifier (worker/merge_classifier.json): figures, settings and the tree as text."""
+    """The shipped classifier for upright registrations, which decides grasp-record merges until a retrained
+    one is activated (worker/merge_classifier.json): figures, settings and the tree as text."""
     active = merges.active_classifier_row(db) is None
     return _detail(_shipped(active), merges.default_document(), "the shipped merge classifier")
 
