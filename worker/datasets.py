@@ -47,22 +47,30 @@ class Entry:
 
     @property
     def up(self) -> np.ndarray | None:
-        """The up direction in the cloud's frame: the ``up`` column (3 numbers), else from
-        ``camera_pose`` (cloud frame → a world frame with +z up), else None (unknown)."""
-        s = (self.row.get("up") or "").strip()
-        if s:
-            try:
-                u = np.array([float(v) for v in s.split()])
-            except ValueError:
-                u = np.zeros(0)
-            if u.shape != (3,) or not np.all(np.isfinite(u)) or np.linalg.norm(u) < 1e-9:
-                raise CloudError(f"{self.path}: the up column must be three numbers, not all zero (got {s!r})", "bad_up")
-            return u / np.linalg.norm(u)
-        pose = self.camera_pose
-        return None if pose is None else pose[:3, :3].T @ np.array([0.0, 0.0, 1.0])
+        """The up direction in the cloud's frame (see :func:`up_from_columns`)."""
+        return up_from_columns(self.row.get("up"), self.row.get("camera_pose"), self.path)
 
 
-def _matrix(text: str | None, path: Path, column: str) -> np.ndarray | None:
+def up_from_columns(up: str | None, camera_pose: str | None, where: str | Path) -> np.ndarray | None:
+    """The up direction in a cloud's frame from a manifest row: its ``up`` column (3 numbers), else
+    its ``camera_pose`` column (cloud frame → a world frame with +z up), else None (unknown).
+
+    Raises :class:`CloudError` naming ``where`` and the column when a value is malformed.
+    """
+    s = (up or "").strip()
+    if s:
+        try:
+            u = np.array([float(v) for v in s.split()])
+        except ValueError:
+            u = np.zeros(0)
+        if u.shape != (3,) or not np.all(np.isfinite(u)) or np.linalg.norm(u) < 1e-9:
+            raise CloudError(f"{where}: the up column must be three numbers, not all zero (got {s!r})", "bad_up")
+        return u / np.linalg.norm(u)
+    pose = _matrix(camera_pose, where, "camera_pose")
+    return None if pose is None else pose[:3, :3].T @ np.array([0.0, 0.0, 1.0])
+
+
+def _matrix(text: str | None, path: str | Path, column: str) -> np.ndarray | None:
     if not text or not text.strip():
         return None
     try:

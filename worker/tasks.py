@@ -25,13 +25,12 @@ from backend.core.celery_app import QUEUE_BUILDS, QUEUE_REGISTRATION, get_celery
 from backend.core.config import Settings, get_settings
 from backend.core.db import session_scope, utcnow
 from backend.models import CanonicalObject, Grasp, Job, JobStatus, ObjectModelRow
+from backend.services.datasets import grasp_up
 from backend.services.merges import record_candidates
 from worker.jobs import PROGRESS_EVERY_S, TRANSIENT, JobProgress, fail_job, jsonable, run_job
 
 log = logging.getLogger(__name__)
 app = get_celery()
-#: A grasp record's cloud is in the robot base frame, whose +z points up.
-BASE_FRAME_UP = np.array([0.0, 0.0, 1.0])
 
 
 @app.task(name="worker.tasks.ping")
@@ -108,8 +107,8 @@ def view_item(row: Grasp, label: str, blobs: BlobStore) -> tuple[Any | None, str
     grasps = (ModelGrasp(pose, 1, 1, grasp_id=view_id, source_view=view_id),) if pose is not None else ()
     camera = (row.camera_pose or {}).get("position")
     viewpoint = np.asarray(camera, dtype=np.float64) if camera is not None and len(camera) == 3 else None
-    # grasp-record clouds are in the robot base frame, +z up: the builder registers them upright
-    return ViewItem(cloud, label, grasps, view_id, viewpoint=viewpoint, up=BASE_FRAME_UP), ""
+    # a robot's clouds are in its base frame (+z up), so the builder registers them upright
+    return ViewItem(cloud, label, grasps, view_id, viewpoint=viewpoint, up=grasp_up(row)), ""
 
 
 # --- model builds ---------------------------------------------------------------------------------

@@ -27,6 +27,9 @@ from backend.core.db import utcnow
 from backend.models import CanonicalObject, Grasp, Study
 from backend.services.errors import ServiceError
 from backend.services.grasps import object_for_label, validate_cloud
+import numpy as np
+
+from worker.datasets import up_from_columns
 from worker.perception.errors import CloudError
 from worker.perception.io import pcd_bytes, read_cloud
 
@@ -34,7 +37,23 @@ log = logging.getLogger(__name__)
 
 MANIFEST = "manifest.csv"
 EXPORT_COLUMNS = ["cloud", "label", "raw_label", "object", "session", "grasp_id", "captured_at", "success",
-                  "grasp_pose", "sha256"]
+                  "grasp_pose", "up", "sha256"]
+#: A robot's grasp-record cloud is in its base frame, whose +z points up.
+BASE_FRAME_UP = (0.0, 0.0, 1.0)
+
+
+def grasp_up(grasp: Grasp) -> np.ndarray | None:
+    """Which way is up in a grasp record's cloud: +z for a robot's (its base frame); for an imported
+    one, what its manifest's ``up`` or ``camera_pose`` column said (None if neither, or malformed:
+    dataset clouds may be in any frame)."""
+    if grasp.source != "import":
+        return np.array(BASE_FRAME_UP)
+    manifest = (grasp.extra or {}).get("manifest") or {}
+    try:
+        return up_from_columns(manifest.get("up"), manifest.get("camera_pose"), f"grasp {grasp.id}")
+    except CloudError as exc:
+        log.warning("%s; its up direction is treated as unknown", exc)
+        return None
 
 
 def export_label(grasp: Grasp, objects: dict[int, str]) -> str | None:
@@ -66,6 +85,7 @@ def iter_export(db: Session, blobs: BlobStore, study_id: int) -> Iterator[tuple[
             "session": str(grasp.session_id or ""), "grasp_id": str(grasp.id),
             "captured_at": grasp.captured_at.isoformat(), "success": "true",
             "grasp_pose": json.dumps(grasp.gripper_pose) if grasp.gripper_pose else "",
+            "up": " ".join(f"{v:.6g}" for v in up) if (up := grasp_up(grasp)) is not None else "",
             "sha256": grasp.cloud_sha256 if grasp.cloud_format == "pcd" else "",
         }
         yield row, data

@@ -119,3 +119,36 @@ def test_dataset_zip_over_rest(data_dir: Path) -> None:
         names = archive.namelist()
         assert "manifest.csv" in names and len([n for n in names if n.endswith(".pcd")]) == 62
         assert client.get("/api/v1/studies/4242/dataset.zip").status_code == 404
+
+
+def test_which_way_is_up_survives_import_and_export(data_dir: Path, tmp_path: Path) -> None:
+    """A robot's clouds are +z up (its base frame); an imported cloud is up as its manifest said."""
+    from backend.services.datasets import grasp_up
+
+    folder = tmp_path / "posed"
+    (folder / "clouds").mkdir(parents=True)
+    for name in ("cookie_tin_00.pcd", "cookie_tin_01.pcd", "cookie_tin_02.pcd"):
+        shutil.copy(MOSD / "clouds" / name, folder / "clouds" / name)
+    pitched_down = "1 0 0 0 0 -1 0 0 0 0 -1 1 0 0 0 1"  # optical z along world -z
+    (folder / "manifest.csv").write_text("cloud,label,up,camera_pose\n"
+                                         "clouds/cookie_tin_00.pcd,tin,0 -2 0,\n"
+                                         f"clouds/cookie_tin_01.pcd,tin,,{pitched_down}\n"
+                                         "clouds/cookie_tin_02.pcd,tin,,\n")
+    assert run("db", "upgrade").exit_code == 0
+    with session_scope(get_settings().sqlalchemy_url) as db:
+        study = Study(name="Posed", start_date=now(), end_date=now())
+        db.add(study)
+        db.flush()
+        study_id = study.id
+    assert run("dataset", "import", str(folder), "--study", str(study_id)).exit_code == 0
+    with session_scope(get_settings().sqlalchemy_url) as db:
+        grasps = db.query(Grasp).order_by(Grasp.id).all()
+        ups = [grasp_up(g) for g in grasps]
+        robot = Grasp(source="robot", extra={})
+        assert grasp_up(robot).tolist() == [0.0, 0.0, 1.0]
+    assert ups[0].tolist() == [0.0, -1.0, 0.0] and ups[1].tolist() == [0.0, 0.0, -1.0] and ups[2] is None
+    out = tmp_path / "exported"
+    assert run("dataset", "export", str(out), "--study", str(study_id)).exit_code == 0
+    with (out / "manifest.csv").open() as handle:
+        exported = [row["up"] for row in csv.DictReader(handle)]
+    assert exported == ["0 -1 0", "0 0 -1", ""]

@@ -5,7 +5,7 @@ Modules, each small and free of web or database code:
 - :mod:`.cloud` — the :class:`Cloud` value type and validation
 - :mod:`.io` — PCD (ascii / binary / binary_compressed) and PLY reading and writing
 - :mod:`.preprocess` — outlier removal, voxel downsampling, normals, FPFH features
-- :mod:`.registration` — FPFH + RANSAC/FGR global registration and coloured ICP
+- :mod:`.registration` — FPFH + RANSAC/FGR global registration and coloured ICP; upright (yaw + translation) registration
 - :mod:`.metrics` — the seven merge metrics of Kent et al. (ICRA 2014), eqs. 1–7
 - :mod:`.classifier` — the entropy decision-tree merge classifier
 - :mod:`.builder` — Algorithm 1, graph-based model construction
