@@ -85,14 +85,17 @@ def _accuracy_on(result: dict, labels: set[str]) -> dict:
     return {"accuracy_mean": float(accs.mean()), "accuracy_std": float(accs.std()), "objects": len(labels)}
 
 
-def classifier_on_untuned(data_dir: Path, objects: tuple[str, ...], pairs_per_object: int, seed: int,
+def classifier_on_untuned(data_dir: Path, objects: tuple[str, ...], pairs_per_object: int, seeds: list[int],
                           upright: bool) -> dict:
-    """Accuracy / FPR of a shipped merge classifier (upright or free) on labelled pairs of objects it never saw."""
+    """Accuracy / FPR of a shipped merge classifier (upright or free) on labelled pairs of objects it
+    never saw, ``pairs_per_object`` drawn with each seed."""
     from .training import labelled_pairs, views_from_dataset
 
     clf = load_default() if upright else load_free_default()
     views = views_from_dataset(data_dir, objects)
-    x, y, _ = labelled_pairs(views, pairs_per_object=pairs_per_object, seed=seed, progress=True, upright=upright)
+    drawn = [labelled_pairs(views, pairs_per_object=pairs_per_object, seed=s, progress=True, upright=upright)[:2]
+             for s in seeds]
+    x, y = np.vstack([d[0] for d in drawn]), np.concatenate([d[1] for d in drawn])
     pred = clf.predict(x)
     neg, pos = y == 0, y == 1
     return {"pairs": int(len(y)), "successful": int(pos.sum()), "accuracy": float((pred == y).mean()),
@@ -236,8 +239,9 @@ def main(argv: list[str] | None = None) -> dict:
         res["classifier_untuned"] = {}
         for kind in ("upright", "free"):
             print(f"\n== merge classifier ({kind} registrations) on pairs of the 10 untuned objects", flush=True)
-            res["classifier_untuned"][kind] = classifier_on_untuned(data, EVAL10_OBJECTS, 12 if args.quick else 30,
-                                                                    args.seed, upright=kind == "upright")
+            seeds = [args.seed] if args.quick else [args.seed, args.seed + 1, args.seed + 2]
+            res["classifier_untuned"][kind] = classifier_on_untuned(data, EVAL10_OBJECTS, 12 if args.quick else 40,
+                                                                    seeds, upright=kind == "upright")
     res["finished"] = time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())
     (out / "bench.json").write_text(json.dumps(res, indent=1, default=float))
     print("\n== summary")

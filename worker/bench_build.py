@@ -45,7 +45,10 @@ def _redis_answers(url: str) -> bool:
 
 
 def dataset_subset(source: Path, out: Path, objects: int, views: int) -> int:
-    """Copy ``views`` views of the first ``objects`` objects of a rendered dataset into ``out``."""
+    """Copy ``views`` views of the first ``objects`` objects of a rendered dataset into ``out``.
+
+    The ``camera_pose`` column goes along, so the imported grasp records know which way is up and
+    are built upright, as a robot's are."""
     rows = list(csv.DictReader((source / "manifest.csv").open()))
     labels = sorted({r["label"] for r in rows})[:objects]
     (out / "clouds").mkdir(parents=True, exist_ok=True)
@@ -54,9 +57,10 @@ def dataset_subset(source: Path, out: Path, objects: int, views: int) -> int:
         if row["label"] in labels and count.get(row["label"], 0) < views:
             count[row["label"]] = count.get(row["label"], 0) + 1
             shutil.copy(source / row["cloud"], out / "clouds" / Path(row["cloud"]).name)
-            kept.append({"cloud": f"clouds/{Path(row['cloud']).name}", "label": row["label"]})
+            kept.append({"cloud": f"clouds/{Path(row['cloud']).name}", "label": row["label"],
+                         "camera_pose": row.get("camera_pose", "")})
     with (out / "manifest.csv").open("w", newline="") as handle:
-        writer = csv.DictWriter(handle, fieldnames=["cloud", "label"])
+        writer = csv.DictWriter(handle, fieldnames=["cloud", "label", "camera_pose"])
         writer.writeheader()
         writer.writerows(kept)
     return len(kept)

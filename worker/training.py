@@ -150,7 +150,9 @@ def train_default(views: dict[str, list[tuple[Cloud, np.ndarray, np.ndarray | No
     x, y, info = labelled_pairs(views, pairs_per_object=pairs_per_object, seed=seed, upright=upright)
     kind = "upright" if upright else "free"
     log.info("%s registrations: %d pairs, %d successful", kind, len(y), int(y.sum()))
-    return clf_mod.train(x, y, max_fpr=max_fpr, seed=seed,
+    # folds split by object: the figures then say how the tree does on objects it has not seen
+    groups = np.array([pair["base"] for pair in info])
+    return clf_mod.train(x, y, max_fpr=max_fpr, seed=seed, groups=groups,
                          provenance={"source": "rendered views of the tuning objects (worker.datasets.TUNING_OBJECTS)",
                                      "registration": kind, "objects": list(TUNING_OBJECTS), "render_seed": 100,
                                      "views_per_object": 20, "voxel": DEFAULT_VOXEL,

@@ -180,15 +180,16 @@ def train(x: np.ndarray, y: np.ndarray, *, max_fpr: float = 0.03, folds: int = 5
           depths: tuple[int, ...] = (2, 3, 4, 5, 6, 8), leaves: tuple[int, ...] = (2, 5, 10, 20),
           neg_weights: tuple[float, ...] = (1.0, 2.0, 4.0),
           thresholds: tuple[float, ...] = (0.5, 0.6, 0.7, 0.8, 0.9, 0.95),
-          provenance: dict | None = None) -> MergeClassifier:
+          provenance: dict | None = None, groups: np.ndarray | None = None) -> MergeClassifier:
     """Train the merge classifier on metric rows ``x`` (N×7) and labels ``y`` (1 = successful merge).
 
     Model selection by stratified ``folds``-fold cross-validation: among the settings whose
     cross-validated false-positive rate is ≤ ``max_fpr`` the most accurate wins (ties: the
     shallower tree); if none qualifies, the lowest false-positive rate wins. The final tree is
-    refitted on all the data.
+    refitted on all the data. With ``groups`` (e.g. each pair's object) no group is split across
+    folds, so the figures estimate how the tree does on objects it was not trained on.
     """
-    from sklearn.model_selection import StratifiedKFold
+    from sklearn.model_selection import StratifiedGroupKFold, StratifiedKFold
     from sklearn.tree import DecisionTreeClassifier
 
     x = _fill(x)
@@ -196,7 +197,12 @@ def train(x: np.ndarray, y: np.ndarray, *, max_fpr: float = 0.03, folds: int = 5
     if len(np.unique(y)) < 2:
         raise ValueError("training a merge classifier needs both successful and failed merges")
     k = max(2, min(folds, int(np.bincount(y).min())))
-    splits = list(StratifiedKFold(k, shuffle=True, random_state=seed).split(x, y))
+    if groups is not None:
+        groups = np.asarray(groups)
+        k = max(2, min(k, len(np.unique(groups))))
+        splits = list(StratifiedGroupKFold(k, shuffle=True, random_state=seed).split(x, y, groups))
+    else:
+        splits = list(StratifiedKFold(k, shuffle=True, random_state=seed).split(x, y))
     best = None
     for depth in depths:
         for leaf in leaves:
@@ -224,6 +230,9 @@ def train(x: np.ndarray, y: np.ndarray, *, max_fpr: float = 0.03, folds: int = 5
                 "train_accuracy": train_acc, "train_fpr": train_fpr}
     model.params = {**params, "criterion": "entropy"}
     model.training_set = {"features": list(METRIC_NAMES), "x": x.tolist(), "y": y.tolist()}
+    if groups is not None:
+        model.cv["grouped_by"] = "object"
+        model.training_set["groups"] = [str(g) for g in groups]
     model.provenance = {"trained_at": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
                         **(provenance or {})}
     log.info("merge classifier: cv accuracy %.3f, fpr %.3f (%d pairs, depth %d)", cv["accuracy"], cv["fpr"],
@@ -232,7 +241,8 @@ def train(x: np.ndarray, y: np.ndarray, *, max_fpr: float = 0.03, folds: int = 5
 
 
 def retrain(base: MergeClassifier | None, x_new: np.ndarray, y_new: np.ndarray, **kwargs: object) -> MergeClassifier:
-    """Retrain from researcher verdicts: the new pairs plus ``base``'s training set, if any."""
+    """Retrain from researcher verdicts: the new pairs plus ``base``'s training set, if any
+    (cross-validated over pairs: verdict rows carry no object groups)."""
     x_new = np.asarray(x_new, dtype=np.float64).reshape(-1, len(METRIC_NAMES))
     y_new = np.asarray(y_new, dtype=int)
     if base is not None and base.training_set.get("x"):
