@@ -5,7 +5,8 @@ import json
 import numpy as np
 import pytest
 
-from worker.perception.classifier import DEFAULT_PATH, MergeClassifier, load_default, retrain, train
+from worker.perception.classifier import (DEFAULT_PATH, FREE_PATH, MergeClassifier, load_default, load_free_default,
+                                         retrain, train)
 from worker.perception.errors import ModelError
 from worker.perception.metrics import MergeMetrics
 
@@ -64,3 +65,23 @@ def test_default_classifier_ships_with_its_figures():
     assert clf.training_set["x"] and len(clf.training_set["x"]) == clf.cv["n"]
     assert clf.depth >= 1
     assert "rendered" in clf.provenance["source"]
+
+
+def test_grouped_folds_estimate_unseen_objects(rng):
+    """With groups, no object is split across folds: a rule that only memorised objects scores poorly."""
+    n = 400
+    objects = rng.integers(0, 8, n)
+    y = (objects % 2 == 0).astype(int)  # success depends on the object only...
+    x = np.c_[objects + rng.normal(0, 0.01, n), rng.random((n, 6))]  # ...which the first column identifies
+    by_pairs = train(x, y, max_fpr=0.03)
+    by_object = train(x, y, max_fpr=0.03, groups=objects)
+    assert by_pairs.cv["accuracy"] > 0.95  # seen objects: memorised
+    assert by_object.cv["accuracy"] < 0.8 and by_object.cv["grouped_by"] == "object"
+    assert by_object.training_set["groups"] == [str(g) for g in objects]
+
+
+def test_both_shipped_trees_say_which_registration_they_decide():
+    assert FREE_PATH.exists()
+    assert load_default().provenance["registration"] == "upright"
+    assert load_free_default().provenance["registration"] == "free"
+    assert load_default().cv["grouped_by"] == "object"
