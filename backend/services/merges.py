@@ -115,12 +115,13 @@ def record_candidates(db: Session, job_id: int, study_id: int | None, decisions:
     the caller commits it with the models). ``decisions`` are ``build_models(..., keep_decisions=True)``'s
     dicts; those whose views are not grasp records (dataset-folder builds) or that are malformed are
     skipped. ``classifier_id``: the merge classifier row that decided (None: the shipped one); each
-    decision carries the threshold it was decided at (older ones fall back to the shipped tree's).
-    Returns how many candidates were added."""
-    if classifier_id is not None and db.get(MergeClassifierRow, classifier_id) is None:
+    decision carries the threshold it was decided at (one without falls back to that classifier's,
+    or the shipped tree's). Returns how many candidates were added."""
+    row = db.get(MergeClassifierRow, classifier_id) if classifier_id is not None else None
+    if classifier_id is not None and row is None:
         log.warning("job %d: merge classifier %d does not exist; candidates recorded without it", job_id, classifier_id)
         classifier_id = None
-    fallback: float | None = None
+    fallback: float | None = row.accept_threshold if row is not None else None
     added = skipped = 0
     for decision in decisions:
         try:

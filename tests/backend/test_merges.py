@@ -356,6 +356,11 @@ def test_train_and_activate_merge_classifiers(api: Api, world: tuple[World, str,
                                                m, 0.5)], classifier_id=row_id) == 1
     recorded = api.get(f"/merges?job_id={job}", w.researcher).json()["items"][0]
     assert recorded["classifier_id"] == row_id and recorded["accept_threshold"] == pytest.approx(detail["accept_threshold"])
+    # a decision that says which threshold decided it (the builder's do: upright and free trees differ) keeps it
+    job = _job(api, study)
+    assert _record(api, job, study, [_decision("cookie_tin", [(grasps[0]["id"], EYE)], [(grasps[1]["id"], EYE)],
+                                               m, 0.5, accept_threshold=0.77)], classifier_id=None) == 1
+    assert api.get(f"/merges?job_id={job}", w.researcher).json()["items"][0]["accept_threshold"] == pytest.approx(0.77)
 
 
 # --- end to end: a real Celery worker on Redis and PostgreSQL ----------------------------------------
