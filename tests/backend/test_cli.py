@@ -41,13 +41,18 @@ def test_users_create_and_log_in(data_dir: Path) -> None:
         assert login.status_code == 200 and login.json()["user"]["role"] == "researcher"
 
 
-def test_import_real_dataset_then_export_it(data_dir: Path, tmp_path: Path) -> None:
+def _new_study(name: str) -> int:
+    """Upgrade the data folder's database and add a study to import into."""
     assert run("db", "upgrade").exit_code == 0
     with session_scope(get_settings().sqlalchemy_url) as db:
-        study = Study(name="Imported", start_date=now(), end_date=now())
+        study = Study(name=name, start_date=now(), end_date=now())
         db.add(study)
         db.flush()
-        study_id = study.id
+        return study.id
+
+
+def test_import_real_dataset_then_export_it(data_dir: Path, tmp_path: Path) -> None:
+    study_id = _new_study("Imported")
     result = run("dataset", "import", str(MOSD), "--study", str(study_id))
     assert result.exit_code == 0, result.output
     assert "imported 62 clouds" in result.output
@@ -134,12 +139,7 @@ def test_which_way_is_up_survives_import_and_export(data_dir: Path, tmp_path: Pa
                                          "clouds/cookie_tin_00.pcd,tin,0 -2 0,\n"
                                          f"clouds/cookie_tin_01.pcd,tin,,{pitched_down}\n"
                                          "clouds/cookie_tin_02.pcd,tin,,\n")
-    assert run("db", "upgrade").exit_code == 0
-    with session_scope(get_settings().sqlalchemy_url) as db:
-        study = Study(name="Posed", start_date=now(), end_date=now())
-        db.add(study)
-        db.flush()
-        study_id = study.id
+    study_id = _new_study("Posed")
     assert run("dataset", "import", str(folder), "--study", str(study_id)).exit_code == 0
     with session_scope(get_settings().sqlalchemy_url) as db:
         grasps = db.query(Grasp).order_by(Grasp.id).all()

@@ -186,7 +186,6 @@ def upright_ransac(target_pts: np.ndarray, base_pts: np.ndarray, target_fpfh: np
     rng = np.random.default_rng(seed)
     _, nn = cKDTree(base_fpfh).query(target_fpfh, k=1)
     a, b = target_pts, base_pts[nn]
-
     n = len(a)
     i, j = rng.integers(n, size=hypotheses), rng.integers(n, size=hypotheses)
     da, db = a[j] - a[i], b[j] - b[i]
