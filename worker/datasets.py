@@ -57,29 +57,32 @@ def up_from_columns(up: str | None, camera_pose: str | None, where: str | Path) 
 
     Raises :class:`CloudError` naming ``where`` and the column when a value is malformed.
     """
-    s = (up or "").strip()
-    if s:
-        try:
-            u = np.array([float(v) for v in s.split()])
-        except ValueError:
-            u = np.zeros(0)
-        if u.shape != (3,) or not np.all(np.isfinite(u)) or np.linalg.norm(u) < 1e-9:
-            raise CloudError(f"{where}: the up column must be three numbers, not all zero (got {s!r})", "bad_up")
+    u = _numbers(up, 3)
+    if u is not None:
+        if u.size == 0 or np.linalg.norm(u) < 1e-9:
+            raise CloudError(f"{where}: the up column must be three numbers, not all zero (got {up.strip()!r})", "bad_up")
         return u / np.linalg.norm(u)
     pose = _matrix(camera_pose, where, "camera_pose")
     return None if pose is None else pose[:3, :3].T @ np.array([0.0, 0.0, 1.0])
 
 
-def _matrix(text: str | None, path: str | Path, column: str) -> np.ndarray | None:
+def _numbers(text: str | None, count: int) -> np.ndarray | None:
+    """``count`` finite numbers from a whitespace-separated cell; None if the cell is empty, an empty
+    array if it does not hold exactly that."""
     if not text or not text.strip():
         return None
     try:
-        m = np.array([float(v) for v in text.split()])
+        values = np.array([float(v) for v in text.split()])
     except ValueError:
-        m = np.zeros(0)
-    if m.shape != (16,) or not np.all(np.isfinite(m)):
+        return np.zeros(0)
+    return values if values.shape == (count,) and np.all(np.isfinite(values)) else np.zeros(0)
+
+
+def _matrix(text: str | None, path: str | Path, column: str) -> np.ndarray | None:
+    m = _numbers(text, 16)
+    if m is not None and m.size == 0:
         raise CloudError(f"{path}: the {column} column must be 16 numbers (a row-major 4×4 matrix)", "bad_pose")
-    return m.reshape(4, 4)
+    return None if m is None else m.reshape(4, 4)
 
 
 def read_manifest(directory: str | Path) -> list[Entry]:

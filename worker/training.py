@@ -16,9 +16,11 @@ With ``upright=True`` (the views' up directions known, as for grasp records) the
 registered upright, as the builder does then, and a base's views share one rest pose (upright
 merges never join two rest poses); the target is any other view of the object.
 
-Run ``python -m worker.training`` to regenerate the two shipped trees, ``worker/merge_classifier.json``
-(upright registrations) and ``worker/merge_classifier_free.json`` (six degrees of freedom); it
-renders the tuning objects' views first if ``--dataset`` is not given.
+Run ``python -m worker.training`` to regenerate the shipped upright tree, ``worker/merge_classifier.json``
+(it renders the tuning objects' views first if ``--dataset`` is not given). ``--registration free``
+retrains ``worker/merge_classifier_free.json`` the same way; the shipped free tree is the previous
+release's (60 pairs per object, folds over pairs), kept because it held its false-positive rate
+better on unseen objects.
 """
 
 from __future__ import annotations
@@ -162,8 +164,10 @@ def train_default(views: dict[str, list[tuple[Cloud, np.ndarray, np.ndarray | No
 def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description="Train the shipped merge classifiers from rendered tuning objects.")
     ap.add_argument("--dataset", help="a rendered dataset folder of the tuning objects (rendered if absent)")
-    ap.add_argument("--registration", choices=("upright", "free", "both"), default="both",
-                    help="which tree to train: upright -> merge_classifier.json, free -> merge_classifier_free.json")
+    ap.add_argument("--registration", choices=("upright", "free", "both"), default="upright",
+                    help="which tree to train: upright -> merge_classifier.json, free -> merge_classifier_free.json "
+                         "(the shipped free tree is the previous release's, from 60 pairs per object and folds over "
+                         "pairs; retraining it this way scored worse on unseen objects, see docs/perception.md)")
     ap.add_argument("--pairs-per-object", type=int, default=120)
     ap.add_argument("--max-fpr", type=float, default=0.03)
     ap.add_argument("--seed", type=int, default=0)
