@@ -396,6 +396,9 @@ class MergeCandidate(Base):
     target_view_ids: Mapped[list[str]] = mapped_column(JSON, default=list)
     target_transforms: Mapped[list[list[list[float]]]] = mapped_column(JSON, default=list)  # view -> target node
     transformation: Mapped[list[list[float]]] = mapped_column(JSON)  # target node frame -> base node frame
+    # "upright" (yaw + translation, both sides knowing up) or "free" (six degrees of freedom); None: not
+    # recorded (candidates from before revision 0006). Each kind has its own merge classifier.
+    registration: Mapped[str | None] = mapped_column(String(20))
     metrics: Mapped[dict[str, float | None]] = mapped_column(JSON)  # the seven; None where NaN
     p_success: Mapped[float | None] = mapped_column(Float)
     accept_threshold: Mapped[float] = mapped_column(Float)  # of the classifier that decided

@@ -460,6 +460,9 @@ class MergeCandidateOut(ORMModel):
     target_view_ids: list[str] = Field(description="Grasp ids of the views in the target node.")
     target_transforms: list[list[list[float]]] = Field(description="Per target view: 4×4, view cloud → target node frame.")
     transformation: list[list[float]] = Field(description="The registration, 4×4: target node frame → base node frame.")
+    registration: str | None = Field(description="`upright` (turn about the vertical and translation: both sides knew "
+                                                  "which way is up) or `free` (six degrees of freedom); null: recorded "
+                                                  "before the kind was stored.")
     metrics: dict[str, float | None] = Field(description="The seven merge metrics (paper eqs. 1–7); null where undefined (no colour).")
     p_success: float | None = Field(description="The classifier's P(successful merge).")
     accept_threshold: float = Field(description="The deciding classifier's threshold on p_success.")

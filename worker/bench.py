@@ -5,13 +5,15 @@
 1. Renders (once, cached in ``--data``) 20 views of each of the 30 scanned objects.
 2. Runs the protocol — 5 iterations of random sub-sampling, half of each object's views for
    training — with Algorithm 1 models and the shortlist recogniser, on
-   - the 10-object set :data:`worker.datasets.EVAL10_OBJECTS` (none of them used for tuning),
-   - all 30 objects (accuracy also reported on the 20 untuned ones),
+   - the 10-object set :data:`worker.datasets.EVAL10_OBJECTS` (none of them used for tuning or
+     for training the merge classifier),
+   - all 30 objects (accuracy also reported on those ten),
    - the real Kinect views of ``shared/realdata/mosd_dev`` (never used for tuning);
 3. runs the paper's plain baseline in the same run (every training view its own model,
    brute-force registration against all of them; on a random subset of queries, as it is slow);
 4. measures the shipped merge classifiers (upright and free registrations) on labelled pairs of
-   the untuned objects;
+   those ten objects, and the most any classifier on eqs. 1–7 reaches there (a random forest
+   trained on the upright tree's training pairs, its threshold picked on the test pairs themselves);
 5. measures "unknown" (open set): models of half the objects, queries from the others too, on the
    10 untuned rendered objects and on mosd_dev;
 6. prints accuracy mean ± std, the confusion matrices (also written as PNG heatmaps), merge
@@ -30,7 +32,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .datasets import EVAL10_OBJECTS, TUNING_OBJECTS, load_dataset
+from .datasets import EVAL10_OBJECTS, load_dataset
 from .evaluate import EvalConfig, evaluate, evaluate_open_set
 from .perception.classifier import load_default, load_free_default
 from .render import list_objects, render_dataset
@@ -98,9 +100,39 @@ def classifier_on_untuned(data_dir: Path, objects: tuple[str, ...], pairs_per_ob
     x, y = np.vstack([d[0] for d in drawn]), np.concatenate([d[1] for d in drawn])
     pred = clf.predict(x)
     neg, pos = y == 0, y == 1
-    return {"pairs": int(len(y)), "successful": int(pos.sum()), "accuracy": float((pred == y).mean()),
-            "fpr": float(pred[neg].mean()) if neg.any() else 0.0, "tpr": float(pred[pos].mean()) if pos.any() else 0.0,
-            "always_reject_accuracy": float(neg.mean()), "objects": list(objects)}
+    out = {"pairs": int(len(y)), "successful": int(pos.sum()), "accuracy": float((pred == y).mean()),
+           "fpr": float(pred[neg].mean()) if neg.any() else 0.0, "tpr": float(pred[pos].mean()) if pos.any() else 0.0,
+           "always_reject_accuracy": float(neg.mean()), "objects": list(objects)}
+    if upright and clf.training_set.get("x"):
+        out["ceiling"] = metrics_ceiling(np.asarray(clf.training_set["x"]), np.asarray(clf.training_set["y"]), x, y)
+    return out
+
+
+def metrics_ceiling(x_train: np.ndarray, y_train: np.ndarray, x: np.ndarray, y: np.ndarray,
+                    max_fpr: float = 0.03) -> dict:
+    """The most accurate a classifier on eqs. 1–7 gets on pairs ``(x, y)`` at ≤ ``max_fpr`` false positives,
+    as far as a 300-tree random forest trained on ``(x_train, y_train)`` shows, its acceptance threshold
+    picked on ``(x, y)`` themselves (so the figure is optimistic: an upper bound for the shipped tree)."""
+    from sklearn.ensemble import RandomForestClassifier
+
+    from .perception.classifier import _fill
+    forest = RandomForestClassifier(300, min_samples_leaf=3, random_state=0, n_jobs=2).fit(_fill(x_train), y_train)
+    p = forest.predict_proba(_fill(x))[:, 1]
+    neg, pos = y == 0, y == 1
+    best = {"accuracy": float(neg.mean()), "fpr": 0.0, "tpr": 0.0, "threshold": 1.0}
+    for th in np.unique(p):
+        accept = p >= th
+        fpr = float(accept[neg].mean()) if neg.any() else 0.0
+        if fpr <= max_fpr and float((accept == y).mean()) > best["accuracy"]:
+            best = {"accuracy": float((accept == y).mean()), "fpr": fpr,
+                    "tpr": float(accept[pos].mean()) if pos.any() else 0.0, "threshold": float(th)}
+    return {**best, "max_fpr": max_fpr, "trees": 300}
+
+
+def _cv_name(cv: dict) -> str:
+    if cv.get("grouped_by") == "object":
+        return f"CV leaving one of {cv['folds']} training objects out"
+    return f"{cv.get('folds', 5)}-fold CV over pairs, tuning objects"
 
 
 def summary_line(name: str, r: dict) -> str:
@@ -120,7 +152,7 @@ def open_set_line(name: str, o: dict) -> str:
 
 def markdown(res: dict) -> str:
     """The benchmark's figures as a Markdown table (what docs/perception.md shows)."""
-    names = {"sim10": "10 rendered objects (none tuned on)", "sim30": "30 rendered objects",
+    names = {"sim10": "10 rendered objects (nothing tuned or trained on)", "sim30": "30 rendered objects",
              "mosd_dev": "mosd_dev: 62 real Kinect views, 7 objects"}
     lines = ["| set | method | accuracy (mean ± std) | models / object | build (s) | recognition p50 / p95 (ms) | queries |",
              "|---|---|---|---|---|---|---|"]
@@ -135,21 +167,25 @@ def markdown(res: dict) -> str:
             lines.append(f"| {names.get(name, name)} | {label} ({its} it.) | {100 * r['accuracy_mean']:.1f}% ± "
                          f"{100 * r['accuracy_std']:.1f}% | {r['models_per_object']:.2f} | {t['build_s']:.1f} | "
                          f"{t['recognize_ms_p50']:.0f} / {t['recognize_ms_p95']:.0f} | {t['queries']} |")
-        if "untuned20" in entry:
-            u = entry["untuned20"]
-            lines.append(f"| — of which the 20 untuned objects | Algorithm 1 + shortlist | {100 * u['accuracy_mean']:.1f}% ± "
-                         f"{100 * u['accuracy_std']:.1f}% | | | | |")
+        if "held_out" in entry:
+            u = entry["held_out"]
+            lines.append(f"| — of which the {u['objects']} objects nothing was tuned or trained on | Algorithm 1 + shortlist | "
+                         f"{100 * u['accuracy_mean']:.1f}% ± {100 * u['accuracy_std']:.1f}% | | | | |")
         if "speedup_p50" in entry:
             lines.append(f"| — speed-up over the baseline (p50) | | {entry['speedup_p50']:.0f}× | | | | |")
     lines += ["", "| merge classifier | registration | pairs | accuracy | false positives | true positives |",
               "|---|---|---|---|---|---|"]
     for kind, cv in res["classifier_cv"].items():
-        lines.append(f"| 5-fold CV, tuning objects | {kind} | {cv['n']} | {100 * cv['accuracy']:.1f}% | "
+        lines.append(f"| {_cv_name(cv)} | {kind} | {cv['n']} | {100 * cv['accuracy']:.1f}% | "
                      f"{100 * cv['fpr']:.1f}% | {100 * cv.get('tpr', float('nan')):.1f}% |")
     for kind, cu in res.get("classifier_untuned", {}).items():
-        lines.append(f"| shipped tree on the 10 untuned objects' pairs | {kind} | {cu['pairs']} | {100 * cu['accuracy']:.1f}% "
+        lines.append(f"| shipped tree on the 10 held-out objects' pairs | {kind} | {cu['pairs']} | {100 * cu['accuracy']:.1f}% "
                      f"(always-reject: {100 * cu['always_reject_accuracy']:.1f}%) | {100 * cu['fpr']:.1f}% | "
                      f"{100 * cu['tpr']:.1f}% |")
+        if "ceiling" in cu:
+            c = cu["ceiling"]
+            lines.append(f"| ceiling: random forest, threshold picked on these pairs | {kind} | {cu['pairs']} | "
+                         f"{100 * c['accuracy']:.1f}% | {100 * c['fpr']:.1f}% | {100 * c['tpr']:.1f}% |")
     if res.get("open_set"):
         lines += ["", "| unknown objects (half the objects modelled) | bar | known queries recognised | strangers answered unknown | queries (known / strangers) |",
                   "|---|---|---|---|---|"]
@@ -192,7 +228,6 @@ def main(argv: list[str] | None = None) -> dict:
                  "started": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
                  "args": vars(args), "runs": {},
                  "classifier_cv": {"upright": load_default().cv, "free": load_free_default().cv}}
-    untuned = set(list_objects()) - set(TUNING_OBJECTS)
     sets = []
     if "sim10" not in skip:
         sets.append(("sim10", data, set(EVAL10_OBJECTS)))
@@ -207,7 +242,7 @@ def main(argv: list[str] | None = None) -> dict:
         heatmap(r, out / f"confusion_{name}.png", name)
         entry = {"graph": r}
         if name == "sim30":
-            entry["untuned20"] = _accuracy_on(r, untuned)
+            entry["held_out"] = _accuracy_on(r, set(EVAL10_OBJECTS))
         if "baseline" not in skip:
             b = evaluate(items, EvalConfig(iterations=args.baseline_iterations, seed=args.seed, baseline=True,
                                            max_queries=args.baseline_queries // (2 if name == "sim30" else 1)), clf)
@@ -219,9 +254,10 @@ def main(argv: list[str] | None = None) -> dict:
         if "baseline" in entry:
             print(summary_line(name + " baseline", entry["baseline"]), flush=True)
             print(f"{'':<28} speed-up over the baseline (p50): {entry['speedup_p50']:.1f}×", flush=True)
-        if "untuned20" in entry:
-            u = entry["untuned20"]
-            print(f"{'':<28} on the 20 untuned objects: {100 * u['accuracy_mean']:.1f}% ± {100 * u['accuracy_std']:.1f}%")
+        if "held_out" in entry:
+            u = entry["held_out"]
+            print(f"{'':<28} on the {u['objects']} objects nothing was tuned or trained on: "
+                  f"{100 * u['accuracy_mean']:.1f}% ± {100 * u['accuracy_std']:.1f}%")
         (out / "bench.json").write_text(json.dumps(res, indent=1, default=float))
     if "openset" not in skip:
         open_sets = [("sim10", data, set(EVAL10_OBJECTS))]
@@ -238,7 +274,7 @@ def main(argv: list[str] | None = None) -> dict:
     if "classifier" not in skip:
         res["classifier_untuned"] = {}
         for kind in ("upright", "free"):
-            print(f"\n== merge classifier ({kind} registrations) on pairs of the 10 untuned objects", flush=True)
+            print(f"\n== merge classifier ({kind} registrations) on pairs of the 10 held-out objects", flush=True)
             seeds = [args.seed] if args.quick else [args.seed, args.seed + 1, args.seed + 2]
             res["classifier_untuned"][kind] = classifier_on_untuned(data, EVAL10_OBJECTS, 12 if args.quick else 40,
                                                                     seeds, upright=kind == "upright")
@@ -251,12 +287,17 @@ def main(argv: list[str] | None = None) -> dict:
         from .cli import format_confusion
         print(format_confusion(c["labels"], c["predicted"], c["matrix"]))
     for kind, cv in res["classifier_cv"].items():
-        print(f"merge classifier, {kind} registrations (cross-validated on the tuning objects' {cv['n']} pairs): "
+        print(f"merge classifier, {kind} registrations ({_cv_name(cv)}, {cv['n']} pairs): "
               f"accuracy {100 * cv['accuracy']:.1f}%, false positives {100 * cv['fpr']:.1f}%")
     for kind, cu in res.get("classifier_untuned", {}).items():
-        print(f"merge classifier, {kind} registrations, on {cu['pairs']} pairs of untuned objects: accuracy "
+        print(f"merge classifier, {kind} registrations, on {cu['pairs']} pairs of held-out objects: accuracy "
               f"{100 * cu['accuracy']:.1f}%, false positives {100 * cu['fpr']:.1f}%, true positives {100 * cu['tpr']:.1f}% "
               f"(always-reject would score {100 * cu['always_reject_accuracy']:.1f}%)")
+        if "ceiling" in cu:
+            c = cu["ceiling"]
+            print(f"{'':<28} ceiling of eqs. 1–7 there (random forest, threshold picked on the same pairs, "
+                  f"false positives ≤ {100 * c['max_fpr']:.0f}%): accuracy {100 * c['accuracy']:.1f}%, "
+                  f"true positives {100 * c['tpr']:.1f}%")
     for name, o in res.get("open_set", {}).items():
         print(open_set_line(name, o))
     (out / "bench.md").write_text(markdown(res) + "\n")

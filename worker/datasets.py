@@ -1,8 +1,11 @@
 """Dataset folders (manifest.csv + clouds) and the object splits used for tuning and evaluation.
 
-Tuning (the merge classifier's training pairs, every threshold and default of the recogniser)
-uses only :data:`TUNING_OBJECTS`; the benchmark's 10-object set is :data:`EVAL10_OBJECTS`,
-disjoint from it, and the 30-object set reports the 20 untuned objects separately.
+Every threshold and default of the registration and the recogniser was chosen on
+:data:`TUNING_OBJECTS` only. The upright merge classifier is trained on the pairs of
+:data:`CLASSIFIER_OBJECTS`: the tuning objects and ten more (a classifier trained on ten objects
+did not hold its false-positive rate on new ones). The benchmark's 10-object set,
+:data:`EVAL10_OBJECTS`, is disjoint from both, so nothing was tuned or trained on it; the
+30-object set reports those ten objects separately.
 """
 
 from __future__ import annotations
@@ -24,10 +27,15 @@ TUNING_OBJECTS: tuple[str, ...] = (
     "black_marker", "blue_cup", "fork", "large_clamp", "plastic_apple", "plastic_banana", "shampoo",
     "soap", "stapler_1", "knife",
 )
-#: Ten objects never used for tuning (a seeded draw from the other twenty).
+#: Ten objects never used for tuning or training (a seeded draw from the other twenty).
 EVAL10_OBJECTS: tuple[str, ...] = (
     "blue_marker", "correction_fluid", "glue_1", "mini_claw_hammer_1", "phillips_screwdriver",
     "plastic_orange", "plastic_peach", "remote_controller_1", "spoon", "suger_2",
+)
+#: The objects whose rendered views train the upright merge classifier (none of EVAL10_OBJECTS).
+CLASSIFIER_OBJECTS: tuple[str, ...] = TUNING_OBJECTS + (
+    "flat_screwdriver", "large_marker", "plastic_lemon", "plastic_plum", "poker_1", "red_marker",
+    "repellent", "small_clamp", "small_marker", "suger_1",
 )
 
 

@@ -70,6 +70,8 @@ def _carried_pairs(base: MergeClassifier, scope_ids: set[int]) -> tuple[MergeCla
         return base, original, carried
     trimmed = MergeClassifier.from_dict(base.to_dict())
     trimmed.training_set = {**ts, "x": [x[i] for i in keep], "y": [y[i] for i in keep]}
+    if isinstance(ts.get("groups"), list) and len(ts["groups"]) == len(y):
+        trimmed.training_set["groups"] = [ts["groups"][i] for i in keep]
     return trimmed, original, carried
 
 
@@ -83,16 +85,20 @@ def run_training(job_id: int, params: dict[str, Any], settings: Settings, progre
     max_fpr = float(params.get("max_fpr", DEFAULT_MAX_FPR))
     want_active = bool(params.get("activate", True))
     with session_scope(url) as db:
-        ids, x, y = merges.training_rows(db, study_id)
+        rows = merges.training_rows(db, study_id, registration="upright")
         scope_ids = merges.candidate_ids(db, study_id)
         base, base_id = load_active_classifier(db, blobs)
+    ids = rows.ids
     if not ids:
         scope = f" in study {study_id}" if study_id is not None else ""
-        raise ValueError(f"no judged merge candidates{scope} to train on")
+        other = (f" ({rows.other_registration} judged candidates were registered in six degrees of freedom, "
+                 "which the shipped free tree decides; they do not train the upright one)") if rows.other_registration else ""
+        raise ValueError(f"no judged upright merge candidates{scope} to train on{other}")
     base, original, carried = _carried_pairs(base, scope_ids)
     progress(0.1, f"retraining on {original} base pairs, {len(carried)} earlier verdicts and {len(ids)} verdicts",
              force=True)
-    model = retrain(base, x, y, max_fpr=max_fpr)
+    # folds split by object (each verdict's label) when the base pairs carry their objects too
+    model = retrain(base, rows.x, rows.y, groups_new=rows.labels, max_fpr=max_fpr)
     model.provenance = jsonable({
         **model.provenance, "source": "researcher verdicts", "job_id": job_id, "study_id": study_id,
         "base_classifier_id": base_id, "base_source": base.provenance.get("base_source", base.provenance.get("source")),
@@ -124,7 +130,8 @@ def run_training(job_id: int, params: dict[str, Any], settings: Settings, progre
             merges.activate(db, row)
         result = {"classifier_id": row.id, "version": row.version, "accuracy": cv["accuracy"], "fpr": cv["fpr"],
                   "tpr": cv["tpr"], "cv": cv, "n_pairs": row.n_pairs, "n_verdicts": row.n_verdicts,
-                  "new_verdicts": len(ids), "carried_verdicts": len(carried), "max_fpr": max_fpr,
+                  "new_verdicts": len(ids), "carried_verdicts": len(carried),
+                  "free_registration_verdicts": rows.other_registration, "max_fpr": max_fpr,
                   "activated": activated, "not_activated_because": reason, "base_classifier_id": base_id,
                   "depth": model.depth}
         job.status, job.progress, job.finished_at, job.result = JobStatus.succeeded, 1.0, utcnow(), result

@@ -16,11 +16,12 @@ With ``upright=True`` (the views' up directions known, as for grasp records) the
 registered upright, as the builder does then, and a base's views share one rest pose (upright
 merges never join two rest poses); the target is any other view of the object.
 
-Run ``python -m worker.training`` to regenerate the shipped upright tree, ``worker/merge_classifier.json``
-(it renders the tuning objects' views first if ``--dataset`` is not given). ``--registration free``
-retrains ``worker/merge_classifier_free.json`` the same way; the shipped free tree is the previous
-release's (60 pairs per object, folds over pairs), kept because it held its false-positive rate
-better on unseen objects.
+Run ``python -m worker.training`` to regenerate the shipped upright tree, ``worker/merge_classifier.json``,
+from the views of :data:`worker.datasets.CLASSIFIER_OBJECTS` (rendered first if ``--dataset`` is
+not given). Its folds leave one object out, so its figures are those of objects it has not seen.
+``--registration free`` retrains ``worker/merge_classifier_free.json`` from the tuning objects; the
+shipped free tree is the previous release's (60 pairs per object, folds over pairs), kept because
+it held its false-positive rate better on unseen objects.
 """
 
 from __future__ import annotations
@@ -33,7 +34,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 from tqdm import tqdm
 
-from .datasets import TUNING_OBJECTS, load_dataset
+from .datasets import CLASSIFIER_OBJECTS, TUNING_OBJECTS, load_dataset
 from .perception import classifier as clf_mod
 from .perception.builder import evaluate_pair
 from .perception.cloud import Cloud, concatenate, validate
@@ -147,41 +148,48 @@ def views_from_dataset(directory: str | Path, objects: tuple[str, ...] | None = 
 
 
 def train_default(views: dict[str, list[tuple[Cloud, np.ndarray, np.ndarray | None]]], upright: bool,
-                  pairs_per_object: int = 120, max_fpr: float = 0.03, seed: int = 0) -> clf_mod.MergeClassifier:
-    """A merge classifier for upright or free registrations, trained on the tuning objects' pairs."""
+                  pairs_per_object: int = 120, max_fpr: float = 0.02, seed: int = 0,
+                  source: str = "worker.datasets.CLASSIFIER_OBJECTS") -> clf_mod.MergeClassifier:
+    """A merge classifier for upright or free registrations, trained on the pairs of ``views``' objects."""
     x, y, info = labelled_pairs(views, pairs_per_object=pairs_per_object, seed=seed, upright=upright)
     kind = "upright" if upright else "free"
     log.info("%s registrations: %d pairs, %d successful", kind, len(y), int(y.sum()))
-    # folds split by object: the figures then say how the tree does on objects it has not seen
+    # one fold per object: the figures then say how the tree does on objects it has not seen
     groups = np.array([pair["base"] for pair in info])
     return clf_mod.train(x, y, max_fpr=max_fpr, seed=seed, groups=groups,
-                         provenance={"source": "rendered views of the tuning objects (worker.datasets.TUNING_OBJECTS)",
-                                     "registration": kind, "objects": list(TUNING_OBJECTS), "render_seed": 100,
+                         provenance={"source": f"rendered views of the objects of {source}",
+                                     "registration": kind, "objects": sorted(views), "render_seed": 100,
                                      "views_per_object": 20, "voxel": DEFAULT_VOXEL,
                                      "label_rule": "surface mean <= 1 v and p90 <= 2.5 v", "pairs": info})
 
 
 def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description="Train the shipped merge classifiers from rendered tuning objects.")
-    ap.add_argument("--dataset", help="a rendered dataset folder of the tuning objects (rendered if absent)")
+    ap.add_argument("--dataset", help="a rendered dataset folder holding the training objects (rendered if absent)")
     ap.add_argument("--registration", choices=("upright", "free", "both"), default="upright",
                     help="which tree to train: upright -> merge_classifier.json, free -> merge_classifier_free.json "
                          "(the shipped free tree is the previous release's, from 60 pairs per object and folds over "
                          "pairs; retraining it this way scored worse on unseen objects, see docs/perception.md)")
     ap.add_argument("--pairs-per-object", type=int, default=120)
-    ap.add_argument("--max-fpr", type=float, default=0.03)
+    # a margin under the 3% target: on the ten held-out objects a tree chosen at <= 3% in the folds
+    # accepted 5.3% of the failed merges, one chosen at <= 2% accepted 2.6% (docs/perception.md)
+    ap.add_argument("--max-fpr", type=float, default=0.02,
+                    help="the false-positive bound the folds must hold (default 0.02, a margin under 3%%)")
     ap.add_argument("--seed", type=int, default=0)
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     ds = args.dataset
     if ds is None or not (Path(ds) / "manifest.csv").exists():
         from .render import render_dataset
-        ds = ds or "/tmp/crowdgrasp-tuning"
-        render_dataset(ds, list(TUNING_OBJECTS), 20, seed=100)
-    views = views_from_dataset(ds, TUNING_OBJECTS)
+        ds = ds or "/tmp/crowdgrasp-classifier"
+        render_dataset(ds, list(CLASSIFIER_OBJECTS), 20, seed=100)
     kinds = ("upright", "free") if args.registration == "both" else (args.registration,)
     for kind in kinds:
-        model = train_default(views, kind == "upright", args.pairs_per_object, args.max_fpr, args.seed)
+        # the upright tree learns from twenty objects; the free one from the tuning objects, as the shipped one
+        objects, source = ((CLASSIFIER_OBJECTS, "worker.datasets.CLASSIFIER_OBJECTS") if kind == "upright"
+                           else (TUNING_OBJECTS, "worker.datasets.TUNING_OBJECTS"))
+        views = views_from_dataset(ds, objects)
+        model = train_default(views, kind == "upright", args.pairs_per_object, args.max_fpr, args.seed, source)
         path = clf_mod.DEFAULT_PATH if kind == "upright" else clf_mod.FREE_PATH
         model.save(path)
         print(f"{kind} registrations -> {path}")

@@ -16,6 +16,7 @@ import json
 import logging
 import math
 from collections.abc import Sequence
+from dataclasses import dataclass, field
 from functools import lru_cache
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Literal
@@ -46,6 +47,7 @@ MAX_GRASP_ID = 2_147_483_647
 
 VerdictFilter = Literal["pending", "merge", "reject", "judged"]
 CandidateOrder = Literal["uncertain", "newest"]
+RegistrationKind = Literal["upright", "free"]
 
 
 # --- recording candidates (called by the model-build task) ----------------------------------------
@@ -73,6 +75,14 @@ def _grasp_view_id(view_id: Any) -> str | None:
     if not text.isascii() or not text.isdigit() or not 1 <= int(text) <= MAX_GRASP_ID:
         return None
     return str(int(text))
+
+
+def registration_kind(method: Any) -> str | None:
+    """``"upright"`` or ``"free"`` for a decision's registration method (``Registration.method``:
+    ``"upright"``, or e.g. ``"ransac+colored_icp"`` for six degrees of freedom); None if not given."""
+    if not method:
+        return None
+    return "upright" if str(method) == "upright" else "free"
 
 
 def _views(views: Sequence[dict[str, Any]]) -> tuple[list[str], list[list[list[float]]]] | None:
@@ -139,6 +149,7 @@ def record_candidates(db: Session, job_id: int, study_id: int | None, decisions:
                 job_id=job_id, study_id=study_id, label=str(decision.get("label", ""))[:200],
                 base_view_ids=base[0], base_transforms=base[1], target_view_ids=target[0], target_transforms=target[1],
                 transformation=_matrix(decision["transformation"]),
+                registration=registration_kind(decision.get("registration")),
                 metrics={name: _finite(metrics.get(name)) for name in METRIC_NAMES},
                 p_success=_finite(decision.get("p_success")), accept_threshold=threshold,
                 accepted=bool(decision.get("accepted", False)), fitness=_finite(decision.get("fitness")),
@@ -157,9 +168,14 @@ def record_candidates(db: Session, job_id: int, study_id: int | None, decisions:
 # --- browsing and judging ---------------------------------------------------------------------------
 
 def candidate_query(verdict: VerdictFilter | None = None, label: str | None = None, job_id: int | None = None,
-                    study_id: int | None = None) -> Select:
-    """The candidates matching the filters (unordered)."""
+                    study_id: int | None = None, registration: RegistrationKind | None = None) -> Select:
+    """The candidates matching the filters (unordered). ``registration="upright"`` includes the
+    candidates recorded before the kind was stored, as :func:`training_rows` counts them."""
     query = select(MergeCandidate)
+    if registration == "upright":
+        query = query.where((MergeCandidate.registration == "upright") | MergeCandidate.registration.is_(None))
+    elif registration == "free":
+        query = query.where(MergeCandidate.registration == "free")
     if verdict == "pending":
         query = query.where(MergeCandidate.verdict.is_(None))
     elif verdict == "merge":
@@ -178,11 +194,11 @@ def candidate_query(verdict: VerdictFilter | None = None, label: str | None = No
 
 
 def list_candidates(db: Session, *, verdict: VerdictFilter | None = None, label: str | None = None,
-                    job_id: int | None = None, study_id: int | None = None, order: CandidateOrder = "uncertain",
-                    limit: int = 50, offset: int = 0) -> tuple[list[MergeCandidate], int]:
+                    job_id: int | None = None, study_id: int | None = None, registration: RegistrationKind | None = None,
+                    order: CandidateOrder = "uncertain", limit: int = 50, offset: int = 0) -> tuple[list[MergeCandidate], int]:
     """A page of candidates and the total matching. ``uncertain``: those whose P(success) is closest
     to the deciding classifier's threshold first (what most needs a human); ``newest``: newest first."""
-    query = candidate_query(verdict, label, job_id, study_id)
+    query = candidate_query(verdict, label, job_id, study_id, registration)
     total = db.scalar(select(func.count()).select_from(query.subquery())) or 0
     if order == "uncertain":
         margin = func.abs(MergeCandidate.p_success - MergeCandidate.accept_threshold)
@@ -205,9 +221,9 @@ def clear_verdict(candidate: MergeCandidate) -> MergeCandidate:
     return candidate
 
 
-def judged_count(db: Session, study_id: int | None = None) -> int:
-    """How many candidates in scope (one study, or all) have a verdict."""
-    query = candidate_query("judged", study_id=study_id)
+def judged_count(db: Session, study_id: int | None = None, registration: RegistrationKind | None = None) -> int:
+    """How many candidates in scope (one study, or all; of one kind of registration, or both) have a verdict."""
+    query = candidate_query("judged", study_id=study_id, registration=registration)
     return db.scalar(select(func.count()).select_from(query.subquery())) or 0
 
 
@@ -217,16 +233,35 @@ def candidate_ids(db: Session, study_id: int | None = None) -> set[int]:
     return set(db.scalars(query))
 
 
-def training_rows(db: Session, study_id: int | None = None) -> tuple[list[int], list[list[float]], list[int]]:
-    """Every judged candidate in scope as (candidate ids, metric rows in METRIC_NAMES order with NaN
-    where a metric is missing, labels 1 = merge / 0 = reject), oldest first."""
-    ids, x, y = [], [], []
+@dataclass
+class TrainingRows:
+    """The judged candidates a merge classifier is retrained on, oldest first."""
+
+    ids: list[int] = field(default_factory=list)
+    x: list[list[float]] = field(default_factory=list)  # metric rows, METRIC_NAMES order, NaN where missing
+    y: list[int] = field(default_factory=list)  # 1 = merge, 0 = reject
+    labels: list[str] = field(default_factory=list)  # each candidate's object label
+    #: judged candidates in scope left out because another kind of registration decided them
+    other_registration: int = 0
+
+
+def training_rows(db: Session, study_id: int | None = None, registration: str = "upright") -> TrainingRows:
+    """Every judged candidate in scope whose pair was registered the ``registration`` way.
+
+    The two kinds of registration give differently distributed metrics, and each has its own
+    classifier, so verdicts on one kind never train the other. Candidates recorded before the kind
+    was stored (NULL) count as upright, the kind retraining has always been for."""
+    rows = TrainingRows()
     for c in db.scalars(candidate_query("judged", study_id=study_id).order_by(MergeCandidate.id)):
+        if (c.registration or "upright") != registration:
+            rows.other_registration += 1
+            continue
         metrics = c.metrics or {}
-        ids.append(c.id)
-        x.append([float("nan") if metrics.get(k) is None else float(metrics[k]) for k in METRIC_NAMES])
-        y.append(1 if c.verdict else 0)
-    return ids, x, y
+        rows.ids.append(c.id)
+        rows.x.append([float("nan") if metrics.get(k) is None else float(metrics[k]) for k in METRIC_NAMES])
+        rows.y.append(1 if c.verdict else 0)
+        rows.labels.append(c.label)
+    return rows
 
 
 def _view_cloud(db: Session, blobs: BlobStore, candidate_id: int, view_id: str) -> Cloud:

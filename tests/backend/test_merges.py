@@ -363,6 +363,41 @@ def test_train_and_activate_merge_classifiers(api: Api, world: tuple[World, str,
     assert api.get(f"/merges?job_id={job}", w.researcher).json()["items"][0]["accept_threshold"] == pytest.approx(0.77)
 
 
+def test_only_upright_verdicts_retrain_the_upright_classifier(api: Api, world: tuple[World, str, list[dict]]) -> None:
+    """Each candidate keeps the kind of registration it was decided on; verdicts on six-degree-of-
+    freedom pairs (views without an up direction) are left out of retraining, and counted."""
+    w, _, grasps = world
+    g = [x["id"] for x in grasps]
+    study = w.study["id"]
+    job = _job(api, study)
+    rows = [_training_metrics(k) for k in (0, 4, 8)]
+    kinds = ["upright", "ransac+colored_icp", None]  # the builder's Registration.method; None: an older decision
+    decisions = [_decision("cookie_tin", [(g[k], EYE)], [(g[k + 1], EYE)], m, 0.5,
+                           **({"registration": kind} if kind else {})) for k, ((m, _), kind) in enumerate(zip(rows, kinds))]
+    assert _record(api, job, study, decisions) == 3
+    items = sorted(api.get(f"/merges?job_id={job}&order=newest", w.researcher).json()["items"], key=lambda c: c["id"])
+    assert [c["registration"] for c in items] == ["upright", "free", None]
+    assert api.get("/merges?registration=free", w.researcher).json()["total"] == 1
+    assert api.get("/merges?registration=upright", w.researcher).json()["total"] == 2  # older ones count as upright
+    assert api.get("/merges?registration=sideways", w.researcher).status_code == 422
+
+    # only the free pair judged: nothing to retrain the upright tree on, and the 409 says why
+    assert api.put(f"/merges/{items[1]['id']}/verdict", w.researcher, json={"merge": True}).status_code == 200
+    refused = api.post("/merge-classifiers", w.researcher, json={"study_id": study})
+    assert refused.status_code == 409 and "six degrees of freedom" in refused.json()["detail"]
+
+    for candidate, (_, label) in zip((items[0], items[2]), (rows[0], rows[2])):
+        assert api.put(f"/merges/{candidate['id']}/verdict", w.researcher, json={"merge": bool(label)}).status_code == 200
+    result = _train_in_process(api, {"study_id": study, "max_fpr": 0.03, "activate": False}, w.researcher)["result"]
+    assert result["new_verdicts"] == 2 and result["free_registration_verdicts"] == 1
+    assert result["n_pairs"] == len(DEFAULT.training_set["y"]) + 2
+    with api.session() as db:
+        model = merges.load_classifier(BlobStore(api.settings.blob_root), db.get(MergeClassifierRow, result["classifier_id"]))
+    # folds by object, the verdicts grouped under their candidates' label
+    assert model.cv["grouped_by"] == "object" and model.provenance["verdict_candidate_ids"] == [items[0]["id"], items[2]["id"]]
+    assert model.training_set["groups"] == DEFAULT.training_set["groups"] + ["cookie_tin", "cookie_tin"]
+
+
 # --- end to end: a real Celery worker on Redis and PostgreSQL ----------------------------------------
 
 @pytest.mark.parametrize("database_url", ["postgres"], indirect=True)

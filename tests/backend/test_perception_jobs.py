@@ -193,3 +193,37 @@ def test_a_build_fans_out_on_the_embedded_transport(api: Api, database_url: str,
     assert job["status"] == "succeeded", job
     assert job["result"]["objects"] == 2 and job["result"]["new_views"] == 6
     assert {m["label"] for m in api.get(f"/models?study_id={w.study['id']}", w.researcher).json()} == set(OBJECTS[:2])
+
+
+@pytest.mark.parametrize("database_url", ["postgres"], indirect=True)
+def test_grasp_records_that_know_up_are_built_upright(worker_api: Api, tmp_path: Path) -> None:
+    """Rendered views imported with their camera poses (as a robot's grasp records know which way is
+    up) are registered upright by a real worker: every candidate says so, and every model's views
+    share one up direction."""
+    import numpy as np
+
+    from backend.models import Grasp
+    from worker.render import render_dataset
+
+    api = worker_api
+    w = make_world(api)
+    render_dataset(tmp_path / "rendered", ["plastic_apple", "blue_cup"], 5, seed=7, progress=False)
+    with api.session() as db:
+        report = datasets.import_folder(db, BlobStore(api.settings.blob_root), tmp_path / "rendered", api.settings,
+                                        w.study["id"])
+        db.commit()
+        ups = {str(g.id): datasets.grasp_up(g) for g in db.query(Grasp).filter(Grasp.study_id == w.study["id"])}
+    assert report.imported == 10 and all(u is not None for u in ups.values())
+    job = wait_for_job(api, w.researcher, api.post("/model-builds", w.researcher,
+                                                   json={"study_id": w.study["id"], "mode": "full"}).json()["id"])
+    assert job["status"] == "succeeded", job
+    candidates = api.get(f"/merges?job_id={job['id']}&limit=500", w.researcher).json()
+    assert candidates["total"] == job["result"]["pairs_tested"] > 0
+    assert {c["registration"] for c in candidates["items"]} == {"upright"}
+    assert api.get(f"/merges?job_id={job['id']}&registration=free", w.researcher).json()["total"] == 0
+    models = api.get(f"/models?study_id={w.study['id']}", w.researcher).json()
+    assert sum(len(m["views"]) for m in models) == 10 and job["result"]["merges"] > 0
+    for model in models:
+        model_ups = [np.asarray(v["transform"])[:3, :3] @ ups[v["view_id"]] for v in model["views"]]
+        for up in model_ups[1:]:  # a yaw and a translation never tilt a view's up direction
+            assert float(np.dot(up, model_ups[0])) > np.cos(np.radians(1.0)), (model["label"], model_ups)

@@ -45,6 +45,29 @@ def test_retrain_keeps_the_old_training_set(rng):
     assert again.cv["n"] == 250
 
 
+def test_retrain_splits_folds_by_object_when_the_base_did(rng):
+    """Verdict rows join the base's object groups under their own label; without groups on both
+    sides the folds fall back to pairs; a group list of the wrong length is refused."""
+    x, y = _data(rng, 240)
+    objects = np.array([f"object_{k % 6}" for k in range(240)])
+    base = train(x, y, groups=objects)
+    assert base.cv["grouped_by"] == "object" and base.cv["folds"] == 6  # one object left out per fold
+    x2, y2 = _data(rng, 30)
+    again = retrain(base, x2, y2, groups_new=["mug"] * 30)
+    assert again.cv["grouped_by"] == "object" and again.cv["folds"] == 7 and again.cv["n"] == 270
+    assert again.training_set["groups"] == [str(o) for o in objects] + ["mug"] * 30
+    assert "grouped_by" not in retrain(base, x2, y2).cv
+    assert "grouped_by" not in retrain(train(x, y), x2, y2, groups_new=["mug"] * 30).cv
+    with pytest.raises(ValueError, match="29 groups for 30"):
+        retrain(base, x2, y2, groups_new=["mug"] * 29)
+
+
+def test_many_objects_are_cross_validated_in_ten_folds(rng):
+    x, y = _data(rng, 400)
+    clf = train(x, y, groups=np.arange(400) % 40)
+    assert clf.cv["folds"] == 10 and clf.cv["grouped_by"] == "object"
+
+
 def test_single_class_is_refused(rng):
     with pytest.raises(ValueError, match="both"):
         train(rng.random((20, 7)), np.ones(20, int))
@@ -85,3 +108,13 @@ def test_both_shipped_trees_say_which_registration_they_decide():
     assert load_default().provenance["registration"] == "upright"
     assert load_free_default().provenance["registration"] == "free"
     assert load_default().cv["grouped_by"] == "object"
+
+
+def test_the_upright_tree_learnt_from_no_held_out_object():
+    """The benchmark's ten held-out objects stay unseen: none of them trained the shipped trees."""
+    from worker.datasets import CLASSIFIER_OBJECTS, EVAL10_OBJECTS, TUNING_OBJECTS
+
+    upright = load_default()
+    assert set(upright.provenance["objects"]) == set(CLASSIFIER_OBJECTS) and not set(CLASSIFIER_OBJECTS) & set(EVAL10_OBJECTS)
+    assert set(upright.training_set["groups"]) == set(CLASSIFIER_OBJECTS) and upright.cv["folds"] == len(CLASSIFIER_OBJECTS)
+    assert set(load_free_default().provenance["objects"]) == set(TUNING_OBJECTS)

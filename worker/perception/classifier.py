@@ -36,6 +36,8 @@ FORMAT = "crowdgrasp.merge_classifier"
 VERSION = 1
 DEFAULT_PATH = Path(__file__).resolve().parent.parent / "merge_classifier.json"
 FREE_PATH = Path(__file__).resolve().parent.parent / "merge_classifier_free.json"
+#: Cross-validation by object leaves one object out at a time up to this many objects.
+MAX_LEAVE_ONE_OUT_GROUPS = 30
 #: Stand-ins for colour metrics of colourless clouds: the worst values possible.
 NAN_FILL = {"c_err": float(np.sqrt(3.0)), "c_avg": 3.0, "c_dev": 3.0}
 
@@ -186,23 +188,32 @@ def train(x: np.ndarray, y: np.ndarray, *, max_fpr: float = 0.03, folds: int = 5
     Model selection by stratified ``folds``-fold cross-validation: among the settings whose
     cross-validated false-positive rate is ≤ ``max_fpr`` the most accurate wins (ties: the
     shallower tree); if none qualifies, the lowest false-positive rate wins. The final tree is
-    refitted on all the data. With ``groups`` (e.g. each pair's object) no group is split across
-    folds, so the figures estimate how the tree does on objects it was not trained on.
+    refitted on all the data. With ``groups`` (e.g. each pair's object) the folds leave one group
+    out at a time (ten folds of whole groups beyond ``MAX_LEAVE_ONE_OUT_GROUPS`` groups), so the
+    figures estimate how the tree does on objects it was not trained on.
+    (Five folds of two objects each gave figures that moved by three points between two draws of
+    the same objects' pairs, and chose trees whose false-positive rate did not hold on new objects.)
     """
-    from sklearn.model_selection import StratifiedGroupKFold, StratifiedKFold
+    from sklearn.model_selection import LeaveOneGroupOut, StratifiedGroupKFold, StratifiedKFold
     from sklearn.tree import DecisionTreeClassifier
 
     x = _fill(x)
     y = np.asarray(y, dtype=int)
     if len(np.unique(y)) < 2:
         raise ValueError("training a merge classifier needs both successful and failed merges")
-    k = max(2, min(folds, int(np.bincount(y).min())))
     if groups is not None:
         groups = np.asarray(groups)
-        k = max(2, min(k, len(np.unique(groups))))
-        splits = list(StratifiedGroupKFold(k, shuffle=True, random_state=seed).split(x, y, groups))
+        n_groups = len(np.unique(groups))
+        if n_groups < 2:
+            raise ValueError("cross-validation by group needs pairs from at least two groups")
+        if n_groups <= MAX_LEAVE_ONE_OUT_GROUPS:
+            splits = list(LeaveOneGroupOut().split(x, y, groups))
+        else:  # many objects: ten folds of whole objects keep the search's cost bounded
+            splits = list(StratifiedGroupKFold(10, shuffle=True, random_state=seed).split(x, y, groups))
     else:
+        k = max(2, min(folds, int(np.bincount(y).min())))
         splits = list(StratifiedKFold(k, shuffle=True, random_state=seed).split(x, y))
+    k = len(splits)
     best = None
     for depth in depths:
         for leaf in leaves:
@@ -240,12 +251,21 @@ def train(x: np.ndarray, y: np.ndarray, *, max_fpr: float = 0.03, folds: int = 5
     return model
 
 
-def retrain(base: MergeClassifier | None, x_new: np.ndarray, y_new: np.ndarray, **kwargs: object) -> MergeClassifier:
-    """Retrain from researcher verdicts: the new pairs plus ``base``'s training set, if any
-    (cross-validated over pairs: verdict rows carry no object groups)."""
+def retrain(base: MergeClassifier | None, x_new: np.ndarray, y_new: np.ndarray,
+            groups_new: "list[str] | np.ndarray | None" = None, **kwargs: object) -> MergeClassifier:
+    """Retrain from researcher verdicts: the new pairs plus ``base``'s training set, if any.
+
+    With ``groups_new`` (each new pair's object label) and a base training set that has groups,
+    the folds are split by object as the shipped tree's are; otherwise over pairs."""
     x_new = np.asarray(x_new, dtype=np.float64).reshape(-1, len(METRIC_NAMES))
     y_new = np.asarray(y_new, dtype=int)
+    groups = None if groups_new is None else [str(g) for g in groups_new]
+    if groups is not None and len(groups) != len(y_new):
+        raise ValueError(f"{len(groups)} groups for {len(y_new)} new pairs")
     if base is not None and base.training_set.get("x"):
+        base_y = base.training_set["y"]
+        base_groups = base.training_set.get("groups")
+        groups = list(base_groups) + groups if groups is not None and base_groups and len(base_groups) == len(base_y) else None
         x_new = np.vstack([np.asarray(base.training_set["x"]), x_new])
-        y_new = np.concatenate([np.asarray(base.training_set["y"], dtype=int), y_new])
-    return train(x_new, y_new, **kwargs)  # type: ignore[arg-type]
+        y_new = np.concatenate([np.asarray(base_y, dtype=int), y_new])
+    return train(x_new, y_new, groups=None if groups is None else np.asarray(groups), **kwargs)  # type: ignore[arg-type]

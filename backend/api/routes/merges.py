@@ -45,6 +45,9 @@ def list_merges(
     label: Annotated[str | None, Query(max_length=200)] = None,
     job_id: QueryId = None,
     study_id: QueryId = None,
+    registration: Annotated[merges.RegistrationKind | None, Query(
+        description="`upright` (the pairs retraining learns from; includes candidates recorded before the kind "
+                    "was stored) or `free` (six degrees of freedom).")] = None,
     order: Annotated[merges.CandidateOrder, Query(
         description="`uncertain`: P(success) closest to the classifier's threshold first; `newest`.")] = "uncertain",
     limit: Annotated[int, Query(ge=1, le=500)] = 50,
@@ -53,7 +56,7 @@ def list_merges(
     """Candidate merges from model builds (researcher). By default those that most need a human come
     first: the classifier was least sure about them. `total` counts every match."""
     items, total = merges.list_candidates(db, verdict=verdict, label=label, job_id=job_id, study_id=study_id,
-                                          order=order, limit=limit, offset=offset)
+                                          registration=registration, order=order, limit=limit, offset=offset)
     return MergeCandidatePage(items=[MergeCandidateOut.model_validate(c) for c in items], total=total,
                               limit=limit, offset=offset)
 
@@ -130,16 +133,20 @@ def _detail(summary: MergeClassifierOut, document: dict[str, Any], what: str) ->
              responses={409: {"description": "No verdicts to train on"}})
 def train_merge_classifier(body: MergeTrainingIn, request: Request, user: ResearcherUser, db: SessionDep) -> Job:
     """Retrain the merge classifier from researcher verdicts, in one call (researcher). The judged
-    candidates in scope are added to the active classifier's training pairs (the shipped one's when
-    none is active) and the tree is re-selected by cross-validation. Answers 202 with the job; its
+    upright candidates in scope are added to the active classifier's training pairs (the shipped one's
+    when none is active) and the tree is re-selected by cross-validation (folds split by object).
+    Verdicts on six-degree-of-freedom candidates are left out and counted: the free tree decides those. Answers 202 with the job; its
     `result` says the cross-validated accuracy, fpr and tpr, the pairs and verdicts used, and whether
     the new classifier was activated (only if `activate` and its fpr ≤ `max_fpr`) or why not."""
     if body.study_id is not None:
         get_or_404(db, Study, body.study_id, "study")
-    if merges.judged_count(db, body.study_id) == 0:
+    if merges.judged_count(db, body.study_id, registration="upright") == 0:
         scope = f" in study {body.study_id}" if body.study_id is not None else ""
-        raise ServiceError(409, f"no judged merge candidates{scope}: judge some with PUT /merges/{{id}}/verdict "
-                                "before retraining")
+        free = merges.judged_count(db, body.study_id, registration="free")
+        why = (f" ({free} judged candidates were registered in six degrees of freedom: their views had no up "
+               "direction, and those verdicts do not train the upright classifier)") if free else ""
+        raise ServiceError(409, f"no judged merge candidates{scope}{why}: judge some upright ones with "
+                                "PUT /merges/{id}/verdict before retraining")
     job = Job(kind=JobKind.merge_training, params=body.model_dump(), created_by=user.id)
     return _enqueue(request, db, job, TRAIN_TASK, QUEUE_BUILDS)
 
