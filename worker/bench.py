@@ -131,7 +131,10 @@ def metrics_ceiling(x_train: np.ndarray, y_train: np.ndarray, x: np.ndarray, y: 
 
 def _cv_name(cv: dict) -> str:
     if cv.get("grouped_by") == "object":
-        return f"CV leaving one of {cv['folds']} training objects out"
+        groups = cv.get("groups", cv["folds"])
+        if groups == cv["folds"]:
+            return f"CV leaving one of {groups} training objects out"
+        return f"{cv['folds']}-fold CV by object, {groups} training objects"
     return f"{cv.get('folds', 5)}-fold CV over pairs, tuning objects"
 
 

@@ -243,6 +243,7 @@ def train(x: np.ndarray, y: np.ndarray, *, max_fpr: float = 0.03, folds: int = 5
     model.training_set = {"features": list(METRIC_NAMES), "x": x.tolist(), "y": y.tolist()}
     if groups is not None:
         model.cv["grouped_by"] = "object"
+        model.cv["groups"] = int(len(np.unique(groups)))
         model.training_set["groups"] = [str(g) for g in groups]
     model.provenance = {"trained_at": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
                         **(provenance or {})}

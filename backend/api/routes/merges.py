@@ -135,9 +135,10 @@ def train_merge_classifier(body: MergeTrainingIn, request: Request, user: Resear
     """Retrain the merge classifier from researcher verdicts, in one call (researcher). The judged
     upright candidates in scope are added to the active classifier's training pairs (the shipped one's
     when none is active) and the tree is re-selected by cross-validation (folds split by object).
-    Verdicts on six-degree-of-freedom candidates are left out and counted: the free tree decides those. Answers 202 with the job; its
-    `result` says the cross-validated accuracy, fpr and tpr, the pairs and verdicts used, and whether
-    the new classifier was activated (only if `activate` and its fpr ≤ `max_fpr`) or why not."""
+    Verdicts on six-degree-of-freedom candidates are left out and counted: the free tree decides
+    those. Answers 202 with the job; its `result` says the cross-validated accuracy, fpr and tpr, the
+    pairs and verdicts used, and whether the new classifier was activated (only if `activate` and its
+    fpr ≤ `max_fpr`) or why not."""
     if body.study_id is not None:
         get_or_404(db, Study, body.study_id, "study")
     if merges.judged_count(db, body.study_id, registration="upright") == 0:
