@@ -245,22 +245,21 @@ class TrainingRows:
     other_registration: int = 0
 
 
-def training_rows(db: Session, study_id: int | None = None, registration: str = "upright") -> TrainingRows:
+def training_rows(db: Session, study_id: int | None = None, registration: RegistrationKind = "upright") -> TrainingRows:
     """Every judged candidate in scope whose pair was registered the ``registration`` way.
 
     The two kinds of registration give differently distributed metrics, and each has its own
     classifier, so verdicts on one kind never train the other. Candidates recorded before the kind
-    was stored (NULL) count as upright, the kind retraining has always been for."""
+    was stored (NULL) count as upright, the kind retraining has always been for (:func:`candidate_query`)."""
     rows = TrainingRows()
-    for c in db.scalars(candidate_query("judged", study_id=study_id).order_by(MergeCandidate.id)):
-        if (c.registration or "upright") != registration:
-            rows.other_registration += 1
-            continue
+    query = candidate_query("judged", study_id=study_id, registration=registration).order_by(MergeCandidate.id)
+    for c in db.scalars(query):
         metrics = c.metrics or {}
         rows.ids.append(c.id)
         rows.x.append([float("nan") if metrics.get(k) is None else float(metrics[k]) for k in METRIC_NAMES])
         rows.y.append(1 if c.verdict else 0)
         rows.labels.append(c.label)
+    rows.other_registration = judged_count(db, study_id) - len(rows.ids)
     return rows
 
 
