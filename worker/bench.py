@@ -34,7 +34,7 @@ import numpy as np
 
 from .datasets import EVAL10_OBJECTS, load_dataset
 from .evaluate import EvalConfig, evaluate, evaluate_open_set
-from .perception.classifier import load_default, load_free_default
+from .perception.classifier import fill_missing, load_default, load_free_default, rates
 from .render import list_objects, render_dataset
 
 log = logging.getLogger(__name__)
@@ -98,11 +98,9 @@ def classifier_on_untuned(data_dir: Path, objects: tuple[str, ...], pairs_per_ob
     drawn = [labelled_pairs(views, pairs_per_object=pairs_per_object, seed=s, progress=True, upright=upright)[:2]
              for s in seeds]
     x, y = np.vstack([d[0] for d in drawn]), np.concatenate([d[1] for d in drawn])
-    pred = clf.predict(x)
-    neg, pos = y == 0, y == 1
-    out = {"pairs": int(len(y)), "successful": int(pos.sum()), "accuracy": float((pred == y).mean()),
-           "fpr": float(pred[neg].mean()) if neg.any() else 0.0, "tpr": float(pred[pos].mean()) if pos.any() else 0.0,
-           "always_reject_accuracy": float(neg.mean()), "objects": list(objects)}
+    accuracy, fpr, tpr = rates(y, clf.predict(x))
+    out = {"pairs": int(len(y)), "successful": int((y == 1).sum()), "accuracy": accuracy, "fpr": fpr, "tpr": tpr,
+           "always_reject_accuracy": float((y == 0).mean()), "objects": list(objects)}
     if upright and clf.training_set.get("x"):
         out["ceiling"] = metrics_ceiling(np.asarray(clf.training_set["x"]), np.asarray(clf.training_set["y"]), x, y)
     return out
@@ -115,17 +113,13 @@ def metrics_ceiling(x_train: np.ndarray, y_train: np.ndarray, x: np.ndarray, y: 
     picked on ``(x, y)`` themselves (so the figure is optimistic: an upper bound for the shipped tree)."""
     from sklearn.ensemble import RandomForestClassifier
 
-    from .perception.classifier import _fill
-    forest = RandomForestClassifier(300, min_samples_leaf=3, random_state=0, n_jobs=2).fit(_fill(x_train), y_train)
-    p = forest.predict_proba(_fill(x))[:, 1]
-    neg, pos = y == 0, y == 1
-    best = {"accuracy": float(neg.mean()), "fpr": 0.0, "tpr": 0.0, "threshold": 1.0}
+    forest = RandomForestClassifier(300, min_samples_leaf=3, random_state=0, n_jobs=2).fit(fill_missing(x_train), y_train)
+    p = forest.predict_proba(fill_missing(x))[:, 1]
+    best = {"accuracy": float((y == 0).mean()), "fpr": 0.0, "tpr": 0.0, "threshold": 1.0}
     for th in np.unique(p):
-        accept = p >= th
-        fpr = float(accept[neg].mean()) if neg.any() else 0.0
-        if fpr <= max_fpr and float((accept == y).mean()) > best["accuracy"]:
-            best = {"accuracy": float((accept == y).mean()), "fpr": fpr,
-                    "tpr": float(accept[pos].mean()) if pos.any() else 0.0, "threshold": float(th)}
+        accuracy, fpr, tpr = rates(y, p >= th)
+        if fpr <= max_fpr and accuracy > best["accuracy"]:
+            best = {"accuracy": accuracy, "fpr": fpr, "tpr": tpr, "threshold": float(th)}
     return {**best, "max_fpr": max_fpr, "trees": 300}
 
 

@@ -42,7 +42,8 @@ MAX_LEAVE_ONE_OUT_GROUPS = 30
 NAN_FILL = {"c_err": float(np.sqrt(3.0)), "c_avg": 3.0, "c_dev": 3.0}
 
 
-def _fill(x: np.ndarray) -> np.ndarray:
+def fill_missing(x: np.ndarray) -> np.ndarray:
+    """Metric rows (N×7) with NaN colour metrics set to their worst values and other NaNs to 0."""
     x = np.array(x, dtype=np.float64, copy=True).reshape(-1, len(METRIC_NAMES))
     for k, v in NAN_FILL.items():
         col = METRIC_NAMES.index(k)
@@ -70,7 +71,7 @@ class MergeClassifier:
     # ------------------------------------------------------------------ inference
     def probability(self, metrics: "MergeMetrics | np.ndarray") -> np.ndarray:
         """P(successful merge) of each row (the leaf's share of successful training pairs)."""
-        x = _fill(metrics.as_vector() if isinstance(metrics, MergeMetrics) else metrics)
+        x = fill_missing(metrics.as_vector() if isinstance(metrics, MergeMetrics) else metrics)
         out = np.empty(len(x))
         for r, row in enumerate(x):
             node = 0
@@ -169,7 +170,8 @@ def _from_sklearn(tree, accept_threshold: float) -> MergeClassifier:
                            [float(v) for v in share], accept_threshold)
 
 
-def _rates(y: np.ndarray, pred: np.ndarray) -> tuple[float, float, float]:
+def rates(y: np.ndarray, pred: np.ndarray) -> tuple[float, float, float]:
+    """(accuracy, false-positive rate, true-positive rate) of decisions ``pred`` against labels ``y``."""
     acc = float((pred == y).mean())
     neg = y == 0
     fpr = float(pred[neg].mean()) if neg.any() else 0.0
@@ -197,7 +199,7 @@ def train(x: np.ndarray, y: np.ndarray, *, max_fpr: float = 0.03, folds: int = 5
     from sklearn.model_selection import LeaveOneGroupOut, StratifiedGroupKFold, StratifiedKFold
     from sklearn.tree import DecisionTreeClassifier
 
-    x = _fill(x)
+    x = fill_missing(x)
     y = np.asarray(y, dtype=int)
     if len(np.unique(y)) < 2:
         raise ValueError("training a merge classifier needs both successful and failed merges")
@@ -224,7 +226,7 @@ def train(x: np.ndarray, y: np.ndarray, *, max_fpr: float = 0.03, folds: int = 5
                                                  class_weight={0: w, 1: 1.0}, random_state=seed).fit(x[tr], y[tr])
                     probs[te] = _from_sklearn(clf, 0.5).probability(x[te])
                 for th in thresholds:
-                    acc, fpr, tpr = _rates(y, probs >= th)
+                    acc, fpr, tpr = rates(y, probs >= th)
                     ok = fpr <= max_fpr
                     key = (ok, acc if ok else -fpr, -depth, acc)
                     if best is None or key > best[0]:
@@ -236,7 +238,7 @@ def train(x: np.ndarray, y: np.ndarray, *, max_fpr: float = 0.03, folds: int = 5
                                  min_samples_leaf=params["min_samples_leaf"],
                                  class_weight={0: params["neg_weight"], 1: 1.0}, random_state=seed).fit(x, y)
     model = _from_sklearn(clf, params["threshold"])
-    train_acc, train_fpr, train_tpr = _rates(y, model.predict(x))
+    train_acc, train_fpr, train_tpr = rates(y, model.predict(x))
     model.cv = {**cv, "n": int(len(y)), "n_success": int(y.sum()), "max_fpr": max_fpr,
                 "train_accuracy": train_acc, "train_fpr": train_fpr}
     model.params = {**params, "criterion": "entropy"}
