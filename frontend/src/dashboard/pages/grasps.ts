@@ -1,0 +1,7 @@
+// Grasp records (researcher dashboard).
+
+import { h } from "../../dom";
+
+export async function mount(root: HTMLElement, _args: string[]): Promise<(() => void) | void> {
+  root.replaceChildren(h("section", { "data-testid": "page-grasps" }, h("h1", {}, "Grasp records")));
+}
