@@ -29,7 +29,8 @@ function renderNav(): void {
     account.set(null);
     location.hash = "#/login";
   };
-  nav.append(h("a", { href: "#/studies" }, "Studies"), h("a", { href: "#/appointments" }, "My appointments"),
+  nav.append(...(me.role !== "participant" ? [h("a", { href: "#/dash", "data-testid": "nav-dashboard" }, "Dashboard")] : []),
+    h("a", { href: "#/studies" }, "Studies"), h("a", { href: "#/appointments" }, "My appointments"),
     h("span", { class: "who", "data-testid": "who" }, me.display_name), logout);
 }
 
@@ -37,15 +38,18 @@ async function route(): Promise<void> {
   leavePage?.();
   leavePage = null;
   stopQueueUpdates();
-  const [, page, arg] = location.hash.split("/");
+  const [, page, arg, ...rest] = location.hash.split("/");
   // fetch the teleop code while the login is checked: it is most of what the session page waits for
   const teleop = page === "session" ? import("./teleop/page") : null;
   if (account.user === null) account.set(await api.me().catch(() => null));
   renderNav();
   document.body.classList.toggle("wide", page === "session");
+  document.body.classList.toggle("dash-wide", page === "dash");
   try {
     if (!account.user && page !== "register") return authPage(app, "login");
     if (page === "register") return authPage(app, "register");
+    // the dashboard is its own chunk (it refuses participants itself): the participant pages never load it
+    if (page === "dash") return void (leavePage = await (await import("./dashboard/index")).dashboardPage(app, arg ?? "", rest));
     if (page === "study" && arg) return await studyPage(app, Number(arg));
     if (page === "appointments") return await appointmentsPage(app);
     if (page === "summary" && arg) return await summaryPage(app, Number(arg));

@@ -37,7 +37,7 @@ export function authPage(app: HTMLElement, mode: "login" | "register"): void {
         ? await api.login(String(data.get("email")), String(data.get("password")))
         : await api.register(String(data.get("email")), String(data.get("password")), String(data.get("display_name") ?? ""));
       account.set(result.user);
-      location.hash = "#/studies";
+      location.hash = result.user.role === "participant" ? "#/studies" : "#/dash";
     } catch (error) {
       status.replaceChildren(errorBox(error));
     }

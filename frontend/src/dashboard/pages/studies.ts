@@ -1,0 +1,7 @@
+// Researcher dashboard: studies (being built; see the dashboard's nav for the other tasks).
+
+import { h } from "../../dom";
+
+export async function mount(root: HTMLElement, _args: string[]): Promise<void> {
+  root.replaceChildren(h("section", { "data-testid": "page-studies" }, h("h1", {}, "studies")));
+}
