@@ -7,7 +7,7 @@ from typing import Annotated, Any, Literal
 
 from pydantic import AfterValidator, BaseModel, ConfigDict, EmailStr, Field, field_validator
 
-from backend.models import AppointmentStatus, LogType, QueueStatus, Role, RobotKind, SessionStatus
+from backend.models import AppointmentStatus, LogType, QueueStatus, RobotKind, Role, SessionStatus
 
 
 def _no_nul(value: str) -> str:
@@ -502,7 +502,8 @@ class MergeClassifierOut(BaseModel):
 
     id: int | None = Field(description="null for the shipped classifier.")
     source: Literal["trained", "shipped"] = Field(
-        description="`trained`: retrained here from researcher verdicts; `shipped`: worker/merge_classifier.json, the tree for upright registrations (every grasp record's).")
+        description="`trained`: retrained here from researcher verdicts; "
+                    "`shipped`: worker/merge_classifier.json, the tree for upright registrations (every grasp record's).")
     version: int | None
     active: bool = Field(description="Whether model builds use this classifier now.")
     accept_threshold: float
