@@ -257,11 +257,11 @@ async def _wait_still(latest: dict[str, Any], timeout: float = 8.0) -> None:
 def measure_capture(repetitions: int) -> tuple[float, int]:
     """Seconds for a full 640x480 Kinect capture plus segmentation, and the points of the object found."""
     from robot_bridge.config import BridgeConfig
+    from robot_bridge.graph import LocalGraph
     from robot_bridge.perception import segment_nearest_object
     from robot_bridge.sim.physics import SimWorld
     from robot_bridge.sim.render import Renderer
     from robot_bridge.sim.robot import SimRobot
-    from robot_bridge.graph import LocalGraph
 
     config = BridgeConfig(robot_id=ROBOT_ID, secret=SECRET, seed=1)
     world = SimWorld([config.objects_dir / n for n in config.object_names], seed=1)

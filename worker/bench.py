@@ -184,7 +184,8 @@ def markdown(res: dict) -> str:
             lines.append(f"| ceiling: random forest, threshold picked on these pairs | {kind} | {cu['pairs']} | "
                          f"{100 * c['accuracy']:.1f}% | {100 * c['fpr']:.1f}% | {100 * c['tpr']:.1f}% |")
     if res.get("open_set"):
-        lines += ["", "| unknown objects (half the objects modelled) | bar | known queries recognised | strangers answered unknown | queries (known / strangers) |",
+        lines += ["", "| unknown objects (half the objects modelled) | bar | known queries recognised | strangers answered unknown "
+                      "| queries (known / strangers) |",
                   "|---|---|---|---|---|"]
         for name, o in res["open_set"].items():
             for key, bar in (("descriptor_bar", f"descriptor distance > {o['descriptor_bar']['max_distance']} (default)"),

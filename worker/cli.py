@@ -22,7 +22,7 @@ def _load_items(directory: str) -> tuple[list, list]:
 def format_confusion(labels: list[str], predicted: list[str], matrix: list[list[int]]) -> str:
     """The confusion matrix as a text table (rows: actual, columns: predicted)."""
     short = [p[:6] for p in predicted]
-    w = max(len(l) for l in labels) + 1
+    w = max(len(label) for label in labels) + 1
     lines = [" " * w + " ".join(f"{s:>6}" for s in short)]
     for lab, row in zip(labels, matrix):
         lines.append(f"{lab:<{w}}" + " ".join(f"{v:>6}" for v in row))
@@ -36,7 +36,8 @@ def format_confusion(labels: list[str], predicted: list[str], matrix: list[list[
 @click.option("--seed", default=0, show_default=True, type=int)
 @click.option("--json", "json_out", type=click.Path(dir_okay=False), help="Write the full result document here.")
 @click.option("--baseline", is_flag=True, help="The paper's plain baseline: every training view its own model, brute force.")
-@click.option("--classifier", type=click.Path(exists=True, dir_okay=False), help="Merge classifier JSON for every pair (default: the shipped upright and free trees).")
+@click.option("--classifier", type=click.Path(exists=True, dir_okay=False),
+              help="Merge classifier JSON for every pair (default: the shipped upright and free trees).")
 @click.option("--alpha", default=0.5, show_default=True, help="Weight of distance error against colour error in s_err.")
 def evaluate(directory: str, iterations: int, train_fraction: float, seed: int, json_out: str | None,
              baseline: bool, classifier: str | None, alpha: float) -> None:
@@ -46,7 +47,8 @@ def evaluate(directory: str, iterations: int, train_fraction: float, seed: int, 
     recognised; repeated ITERATIONS times. Prints accuracy mean ± std, the confusion matrix,
     models per object and timings.
     """
-    from .evaluate import EvalConfig, evaluate as run
+    from .evaluate import EvalConfig
+    from .evaluate import evaluate as run
     from .perception.classifier import MergeClassifier
     from .perception.errors import PerceptionError
 
@@ -84,7 +86,8 @@ def evaluate(directory: str, iterations: int, train_fraction: float, seed: int, 
 @click.option("--objects-dir", type=click.Path(exists=True, file_okay=False), help="Folder of scanned objects.")
 def render_dataset(directory: str, objects: str | None, views: int, seed: int, objects_dir: str | None) -> None:
     """Render segmented Kinect views of scanned objects on a table into DIRECTORY (dataset folder format)."""
-    from .render import OBJECTS_DIR, list_objects, render_dataset as render
+    from .render import OBJECTS_DIR, list_objects
+    from .render import render_dataset as render
 
     odir = Path(objects_dir) if objects_dir else OBJECTS_DIR
     names = [o.strip() for o in objects.split(",")] if objects else list_objects(odir)

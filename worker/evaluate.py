@@ -20,8 +20,16 @@ from .perception.builder import BuildConfig, ViewItem, build_models
 from .perception.classifier import MergeClassifier
 from .perception.cloud import Cloud, validate
 from .perception.errors import CloudError
-from .perception.recognition import (DEFAULT_MARGIN, DEFAULT_MAX_DISTANCE, DEFAULT_MIN_SCORE, DEFAULT_RANSAC_ITERATIONS,
-                                     DEFAULT_SHORTLIST, UNKNOWN, build_index, recognize)
+from .perception.recognition import (
+    DEFAULT_MARGIN,
+    DEFAULT_MAX_DISTANCE,
+    DEFAULT_MIN_SCORE,
+    DEFAULT_RANSAC_ITERATIONS,
+    DEFAULT_SHORTLIST,
+    UNKNOWN,
+    build_index,
+    recognize,
+)
 
 log = logging.getLogger(__name__)
 

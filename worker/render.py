@@ -106,7 +106,7 @@ class TableScene:
     def close(self) -> None:
         self.pb.disconnect(self.client)
 
-    def __enter__(self) -> "TableScene":
+    def __enter__(self) -> TableScene:
         return self
 
     def __exit__(self, *exc: object) -> None:

@@ -12,8 +12,8 @@ import logging
 import os
 import socket
 import time
-from dataclasses import dataclass
 from collections.abc import Callable
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -146,7 +146,7 @@ class LabelWork:
         return {"label": self.label, "view_ids": self.view_ids, "existing_model_ids": self.existing_model_ids}
 
     @classmethod
-    def from_json(cls, doc: dict[str, Any]) -> "LabelWork":
+    def from_json(cls, doc: dict[str, Any]) -> LabelWork:
         return cls(str(doc["label"]), [int(v) for v in doc["view_ids"]], [int(m) for m in doc["existing_model_ids"]])
 
 
@@ -331,8 +331,8 @@ def run_build(job_id: int, params: dict[str, Any], settings: Settings, progress:
     progress(0.02, f"building models from {views} new views of {len(work)} objects", force=True)
     results, done_before = [], 0
     for (w, items), label_pairs in zip(work, pairs):
-        def tick(done: int, base: int = done_before) -> None:
-            progress(0.05 + 0.9 * min((base + done) / budget, 1.0), f"{w.label}: {base + done} pairwise registrations tested")
+        def tick(done: int, base: int = done_before, label: str = w.label) -> None:
+            progress(0.05 + 0.9 * min((base + done) / budget, 1.0), f"{label}: {base + done} pairwise registrations tested")
         try:
             results.append(build_label_models(w, settings, tick, items))
         except TRANSIENT:
@@ -484,9 +484,8 @@ def recognize(self: Task, cloud_sha256: str, filename: str, params: dict[str, An
     """
     from worker.perception.errors import PerceptionError
     from worker.perception.io import read_cloud
-    from worker.perception.recognition import DEFAULT_MAX_DISTANCE
+    from worker.perception.recognition import DEFAULT_MAX_DISTANCE, recognize_scene
     from worker.perception.recognition import recognize as recognize_cloud
-    from worker.perception.recognition import recognize_scene
 
     settings = get_settings()
     blobs = BlobStore(settings.blob_root)

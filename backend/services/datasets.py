@@ -18,6 +18,7 @@ from dataclasses import dataclass, field
 from datetime import datetime
 from pathlib import Path, PurePosixPath
 
+import numpy as np
 from sqlalchemy import select
 from sqlalchemy.orm import Session
 
@@ -27,8 +28,6 @@ from backend.core.db import utcnow
 from backend.models import CanonicalObject, Grasp, Study
 from backend.services.errors import ServiceError
 from backend.services.grasps import object_for_label, validate_cloud
-import numpy as np
-
 from worker.datasets import up_from_columns
 from worker.perception.errors import CloudError
 from worker.perception.io import pcd_bytes, read_cloud

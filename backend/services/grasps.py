@@ -11,12 +11,12 @@ from sqlalchemy.orm import Session
 from backend.core.blobstore import BlobStore
 from backend.core.config import Settings
 from backend.models import CanonicalObject, Grasp, Robot, RobotSession
-from worker.perception.cloud import Cloud, validate
-from worker.perception.errors import CloudError
-from worker.perception.io import detect_format, read_cloud
 from backend.schemas import GraspMetadata
 from backend.services.errors import ServiceError, conflict
 from backend.services.wanted import award_bonus
+from worker.perception.cloud import Cloud, validate
+from worker.perception.errors import CloudError
+from worker.perception.io import detect_format, read_cloud
 
 log = logging.getLogger(__name__)
 

@@ -105,7 +105,8 @@ def prepare_object(source_dir: Path, cache_dir: Path) -> ObjectModel:
         '<contact><lateral_friction value="0.9"/><spinning_friction value="0.003"/><rolling_friction value="0.0001"/></contact>',
         f'<inertial><origin xyz="{com[0]:.6f} {com[1]:.6f} {com[2]:.6f}" rpy="{rpy[0]:.6f} {rpy[1]:.6f} {rpy[2]:.6f}"/>',
         f'<mass value="{properties.mass:.5f}"/>',
-        f'<inertia ixx="{max(eigenvalues[0], 1e-7):.4e}" ixy="0" ixz="0" iyy="{max(eigenvalues[1], 1e-7):.4e}" iyz="0" izz="{max(eigenvalues[2], 1e-7):.4e}"/></inertial>',
+        f'<inertia ixx="{max(eigenvalues[0], 1e-7):.4e}" ixy="0" ixz="0" iyy="{max(eigenvalues[1], 1e-7):.4e}" iyz="0" '
+        f'izz="{max(eigenvalues[2], 1e-7):.4e}"/></inertial>',
         f'<visual><geometry><mesh filename="{_render_mesh(source_dir)}"/></geometry></visual>',
         f'<collision><geometry><mesh filename="{(source_dir / "collision.obj").resolve()}"/></geometry></collision>',
         "</link>",

@@ -358,7 +358,7 @@ class SimWorld:
             joint_positions=tuple(s[0] for s in states),
             joint_velocities=tuple(s[1] for s in states),
             joint_efforts=tuple(s[3] for s in states),
-            link_poses=tuple((tuple(l[4]), tuple(l[5])) for l in links),
+            link_poses=tuple((tuple(link[4]), tuple(link[5])) for link in links),
             object_poses=tuple((tuple(pos), tuple(orn)) for pos, orn in objects),
             highlighted_section=self.highlighted,
             finger_forces=forces,

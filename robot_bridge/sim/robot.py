@@ -136,7 +136,7 @@ class SimRobot:
     def _transforms(self, snapshot: Snapshot, static: bool) -> list[dict[str, Any]]:
         """Parent-to-child transforms of the URDF tree: fixed joints on /tf_static, moving ones on /tf."""
         out = []
-        for joint, name in self.world.joint_names.items():
+        for joint in self.world.joint_names:
             info_static = joint not in self.world.movable
             if info_static != static:
                 continue

@@ -10,7 +10,7 @@ import uuid
 from collections.abc import Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
-from datetime import datetime, timedelta, timezone
+from datetime import UTC, datetime, timedelta
 from pathlib import Path
 
 import psycopg
@@ -114,7 +114,7 @@ def api(database_url: str, tmp_path: Path) -> Iterator[Api]:
 
 
 def now() -> datetime:
-    return datetime.now(timezone.utc)
+    return datetime.now(UTC)
 
 
 def iso(value: datetime) -> str:
@@ -215,7 +215,7 @@ ROOT = Path(__file__).resolve().parents[2]
 
 
 @contextmanager
-def running_worker(api: "Api", env: dict[str, str]) -> Iterator[None]:
+def running_worker(api: Api, env: dict[str, str]) -> Iterator[None]:
     """A real ``crowdgrasp worker`` process for the test's platform, until the block ends."""
     worker = subprocess.Popen([sys.executable, "-m", "crowdgrasp.cli", "worker", "--concurrency", "1",
                                "--loglevel", "WARNING"], cwd=ROOT, env=env, stdout=subprocess.DEVNULL,
@@ -231,7 +231,7 @@ def running_worker(api: "Api", env: dict[str, str]) -> Iterator[None]:
 
 
 @pytest.fixture
-def worker_api(api: "Api", database_url: str) -> Iterator["Api"]:
+def worker_api(api: Api, database_url: str) -> Iterator[Api]:
     """The platform with a real Celery worker on Redis and the test database."""
     api.settings.broker_url = REDIS_URL
     api.settings.result_backend = REDIS_URL
@@ -241,7 +241,7 @@ def worker_api(api: "Api", database_url: str) -> Iterator["Api"]:
         yield api
 
 
-def wait_for_job(api: "Api", token: str, job_id: int, limit_s: float = 240) -> dict:
+def wait_for_job(api: Api, token: str, job_id: int, limit_s: float = 240) -> dict:
     """Poll ``GET /jobs/{id}`` until the job ends; the job, with the progress values seen on the way."""
     deadline = time.time() + limit_s
     seen_progress = set()

@@ -6,7 +6,6 @@ import csv
 import shutil
 from pathlib import Path
 
-import pytest
 from click.testing import CliRunner
 
 from backend.core.config import get_settings

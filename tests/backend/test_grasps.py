@@ -4,20 +4,19 @@ from __future__ import annotations
 
 import hashlib
 import json
-from datetime import datetime, timedelta, timezone
+from datetime import timedelta
 from pathlib import Path
 
 import numpy as np
 from fastapi.testclient import TestClient
 
+from backend.main import create_app
+from tests.backend.conftest import Api, live_slot, make_settings, make_world, now, register, table_counts
+from tests.conftest import REALDATA
 from worker.perception.cloud import Cloud
 from worker.perception.io import pcd_bytes as write_pcd
 from worker.perception.io import ply_bytes as write_ply
 from worker.perception.io import read_cloud
-from backend.main import create_app
-from tests.backend.conftest import Api, live_slot, make_settings, make_world, now, register, table_counts
-from tests.conftest import REALDATA
-
 
 
 def small_cloud(n: int = 200, scale: float = 0.05, seed: int = 0) -> Cloud:
@@ -160,7 +159,8 @@ def test_records_captured_during_a_session_are_accepted_after_it_ended(api: Api)
 
 
 def test_oversized_upload_is_413(database_url: str, tmp_path: Path) -> None:
-    from tests.backend.conftest import Api as ApiT, _truncate
+    from tests.backend.conftest import Api as ApiT
+    from tests.backend.conftest import _truncate
 
     _truncate(database_url)
     settings = make_settings(database_url, tmp_path, max_upload_bytes=50_000)

@@ -10,10 +10,10 @@ from pathlib import Path
 import pytest
 
 from backend.core.blobstore import BlobStore
-from worker.perception.io import read_cloud
 from backend.services import datasets
 from tests.backend.conftest import Api, make_world, running_worker, wait_for_job
 from tests.conftest import REALDATA
+from worker.perception.io import read_cloud
 
 pytestmark = pytest.mark.slow
 MOSD = REALDATA / "mosd_dev"

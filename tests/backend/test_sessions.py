@@ -111,7 +111,8 @@ def test_reaper_thread_runs_inside_the_server(database_url: str, tmp_path) -> No
     from fastapi.testclient import TestClient
 
     from backend.main import create_app
-    from tests.backend.conftest import Api as ApiT, _truncate, make_settings
+    from tests.backend.conftest import Api as ApiT
+    from tests.backend.conftest import _truncate, make_settings
 
     _truncate(database_url)
     settings = make_settings(database_url, tmp_path, session_reaper_interval_seconds=0.2)

@@ -12,10 +12,10 @@ import time
 from pathlib import Path
 
 import pytest
+from bridge_helpers import ROBOT_ID, SECRET, grant, recv_json
 from click.testing import CliRunner
 from websockets.sync.client import connect
 
-from bridge_helpers import ROBOT_ID, SECRET, grant, recv_json
 from robot_bridge.cli import bridge
 
 pytestmark = pytest.mark.timeout(120)

@@ -10,12 +10,12 @@ from typing import Any
 
 import pytest
 import roslibpy
+from bridge_helpers import ROBOT_ID, SECRET, LoopThread, grant, recv_json, recv_until, roslibpy_client, wait_for
 from websockets.exceptions import ConnectionClosed
 from websockets.sync.client import connect
 
 from robot_bridge.graph import LocalGraph, ServiceFailure
 from robot_bridge.server import RosbridgeServer
-from bridge_helpers import ROBOT_ID, SECRET, LoopThread, grant, recv_json, recv_until, roslibpy_client, wait_for
 
 pytestmark = pytest.mark.timeout(60)
 
@@ -86,7 +86,7 @@ def test_subscribe_publish_and_services(bridge: Fixture, ros_client: roslibpy.Ro
 
     service = roslibpy.Service(ros_client, "/add", "crowdgrasp/Add")
     assert service.call(roslibpy.ServiceRequest({"a": 2, "b": 3}), timeout=5)["sum"] == 5
-    with pytest.raises(Exception):
+    with pytest.raises(roslibpy.core.ServiceException):
         service.call(roslibpy.ServiceRequest({"a": "x"}), timeout=5)
     listener.unsubscribe()
     assert wait_for(lambda: bridge.subscriber_counts == [1, 0])

@@ -9,8 +9,6 @@ from typing import Any
 import numpy as np
 import pytest
 import roslibpy
-from websockets.sync.client import connect
-
 from bridge_fake_backend import TOKEN, FakeBackend
 from bridge_helpers import (
     BASE_LINK_Z,
@@ -24,6 +22,8 @@ from bridge_helpers import (
     roslibpy_client,
     wait_for,
 )
+from websockets.sync.client import connect
+
 from robot_bridge.app import Bridge
 from robot_bridge.config import BridgeConfig
 from robot_bridge.pcd import read_pcd

@@ -9,9 +9,9 @@ from typing import Any
 
 import numpy as np
 import pytest
+from bridge_fake_backend import TOKEN, FakeBackend
 
 import robot_bridge.recorder as recorder_module
-from bridge_fake_backend import TOKEN, FakeBackend
 from robot_bridge.recorder import ArmObservation, Capture, GraspRecorder
 from robot_bridge.sim.scene import section_at
 from robot_bridge.uploader import GraspUploader

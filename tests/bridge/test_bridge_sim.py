@@ -14,11 +14,11 @@ import numpy as np
 import pybullet as p
 import pytest
 import roslibpy
+from bridge_fake_backend import TOKEN, FakeBackend
+from bridge_helpers import BASE_LINK_Z, ROBOT_ID, SECRET, Driver, LoopThread, grant, recv_until, roslibpy_client, wait_for
 from PIL import Image
 from websockets.sync.client import connect
 
-from bridge_fake_backend import TOKEN, FakeBackend
-from bridge_helpers import BASE_LINK_Z, ROBOT_ID, SECRET, Driver, LoopThread, grant, recv_until, roslibpy_client, wait_for
 from robot_bridge.app import Bridge
 from robot_bridge.config import BridgeConfig
 from robot_bridge.pcd import read_pcd
@@ -96,7 +96,7 @@ def test_nan_and_unreachable_goals_get_status_errors(sim: SimFixture) -> None:
         for n, (msg, text) in enumerate(bad):
             # json.dumps writes NaN, which is not JSON: that case must still be answered, not crash the server
             ws.send(json.dumps({"op": "publish", "id": f"bad{n}", "topic": "/l_arm_pose_goal", "msg": msg}))
-            status = recv_until(ws, lambda m: m.get("op") == "status" and m.get("id") == f"bad{n}", timeout=10)
+            status = recv_until(ws, lambda m, n=n: m.get("op") == "status" and m.get("id") == f"bad{n}", timeout=10)
             assert text in status["msg"], status
         ws.send(json.dumps({"op": "subscribe", "id": "js", "topic": "/joint_states"}))
         state = recv_until(ws, lambda m: m.get("topic") == "/joint_states", timeout=5)
@@ -165,8 +165,8 @@ def test_grasp_lift_label_and_place(sim: SimFixture, ros: roslibpy.Ros) -> None:
 
 def test_arm_moves_smoothly_within_limits_and_holds_when_control_is_lost(sim: SimFixture) -> None:
     from robot_bridge.sim.kinematics import ARM_JOINT_NAMES
-    from robot_bridge.sim.pr2_urdf import arm_limits
     from robot_bridge.sim.physics import ARM_VELOCITY
+    from robot_bridge.sim.pr2_urdf import arm_limits
 
     world = sim.world
     joints = world.arm_joints["l"]

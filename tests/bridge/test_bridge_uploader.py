@@ -10,8 +10,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-
 from bridge_fake_backend import TOKEN, FakeBackend
+
 from robot_bridge.pcd import read_pcd, write_pcd
 from robot_bridge.uploader import GraspUploader
 

@@ -20,7 +20,7 @@ import tempfile
 import time
 from pathlib import Path
 
-from tests.e2e.conftest import GL_ARGS, CHROMIUM, ROOT, running_robot_platform
+from tests.e2e.conftest import CHROMIUM, GL_ARGS, ROOT, running_robot_platform
 from tests.e2e.participant import drag_marker, pass_tutorial, pick_label_place, settle, sign_up
 
 DIST = ROOT / "frontend" / "dist"

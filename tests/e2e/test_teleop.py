@@ -4,7 +4,7 @@ picks, labels and places an object; the session timer ends a session; the link s
 from __future__ import annotations
 
 import time
-from datetime import datetime, timedelta, timezone
+from datetime import UTC, datetime, timedelta
 
 import numpy as np
 import pytest
@@ -12,7 +12,15 @@ from playwright.sync_api import Page, expect
 
 from tests.e2e.conftest import RobotPlatform, screenshot
 from tests.e2e.participant import (
-    drag_marker, frames, join_and_begin, pass_tutorial, pick_label_place, settle, sign_up, tool_position, wait_for_frames,
+    drag_marker,
+    frames,
+    join_and_begin,
+    pass_tutorial,
+    pick_label_place,
+    settle,
+    sign_up,
+    tool_position,
+    wait_for_frames,
     wait_until,
 )
 
@@ -69,7 +77,7 @@ def test_first_participant_picks_labels_and_places(robot_platform: RobotPlatform
 
 
 def test_the_timer_ends_the_session(robot_platform: RobotPlatform, gl_page: Page) -> None:
-    now = datetime.now(timezone.utc)
+    now = datetime.now(UTC)
     with robot_platform.researcher() as researcher:
         study = researcher.post("/studies", json={
             "name": "One-minute trial", "description": "A short session.", "start_date": (now - timedelta(minutes=1)).isoformat(),

@@ -2,10 +2,10 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
-
-from dataclasses import replace
 
 from worker.perception.builder import BuildConfig, Deciders, ViewItem, build_models
 from worker.perception.classifier import MergeClassifier, load_default, load_free_default

@@ -5,8 +5,7 @@ import json
 import numpy as np
 import pytest
 
-from worker.perception.classifier import (DEFAULT_PATH, FREE_PATH, MergeClassifier, load_default, load_free_default,
-                                         retrain, train)
+from worker.perception.classifier import DEFAULT_PATH, FREE_PATH, MergeClassifier, load_default, load_free_default, retrain, train
 from worker.perception.errors import ModelError
 from worker.perception.metrics import MergeMetrics
 

@@ -9,7 +9,7 @@ import pytest
 
 from worker.perception.cloud import Cloud, validate
 from worker.perception.errors import CloudError
-from worker.perception.io import lzf_decompress, lzf_compress_literal, pcd_bytes, ply_bytes, read_cloud
+from worker.perception.io import lzf_compress_literal, lzf_decompress, pcd_bytes, ply_bytes, read_cloud
 
 
 def _cloud(rng: np.random.Generator, n: int = 200) -> Cloud:

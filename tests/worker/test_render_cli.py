@@ -14,7 +14,6 @@ from worker.datasets import read_manifest
 from worker.perception.io import read_cloud
 from worker.render import OBJECTS_DIR
 
-
 pytestmark = pytest.mark.skipif(not OBJECTS_DIR.exists(), reason="shared/objects is not available")
 
 

@@ -21,8 +21,8 @@ from __future__ import annotations
 
 import logging
 import time
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
-from typing import Callable, Iterable
 
 import numpy as np
 
@@ -188,7 +188,7 @@ class Deciders:
     free: MergeClassifier
 
     @classmethod
-    def of(cls, classifier: MergeClassifier | None, free_classifier: MergeClassifier | None = None) -> "Deciders":
+    def of(cls, classifier: MergeClassifier | None, free_classifier: MergeClassifier | None = None) -> Deciders:
         """``classifier`` for upright pairs (default: the shipped upright tree) and ``free_classifier``
         for free ones (default: ``classifier`` if one was given, else the shipped free tree)."""
         from .classifier import load_default, load_free_default

@@ -69,7 +69,7 @@ class MergeClassifier:
     version: int = VERSION
 
     # ------------------------------------------------------------------ inference
-    def probability(self, metrics: "MergeMetrics | np.ndarray") -> np.ndarray:
+    def probability(self, metrics: MergeMetrics | np.ndarray) -> np.ndarray:
         """P(successful merge) of each row (the leaf's share of successful training pairs)."""
         x = fill_missing(metrics.as_vector() if isinstance(metrics, MergeMetrics) else metrics)
         out = np.empty(len(x))
@@ -80,7 +80,7 @@ class MergeClassifier:
             out[r] = self.p_success[node]
         return out
 
-    def predict(self, metrics: "MergeMetrics | np.ndarray") -> np.ndarray:
+    def predict(self, metrics: MergeMetrics | np.ndarray) -> np.ndarray:
         """Boolean array: accept each merge?"""
         return self.probability(metrics) >= self.accept_threshold
 
@@ -122,7 +122,7 @@ class MergeClassifier:
                 "training_set": self.training_set}
 
     @classmethod
-    def from_dict(cls, d: dict) -> "MergeClassifier":
+    def from_dict(cls, d: dict) -> MergeClassifier:
         if d.get("format") != FORMAT:
             raise ModelError(f"not a merge classifier file (format {d.get('format')!r})")
         if int(d.get("version", -1)) > VERSION:
@@ -140,7 +140,7 @@ class MergeClassifier:
         Path(path).write_text(json.dumps(self.to_dict(), indent=1))
 
     @classmethod
-    def load(cls, path: str | Path) -> "MergeClassifier":
+    def load(cls, path: str | Path) -> MergeClassifier:
         try:
             return cls.from_dict(json.loads(Path(path).read_text()))
         except (KeyError, ValueError, TypeError) as exc:
@@ -247,7 +247,7 @@ def train(x: np.ndarray, y: np.ndarray, *, max_fpr: float = 0.03, folds: int = 5
         model.cv["grouped_by"] = "object"
         model.cv["groups"] = int(len(np.unique(groups)))
         model.training_set["groups"] = [str(g) for g in groups]
-    model.provenance = {"trained_at": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
+    model.provenance = {"trained_at": _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds"),
                         **(provenance or {})}
     log.info("merge classifier: cv accuracy %.3f, fpr %.3f (%d pairs, depth %d)", cv["accuracy"], cv["fpr"],
              len(y), model.depth)
@@ -255,7 +255,7 @@ def train(x: np.ndarray, y: np.ndarray, *, max_fpr: float = 0.03, folds: int = 5
 
 
 def retrain(base: MergeClassifier | None, x_new: np.ndarray, y_new: np.ndarray,
-            groups_new: "list[str] | np.ndarray | None" = None, **kwargs: object) -> MergeClassifier:
+            groups_new: list[str] | np.ndarray | None = None, **kwargs: object) -> MergeClassifier:
     """Retrain from researcher verdicts: the new pairs plus ``base``'s training set, if any.
 
     With ``groups_new`` (each new pair's object label) and a base training set that has groups,

@@ -63,13 +63,13 @@ class Cloud:
     def has_colors(self) -> bool:
         return self.colors is not None
 
-    def select(self, mask_or_index: np.ndarray) -> "Cloud":
+    def select(self, mask_or_index: np.ndarray) -> Cloud:
         """A new cloud with the selected points (boolean mask or integer index)."""
         cols = None if self.colors is None else self.colors[mask_or_index]
         nrm = None if self.normals is None else self.normals[mask_or_index]
         return Cloud(self.points[mask_or_index], cols, dict(self.meta), nrm)
 
-    def transformed(self, transform: np.ndarray) -> "Cloud":
+    def transformed(self, transform: np.ndarray) -> Cloud:
         """A new cloud with ``transform`` (4×4, homogeneous) applied to its points."""
         t = np.asarray(transform, dtype=np.float64)
         nrm = None if self.normals is None else self.normals @ t[:3, :3].T
@@ -92,7 +92,7 @@ def concatenate(clouds: list[Cloud]) -> Cloud:
     return Cloud(pts, cols, {}, nrm)
 
 
-def to_o3d(cloud: Cloud) -> "o3d.geometry.PointCloud":
+def to_o3d(cloud: Cloud) -> o3d.geometry.PointCloud:
     """Convert to an Open3D point cloud (a copy)."""
     import open3d as o3d
 
@@ -104,7 +104,7 @@ def to_o3d(cloud: Cloud) -> "o3d.geometry.PointCloud":
     return pc
 
 
-def from_o3d(pc: "o3d.geometry.PointCloud") -> Cloud:
+def from_o3d(pc: o3d.geometry.PointCloud) -> Cloud:
     """Convert an Open3D point cloud into a :class:`Cloud` (a copy)."""
     pts = np.asarray(pc.points).copy()
     cols = np.asarray(pc.colors).copy() if pc.has_colors() else None

@@ -45,7 +45,7 @@ class Descriptor:
                 "diameter": self.diameter, "hue_sat": self.hue_sat.tolist()}
 
     @classmethod
-    def from_dict(cls, d: dict) -> "Descriptor":
+    def from_dict(cls, d: dict) -> Descriptor:
         return cls(np.asarray(d["chroma"]), np.asarray(d["bright"]), np.asarray(d["d2"]), float(d["diameter"]),
                    np.asarray(d["hue_sat"]))
 

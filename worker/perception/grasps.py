@@ -13,7 +13,7 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 
 
-def pose_matrix(position: "np.ndarray | list[float]", quaternion_xyzw: "np.ndarray | list[float]") -> np.ndarray:
+def pose_matrix(position: np.ndarray | list[float], quaternion_xyzw: np.ndarray | list[float]) -> np.ndarray:
     """A 4×4 pose from a position and an ``(x, y, z, w)`` quaternion (ROS order)."""
     x, y, z, w = np.asarray(quaternion_xyzw, dtype=np.float64) / np.linalg.norm(quaternion_xyzw)
     m = np.eye(4)
@@ -71,7 +71,7 @@ class Grasp:
         """Successes over attempts (0 for a grasp never attempted)."""
         return self.successes / self.attempts if self.attempts else 0.0
 
-    def transformed(self, transform: np.ndarray) -> "Grasp":
+    def transformed(self, transform: np.ndarray) -> Grasp:
         """The same grasp expressed after ``transform`` (4×4) is applied to its frame."""
         return replace(self, pose=np.asarray(transform, dtype=np.float64) @ self.pose)
 
@@ -82,7 +82,7 @@ class Grasp:
                 "successes": self.successes, "success_rate": self.success_rate, "meta": self.meta}
 
     @classmethod
-    def from_dict(cls, d: dict) -> "Grasp":
+    def from_dict(cls, d: dict) -> Grasp:
         pose = d.get("pose")
         if pose is None:
             pose = pose_matrix(d["position"], d["quaternion_xyzw"])

@@ -209,7 +209,7 @@ def parse_pcd(data: bytes, name: str = "input") -> Cloud:
             raise CloudError(f"{name}: non-numeric value in ascii data", "truncated") from exc
         offsets = np.cumsum([0] + counts)
         columns = {}
-        for f, t, s, off in zip(fields, types, sizes, offsets[:-1]):
+        for f, t, _size, off in zip(fields, types, sizes, offsets[:-1]):
             col = table[:, off]
             if f in ("rgb", "rgba"):
                 # ascii PCL writes packed rgb as the float of the bit pattern, or as an integer
@@ -379,7 +379,7 @@ def parse_ply(data: bytes, name: str = "input") -> Cloud:
                 # a list element (faces) before the vertices: walk it
                 if columns is None:
                     for _ in range(count):
-                        for pname, dt, ct in props:
+                        for _pname, dt, ct in props:
                             if ct is not None:
                                 k = int(np.frombuffer(data, endian + ct, 1, pos)[0])
                                 pos += np.dtype(ct).itemsize + k * np.dtype(dt).itemsize

@@ -8,8 +8,8 @@ from sqlalchemy import select, update
 from backend.api.deps import CurrentUser, ItemId, ResearcherUser, SessionDep, SettingsDep, get_or_404
 from backend.models import CanonicalObject, Grasp, Study
 from backend.schemas import ObjectIn, ObjectOut, WantedOut
-from backend.services.wanted import wanted_objects
 from backend.services.errors import conflict
+from backend.services.wanted import wanted_objects
 
 router = APIRouter(prefix="/objects", tags=["objects"])
 
