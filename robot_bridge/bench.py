@@ -326,8 +326,8 @@ def main(seconds: float, samples: int, watchers: int) -> None:
                  "full 640x480", True))
     width = max(len(r[0]) for r in rows)
     click.echo(f"{'measure'.ljust(width)}  {'result':42}  {'target':14}  ok")
-    for name, result, target, ok in rows:
-        click.echo(f"{name.ljust(width)}  {result:42}  {target:14}  {('yes' if ok else 'NO') if target else ''}")
+    for name, result, goal, ok in rows:
+        click.echo(f"{name.ljust(width)}  {result:42}  {goal:14}  {('yes' if ok else 'NO') if goal else ''}")
     click.echo(f"(cores: {os.cpu_count()}, load average: {', '.join(f'{v:.1f}' for v in os.getloadavg())})")
 
 

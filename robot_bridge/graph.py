@@ -205,7 +205,7 @@ class LocalGraph:
     async def _op_unsubscribe(self, client: ClientConnection, message: dict[str, Any]) -> None:
         topic, id = message.get("topic"), message.get("id")
         subscription = client.subscriptions.get(topic) if isinstance(topic, str) else None
-        if subscription is None:
+        if subscription is None or not isinstance(topic, str):
             client.status("warning", f"unsubscribe: not subscribed to {topic}", id)
             return
         subscription.ids.discard(id)
@@ -253,7 +253,7 @@ class LocalGraph:
     async def _op_unadvertise(self, client: ClientConnection, message: dict[str, Any]) -> None:
         topic = message.get("topic")
         entry = self.topics.get(topic) if isinstance(topic, str) else None
-        if entry is None or client not in entry.publishers:
+        if entry is None or not isinstance(topic, str) or client not in entry.publishers:
             client.status("warning", f"unadvertise: {topic} was not advertised by this client", message.get("id"))
             return
         entry.publishers.discard(client)
@@ -304,6 +304,7 @@ class LocalGraph:
         if service.handler is None:
             await self._forward_call(client, message, service, args)
             return
+        assert isinstance(args, dict)  # positional args became named ones above for local handlers
         try:
             values = await service.handler(args, client)
         except (ServiceFailure, ValueError, TypeError, KeyError) as exc:
@@ -357,7 +358,7 @@ class LocalGraph:
     async def _op_service_response(self, client: ClientConnection, message: dict[str, Any]) -> None:
         call_id = message.get("id")
         pending = self._pending.get(call_id) if isinstance(call_id, str) else None
-        if pending is None or self.services.get(pending.service, ServiceEntry("", "")).provider is not client:
+        if pending is None or not isinstance(call_id, str) or self.services.get(pending.service, ServiceEntry("", "")).provider is not client:
             client.status("error", f"service_response: no pending call with id {call_id}", call_id)
             return
         del self._pending[call_id]

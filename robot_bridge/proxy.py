@@ -14,7 +14,7 @@ import json
 import logging
 import secrets
 import time
-from collections.abc import Awaitable, Callable
+from collections.abc import Callable, Coroutine
 from typing import Any
 
 import numpy as np
@@ -51,7 +51,7 @@ class UpstreamLink:
         self._ids = itertools.count(1)
         self._subscriptions: dict[str, tuple[str | None, set[Listener]]] = {}
         self._advertised: dict[str, tuple[str, int]] = {}  # topic -> (type, reference count)
-        self._services: dict[str, tuple[str, Callable[[dict[str, Any]], Awaitable[None]]]] = {}
+        self._services: dict[str, tuple[str, Callable[[dict[str, Any]], Coroutine[Any, Any, None]]]] = {}
         self._calls: dict[str, asyncio.Future[tuple[bool, Any]]] = {}
 
     def start(self) -> None:
@@ -196,7 +196,7 @@ class UpstreamLink:
             self._calls.pop(call_id, None)
             return False, f"{service}: no answer from the robot in {timeout:.0f} s"
 
-    def advertise_service(self, name: str, type_name: str, handler: Callable[[dict[str, Any]], Awaitable[None]]) -> None:
+    def advertise_service(self, name: str, type_name: str, handler: Callable[[dict[str, Any]], Coroutine[Any, Any, None]]) -> None:
         self._services[name] = (type_name, handler)
         self._send({"op": "advertise_service", "service": name, "type": type_name})
 
@@ -261,7 +261,7 @@ class UpstreamProxy:
         elif op == "unsubscribe":
             topic = message.get("topic")
             listener = self._listeners.pop((client.number, topic), None) if isinstance(topic, str) else None
-            if listener is None:
+            if listener is None or not isinstance(topic, str):
                 client.status("warning", f"unsubscribe: not subscribed to {topic}", id)
                 return
             self.link.unsubscribe(topic, listener)
@@ -409,10 +409,13 @@ class RosGraspSource:
         self.link.subscribe(t.tf, "tf2_msgs/TFMessage", lambda _f, m: self.tf.add_message(m["msg"]))
         self.link.subscribe("/tf_static", "tf2_msgs/TFMessage", lambda _f, m: self.tf.add_message(m["msg"]))
         for side in self.arms:
-            self.link.subscribe(t.side(t.gripper_state, side), "pr2_controllers_msgs/JointControllerState",
-                                lambda _f, m, side=side: self._gripper_state(side, m["msg"]))
-            self.link.subscribe(t.side(t.pressure, side), "pr2_msgs/PressureState",
-                                lambda _f, m, side=side: self._pressure(side, m["msg"]))
+            self._subscribe_arm(side)
+
+    def _subscribe_arm(self, side: str) -> None:
+        t = self.topics
+        self.link.subscribe(t.side(t.gripper_state, side), "pr2_controllers_msgs/JointControllerState",
+                            lambda _f, m: self._gripper_state(side, m["msg"]))
+        self.link.subscribe(t.side(t.pressure, side), "pr2_msgs/PressureState", lambda _f, m: self._pressure(side, m["msg"]))
 
     def _joint_states(self, msg: dict[str, Any]) -> None:
         for name, position in zip(msg.get("name", []), msg.get("position", [])):

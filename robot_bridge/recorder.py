@@ -258,6 +258,7 @@ class GraspRecorder:
         record = self.records.get(key) if key else None
         if record is None:
             raise ValueError("no grasp to label: pick an object up first")
+        key = record.key
         if record.labelled:
             raise ValueError(f"grasp {key} is already labelled")
         label = text.strip()
@@ -282,6 +283,7 @@ class GraspRecorder:
             record = self.records.get(key) if key else None
             if record is None:
                 return
+            key = record.key
             capture = await self.source.capture()
             section, centroid = None, None
             if capture is not None and state.release_position is not None:

@@ -60,7 +60,7 @@ class _Builder:
         body = []
         if mass <= 0:
             mass, inertia = 0.001, (1e-6, 1e-6, 1e-6)
-            xyz = (0.0, 0.0, 0.0)
+            xyz: tuple[float, ...] = (0.0, 0.0, 0.0)
         if geometry is not None:
             kind, size, xyz = geometry
             inertia = _inertia(kind, size, mass)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import asyncio
+import functools
 import json
 import logging
 import time
@@ -65,22 +66,26 @@ class SimRobot:
         g.add_topic("/tf_static", "tf2_msgs/TFMessage", robot_publishes=True, latch=True)
         for camera, topic in self.camera_topics.items():
             g.add_topic(topic, "sensor_msgs/CompressedImage", robot_publishes=True,
-                        on_subscribers=lambda count, camera=camera: self._camera_subscribers(camera, count))
+                        on_subscribers=functools.partial(self._camera_subscribers, camera))
         g.add_topic(t.head_points, "sensor_msgs/PointCloud2", robot_publishes=True,
                     on_subscribers=lambda count: self._camera_subscribers("points", count))
         for side in SIDES:
-            g.add_topic(t.side(t.pose_goal, side), "geometry_msgs/PoseStamped",
-                        on_publish=lambda msg, client, side=side: self._pose_goal(side, msg, client))
-            g.add_topic(t.side(t.gripper_command, side), "pr2_controllers_msgs/Pr2GripperCommand",
-                        on_publish=lambda msg, client, side=side: self._gripper_command(side, msg))
-            g.add_topic(t.side(t.pressure, side), "pr2_msgs/PressureState", robot_publishes=True)
-            g.add_topic(t.side(t.gripper_state, side), "pr2_controllers_msgs/JointControllerState", robot_publishes=True)
+            self._register_arm(side)
         g.add_topic(t.head_command, "trajectory_msgs/JointTrajectory", on_publish=lambda msg, client: self._head_command(msg))
         g.add_topic(t.goal_status, "std_msgs/String", robot_publishes=True)
         g.add_topic(t.grasp_events, "std_msgs/String", robot_publishes=True)
         g.add_topic(t.highlighted_section, "std_msgs/Int32", robot_publishes=True, latch=True)
         g.add_service(t.robot_description_service, "crowdgrasp/GetRobotDescription", self._robot_description, control_only=False)
         g.add_service(t.reset_service, "std_srvs/Trigger", self._reset_table)
+
+    def _register_arm(self, side: str) -> None:
+        g, t = self.graph, self.topics
+        g.add_topic(t.side(t.pose_goal, side), "geometry_msgs/PoseStamped",
+                    on_publish=lambda msg, client: self._pose_goal(side, msg, client))
+        g.add_topic(t.side(t.gripper_command, side), "pr2_controllers_msgs/Pr2GripperCommand",
+                    on_publish=lambda msg, client: self._gripper_command(side, msg))
+        g.add_topic(t.side(t.pressure, side), "pr2_msgs/PressureState", robot_publishes=True)
+        g.add_topic(t.side(t.gripper_state, side), "pr2_controllers_msgs/JointControllerState", robot_publishes=True)
 
     def start(self, loop: asyncio.AbstractEventLoop) -> None:
         self.loop = loop
@@ -283,11 +288,11 @@ class SimRobot:
         inverse = p.invertTransform(*base)
         camera_world = snapshot.link_poses[self.world.scene.links[CAMERAS["head"].optical_frame]]
         camera_position, camera_orientation = p.multiplyTransforms(inverse[0], inverse[1], *camera_world)
-        links = {}
+        links: dict[str, tuple[np.ndarray, np.ndarray]] = {}
         for side in SIDES:
             name = f"{side}_gripper_palm_link"
-            links[name] = tuple(np.asarray(v) for v in p.multiplyTransforms(inverse[0], inverse[1],
-                                                                             *snapshot.link_poses[self.world.scene.links[name]]))
+            position, orientation = p.multiplyTransforms(inverse[0], inverse[1], *snapshot.link_poses[self.world.scene.links[name]])
+            links[name] = (np.asarray(position), np.asarray(orientation))
         if in_base:
             points = await asyncio.to_thread(transform_points, points, np.asarray(camera_position), np.asarray(camera_orientation))
         return Capture(points, colours, CAMERAS["head"].optical_frame, np.asarray(camera_position),
