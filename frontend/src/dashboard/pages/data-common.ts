@@ -9,13 +9,21 @@ export type StudyOut = Schemas["StudyOut"];
 
 /** JSON call for an endpoint (method, `/api/v1…` path, body); a 4xx throws DashboardApiError with its detail. */
 export async function apiJson<T>(method: string, path: string, body?: unknown): Promise<T> {
+  return send<T>(path, {
+    method, headers: body === undefined ? {} : { "Content-Type": "application/json" },
+    body: body === undefined ? undefined : JSON.stringify(body),
+  });
+}
+
+/** POST a multipart form (a file upload); errors as apiJson's. */
+export async function postForm<T>(path: string, form: FormData): Promise<T> {
+  return send<T>(path, { method: "POST", body: form });
+}
+
+async function send<T>(path: string, init: RequestInit): Promise<T> {
   let response: Response;
   try {
-    response = await fetch(path, {
-      method, credentials: "same-origin",
-      headers: body === undefined ? {} : { "Content-Type": "application/json" },
-      body: body === undefined ? undefined : JSON.stringify(body),
-    });
+    response = await fetch(path, { ...init, credentials: "same-origin" });
   } catch {
     throw new DashboardApiError(0, "The server could not be reached. Check your connection and try again.");
   }

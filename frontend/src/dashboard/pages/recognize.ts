@@ -1,7 +1,113 @@
-// Recognition playground (researcher dashboard).
+// Recognition playground: upload a PCD or PLY, or pick a stored record (its cloud.pcd is downloaded and
+// uploaded), and see the answer ("unknown" with its reason when the cloud resembles no model), the ranked
+// candidates, and the recognised model's grasps drawn on the query cloud. `#/dash/recognize/<record id>`.
 
 import { h } from "../../dom";
+import { messageOf } from "../client";
+import { table, withProgress } from "../forms";
+import { CloudViewer, fetchCloud, type CloudFormat } from "../viewer/cloud-viewer";
+import { graspMarks } from "./models";
+import { num, pct, postForm, studyPicker } from "./data-common";
 
-export async function mount(root: HTMLElement, _args: string[]): Promise<(() => void) | void> {
-  root.replaceChildren(h("section", { "data-testid": "page-recognize" }, h("h1", {}, "Recognition playground")));
+interface Candidate {
+  label?: string;
+  model_id?: number | string | null;
+  score?: number | null;
+  s_err?: number | null;
+  d_err?: number | null;
+  c_err?: number | null;
+  overlap?: number | null;
+}
+
+interface Recognition {
+  label?: string | null;
+  reason?: string | null;
+  model_id?: number | null;
+  score?: number | null;
+  candidates?: Candidate[];
+  grasps?: { position?: number[]; quaternion_xyzw?: number[]; success_rate?: number; attempts?: number; successes?: number }[];
+  ms?: number;
+}
+
+/** PLY files start with "ply"; anything else is taken as PCD (the API checks it either way). */
+function formatOf(data: ArrayBuffer, name: string): CloudFormat {
+  const head = new TextDecoder().decode(data.slice(0, 3));
+  return head === "ply" || /\.ply$/i.test(name) ? "ply" : "pcd";
+}
+
+export async function mount(root: HTMLElement, args: string[]): Promise<() => void> {
+  let studyId: number | null = null;
+  const picker = await studyPicker((id) => { studyId = id; }, "The global models");
+  studyId = picker.value;
+
+  const fileInput = h("input", { type: "file", accept: ".pcd,.ply", "data-testid": "field-cloud" }) as HTMLInputElement;
+  const recordInput = h("input", { type: "number", min: "1", placeholder: "record #", "data-testid": "field-record", value: args[0] ?? "" }) as HTMLInputElement;
+  const openSet = h("input", { type: "checkbox", checked: "", "data-testid": "field-open_set" }) as HTMLInputElement;
+  const uploadButton = h("button", { type: "button", class: "primary", "data-testid": "recognize-upload" }, "Recognise the file") as HTMLButtonElement;
+  const recordButton = h("button", { type: "button", "data-testid": "recognize-record" }, "Recognise the record") as HTMLButtonElement;
+  const status = h("div", { "data-testid": "recognize-status", role: "status" });
+  const answer = h("div", { "data-testid": "recognize-answer" });
+  const viewerHost = h("div", { class: "viewer-host" });
+  const viewer = new CloudViewer(viewerHost, "recognize-viewer");
+
+  async function recognise(data: ArrayBuffer, name: string): Promise<void> {
+    answer.replaceChildren();
+    viewer.clearClouds();
+    viewer.setGrasps([]);
+    try {
+      viewer.addCloud(data, formatOf(data, name));
+    } catch (error) {
+      // the API gives the authoritative answer about a bad file; the preview only shows what it can
+      status.replaceChildren(h("span", { class: "muted small" }, `No preview: ${messageOf(error)}`));
+    }
+    const form = new FormData();
+    form.append("cloud", new Blob([data]), name);
+    if (studyId !== null) form.append("study_id", String(studyId));
+    form.append("open_set", String(openSet.checked));
+    const started = performance.now();
+    show(await postForm<Recognition>("/api/v1/recognitions", form), name, performance.now() - started);
+  }
+
+  function show(r: Recognition, name: string, wallMs: number): void {
+    const unknown = !r.label || r.label === "unknown";
+    const candidates = [...(r.candidates ?? [])];
+    const { root: t, body } = table("candidates-table", ["rank", "label", "model", "s_err", "distance error", "colour error", "overlap", "score"]);
+    candidates.forEach((c, i) => body.append(h("tr", { "data-testid": `candidates-row-${i}`, ...(!unknown && c.model_id === r.model_id ? { class: "active-row" } : {}) },
+      h("td", {}, String(i + 1)), h("td", { class: "crowd-text" }, c.label ?? ""),
+      h("td", {}, c.model_id === null || c.model_id === undefined ? "–" : h("a", { href: `#/dash/models/${c.model_id}` }, `#${c.model_id}`)),
+      h("td", { class: "num" }, num(c.s_err, 3)), h("td", { class: "num" }, num(c.d_err, 4)), h("td", { class: "num" }, num(c.c_err, 3)),
+      h("td", { class: "num" }, pct(c.overlap, 0)), h("td", { class: "num" }, num(c.score, 3)))));
+    const marks = graspMarks(r.grasps ?? []);
+    viewer.setGrasps(marks);
+    answer.replaceChildren(
+      h("div", { class: "card" },
+        h("p", { class: "big" }, `${name} is `, h("strong", { class: "crowd-text", "data-testid": "recognize-label" }, unknown ? "unknown" : r.label ?? ""),
+          unknown ? "" : ` (model #${r.model_id}, score ${num(r.score, 3)})`),
+        unknown ? h("p", { "data-testid": "recognize-reason" }, r.reason ?? "It resembles no model closely enough.") : null,
+        h("p", { class: "muted small" }, `${marks.length} grasp${marks.length === 1 ? "" : "s"} of the model drawn on the cloud (green: best success rate) · worker ${num(r.ms, 0)} ms, round trip ${wallMs.toFixed(0)} ms`)),
+      h("h2", {}, "Candidates, best first"), candidates.length ? t : h("p", { class: "muted" }, "No candidates."));
+  }
+
+  uploadButton.onclick = () => void withProgress(uploadButton, "Recognising…", status, async () => {
+    const file = fileInput.files?.[0];
+    if (!file) throw new Error("cloud: choose a PCD or PLY file first.");
+    await recognise(await file.arrayBuffer(), file.name);
+  });
+  recordButton.onclick = () => void withProgress(recordButton, "Recognising…", status, async () => {
+    const id = Number(recordInput.value);
+    if (!Number.isInteger(id) || id < 1) throw new Error("record: give a grasp record's number.");
+    const { data } = await fetchCloud(`/api/v1/grasps/${id}/cloud.pcd`);
+    await recognise(data, `record #${id}`);
+  });
+
+  root.replaceChildren(h("section", { "data-testid": "page-recognize" },
+    h("h1", {}, "Recognition playground"),
+    h("p", { class: "muted" }, "What would a robot make of this cloud? Upload a segmented object cloud (PCD or PLY, metres) or pick a stored record."),
+    h("div", { class: "card" },
+      h("div", { class: "row" }, picker.root, h("label", {}, openSet, " answer \"unknown\" when nothing fits")),
+      h("div", { class: "row" }, fileInput, uploadButton),
+      h("div", { class: "row" }, recordInput, recordButton), status),
+    h("div", { class: "dash-columns" }, viewerHost, answer)));
+  if (args[0]) recordButton.click();
+  return () => viewer.dispose();
 }
