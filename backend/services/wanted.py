@@ -28,7 +28,7 @@ def view_counts(db: Session, study_id: int, exclude_grasp_id: int | None = None)
         Grasp.study_id == study_id, Grasp.success.is_(True), Grasp.object_id.is_not(None)).group_by(Grasp.object_id)
     if exclude_grasp_id is not None:
         query = query.where(Grasp.id != exclude_grasp_id)
-    return dict(db.execute(query).all())
+    return {object_id: count for object_id, count in db.execute(query).all() if object_id is not None}
 
 
 def wanted_objects(db: Session, study_id: int, settings: Settings, exclude_grasp_id: int | None = None) -> list[WantedObject]:

@@ -18,7 +18,7 @@ def _apply_aliases(db: SessionDep, obj: CanonicalObject) -> None:
     """Attach every still-unmapped grasp whose label is the object's name or an alias."""
     names = {obj.name.lower(), *(a.lower() for a in obj.aliases)}
     ids = [g.id for g in db.scalars(select(Grasp).where(Grasp.object_id.is_(None), Grasp.raw_label.is_not(None)))
-           if g.raw_label.strip().lower() in names]
+           if g.raw_label is not None and g.raw_label.strip().lower() in names]
     if ids:
         db.execute(update(Grasp).where(Grasp.id.in_(ids)).values(object_id=obj.id))
 
