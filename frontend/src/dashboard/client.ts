@@ -80,6 +80,30 @@ export async function call<T>(pending: Promise<FetchResult<T>>): Promise<T> {
   throw new DashboardApiError(response.status, message || `${response.status} ${response.statusText}`, fields, detail);
 }
 
+/** A call to an endpoint by path, for the few the generated types do not describe (streams, new endpoints). */
+export async function rawCall<T>(method: "GET" | "POST" | "PUT" | "PATCH" | "DELETE", path: string,
+  options: { query?: Record<string, string | number | boolean | undefined | null>; body?: unknown } = {}): Promise<T> {
+  const params = new URLSearchParams();
+  for (const [key, value] of Object.entries(options.query ?? {})) if (value !== undefined && value !== null && value !== "") params.set(key, String(value));
+  const url = `/api/v1${path}${params.size ? `?${params}` : ""}`;
+  const pending = fetch(url, {
+    method,
+    credentials: "same-origin",
+    headers: options.body === undefined ? {} : { "Content-Type": "application/json" },
+    body: options.body === undefined ? undefined : JSON.stringify(options.body),
+  }).then(async (response) => {
+    const text = await response.text();
+    let parsed: unknown = null;
+    try {
+      parsed = text ? JSON.parse(text) : null;
+    } catch {
+      parsed = { detail: text || response.statusText };
+    }
+    return response.ok ? { data: parsed as T, response } : { error: parsed, response };
+  });
+  return call<T>(pending);
+}
+
 /** GET a non-JSON resource (CSV, zip, PLY) as a Blob, with the same error handling. */
 export async function fetchBlob(path: string, onProgress?: (loaded: number, total: number | null) => void): Promise<Blob> {
   let response: Response;

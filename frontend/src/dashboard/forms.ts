@@ -10,8 +10,9 @@ export type FieldValue = string | boolean;
 export interface FieldSpec {
   name: string;
   label: string;
-  type?: "text" | "number" | "date" | "time" | "email" | "url" | "password" | "checkbox" | "textarea" | "select";
-  value?: FieldValue | number | null;
+  type?: "text" | "number" | "date" | "time" | "email" | "url" | "password" | "checkbox" | "textarea" | "select" | "checkboxes";
+  /** for "checkboxes": the checked options' values */
+  value?: FieldValue | number | null | string[];
   options?: [value: string, label: string][];
   hint?: string;
   required?: boolean;
@@ -23,7 +24,41 @@ export interface FieldSpec {
   aliases?: string[];
 }
 
-type Control = HTMLInputElement | HTMLTextAreaElement | HTMLSelectElement;
+type Control = HTMLInputElement | HTMLTextAreaElement | HTMLSelectElement | CheckboxGroup;
+
+/** Several checkboxes that act as one field (its value: the checked options' values, comma-separated). */
+class CheckboxGroup {
+  readonly root: HTMLElement;
+  private boxes: HTMLInputElement[] = [];
+  constructor(name: string, options: [string, string][], checked: string[]) {
+    this.root = h("div", { class: "checkbox-group", "data-testid": `field-${name}`, role: "group" });
+    for (const [value, label] of options) {
+      const box = h("input", { type: "checkbox", value, "data-testid": `field-${name}-${value}` }) as HTMLInputElement;
+      box.checked = checked.includes(value);
+      this.boxes.push(box);
+      this.root.append(h("label", {}, box, " ", label));
+    }
+  }
+  get value(): string {
+    return this.boxes.filter((b) => b.checked).map((b) => b.value).join(",");
+  }
+  set value(v: string) {
+    const on = v.split(",");
+    for (const b of this.boxes) b.checked = on.includes(b.value);
+  }
+  focus(): void {
+    this.boxes[0]?.focus();
+  }
+  setAttribute(name: string, value: string): void {
+    this.root.setAttribute(name, value);
+  }
+  removeAttribute(name: string): void {
+    this.root.removeAttribute(name);
+  }
+  addEventListener(type: string, listener: () => void): void {
+    this.root.addEventListener(type === "input" ? "change" : type, listener);
+  }
+}
 
 export class Form {
   readonly root: HTMLFormElement;
@@ -61,7 +96,9 @@ export class Form {
     if (spec.step !== undefined) attrs.step = spec.step;
     if (spec.placeholder) attrs.placeholder = spec.placeholder;
     let control: Control;
-    if (type === "textarea") {
+    if (type === "checkboxes") {
+      control = new CheckboxGroup(spec.name, spec.options ?? [], Array.isArray(spec.value) ? spec.value : []);
+    } else if (type === "textarea") {
       control = h("textarea", { rows: "3", ...attrs }) as HTMLTextAreaElement;
       control.value = spec.value == null ? "" : String(spec.value);
     } else if (type === "select") {
@@ -77,10 +114,13 @@ export class Form {
     this.errors.set(spec.name, error);
     control.addEventListener("input", () => { error.hidden = true; control.removeAttribute("aria-invalid"); });
     const hint = spec.hint ? h("span", { class: "muted small" }, spec.hint) : null;
+    if (control instanceof CheckboxGroup) {
+      return h("div", { class: "field wide" }, h("span", { class: "field-label" }, spec.label), control.root, hint, error);
+    }
     if (type === "checkbox") {
       return h("div", { class: "field checkbox" }, h("label", { for: attrs.id }, control, " ", spec.label), hint, error);
     }
-    return h("div", { class: "field" }, h("label", { for: attrs.id }, spec.label), control, hint, error);
+    return h("div", { class: type === "textarea" ? "field wide" : "field" }, h("label", { for: attrs.id }, spec.label), control, hint, error);
   }
 
   values(): Record<string, FieldValue> {
@@ -146,15 +186,18 @@ export class Form {
     }
   }
 
-  /** The field a sentence names: its name, its name in words, its label or an alias (longest match wins). */
+  /** The field a sentence names: its name, its name in words, its label or an alias; the first one the sentence
+   * mentions wins ("end_date must be after start_date" is about end_date). */
   private fieldNamedIn(message: string): string | null {
     const text = message.toLowerCase();
-    let best: { name: string; length: number } | null = null;
+    let best: { name: string; at: number; length: number } | null = null;
     for (const spec of this.specs) {
       const spellings = [spec.name, spec.name.replace(/_/g, " "), spec.label.toLowerCase(), ...(spec.aliases ?? [])];
       for (const s of spellings) {
         const word = s.toLowerCase();
-        if (word && text.includes(word) && (!best || word.length > best.length)) best = { name: spec.name, length: word.length };
+        const at = word ? text.indexOf(word) : -1;
+        if (at < 0) continue;
+        if (!best || at < best.at || (at === best.at && word.length > best.length)) best = { name: spec.name, at, length: word.length };
       }
     }
     return best?.name ?? null;
