@@ -61,7 +61,7 @@ def heatmap(result: dict, path: Path, title: str) -> None:
     for i in range(n):
         for j in range(len(c["predicted"])):
             if m[i, j]:
-                ax.text(j, i, int(m[i, j]), ha="center", va="center", fontsize=6,
+                ax.text(j, i, str(int(m[i, j])), ha="center", va="center", fontsize=6,
                         color="white" if rows[i, j] > 0.5 else "black")
     ax.set_xlabel("recognised as")
     ax.set_ylabel("actual object")
@@ -79,7 +79,7 @@ def _items(directory: Path, labels: set[str] | None = None) -> list:
 
 
 def _accuracy_on(result: dict, labels: set[str]) -> dict:
-    per_it = {}
+    per_it: dict[int, list[bool]] = {}
     for q in result["queries"]:
         if q["label"] in labels:
             per_it.setdefault(q["iteration"], []).append(q["predicted"] == q["label"])
@@ -226,7 +226,7 @@ def main(argv: list[str] | None = None) -> dict:
                  "started": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
                  "args": vars(args), "runs": {},
                  "classifier_cv": {"upright": load_default().cv, "free": load_free_default().cv}}
-    sets = []
+    sets: list[tuple[str, Path, set[str] | None]] = []
     if "sim10" not in skip:
         sets.append(("sim10", data, set(EVAL10_OBJECTS)))
     if "sim30" not in skip:
@@ -258,7 +258,7 @@ def main(argv: list[str] | None = None) -> dict:
                   f"{100 * u['accuracy_mean']:.1f}% ± {100 * u['accuracy_std']:.1f}%")
         (out / "bench.json").write_text(json.dumps(res, indent=1, default=float))
     if "openset" not in skip:
-        open_sets = [("sim10", data, set(EVAL10_OBJECTS))]
+        open_sets: list[tuple[str, Path, set[str] | None]] = [("sim10", data, set(EVAL10_OBJECTS))]
         if (REALDATA / "mosd_dev" / "manifest.csv").exists():
             open_sets.append(("mosd_dev", REALDATA / "mosd_dev", None))
         res["open_set"] = {}

@@ -29,6 +29,7 @@ from backend.core.db import session_scope, utcnow
 from backend.core.migrate import upgrade
 from backend.models import Job, JobKind, JobStatus
 from backend.services import datasets
+from worker.jobs import JobProgress, job_row
 
 log = logging.getLogger(__name__)
 ROOT = Path(__file__).resolve().parents[1]
@@ -52,7 +53,8 @@ def dataset_subset(source: Path, out: Path, objects: int, views: int) -> int:
     rows = list(csv.DictReader((source / "manifest.csv").open()))
     labels = sorted({r["label"] for r in rows})[:objects]
     (out / "clouds").mkdir(parents=True, exist_ok=True)
-    kept, count = [], {}
+    kept: list[dict[str, str]] = []
+    count: dict[str, int] = {}
     for row in rows:
         if row["label"] in labels and count.get(row["label"], 0) < views:
             count[row["label"]] = count.get(row["label"], 0) + 1
@@ -78,7 +80,7 @@ def _wait(url: str, job_id: int, limit_s: float) -> Job:
     deadline = time.time() + limit_s
     while time.time() < deadline:
         with session_scope(url) as db:
-            job = db.get(Job, job_id)
+            job = job_row(db, job_id)
             if job.status in (JobStatus.succeeded, JobStatus.failed):
                 db.expunge(job)
                 return job
@@ -103,7 +105,7 @@ def celery_build(settings: Settings, env: dict[str, str], concurrency: int, limi
         celery.send_task("worker.tasks.build_models", args=[job_id], queue=QUEUE_BUILDS)
         job = _wait(url, job_id, limit_s)
         seconds = time.perf_counter() - t0
-        if job.status != JobStatus.succeeded:
+        if job.status != JobStatus.succeeded or job.result is None:
             raise RuntimeError(f"build failed: {job.error}\n{worker_log.read_text()[-3000:]}")
         return {"concurrency": concurrency, "seconds": seconds, "models": job.result["models"],
                 "merges": job.result["merges"], "pairs_tested": job.result["pairs_tested"],
@@ -114,13 +116,12 @@ def celery_build(settings: Settings, env: dict[str, str], concurrency: int, limi
 
 
 def in_process_build(settings: Settings) -> dict:
-    from worker.jobs import JobProgress
     from worker.tasks import run_build
 
     url = settings.sqlalchemy_url
     job_id = _new_job(url)
     with session_scope(url) as db:
-        job = db.get(Job, job_id)
+        job = job_row(db, job_id)
         job.status, job.started_at = JobStatus.running, utcnow()
     t0 = time.perf_counter()
     result = run_build(job_id, {"study_id": None, "mode": "full"}, settings, JobProgress(None, job_id, url))

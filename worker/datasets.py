@@ -68,7 +68,7 @@ def up_from_columns(up: str | None, camera_pose: str | None, where: str | Path) 
     u = _numbers(up, 3)
     if u is not None:
         if u.size == 0 or np.linalg.norm(u) < 1e-9:
-            raise CloudError(f"{where}: the up column must be three numbers, not all zero (got {up.strip()!r})", "bad_up")
+            raise CloudError(f"{where}: the up column must be three numbers, not all zero (got {(up or '').strip()!r})", "bad_up")
         return u / np.linalg.norm(u)
     pose = _matrix(camera_pose, where, "camera_pose")
     return None if pose is None else pose[:3, :3].T @ np.array([0.0, 0.0, 1.0])

@@ -10,6 +10,7 @@ from typing import Any
 import numpy as np
 from celery import Task
 from sqlalchemy.exc import OperationalError
+from sqlalchemy.orm import Session
 
 from backend.core.config import Settings
 from backend.core.db import session_scope, utcnow
@@ -59,6 +60,14 @@ class JobProgress:
         if self.task is not None and self.task.request.id:
             self.task.update_state(state="PROGRESS", meta={"job_id": self.job_id, "progress": fraction,
                                                            "message": message})
+
+
+def job_row(db: Session, job_id: int) -> Job:
+    """The job's row; the API creates it before it enqueues the task, so a missing one is an error."""
+    job = db.get(Job, job_id)
+    if job is None:
+        raise LookupError(f"job {job_id} does not exist")
+    return job
 
 
 def start_job(job_id: int, url: str) -> dict[str, Any]:

@@ -23,10 +23,10 @@ from backend.core.blobstore import BlobStore
 from backend.core.celery_app import get_celery
 from backend.core.config import Settings, get_settings
 from backend.core.db import session_scope, utcnow
-from backend.models import Job, JobStatus, MergeClassifierRow
+from backend.models import JobStatus, MergeClassifierRow
 from backend.services import merges
 from backend.services.errors import ServiceError
-from worker.jobs import TRANSIENT, JobProgress, jsonable, run_job
+from worker.jobs import TRANSIENT, JobProgress, job_row, jsonable, run_job
 from worker.perception.classifier import MergeClassifier, load_default, retrain
 
 log = logging.getLogger(__name__)
@@ -122,7 +122,7 @@ def run_training(job_id: int, params: dict[str, Any], settings: Settings, progre
                                  params=jsonable(model.params), n_pairs=int(cv["n"]),
                                  n_verdicts=len(carried) + len(ids),
                                  study_id=study_id, active=False, job_id=job_id)
-        job = db.get(Job, job_id)
+        job = job_row(db, job_id)
         row.created_by = job.created_by
         db.add(row)
         db.flush()

@@ -74,9 +74,9 @@ def models_build(study_id: int | None, dataset_dir: Path | None, mode: str) -> N
     try:
         result = run_build(job_id, params, settings, JobProgress(None, job_id, url, echo), dataset_views=views)
     except Exception as exc:
-        with session_scope(url) as db:
-            failed = db.get(Job, job_id)
-            failed.status, failed.error, failed.finished_at = JobStatus.failed, str(exc), utcnow()
+        from worker.jobs import fail_job
+
+        fail_job(job_id, url, str(exc))
         raise click.ClickException(f"model build failed: {exc}") from exc
     finally:
         bar.close()

@@ -48,7 +48,7 @@ log = logging.getLogger(__name__)
 def surface_samples(name: str, n: int = 30000, objects_dir: Path = OBJECTS_DIR) -> np.ndarray:
     """Points sampled uniformly on an object's visual mesh, in the object frame."""
     import open3d as o3d
-    mesh = o3d.io.read_triangle_mesh(str(Path(objects_dir) / name / "textured.obj"))
+    mesh = o3d.io.read_triangle_mesh(Path(objects_dir) / name / "textured.obj")
     v, f = np.asarray(mesh.vertices), np.asarray(mesh.triangles)
     a, b, c = v[f[:, 0]], v[f[:, 1]], v[f[:, 2]]
     area = 0.5 * np.linalg.norm(np.cross(b - a, c - a), axis=1)

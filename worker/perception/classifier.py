@@ -26,6 +26,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+from numpy.typing import ArrayLike
 
 from .errors import ModelError
 from .metrics import METRIC_NAMES, MergeMetrics
@@ -254,7 +255,7 @@ def train(x: np.ndarray, y: np.ndarray, *, max_fpr: float = 0.03, folds: int = 5
     return model
 
 
-def retrain(base: MergeClassifier | None, x_new: np.ndarray, y_new: np.ndarray,
+def retrain(base: MergeClassifier | None, x_new: ArrayLike, y_new: ArrayLike,
             groups_new: list[str] | np.ndarray | None = None, **kwargs: object) -> MergeClassifier:
     """Retrain from researcher verdicts: the new pairs plus ``base``'s training set, if any.
 

@@ -289,12 +289,12 @@ def pcd_bytes(cloud: Cloud, mode: str = "binary") -> bytes:
         f"POINTS {n}\nDATA {mode}\n"
     ).encode()
     xyz = cloud.points.astype(np.float32)
-    rgb = _pack_rgb(cloud.colors).astype(np.uint32) if has_rgb else None
+    rgb = _pack_rgb(cloud.colors).astype(np.uint32) if cloud.colors is not None else None
     if mode == "ascii":
         buf = _io.StringIO()
         for i in range(n):
             x, y, z = xyz[i]
-            if has_rgb:
+            if rgb is not None:
                 buf.write(f"{x!r} {y!r} {z!r} {rgb[i].view(np.float32)!r}\n".replace("np.float32(", "").replace(")", ""))
             else:
                 buf.write(f"{float(x)!r} {float(y)!r} {float(z)!r}\n")
@@ -302,11 +302,11 @@ def pcd_bytes(cloud: Cloud, mode: str = "binary") -> bytes:
     if mode == "binary":
         row = np.zeros(n, dtype=[("x", "<f4"), ("y", "<f4"), ("z", "<f4")] + ([("rgb", "<u4")] if has_rgb else []))
         row["x"], row["y"], row["z"] = xyz[:, 0], xyz[:, 1], xyz[:, 2]
-        if has_rgb:
+        if rgb is not None:
             row["rgb"] = rgb
         return header + row.tobytes()
     cols = [xyz[:, 0].astype("<f4").tobytes(), xyz[:, 1].astype("<f4").tobytes(), xyz[:, 2].astype("<f4").tobytes()]
-    if has_rgb:
+    if rgb is not None:
         cols.append(rgb.astype("<u4").tobytes())
     raw = b"".join(cols)
     comp = lzf_compress_literal(raw)
@@ -417,19 +417,19 @@ def ply_bytes(cloud: Cloud, binary: bool = True) -> bytes:
     if has_rgb:
         header += "property uchar red\nproperty uchar green\nproperty uchar blue\n"
     header += "end_header\n"
-    rgb = np.clip(np.round(cloud.colors * 255), 0, 255).astype(np.uint8) if has_rgb else None
+    rgb = np.clip(np.round(cloud.colors * 255), 0, 255).astype(np.uint8) if cloud.colors is not None else None
     if binary:
         row = np.zeros(n, dtype=[("x", "<f4"), ("y", "<f4"), ("z", "<f4")]
                        + ([("red", "u1"), ("green", "u1"), ("blue", "u1")] if has_rgb else []))
         row["x"], row["y"], row["z"] = cloud.points.T.astype(np.float32)
-        if has_rgb:
+        if rgb is not None:
             row["red"], row["green"], row["blue"] = rgb.T
         return header.encode() + row.tobytes()
     buf = _io.StringIO()
     for i in range(n):
         x, y, z = cloud.points[i]
         buf.write(f"{x:.7g} {y:.7g} {z:.7g}")
-        if has_rgb:
+        if rgb is not None:
             buf.write(f" {rgb[i, 0]} {rgb[i, 1]} {rgb[i, 2]}")
         buf.write("\n")
     return header.encode() + buf.getvalue().encode()

@@ -104,13 +104,13 @@ def merge_metrics(base: Cloud, registered_target: Cloud, delta: float) -> MergeM
     close = dist < delta
     overlap = float(close.mean())
     d_err = float(dist.mean())
-    has_color = base.colors is not None and registered_target.colors is not None
-    if has_color:
+    base_colors, target_colors = base.colors, registered_target.colors
+    if base_colors is not None and target_colors is not None:
         if close.any():
-            c_err = float(np.linalg.norm(base.colors[close] - registered_target.colors[idx[close]], axis=1).mean())
+            c_err = float(np.linalg.norm(base_colors[close] - target_colors[idx[close]], axis=1).mean())
         else:
             c_err = float(np.sqrt(3.0))  # no overlapping pair: the largest possible RGB distance
-        bs, ts = _color_sum(base.colors), _color_sum(registered_target.colors)
+        bs, ts = _color_sum(base_colors), _color_sum(target_colors)
         c_avg = float(abs(bs.mean() - ts.mean()))
         c_dev = float(abs(bs.std() - ts.std()))
     else:

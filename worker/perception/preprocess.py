@@ -83,7 +83,8 @@ def estimate_normals(cloud: Cloud, voxel: float, viewpoint: np.ndarray | None = 
 
 def fpfh(pcd: o3d.geometry.PointCloud, voxel: float) -> o3d.pipelines.registration.Feature:
     """FPFH features with a ``5v`` radius."""
-    return o3d.pipelines.registration.compute_fpfh_feature(
+    # Open3D's stubs list ``indices`` as required; it is optional (all points) in the library itself.
+    return o3d.pipelines.registration.compute_fpfh_feature(  # type: ignore[call-arg]
         pcd, o3d.geometry.KDTreeSearchParamHybrid(radius=FPFH_RADIUS_FACTOR * voxel, max_nn=FPFH_MAX_NN)
     )
 

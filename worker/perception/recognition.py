@@ -218,12 +218,12 @@ def recognize(cloud: Cloud, index: ModelIndex, *, alpha: float = 0.5, shortlist_
             score(dist, im, seed + 1)
         cands.sort(key=lambda c: c.s_err)
     best = cands[0]
-    score = 1.0 - best.s_err
-    label = best.label if score >= min_score else UNKNOWN
+    best_score = 1.0 - best.s_err
+    label = best.label if best_score >= min_score else UNKNOWN
     model = next(m.model for m in index.models if m.model.model_id == best.model_id)
     to_query = np.linalg.inv(best.transformation)
     grasps = rank_grasps([g.transformed(to_query) for g in model.grasps]) if label != UNKNOWN else []
-    return Recognition(label, best.model_id if label != UNKNOWN else None, float(score), cands, grasps,
+    return Recognition(label, best.model_id if label != UNKNOWN else None, float(best_score), cands, grasps,
                        to_query, time.perf_counter() - t0, {"best_label": best.label})
 
 

@@ -38,13 +38,14 @@ def model_to_bytes(model: ObjectModel) -> bytes:
     """Serialise a model to ``.npz`` bytes."""
     buf = io.BytesIO()
     c = model.cloud
-    arrays = {"points": c.points.astype(np.float32),
+    arrays: dict[str, np.ndarray] = {"points": c.points.astype(np.float32),
               "meta": np.frombuffer(json.dumps(model_to_dict(model)).encode(), dtype=np.uint8)}
     if c.colors is not None:
         arrays["colors"] = c.colors.astype(np.float32)
     if c.normals is not None:
         arrays["normals"] = c.normals.astype(np.float32)
-    np.savez_compressed(buf, **arrays)
+    # numpy's stub cannot tell array names in **kwargs from its own allow_pickle keyword
+    np.savez_compressed(buf, **arrays)  # type: ignore[arg-type]
     return buf.getvalue()
 
 
