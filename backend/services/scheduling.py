@@ -285,7 +285,7 @@ def estimated_wait_seconds(db: Session, study: Study, position: int, settings: S
             (s.ended_at - s.started_at).total_seconds()
             for s in db.scalars(select(RobotSession).where(
                 RobotSession.study_id == study.id, RobotSession.ended_at.is_not(None)).order_by(
-                RobotSession.id.desc()).limit(20))
+                RobotSession.id.desc()).limit(20)) if s.ended_at is not None
         ]
         per_session = sum(durations) / len(durations) if durations else settings.unlimited_session_default_minutes * 60
     robots = sorted({c.robot_id for c in study.conditions}) or [0]
