@@ -27,7 +27,7 @@ from backend.core.db import session_scope, utcnow
 from backend.models import CanonicalObject, Grasp, Job, JobStatus, ObjectModelRow
 from backend.services.datasets import grasp_up
 from backend.services.merges import record_candidates
-from worker.jobs import PROGRESS_EVERY_S, TRANSIENT, JobProgress, fail_job, jsonable, run_job
+from worker.jobs import PROGRESS_EVERY_S, TRANSIENT, JobProgress, fail_job, job_row, jsonable, run_job
 
 log = logging.getLogger(__name__)
 app = get_celery()
@@ -65,7 +65,7 @@ class CollectedViews:
     labels: set[str]
 
 
-def collect_views(db, blobs: BlobStore, params: dict[str, Any], exclude_view_ids: set[str] = frozenset()) -> CollectedViews:  # noqa: ANN001
+def collect_views(db, blobs: BlobStore, params: dict[str, Any], exclude_view_ids: frozenset[str] | set[str] = frozenset()) -> CollectedViews:  # noqa: ANN001
     """Every successful, labelled grasp in scope as a view (cloud + its grasp, in the robot base frame)."""
     objects = dict(db.execute(select(CanonicalObject.id, CanonicalObject.name)).all())
     query = select(Grasp).where(Grasp.success.is_(True)).order_by(Grasp.id)
@@ -318,7 +318,7 @@ def run_build(job_id: int, params: dict[str, Any], settings: Settings, progress:
         by_label: dict[str, list[Any]] = {}
         for item in dataset_views.items:
             by_label.setdefault(item.label, []).append(item)
-        work = [(LabelWork(label, [], []), items) for label, items in sorted(by_label.items())]
+        work: list[tuple[LabelWork, list[Any] | None]] = [(LabelWork(label, [], []), items) for label, items in sorted(by_label.items())]
         skipped = [{"view": v, "reason": r} for v, r in dataset_views.skipped]
         params = {**params, "mode": "full"}
     else:
@@ -393,8 +393,7 @@ def build_models(self: Task, job_id: int) -> dict[str, Any]:
 
     def work(params: dict[str, Any]) -> dict[str, Any]:
         with session_scope(url) as db:
-            job = db.get(Job, job_id)
-            launched = (job.result or {}).get("finish_task")
+            launched = (job_row(db, job_id).result or {}).get("finish_task")
         if launched:  # a redelivered plan task: the label tasks are already on their way
             return {"job_id": job_id, "status": "running", "finish_task": launched}
         plan = plan_build(params, settings)
@@ -409,7 +408,7 @@ def build_models(self: Task, job_id: int) -> dict[str, Any]:
                   for w in plan.labels]
         finish = chord(header)(finish_build_task.s(job_id, params, skipped).set(queue=QUEUE_BUILDS))
         with session_scope(url) as db:
-            db.get(Job, job_id).result = {"finish_task": finish.id, "labels": len(plan.labels)}
+            job_row(db, job_id).result = {"finish_task": finish.id, "labels": len(plan.labels)}
         return {"job_id": job_id, "status": "running", "finish_task": finish.id}
 
     return run_job(job_id, settings, work)
@@ -540,7 +539,7 @@ def evaluate(self: Task, job_id: int) -> dict[str, Any]:
         result = jsonable(run_protocol([(i.view_id, i.label, i.cloud, i.up) for i in views.items], config, progress=False))
         result["skipped_views"] = [{"view": v, "reason": r} for v, r in views.skipped]
         with session_scope(url) as db:
-            job = db.get(Job, job_id)
+            job = job_row(db, job_id)
             job.status, job.progress, job.finished_at, job.result = JobStatus.succeeded, 1.0, utcnow(), result
             job.message = f"accuracy {result['accuracy_mean']:.3f} ± {result['accuracy_std']:.3f}"
         return {"job_id": job_id, "status": "succeeded"}
