@@ -497,12 +497,13 @@ def recognize(self: Task, cloud_sha256: str, filename: str, params: dict[str, An
     try:
         index = _index_for(rows, blobs)
         cloud = read_cloud(blobs.get(cloud_sha256), name=filename)
-        options = {"alpha": float(params.get("alpha", 0.5)),
-                   "max_distance": DEFAULT_MAX_DISTANCE if params.get("open_set", True) else None}
+        alpha = float(params.get("alpha", 0.5))
+        max_distance = DEFAULT_MAX_DISTANCE if params.get("open_set", True) else None
         if params.get("segment"):
-            objects = [_answer(found, labels_to_objects) for found in recognize_scene(cloud, index, **options)]
+            found_objects = recognize_scene(cloud, index, alpha=alpha, max_distance=max_distance)
+            objects = [_answer(found, labels_to_objects) for found in found_objects]
             return jsonable({"objects": objects, "ms": 1000 * (time.perf_counter() - t0)})
-        answer = _answer(recognize_cloud(cloud, index, **options).to_dict(), labels_to_objects)
+        answer = _answer(recognize_cloud(cloud, index, alpha=alpha, max_distance=max_distance).to_dict(), labels_to_objects)
         return jsonable({**answer, "ms": 1000 * (time.perf_counter() - t0)})
     except PerceptionError as exc:
         return {"error": str(exc), "status_code": 422}
@@ -511,7 +512,7 @@ def recognize(self: Task, cloud_sha256: str, filename: str, params: dict[str, An
 def _answer(doc: dict[str, Any], labels_to_objects: dict[int, int | None]) -> dict[str, Any]:
     """A recognition document with the model id as the database's id and its canonical object."""
     model_id = int(doc["model_id"]) if doc.get("model_id") not in (None, "") else None
-    kept = {k: doc[k] for k in ("label", "score", "candidates", "grasps", "model_to_query", "centroid",
+    kept: dict[str, Any] = {k: doc[k] for k in ("label", "score", "candidates", "grasps", "model_to_query", "centroid",
                                 "bbox_min", "bbox_max", "points", "reason") if k in doc}
     return {**kept, "model_id": model_id,
             "object_id": labels_to_objects.get(model_id) if model_id is not None else None}
