@@ -8,11 +8,12 @@ STAMP := $(VENV)/.installed
 FRONTEND_STAMP := frontend/node_modules/.installed
 PYTEST_ARGS ?=
 
-.PHONY: demo test test-fast bench install system-deps frontend services clean help
+.PHONY: demo test test-fast lint bench install system-deps frontend services clean help
 
 help:
 	@echo "make demo   - install, build the frontend, run the platform (embedded default)"
-	@echo "make test   - install, then run every test (SQLite and PostgreSQL, Redis, Chromium)"
+	@echo "make test   - install, then run the static checks and every test (SQLite and PostgreSQL, Redis, Chromium)"
+	@echo "make lint   - ruff and mypy over the Python code (configured in pyproject.toml)"
 	@echo "make bench  - print the perception and robot-bridge benchmark figures"
 
 $(PY):
@@ -55,7 +56,12 @@ services:
 demo: install frontend
 	$(VENV)/bin/crowdgrasp serve
 
-test: install frontend services
+# Static checks first: an undefined name or a type error fails the build before any test runs.
+lint: $(STAMP)
+	$(VENV)/bin/ruff check backend worker robot_bridge crowdgrasp tests
+	$(VENV)/bin/mypy
+
+test: install frontend services lint
 	$(PY) -m pytest -q -ra $(PYTEST_ARGS)
 
 # The quick loop while developing: everything except the slow end-to-end tests.
