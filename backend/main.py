@@ -6,10 +6,12 @@ import logging
 from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
 
+import anyio
 from fastapi import APIRouter, FastAPI, Request
 from fastapi.responses import FileResponse, HTMLResponse, JSONResponse, Response
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
+from backend.api.capacity import Admission, AdmissionLimit
 from backend.api.errors import install_error_handlers
 from backend.api.routes import (
     appointments,
@@ -28,10 +30,14 @@ from backend.api.routes import (
 from backend.core.blobstore import BlobStore
 from backend.core.celery_app import QUEUE_BUILDS
 from backend.core.config import Settings, get_settings
-from backend.core.db import sessionmaker_for
+from backend.core.db import pool_limits, sessionmaker_for
+from backend.core.replies import ReplyListener, redis_url_of
 from backend.services.sessions import SessionReaper
 
 log = logging.getLogger(__name__)
+
+# `GET /health?workers=true` waits up to 5 s for a worker; a few such probes at a time are plenty.
+_HEALTH_THREADS = anyio.CapacityLimiter(2)
 
 DESCRIPTION = """CrowdGrasp's REST API: accounts, RMS-style studies and sessions, robot access (rosauth MACs),
 grasp records with their point clouds. Errors are JSON `{"detail": ...}` with a 4xx code.
@@ -83,15 +89,19 @@ def api_router() -> APIRouter:
     router.include_router(objects.wanted_router)
 
     @router.get("/health", tags=["meta"])
-    def health(request: Request, workers: bool = False) -> dict[str, object]:
-        """Liveness probe. With `workers=true`, also asks a Celery worker to answer within 5 s
-        (`workers: "ok"` with who answered, or `"unreachable"`)."""
+    async def health(request: Request, workers: bool = False) -> dict[str, object]:
+        """Liveness probe: answers at once whatever the load (it touches neither the database nor a
+        thread, and is never held back by the admission limit). With `workers=true`, also asks a
+        Celery worker to answer within 5 s (`workers: "ok"` with who answered, or `"unreachable"`)."""
         if not workers:
             return {"status": "ok"}
         from backend.core.celery_app import get_celery
 
+        def ping() -> object:
+            return get_celery(request.app.state.settings).send_task("worker.tasks.ping", queue=QUEUE_BUILDS).get(timeout=5)
+
         try:
-            answer = get_celery(request.app.state.settings).send_task("worker.tasks.ping", queue=QUEUE_BUILDS).get(timeout=5)
+            answer = await anyio.to_thread.run_sync(ping, limiter=_HEALTH_THREADS)
         except Exception as exc:  # broker down, no worker, timeout: all mean "not reachable" here
             log.warning("worker health check failed: %s", exc)
             return {"status": "ok", "workers": "unreachable"}
@@ -103,27 +113,40 @@ def api_router() -> APIRouter:
 def create_app(settings: Settings | None = None, *, run_reaper: bool = True) -> FastAPI:
     settings = settings or get_settings()
     settings.data_dir.mkdir(parents=True, exist_ok=True)
-    make_session = sessionmaker_for(settings.sqlalchemy_url)
+    make_session = sessionmaker_for(settings.sqlalchemy_url, pool_limits(settings))
+    replies = ReplyListener(redis_url_of(settings.celery_broker_url, settings.celery_result_backend))
 
     @asynccontextmanager
     async def lifespan(_: FastAPI) -> AsyncIterator[None]:
+        # Sync routes run on anyio's default thread pool: more threads than admitted requests, so an
+        # admitted request never waits for one (see backend/api/capacity.py).
+        anyio.to_thread.current_default_thread_limiter().total_tokens = settings.request_threads
+        await replies.start()
         reaper = SessionReaper(make_session, settings) if run_reaper else None
         if reaper:
             reaper.start()
+        log.info("serving up to %d requests at once (%d threads, %d+%d database connections, %.0f s pool timeout)",
+                 settings.admitted_requests, settings.request_threads, settings.pool_size, settings.pool_overflow,
+                 settings.db_pool_timeout_seconds)
         try:
             yield
         finally:
             if reaper:
                 reaper.stop()
+            await replies.stop()
 
     app = FastAPI(title="CrowdGrasp", version="0.1.0", description=DESCRIPTION, lifespan=lifespan,
                   openapi_url=f"{settings.api_prefix}/openapi.json", docs_url="/docs", redoc_url=None)
     app.state.settings = settings
     app.state.sessionmaker = make_session
     app.state.blobs = BlobStore(settings.blob_root)
+    app.state.replies = replies
+    app.state.admission = Admission(settings.admitted_requests, settings.web_admission_wait_seconds)
+    app.state.recognitions_in_flight = 0
     install_error_handlers(app)
     app.include_router(api_router(), prefix=settings.api_prefix)
     # Leave room for multipart framing around the largest allowed cloud.
+    app.add_middleware(AdmissionLimit, admission=app.state.admission, api_prefix=settings.api_prefix)
     app.add_middleware(BodySizeLimit, limit=settings.max_upload_bytes + 1024 * 1024)
     _mount_frontend(app, settings)
     return app

@@ -24,6 +24,7 @@ from backend.core.blobstore import BlobStore
 from backend.core.celery_app import QUEUE_BUILDS, QUEUE_REGISTRATION, get_celery
 from backend.core.config import Settings, get_settings
 from backend.core.db import session_scope, utcnow
+from backend.core.replies import send_reply
 from backend.models import CanonicalObject, Grasp, Job, JobStatus, ObjectModelRow
 from backend.services.datasets import grasp_up
 from backend.services.merges import record_candidates
@@ -479,8 +480,29 @@ def recognize(self: Task, cloud_sha256: str, filename: str, params: dict[str, An
     """Recognise an uploaded cloud (already in the blob store) against the active models.
 
     ``params``: ``study_id`` (None: the global models), ``segment`` (a whole tabletop scene: answer per
-    object), ``alpha``. Answers ``{"error": ...}`` for a cloud the library refuses (the API makes it a 422).
+    object), ``alpha``, ``open_set``, and ``reply_to``: the API process's reply channel, where the answer
+    is pushed (``backend/core/replies.py``) instead of being polled for. Answers ``{"error": ...,
+    "status_code": ...}`` for a cloud the library refuses (the API makes it a 422) or no models (409).
     """
+    reply_to = params.get("reply_to")
+    try:
+        answer = recognize_stored(cloud_sha256, filename, params)
+    except TRANSIENT as exc:
+        if self.request.retries < (self.max_retries or 0):
+            raise  # autoretry: the requester keeps waiting, up to its timeout
+        log.error("recognition %s failed after %d retries: %s", self.request.id, self.request.retries, exc)
+        answer = {"error": f"the recognition worker could not reach the database or blob store ({type(exc).__name__}); "
+                           "retry shortly", "status_code": 503}
+    except Exception as exc:  # noqa: BLE001 - the requester gets a clear answer rather than a timeout
+        log.exception("recognition %s failed", self.request.id)
+        answer = {"error": f"the recognition failed on the worker ({type(exc).__name__}: {exc})", "status_code": 422}
+    if reply_to and self.request.id:
+        send_reply(reply_to, self.request.id, answer)
+    return answer
+
+
+def recognize_stored(cloud_sha256: str, filename: str, params: dict[str, Any]) -> dict[str, Any]:
+    """The recognition itself (also what ``crowdgrasp recognize`` runs in its own process)."""
     from worker.perception.errors import PerceptionError
     from worker.perception.io import read_cloud
     from worker.perception.recognition import DEFAULT_MAX_DISTANCE, recognize_scene

@@ -6,6 +6,7 @@ from collections.abc import Iterator
 from typing import Annotated
 
 from fastapi import Depends, HTTPException, Path, Request, status
+from fastapi.concurrency import run_in_threadpool
 from sqlalchemy import select
 from sqlalchemy.orm import Session
 
@@ -21,12 +22,25 @@ def get_settings(request: Request) -> Settings:
 
 
 def get_db(request: Request) -> Iterator[Session]:
+    """One session per request; its connection is taken on the first query and given back at the end
+    (FastAPI runs this teardown outside the thread limit, so it never waits behind other requests)."""
     session: Session = request.app.state.sessionmaker()
     try:
         yield session
     finally:
         session.rollback()  # anything a route did not commit explicitly is discarded
         session.close()
+
+
+async def release_request_capacity(request: Request, db: Session) -> None:
+    """Give back this request's database connection and its admission place before a long wait that
+    needs neither (a queue stream, a recognition waiting for its worker), so the wait does not count
+    against the requests the process can serve. The session stays usable: a later query takes a
+    connection again."""
+    await run_in_threadpool(db.close)
+    ticket = getattr(request.state, "admission", None)
+    if ticket is not None:
+        ticket.release()
 
 
 def get_blobs(request: Request) -> BlobStore:

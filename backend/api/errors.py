@@ -6,7 +6,8 @@ import logging
 
 from fastapi import FastAPI, HTTPException, Request
 from fastapi.responses import JSONResponse
-from sqlalchemy.exc import DataError, IntegrityError, OperationalError
+from sqlalchemy.exc import DataError, DisconnectionError, IntegrityError, InterfaceError, OperationalError
+from sqlalchemy.exc import TimeoutError as PoolTimeout
 
 from backend.services.accounts import AccountError
 from backend.services.errors import ServiceError
@@ -22,7 +23,9 @@ def raise_http(exc: ServiceError) -> None:
 def install_error_handlers(app: FastAPI) -> None:
     @app.exception_handler(ServiceError)
     async def _service(_: Request, exc: ServiceError) -> JSONResponse:
-        return JSONResponse({"detail": exc.detail}, status_code=exc.status_code)
+        # every 503 (a queue or worker unavailable, at capacity) says when to try again
+        headers = {"Retry-After": "2"} if exc.status_code == 503 else None
+        return JSONResponse({"detail": exc.detail}, status_code=exc.status_code, headers=headers)
 
     @app.exception_handler(AccountError)
     async def _account(_: Request, exc: AccountError) -> JSONResponse:
@@ -45,8 +48,32 @@ def install_error_handlers(app: FastAPI) -> None:
         log.info("data error on %s %s: %s", request.method, request.url.path, exc.orig)
         return JSONResponse({"detail": "a value is out of range for the database"}, status_code=422)
 
+    # The database down or restarting (PostgreSQL refusing connections, a connection cut mid-query,
+    # SQLite locked past its busy timeout): 503 while it lasts. The pool pre-pings every checkout,
+    # so once the server is back the next request reconnects by itself.
     @app.exception_handler(OperationalError)
     async def _operational(request: Request, exc: OperationalError) -> JSONResponse:
         log.warning("database unavailable on %s %s: %s", request.method, request.url.path, exc.orig)
-        return JSONResponse({"detail": "the database is busy or unavailable; retry shortly"}, status_code=503,
+        return JSONResponse({"detail": "the database is unavailable or busy; retry shortly"}, status_code=503,
                             headers={"Retry-After": "2"})
+
+    @app.exception_handler(InterfaceError)
+    async def _interface(request: Request, exc: InterfaceError) -> JSONResponse:
+        log.warning("database connection lost on %s %s: %s", request.method, request.url.path, exc.orig)
+        return JSONResponse({"detail": "the connection to the database was lost; retry shortly"}, status_code=503,
+                            headers={"Retry-After": "2"})
+
+    @app.exception_handler(DisconnectionError)
+    async def _disconnected(request: Request, exc: DisconnectionError) -> JSONResponse:
+        log.warning("database connection lost on %s %s: %s", request.method, request.url.path, exc)
+        return JSONResponse({"detail": "the connection to the database was lost; retry shortly"}, status_code=503,
+                            headers={"Retry-After": "2"})
+
+    @app.exception_handler(PoolTimeout)
+    async def _pool_timeout(request: Request, exc: PoolTimeout) -> JSONResponse:
+        # Admission keeps requests below the pool size, so this means something outside it holds
+        # connections (a long transaction, a leak): say so in the log, answer like any overload.
+        log.error("no database connection free within the pool timeout on %s %s: %s",
+                  request.method, request.url.path, exc)
+        return JSONResponse({"detail": "the server is at capacity: no database connection was free in time; "
+                                       "retry shortly"}, status_code=503, headers={"Retry-After": "2"})

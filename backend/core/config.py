@@ -47,6 +47,26 @@ class Settings(BaseSettings):
     capture_clock_skew_seconds: int = Field(5, description="Tolerance between a robot's and the server's clocks.")
 
     recognition_timeout_seconds: float = Field(30.0, description="How long POST /recognitions waits for a worker.")
+    recognition_max_in_flight: int = Field(8, ge=1, description="Recognitions one API process waits on at once; "
+                                                                "more answer 503 with Retry-After at once.")
+
+    # Capacity of one API process. Every admitted request holds at most one pooled connection and one
+    # thread at a time, so admitting fewer requests than there are connections means no thread ever
+    # waits for a connection held by a request that is itself waiting for a thread.
+    db_pool_size: int | None = Field(None, ge=1, description="Pooled database connections per process; "
+                                                             "default 20 on SQLite, 10 on PostgreSQL.")
+    db_max_overflow: int | None = Field(None, ge=0, description="Extra connections beyond the pool under load; "
+                                                                "default 0 on SQLite, 10 on PostgreSQL.")
+    db_pool_timeout_seconds: float = Field(5.0, gt=0, description="How long a request waits for a pooled "
+                                                                  "connection before it answers 503.")
+    web_max_concurrent_requests: int | None = Field(None, ge=1, description="API requests one process serves at "
+                                                    "once; default the connections less a reserve of 6.")
+    web_admission_wait_seconds: float = Field(5.0, ge=0, description="How long a request beyond that waits for "
+                                                                     "its turn before it answers 503.")
+    web_threads: int | None = Field(None, ge=1, description="Worker threads for sync routes per process; "
+                                                            "default the admitted requests plus 8.")
+    web_workers: int = Field(1, ge=1, description="Uvicorn worker processes of crowdgrasp serve.")
+    web_access_log: bool = Field(True, description="Log every request (uvicorn's access log).")
 
     points_per_grasp: int = Field(10, description="Score for each successful pickup.")
     points_per_placement_hit: int = Field(5, description="Score for placing the object in the highlighted section.")
@@ -72,6 +92,30 @@ class Settings(BaseSettings):
     @property
     def blob_root(self) -> Path:
         return (self.blob_dir or self.data_dir / "blobs").resolve()
+
+    @property
+    def is_sqlite(self) -> bool:
+        return self.sqlalchemy_url.startswith("sqlite")
+
+    @property
+    def pool_size(self) -> int:
+        return self.db_pool_size or (20 if self.is_sqlite else 10)
+
+    @property
+    def pool_overflow(self) -> int:
+        if self.db_max_overflow is not None:
+            return self.db_max_overflow
+        return 0 if self.is_sqlite else 10
+
+    @property
+    def admitted_requests(self) -> int:
+        """Requests served at once: the connections less a reserve for the session reaper, queue
+        streams and recognitions' checks, which take connections outside the admission limit."""
+        return self.web_max_concurrent_requests or max(1, self.pool_size + self.pool_overflow - 6)
+
+    @property
+    def request_threads(self) -> int:
+        return self.web_threads or self.admitted_requests + 8
 
 
 @lru_cache

@@ -4,12 +4,15 @@ from __future__ import annotations
 
 from collections.abc import Iterator
 from contextlib import contextmanager
+from dataclasses import dataclass
 from datetime import UTC, datetime
 from functools import lru_cache
 
 from sqlalchemy import DateTime, Engine, create_engine, event
 from sqlalchemy.orm import DeclarativeBase, Session, sessionmaker
 from sqlalchemy.types import TypeDecorator
+
+from backend.core.config import Settings
 
 
 class UTCDateTime(TypeDecorator[datetime]):
@@ -42,22 +45,41 @@ def _sqlite_pragmas(dbapi_connection: object, _record: object) -> None:
     cursor.close()
 
 
-def make_engine(url: str) -> Engine:
+@dataclass(frozen=True)
+class PoolLimits:
+    """How many connections an engine pools, and how long a checkout waits before it fails
+    (``sqlalchemy.exc.TimeoutError``, which the API answers with 503). The defaults are SQLAlchemy's,
+    for workers and the CLI; the API process takes its own from Settings (``pool_limits``)."""
+
+    size: int = 5
+    overflow: int = 10
+    timeout_s: float = 30.0
+
+
+def pool_limits(settings: Settings) -> PoolLimits:
+    return PoolLimits(settings.pool_size, settings.pool_overflow, settings.db_pool_timeout_seconds)
+
+
+def make_engine(url: str, limits: PoolLimits | None = None) -> Engine:
+    limits = limits or PoolLimits()
+    sizing = {"pool_size": limits.size, "max_overflow": limits.overflow, "pool_timeout": limits.timeout_s}
     if url.startswith("sqlite"):
-        engine = create_engine(url, connect_args={"check_same_thread": False, "timeout": 10})
+        engine = create_engine(url, connect_args={"check_same_thread": False, "timeout": 10}, **sizing)
         event.listen(engine, "connect", _sqlite_pragmas)
         return engine
-    return create_engine(url, pool_pre_ping=True, pool_size=10, max_overflow=20)
+    # pre_ping: after PostgreSQL restarts, the first checkout of each stale connection reconnects
+    # instead of failing a request, so the API recovers by itself once the server is back.
+    return create_engine(url, pool_pre_ping=True, **sizing)
 
 
 @lru_cache
-def engine_for(url: str) -> Engine:
-    return make_engine(url)
+def engine_for(url: str, limits: PoolLimits | None = None) -> Engine:
+    return make_engine(url, limits)
 
 
 @lru_cache
-def sessionmaker_for(url: str) -> sessionmaker[Session]:
-    return sessionmaker(bind=engine_for(url), expire_on_commit=False)
+def sessionmaker_for(url: str, limits: PoolLimits | None = None) -> sessionmaker[Session]:
+    return sessionmaker(bind=engine_for(url, limits), expire_on_commit=False)
 
 
 @contextmanager

@@ -7,6 +7,7 @@ import hmac
 import secrets
 from dataclasses import asdict, dataclass
 
+import anyio
 from argon2 import PasswordHasher
 from argon2.exceptions import InvalidHashError, VerificationError
 
@@ -25,6 +26,33 @@ def verify_password(password: str, password_hash: str | None) -> bool:
         return _hasher.verify(password_hash or _DUMMY_HASH, password) and password_hash is not None
     except (VerificationError, InvalidHashError):
         return False
+
+
+# argon2 costs tens of milliseconds of CPU (the C code releases the GIL). Requests hash on this small
+# pool of their own, never on the event loop and never while holding a database connection, so a
+# burst of registrations or logins queues here instead of taking the threads the reads need.
+# Beyond MAX_HASHES_WAITING queued hashes (a second or two of work) a request is refused at once.
+_HASH_THREADS = anyio.CapacityLimiter(2)
+MAX_HASHES_WAITING = 32
+
+
+class HashingBusy(Exception):
+    """More passwords are waiting to be hashed than the server gets through in a second or two."""
+
+
+def _check_hash_queue() -> None:
+    if _HASH_THREADS.statistics().tasks_waiting >= MAX_HASHES_WAITING:
+        raise HashingBusy(f"{MAX_HASHES_WAITING} logins and registrations are already waiting")
+
+
+async def hash_password_off_loop(password: str) -> str:
+    _check_hash_queue()
+    return await anyio.to_thread.run_sync(hash_password, password, limiter=_HASH_THREADS)
+
+
+async def verify_password_off_loop(password: str, password_hash: str | None) -> bool:
+    _check_hash_queue()
+    return await anyio.to_thread.run_sync(verify_password, password, password_hash, limiter=_HASH_THREADS)
 
 
 def new_token() -> str:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import logging
+from dataclasses import dataclass
 from datetime import timedelta
 
 from sqlalchemy import delete, func, select
@@ -26,11 +27,18 @@ def normalise_email(email: str) -> str:
     return email.strip().lower()
 
 
-def create_user(db: Session, email: str, password: str, role: Role = Role.participant, display_name: str = "") -> User:
+def create_user(db: Session, email: str, password: str | None, role: Role = Role.participant, display_name: str = "",
+                *, password_hash: str | None = None) -> User:
+    """A new account. Pass ``password_hash`` (from ``hash_password_off_loop``) instead of ``password``
+    when the caller hashed it already, off the request thread."""
     email = normalise_email(email)
     if db.scalar(select(User.id).where(User.email == email)) is not None:
         raise AccountError(409, f"an account with email {email} already exists")
-    user = User(email=email, password_hash=hash_password(password), role=role, display_name=display_name or email.split("@")[0])
+    if password_hash is None:
+        if password is None:
+            raise ValueError("create_user needs a password or its hash")
+        password_hash = hash_password(password)
+    user = User(email=email, password_hash=password_hash, role=role, display_name=display_name or email.split("@")[0])
     db.add(user)
     db.flush()
     log.info("created %s account %s (id %d)", role.value, email, user.id)
@@ -69,12 +77,34 @@ def check_login_rate(db: Session, email: str, ip: str, settings: Settings) -> No
                            retry_after=settings.login_window_seconds)
 
 
-def login(db: Session, email: str, password: str, ip: str, settings: Settings) -> tuple[str, AuthToken]:
+@dataclass(frozen=True)
+class LoginCandidate:
+    """What a login checks the password against, read in one short transaction before the (slow)
+    hash comparison, so no connection is held while it runs."""
+
+    email: str
+    user_id: int | None
+    password_hash: str | None
+
+
+def login_candidate(db: Session, email: str, ip: str, settings: Settings) -> LoginCandidate:
+    """Apply the rate limits and look the account up; ends the transaction (gives the connection back)."""
     email = normalise_email(email)
-    check_login_rate(db, email, ip, settings)
-    user = db.scalar(select(User).where(User.email == email))
-    ok = verify_password(password, user.password_hash if user else None)
-    db.add(LoginAttempt(email=email, ip=ip, success=ok and user is not None))
+    try:
+        check_login_rate(db, email, ip, settings)
+        user = db.scalar(select(User).where(User.email == email))
+        return LoginCandidate(email, user.id if user else None, user.password_hash if user else None)
+    finally:
+        db.rollback()
+
+
+def complete_login(db: Session, candidate: LoginCandidate, password_ok: bool, ip: str,
+                   settings: Settings) -> tuple[str, AuthToken]:
+    """Record the attempt and, when the password matched, issue a login token."""
+    email = candidate.email
+    user = db.get(User, candidate.user_id) if candidate.user_id is not None else None
+    ok = password_ok and user is not None and user.password_hash == candidate.password_hash
+    db.add(LoginAttempt(email=email, ip=ip, success=ok))
     # Old attempts are only needed for the window; trim them as we go.
     db.execute(delete(LoginAttempt).where(LoginAttempt.at < utcnow() - timedelta(seconds=settings.login_window_seconds * 2)))
     if not ok or user is None:
@@ -86,3 +116,10 @@ def login(db: Session, email: str, password: str, ip: str, settings: Settings) -
     token, row = issue_login_token(db, user, settings)
     db.commit()
     return token, row
+
+
+def login(db: Session, email: str, password: str, ip: str, settings: Settings) -> tuple[str, AuthToken]:
+    """A whole login in the calling thread (scripts and tests; the API splits it around the hash)."""
+    candidate = login_candidate(db, email, ip, settings)
+    return complete_login(db, candidate, verify_password(password, candidate.password_hash), ip, settings)
+

@@ -6,14 +6,29 @@ their results from the job rows (or, for recognition, waits for the answer).
 
 from __future__ import annotations
 
+import asyncio
+import uuid
 from typing import Annotated
 
 from fastapi import APIRouter, File, Form, Request, Response, UploadFile, status
-from sqlalchemy import select
+from fastapi.concurrency import run_in_threadpool
+from sqlalchemy import func, select
+from sqlalchemy.orm import Session
 
-from backend.api.deps import BlobsDep, CurrentUser, ItemId, ResearcherUser, SessionDep, SettingsDep, get_or_404
-from backend.core.blobstore import BlobCorrupt
+from backend.api.capacity import RETRY_AFTER_S, overloaded
+from backend.api.deps import (
+    BlobsDep,
+    CurrentUser,
+    ItemId,
+    ResearcherUser,
+    SessionDep,
+    SettingsDep,
+    get_or_404,
+    release_request_capacity,
+)
+from backend.core.blobstore import BlobCorrupt, BlobStore
 from backend.core.celery_app import QUEUE_BUILDS, QUEUE_RECOGNITION, get_celery
+from backend.core.config import Settings
 from backend.models import Job, JobKind, ObjectModelRow, Study
 from backend.schemas import EvaluationIn, JobOut, ModelBuildIn, ModelOut, RecognitionOut
 from backend.services.errors import ServiceError
@@ -94,10 +109,24 @@ def model_cloud(model_id: ItemId, _: CurrentUser, db: SessionDep, blobs: BlobsDe
                     headers={"Content-Disposition": f'attachment; filename="model-{row.id}-{row.label}.ply"'})
 
 
-@router.post("/recognitions", response_model=RecognitionOut)
+def _active_model_count(db: Session, study_id: int | None) -> int:
+    scope = ObjectModelRow.study_id.is_(None) if study_id is None else ObjectModelRow.study_id == study_id
+    return db.scalar(select(func.count()).select_from(ObjectModelRow).where(ObjectModelRow.active.is_(True), scope)) or 0
+
+
+def _check_and_store(data: bytes, filename: str | None, settings: Settings, blobs: BlobStore) -> str:
+    """Parse and check the upload (CPU work: run in a thread) and store it for the worker."""
+    validate_cloud(data, filename, settings)
+    return blobs.put(data)
+
+
+@router.post("/recognitions", response_model=RecognitionOut,
+             responses={409: {"description": "No active models in the scope"},
+                        503: {"description": "At capacity or no worker answered in time; see Retry-After"}})
 async def recognise(
     request: Request,
     _: CurrentUser,
+    db: SessionDep,
     blobs: BlobsDep,
     settings: SettingsDep,
     cloud: Annotated[UploadFile, File(description="A segmented object cloud, or with segment=true a whole tabletop scene; PCD or PLY, metres.")],
@@ -110,30 +139,61 @@ async def recognise(
     """Recognise an object: its label (or "unknown"), the model, a score and the candidates, and the
     model's grasps transformed into the query cloud's frame, best success rate first: what a robot
     needs to pick it up. With `segment=true`, one such answer per object in the scene, with centroid
-    and bounding box."""
-    import asyncio
+    and bounding box.
 
+    Refused before any work is queued: 422 for a cloud that cannot be read or checked, 409 when the
+    scope has no active models. Each API process waits on at most `CROWDGRASP_RECOGNITION_MAX_IN_FLIGHT`
+    recognitions at once; beyond that it answers 503 with `Retry-After` at once, as it does when no
+    worker answers within `CROWDGRASP_RECOGNITION_TIMEOUT_SECONDS`."""
+    state = request.app.state
+    if state.recognitions_in_flight >= settings.recognition_max_in_flight:
+        return overloaded(f"{settings.recognition_max_in_flight} recognitions are already waiting for a worker "
+                          f"in this server process; retry in {RETRY_AFTER_S} s")  # type: ignore[return-value]
+    state.recognitions_in_flight += 1
+    try:
+        return await _recognise(request, db, blobs, settings, cloud, {
+            "study_id": study_id, "segment": segment, "alpha": alpha, "open_set": open_set})
+    finally:
+        state.recognitions_in_flight -= 1
+
+
+async def _recognise(request: Request, db: Session, blobs: BlobStore, settings: Settings, cloud: UploadFile,
+                     params: dict) -> dict:
     data = await cloud.read(settings.max_upload_bytes + 1)
     if len(data) > settings.max_upload_bytes:
         raise ServiceError(413, f"cloud: larger than the {settings.max_upload_bytes} byte limit")
-    validate_cloud(data, cloud.filename, settings)
-    digest = blobs.put(data)
-    params = {"study_id": study_id, "segment": segment, "alpha": alpha, "open_set": open_set}
-    celery = get_celery(settings)
+    digest = await run_in_threadpool(_check_and_store, data, cloud.filename, settings, blobs)
+    if await run_in_threadpool(_active_model_count, db, params["study_id"]) == 0:
+        scope = f"study {params['study_id']}" if params["study_id"] is not None else "the global scope"
+        raise ServiceError(409, f"no models have been built yet for {scope}: run a model build first")
+    # Waiting for the worker needs neither a connection nor an admission place.
+    await release_request_capacity(request, db)
 
-    def ask() -> dict:
+    replies = request.app.state.replies
+    task_id = str(uuid.uuid4())
+    answer_arrives = replies.expect(task_id)
+    timeout = settings.recognition_timeout_seconds
+
+    def enqueue() -> None:
+        # No result is stored: the worker pushes the answer to this process's reply channel.
+        get_celery(settings).send_task("worker.tasks.recognize", task_id=task_id, queue=QUEUE_RECOGNITION,
+                                       args=[digest, cloud.filename or "cloud", {**params, "reply_to": replies.address}],
+                                       ignore_result=True, expires=timeout)
+
+    try:
         try:
-            pending = celery.send_task("worker.tasks.recognize", args=[digest, cloud.filename or "cloud", params],
-                                       queue=QUEUE_RECOGNITION)
-            return pending.get(timeout=settings.recognition_timeout_seconds, interval=0.02)
-        except Exception as exc:  # no broker or no worker in time
-            raise ServiceError(503, f"no recognition worker answered within {settings.recognition_timeout_seconds:.0f} s "
-                                    f"({type(exc).__name__}); retry shortly") from exc
-
-    answer = await asyncio.to_thread(ask)
+            await run_in_threadpool(enqueue)
+        except Exception as exc:  # the broker is down
+            raise ServiceError(503, f"the recognition queue is unavailable ({type(exc).__name__}); retry shortly") from exc
+        try:
+            answer = await asyncio.wait_for(answer_arrives, timeout=timeout)
+        except TimeoutError as exc:
+            raise ServiceError(503, f"no recognition worker answered within {timeout:.0f} s; retry shortly") from exc
+    finally:
+        replies.forget(task_id)
     if "error" in answer:
-        raise ServiceError(int(answer.get("status_code", 422)), f"cloud: {answer['error']}" if answer.get(
-            "status_code", 422) == 422 else answer["error"])
+        code = int(answer.get("status_code", 422))
+        raise ServiceError(code, f"cloud: {answer['error']}" if code == 422 else answer["error"])
     return answer
 
 

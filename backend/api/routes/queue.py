@@ -6,12 +6,21 @@ import asyncio
 import json
 from collections.abc import AsyncIterator
 
+import anyio
 from fastapi import APIRouter, HTTPException, Request
 from fastapi.responses import StreamingResponse
 from sqlalchemy import select
 from sqlalchemy.orm import Session
 
-from backend.api.deps import CurrentUser, ItemId, ResearcherUser, SessionDep, SettingsDep, get_or_404
+from backend.api.deps import (
+    CurrentUser,
+    ItemId,
+    ResearcherUser,
+    SessionDep,
+    SettingsDep,
+    get_or_404,
+    release_request_capacity,
+)
 from backend.core.config import Settings
 from backend.models import Appointment, QueueEntry, QueueStatus, Study, User
 from backend.schemas import AppointmentOut, Message, QueueOut
@@ -20,6 +29,10 @@ from backend.services import scheduling
 router = APIRouter(tags=["queue"])
 
 ACTIVE = (QueueStatus.waiting, QueueStatus.ready)
+
+# Every open queue stream polls once a second; this many polls at a time (and so this many database
+# connections, part of the pool's reserve outside the admission limit) whatever the number of streams.
+STREAM_POLL_THREADS = anyio.CapacityLimiter(4)
 
 
 def queue_state(db: Session, entry: QueueEntry, study: Study, settings: Settings) -> QueueOut:
@@ -95,6 +108,9 @@ async def queue_events(study_id: ItemId, request: Request, user: CurrentUser, db
         raise HTTPException(404, f"you have not joined study {study_id}'s queue")
     make_session = request.app.state.sessionmaker
     user_id = user.id
+    # The stream lasts minutes: its own connection and admission place go back now, and each poll
+    # takes a connection for a moment on the streams' few threads.
+    await release_request_capacity(request, db)
 
     def poll_state() -> dict | None:
         with make_session() as poll:
@@ -108,7 +124,8 @@ async def queue_events(study_id: ItemId, request: Request, user: CurrentUser, db
         last = None
         idle = 0.0
         while not await request.is_disconnected():
-            state = await asyncio.to_thread(poll_state)  # keep blocking DB work off the event loop
+            # blocking DB work off the event loop, on threads of the streams' own
+            state = await anyio.to_thread.run_sync(poll_state, limiter=STREAM_POLL_THREADS)
             if state is None:
                 return
             # The wait estimate ticks down every second; only push when something a person sees changed.
