@@ -268,7 +268,9 @@ def finish_build(job_id: int, params: dict[str, Any], settings: Settings, result
         fail_job(job_id, url, f"every label failed: {error}")
         return {"job_id": job_id, "status": "failed", "error": error}
     with session_scope(url) as db:
-        job = db.get(Job, job_id)
+        # the row lock serialises two deliveries of this finish (a worker lost mid-task, its task
+        # re-queued while the first still runs): the second waits, then sees the job succeeded
+        job = db.get(Job, job_id, with_for_update=True)
         if job is None:
             raise LookupError(f"job {job_id} does not exist")
         if job.status == JobStatus.succeeded:  # a redelivered finish: already stored

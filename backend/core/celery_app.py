@@ -43,8 +43,17 @@ def make_celery(settings: Settings | None = None) -> Celery:
             "worker.merge_tasks.train_merge_classifier": {"queue": QUEUE_BUILDS},
         },
         broker_connection_retry_on_startup=True,
+        broker_transport_options=_transport_options(settings),
     )
     return app
+
+
+def _transport_options(settings: Settings) -> dict[str, float]:
+    """With acks_late on Redis, a dead worker's unacknowledged task is re-queued after the visibility
+    timeout (the SQL transport passes its options to create_engine, so it gets none)."""
+    if settings.celery_broker_url.startswith(("redis://", "rediss://", "redis+socket://")):
+        return {"visibility_timeout": settings.broker_visibility_timeout_seconds}
+    return {}
 
 
 @lru_cache

@@ -47,6 +47,10 @@ class Settings(BaseSettings):
     capture_clock_skew_seconds: int = Field(5, description="Tolerance between a robot's and the server's clocks.")
 
     recognition_timeout_seconds: float = Field(30.0, description="How long POST /recognitions waits for a worker.")
+    broker_visibility_timeout_seconds: float = Field(
+        1800.0, gt=0, description="Redis broker: a task a worker took but never acknowledged (the worker died) goes "
+                                  "back to the queue after this long. Keep it above the longest task (a model build's "
+                                  "label): a task still running past it is delivered twice (stored once).")
     recognition_max_in_flight: int = Field(8, ge=1, description="Recognitions one API process waits on at once; "
                                                                 "more answer 503 with Retry-After at once.")
 
