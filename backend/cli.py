@@ -8,6 +8,7 @@ import secrets
 import signal
 import subprocess
 import sys
+import time
 from datetime import timedelta
 from pathlib import Path
 
@@ -119,11 +120,9 @@ def seed(settings: Settings, sim_bridge_url: str) -> tuple[str, str | None, int,
 @click.option("--no-bridge", is_flag=True, help="Do not start the simulated robot.")
 @click.option("--no-worker", is_flag=True, help="Do not start a Celery worker.")
 def serve(host: str, port: int, data_dir: Path | None, bridge_port: int, no_bridge: bool, no_worker: bool) -> None:
-    """Run the whole platform on the embedded default: API + frontend, a Celery worker, the simulated PR2."""
-    import uvicorn
+    """Run the whole platform on the embedded default: API + frontend, a Celery worker, the simulated PR2.
 
-    from backend.main import create_app
-
+    SIGTERM or SIGINT stops every child (worker, simulated robot) before this command exits."""
     settings = _settings(data_dir)
     settings.data_dir.mkdir(parents=True, exist_ok=True)
     upgrade(settings.sqlalchemy_url)
@@ -133,13 +132,29 @@ def serve(host: str, port: int, data_dir: Path | None, bridge_port: int, no_brid
     children: list[subprocess.Popen[bytes]] = []
     env = {**os.environ, "CROWDGRASP_DATA_DIR": str(settings.data_dir.resolve())}
     exe = [sys.executable, "-m", "crowdgrasp.cli"]
-    if not no_worker:
-        children.append(subprocess.Popen([*exe, "worker", "--concurrency", "1"], env=env))
-    if not no_bridge:
-        children.append(subprocess.Popen(
-            [*exe, "bridge", "--robot-id", str(robot_id), "--sim", "--host", host, "--port", str(bridge_port),
-             "--backend-url", f"http://{host}:{port}", "--spool-dir", str(settings.data_dir / "bridge-spool")],
-            env={**env, "CROWDGRASP_ROBOT_TOKEN": token, "CROWDGRASP_ROBOT_SECRET": secret}))
+    # SIGTERM (systemd, docker stop) must end in the clean-up below, not kill this process outright:
+    # uvicorn re-raises the signal it captured once it has shut down, and this handler then exits.
+    signal.signal(signal.SIGTERM, _exit_on_signal)
+    try:
+        # each child leads its own process group, so stopping it also stops what it started
+        # (the Celery pool processes) and a terminal's Ctrl-C reaches only this process
+        if not no_worker:
+            children.append(subprocess.Popen([*exe, "worker", "--concurrency", "1"], env=env, start_new_session=True))
+        if not no_bridge:
+            children.append(subprocess.Popen(
+                [*exe, "bridge", "--robot-id", str(robot_id), "--sim", "--host", host, "--port", str(bridge_port),
+                 "--backend-url", f"http://{host}:{port}", "--spool-dir", str(settings.data_dir / "bridge-spool")],
+                env={**env, "CROWDGRASP_ROBOT_TOKEN": token, "CROWDGRASP_ROBOT_SECRET": secret}, start_new_session=True))
+        _run_web(settings, host, port, bridge_url, email, password, robot_id, no_bridge)
+    finally:
+        _stop_children(children)
+
+
+def _run_web(settings: Settings, host: str, port: int, bridge_url: str, email: str, password: str | None, robot_id: int,
+             no_bridge: bool) -> None:
+    import uvicorn
+
+    from backend.main import create_app
 
     url = f"http://{host}:{port}"
     click.echo(f"\nCrowdGrasp is running at {url}  (API docs: {url}/docs)")
@@ -150,16 +165,36 @@ def serve(host: str, port: int, data_dir: Path | None, bridge_port: int, no_brid
     if not no_bridge:
         click.echo(f"Simulated PR2 (robot {robot_id}) at {bridge_url}")
     click.echo("")
+    uvicorn.run(create_app(settings), host=host, port=port, log_level="info")
+
+
+def _exit_on_signal(signum: int, frame: object) -> None:
+    raise SystemExit(128 + signum)
+
+
+def _stop_children(children: list[subprocess.Popen[bytes]], grace_s: float = 10.0) -> None:
+    """SIGTERM to each child's process group, then SIGKILL to whatever is left of it after ``grace_s``
+    (a worker finishing a long task; with acks_late its task goes back to the queue)."""
+    for signum in (signal.SIGTERM, signal.SIGINT):  # a second signal must not cut the clean-up short
+        signal.signal(signum, signal.SIG_IGN)
+    for child in children:
+        _signal_group(child, signal.SIGTERM)
+    deadline = time.monotonic() + grace_s
+    for child in children:
+        try:
+            child.wait(timeout=max(deadline - time.monotonic(), 0.1))
+        except subprocess.TimeoutExpired:
+            log.warning("child %d did not stop within %.0f s of SIGTERM: killing it", child.pid, grace_s)
+    for child in children:
+        _signal_group(child, signal.SIGKILL)  # the group's stragglers, e.g. pool processes
+        child.wait()
+
+
+def _signal_group(child: subprocess.Popen[bytes], signum: int) -> None:
     try:
-        uvicorn.run(create_app(settings), host=host, port=port, log_level="info")
-    finally:
-        for child in children:
-            child.send_signal(signal.SIGTERM)
-        for child in children:
-            try:
-                child.wait(timeout=10)
-            except subprocess.TimeoutExpired:
-                child.kill()
+        os.killpg(child.pid, signum)
+    except (ProcessLookupError, PermissionError):
+        pass  # the whole group has already gone
 
 
 @click.command()
