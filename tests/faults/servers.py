@@ -8,6 +8,7 @@ import os
 import shutil
 import signal
 import subprocess
+import tempfile
 import time
 from pathlib import Path
 
@@ -67,24 +68,27 @@ class PrivatePostgres:
     """A throw-away PostgreSQL cluster (``initdb``) on a free port, stopped and started as the test
     needs. PostgreSQL refuses to run as root: as root, the cluster runs as the ``postgres`` user."""
 
-    def __init__(self, directory: Path) -> None:
+    def __init__(self) -> None:
         found = sorted(glob.glob("/usr/lib/postgresql/*/bin/initdb"))
         if not found:
             raise RuntimeError("no PostgreSQL server binaries under /usr/lib/postgresql/*/bin")
         self.bin = Path(found[-1]).parent
-        self.directory, self.port = directory, free_port()
-        self.data = directory / "data"
+        # a folder of its own under /tmp: pytest's tmp_path is private to the user running the tests
+        self.directory, self.port = Path(tempfile.mkdtemp(prefix="crowdgrasp-pg-")), free_port()
+        self.data = self.directory / "data"
         self.url = f"postgresql+psycopg://postgres@127.0.0.1:{self.port}/postgres"
         self.process: subprocess.Popen[bytes] | None = None
-        directory.mkdir(parents=True, exist_ok=True)
         self._as_user: list[str] = []
         if os.geteuid() == 0:
             if shutil.which("runuser") is None:
                 raise RuntimeError("running as root without runuser: cannot start a PostgreSQL cluster")
             self._as_user = ["runuser", "-u", "postgres", "--"]
-            shutil.chown(directory, "postgres", "postgres")
-        subprocess.run([*self._as_user, str(self.bin / "initdb"), "-D", str(self.data), "-U", "postgres",
-                        "--auth=trust", "--no-sync", "-E", "UTF8"], check=True, capture_output=True)
+            shutil.chown(self.directory, "postgres", "postgres")
+        made = subprocess.run([*self._as_user, str(self.bin / "initdb"), "-D", str(self.data), "-U", "postgres",
+                               "--auth=trust", "--no-sync", "-E", "UTF8"], capture_output=True, text=True)
+        if made.returncode != 0:
+            self.remove()
+            raise RuntimeError(f"initdb failed: {made.stderr.strip()[-500:]}")
 
     def start(self) -> None:
         self.process = subprocess.Popen(
@@ -103,5 +107,11 @@ class PrivatePostgres:
     def stop(self) -> None:
         """A fast shutdown, as ``systemctl restart postgresql`` does: open connections are cut."""
         if self.process is not None and self.process.poll() is None:
-            self.process.send_signal(signal.SIGINT)
+            # the postmaster itself (runuser does not pass signals on); its pid heads postmaster.pid
+            postmaster = int((self.data / "postmaster.pid").read_text().split()[0])
+            os.kill(postmaster, signal.SIGINT)
             self.process.wait(timeout=30)
+
+    def remove(self) -> None:
+        self.stop()
+        shutil.rmtree(self.directory, ignore_errors=True)
