@@ -111,7 +111,7 @@ export function confusionChart(host: HTMLElement, labels: string[], predicted: s
     cells.push([j, i, n]);
     max = Math.max(max, n);
   }));
-  const height = Math.max(260, 90 + 28 * labels.length);
+  const height = Math.max(320, 150 + 40 * labels.length);
   return makeChart(host, "confusion-chart", height, {
     animation: false,
     grid: { left: 130, right: 80, top: 20, bottom: 110 },

@@ -157,7 +157,22 @@ export function errorLine(message: string, testid = "error"): HTMLElement {
 
 /** A definition list of `[term, value]`; values are text (crowd-written ones included). */
 export function facts(testid: string, rows: [string, string | Node][]): HTMLElement {
-  const dl = h("dl", { class: "facts", "data-testid": testid });
+  const dl = h("dl", { class: "facts", "data-testid": testid, style: "display:grid;grid-template-columns:max-content 1fr;gap:0.35rem 1rem;margin:0" });
   for (const [term, value] of rows) dl.append(h("dt", {}, term), h("dd", {}, value));
   return dl;
 }
+
+/** A checkbox with its text on one line (the participant pages' labels are blocks over full-width inputs). */
+export function checkboxLabel(input: HTMLInputElement, text: string): HTMLElement {
+  input.style.cssText = "display:inline-block;width:auto;margin:0 0.4rem 0 0";
+  return h("label", { style: "display:flex;align-items:center;font-weight:500;margin:0.4rem 0" }, input, text);
+}
+
+/** A small input inside a row of controls, with its label beside it. */
+export function inlineField(label: string, control: HTMLElement, width = "7rem"): HTMLElement {
+  control.style.cssText += `;display:inline-block;width:${width};margin:0 0 0 0.3rem`;
+  return h("label", { style: "display:flex;align-items:center;margin:0.4rem 0.6rem 0.4rem 0" }, label, control);
+}
+
+/** Background of the highlighted row of a table (the best grasp, the recognised model, the active tree). */
+export const HIGHLIGHT_ROW = "background:#e6f6ec";

@@ -6,7 +6,7 @@ import { h } from "../../dom";
 import { accuracyChart, confusionChart, type Chart } from "../charts";
 import { call, client, messageOf } from "../client";
 import { table, withProgress } from "../forms";
-import { errorLine, JobProgress, num, pct, studyPicker, type Job } from "./data-common";
+import { errorLine, inlineField, JobProgress, num, pct, studyPicker, type Job } from "./data-common";
 
 interface EvaluationResult {
   accuracy_mean?: number;
@@ -125,7 +125,7 @@ export async function mount(root: HTMLElement, args: string[]): Promise<() => vo
     h("p", { class: "muted" }, "The paper's protocol: per object, a random share of its records trains the models and the rest are recognised; repeated with fresh splits. The paper reached 88.7% ± 5.1% on 10 objects."),
     h("div", { class: "card" },
       h("div", { class: "row" }, picker.root,
-        h("label", {}, "Iterations ", iterations), h("label", {}, "Train fraction ", trainFraction), h("label", {}, "Seed ", seed), runButton),
+        inlineField("Iterations", iterations, "5rem"), inlineField("Train fraction", trainFraction, "5rem"), inlineField("Seed", seed, "6rem"), runButton),
       runStatus, recent),
     resultHost));
   showRecent();

@@ -31,7 +31,8 @@ interface Agreement {
   name: string;
   records: number;
   labels: { raw_label: string; count: number }[];
-  agreement: number;
+  /** null: none of its records is labelled */
+  agreement: number | null;
 }
 
 type Target = { object_id: number } | { new_object_name: string };
@@ -55,8 +56,9 @@ export async function mount(root: HTMLElement, _args: string[]): Promise<() => v
   const status = h("div", { "data-testid": "labels-status", role: "status" });
   const groups = h("div", { "data-testid": "labels-groups" });
   const agreementHost = h("div", { "data-testid": "agreement" });
-  const objectSelect = h("select", { "data-testid": "field-object_id" }) as HTMLSelectElement;
-  const newName = h("input", { type: "text", placeholder: "or a new object's name", "data-testid": "field-new_object_name", maxlength: "200" }) as HTMLInputElement;
+  const objectSelect = h("select", { "data-testid": "field-object_id", style: "display:inline-block;width:auto;max-width:16rem" }) as HTMLSelectElement;
+  const newName = h("input", { type: "text", placeholder: "or a new object's name", "data-testid": "field-new_object_name", maxlength: "200",
+    style: "display:inline-block;width:16rem;margin:0" }) as HTMLInputElement;
   const assignButton = h("button", { type: "button", class: "primary", "data-testid": "labels-assign" }, "Assign the ticked labels") as HTMLButtonElement;
   const acceptButton = h("button", { type: "button", "data-testid": "labels-accept-suggestions" }, "Accept the first suggestion of each ticked label") as HTMLButtonElement;
   const tickedCount = h("span", { class: "muted small", "data-testid": "labels-ticked" });
@@ -142,7 +144,8 @@ export async function mount(root: HTMLElement, _args: string[]): Promise<() => v
         h("td", { class: "num" }, pct(row.agreement, 0))));
       const chartHost = h("div", {});
       agreementHost.replaceChildren(rows.length ? t : h("p", { class: "muted" }, "No record maps to an object yet."), chartHost);
-      if (rows.length) chart = agreementChart(chartHost, rows);
+      const charted = rows.filter((r): r is Agreement & { agreement: number } => r.agreement !== null);
+      if (charted.length) chart = agreementChart(chartHost, charted);
     } catch (error) {
       agreementHost.replaceChildren(errorLine(messageOf(error)));
     }
@@ -174,10 +177,12 @@ export async function mount(root: HTMLElement, _args: string[]): Promise<() => v
 
   assignButton.onclick = () => void withProgress(assignButton, "Assigning…", status, async () => {
     const name = newName.value.trim();
+    if (!ticked.size) throw new Error("Tick at least one label first.");
     if (!name && !objectSelect.value) throw new Error("object: pick an object or type a new object's name.");
     await assign([...ticked], name ? { new_object_name: name } : { object_id: Number(objectSelect.value) });
   });
   acceptButton.onclick = () => void withProgress(acceptButton, "Accepting…", status, async () => {
+    if (!ticked.size) throw new Error("Tick at least one label first.");
     // one call per suggested target, so each label goes where its own first suggestion points
     const plans = new Map<string, { target: Target; labels: string[] }>();
     const without: string[] = [];
@@ -200,7 +205,7 @@ export async function mount(root: HTMLElement, _args: string[]): Promise<() => v
     h("h1", {}, "Label curation"),
     h("p", { class: "muted" }, "Participants name what they picked up in their own words. Map their labels onto canonical objects: models and recognition then treat them as one object."),
     h("div", { class: "row" }, picker.root),
-    h("div", { class: "card sticky-actions" }, h("div", { class: "row" }, tickedCount, objectSelect, newName, assignButton, acceptButton), status),
+    h("div", { class: "card sticky-actions" }, h("div", { class: "row" }, tickedCount, h("span", {}, "→"), objectSelect, newName, assignButton, acceptButton), status),
     groups,
     h("section", {}, h("h2", {}, "Objects and labellers' agreement"),
       h("p", { class: "muted small" }, "Agreement: the share of an object's records whose label (case and plurals aside) is the most common one."),

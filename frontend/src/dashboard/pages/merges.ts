@@ -7,7 +7,7 @@ import { h } from "../../dom";
 import { call, client, messageOf, type Schemas } from "../client";
 import { table, withProgress } from "../forms";
 import { BASE_TINT, CloudViewer, fetchCloud, TARGET_TINT } from "../viewer/cloud-viewer";
-import { apiJson, errorLine, JobProgress, num, pct, query, studyPicker } from "./data-common";
+import { apiJson, checkboxLabel, errorLine, HIGHLIGHT_ROW, inlineField, JobProgress, num, pct, query, studyPicker } from "./data-common";
 
 type Candidate = Schemas["MergeCandidateOut"];
 type CandidatePage = Schemas["MergeCandidatePage"];
@@ -42,6 +42,11 @@ export async function mount(root: HTMLElement, _args: string[]): Promise<() => v
   }, "Every study I see");
   studyId = picker.value;
 
+  // only verdicts on upright registrations retrain the classifier; free ones are judged for the record
+  const registration = h("select", { "data-testid": "field-registration" },
+    h("option", { value: "upright" }, "upright pairs (these retrain the classifier)"),
+    h("option", { value: "free" }, "free pairs (six degrees of freedom)"), h("option", { value: "" }, "all pairs")) as HTMLSelectElement;
+  registration.onchange = () => void loadQueue();
   const viewerHost = h("div", { class: "viewer-host" });
   const viewer = new CloudViewer(viewerHost, "merge-viewer");
   const progressText = h("p", { "data-testid": "merge-progress" });
@@ -109,7 +114,7 @@ export async function mount(root: HTMLElement, _args: string[]): Promise<() => v
   async function loadQueue(): Promise<void> {
     judgeStatus.replaceChildren();
     try {
-      const page = await apiJson<CandidatePage>("GET", `/api/v1/merges${query({ verdict: "pending", order: "uncertain", study_id: studyId, limit: BATCH })}`);
+      const page = await apiJson<CandidatePage>("GET", `/api/v1/merges${query({ verdict: "pending", order: "uncertain", study_id: studyId, registration: registration.value, limit: BATCH })}`);
       queue = page.items;
       pendingTotal = page.total;
       index = 0;
@@ -164,15 +169,18 @@ export async function mount(root: HTMLElement, _args: string[]): Promise<() => v
   const classifiers = h("div", { "data-testid": "classifiers" });
   const rules = h("pre", { class: "rules", "data-testid": "classifier-rules", style: "max-height:320px;overflow:auto;background:#f6f8fb;padding:0.7rem;border-radius:6px;font-size:0.8rem" });
   const rulesTitle = h("h3", {}, "Rules");
+  const tree = h("pre", { "data-testid": "classifier-tree", style: "max-height:320px;overflow:auto;font-size:0.8rem" });
 
   async function showRules(id: number | null): Promise<void> {
     try {
       const detailOut = id === null
         ? await call(client.GET("/api/v1/merge-classifiers/default"))
         : await call(client.GET("/api/v1/merge-classifiers/{classifier_id}", { params: { path: { classifier_id: id } } }));
-      const d = detailOut as ClassifierDetail & { rules?: string };
-      rulesTitle.textContent = `Rules of ${id === null ? "the shipped tree" : `classifier #${id}`} (depth ${d.depth})`;
-      rules.textContent = d.rules ?? d.tree;
+      const d = detailOut as ClassifierDetail & { rules?: string[] | string };
+      const leaves = Array.isArray(d.rules) ? d.rules : null;
+      rulesTitle.textContent = `Rules of ${id === null ? "the shipped tree" : `classifier #${id}`} (depth ${d.depth}${leaves ? `, ${leaves.length} leaves` : ""})`;
+      rules.textContent = leaves ? leaves.join("\n") : typeof d.rules === "string" ? d.rules : d.tree;
+      tree.textContent = d.tree;
     } catch (error) {
       rules.textContent = messageOf(error);
     }
@@ -191,7 +199,7 @@ export async function mount(root: HTMLElement, _args: string[]): Promise<() => v
     const show = h("button", { type: "button", "data-testid": `classifier-rules-${c.id ?? "default"}` }, "Rules") as HTMLButtonElement;
     show.onclick = () => void showRules(c.id ?? null);
     const cv = c.cv as Record<string, unknown>;
-    return h("tr", { "data-testid": `classifiers-row-${c.id ?? "default"}`, ...(c.active ? { class: "active-row" } : {}) },
+    return h("tr", { "data-testid": `classifiers-row-${c.id ?? "default"}`, ...(c.active ? { style: HIGHLIGHT_ROW } : {}) },
       h("td", {}, name, c.active ? " ✓" : ""), h("td", { class: "num" }, pct(cv.accuracy)), h("td", { class: "num" }, pct(cv.fpr)),
       h("td", { class: "num" }, String(c.n_pairs)), h("td", { class: "num" }, String(c.n_verdicts)),
       h("td", {}, c.created_at ? new Date(c.created_at).toLocaleString() : "shipped"), h("td", {}, use, " ", show, status));
@@ -233,7 +241,7 @@ export async function mount(root: HTMLElement, _args: string[]): Promise<() => v
   root.replaceChildren(h("section", { "data-testid": "page-merges" },
     h("h1", {}, "Merges"),
     h("p", { class: "muted" }, "Each model build tests pairs of views and decides whether to merge them. Judge the pairs it was least sure about, then retrain the classifier from your verdicts."),
-    h("div", { class: "row" }, picker.root),
+    h("div", { class: "row" }, picker.root, inlineField("Show", registration, "auto")),
     h("div", { class: "progress", "data-testid": "merge-progress-bar" }, progressBar), progressText,
     h("div", { class: "dash-columns" },
       h("div", {}, viewerHost, legend),
@@ -242,9 +250,10 @@ export async function mount(root: HTMLElement, _args: string[]): Promise<() => v
     h("section", { class: "card" },
       h("h2", {}, "Merge classifier"),
       h("div", { class: "row" },
-        h("label", {}, "Bound on false positives ", maxFpr),
-        h("label", {}, activate, " activate if within the bound"), trainButton),
-      trainStatus, trainResult, classifiers, rulesTitle, rules)));
+        inlineField("Bound on cross-validated false positives", maxFpr, "5rem"),
+        checkboxLabel(activate, "activate it if within the bound"), trainButton),
+      trainStatus, trainResult, classifiers, rulesTitle, rules,
+      h("details", {}, h("summary", {}, "The same tree, indented"), tree))));
   await Promise.all([loadQueue(), loadClassifiers()]);
   return () => {
     document.removeEventListener("keydown", onKey);

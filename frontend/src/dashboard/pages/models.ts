@@ -6,7 +6,7 @@ import { h } from "../../dom";
 import { call, client, messageOf, type Schemas } from "../client";
 import { table, withProgress } from "../forms";
 import { CloudViewer, fetchCloud, type GraspMark } from "../viewer/cloud-viewer";
-import { apiJson, errorLine, JobProgress, pct, query, studyPicker, type Job } from "./data-common";
+import { apiJson, errorLine, HIGHLIGHT_ROW, inlineField, JobProgress, pct, query, studyPicker, type Job } from "./data-common";
 
 type ModelOut = Schemas["ModelOut"];
 type ObjectOut = Schemas["ObjectOut"];
@@ -87,18 +87,17 @@ export async function mount(root: HTMLElement, args: string[]): Promise<() => vo
 
   async function showModel(model: ModelOut): Promise<void> {
     selected = model.id;
-    for (const row of list.querySelectorAll("tr.active-row")) row.classList.remove("active-row");
-    list.querySelector(`[data-testid="models-row-${model.id}"]`)?.classList.add("active-row");
+    for (const row of list.querySelectorAll<HTMLElement>("tr[data-testid^=models-row-]")) row.style.cssText = "";
+    list.querySelector<HTMLElement>(`[data-testid="models-row-${model.id}"]`)?.setAttribute("style", HIGHLIGHT_ROW);
     const grasps = (model.grasps ?? []) as ModelGrasp[];
     const marks = graspMarks(grasps);
     viewer.clearClouds();
     viewer.setGrasps(marks);
     const ranked = [...grasps].sort((a, b) => (b.success_rate ?? 0) - (a.success_rate ?? 0) || (b.attempts ?? 0) - (a.attempts ?? 0));
-    const { root: graspTable, body } = table("model-grasps-table", ["grasp", "from record", "attempts", "successes", "success rate"]);
-    ranked.forEach((g, i) => body.append(h("tr", { ...(i === 0 ? { class: "active-row" } : {}) },
-      h("td", {}, i === 0 ? "best (green)" : String(i + 1)),
-      h("td", {}, g.grasp_id ? h("a", { href: `#/dash/grasp/${g.grasp_id}` }, `#${g.grasp_id}`) : "–"),
-      h("td", { class: "num" }, String(g.attempts ?? 0)), h("td", { class: "num" }, String(g.successes ?? 0)),
+    const { root: graspTable, body } = table("model-grasps-table", ["grasp (from record)", "successes / attempts", "rate"]);
+    ranked.forEach((g, i) => body.append(h("tr", { ...(i === 0 ? { style: HIGHLIGHT_ROW } : {}) },
+      h("td", {}, i === 0 ? "best, green " : `${i + 1} `, g.grasp_id ? h("a", { href: `#/dash/grasp/${g.grasp_id}` }, `(#${g.grasp_id})`) : ""),
+      h("td", { class: "num" }, `${g.successes ?? 0} / ${g.attempts ?? 0}`),
       h("td", { class: "num" }, pct(g.success_rate, 0)))));
     const views = (model.views ?? []) as { view_id?: unknown }[];
     modelInfo.replaceChildren(
@@ -153,7 +152,7 @@ export async function mount(root: HTMLElement, args: string[]): Promise<() => vo
   root.replaceChildren(h("section", { "data-testid": "page-models" },
     h("h1", {}, "Object models"),
     h("p", { class: "muted" }, "A build merges each object's views into 3D models (Algorithm 1) and carries the grasps onto them. Recognition uses the active models."),
-    h("div", { class: "card" }, h("div", { class: "row" }, picker.root, h("label", {}, "Mode ", mode), buildButton), buildStatus, buildResult),
+    h("div", { class: "card" }, h("div", { class: "row" }, picker.root, inlineField("Mode", mode, "auto"), buildButton), buildStatus, buildResult),
     h("section", {}, h("h2", {}, "Models per object"), list),
     h("section", { class: "dash-columns" }, h("div", {}, viewerHost,
       h("p", { class: "muted small" }, "The green gripper is the grasp with the best success rate; the others are faded.")), h("div", { class: "card" }, modelInfo))));

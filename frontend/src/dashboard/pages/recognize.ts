@@ -7,7 +7,7 @@ import { messageOf } from "../client";
 import { table, withProgress } from "../forms";
 import { CloudViewer, fetchCloud, type CloudFormat } from "../viewer/cloud-viewer";
 import { graspMarks } from "./models";
-import { num, pct, postForm, studyPicker } from "./data-common";
+import { checkboxLabel, HIGHLIGHT_ROW, num, pct, postForm, studyPicker } from "./data-common";
 
 interface Candidate {
   label?: string;
@@ -40,18 +40,20 @@ export async function mount(root: HTMLElement, args: string[]): Promise<() => vo
   const picker = await studyPicker((id) => { studyId = id; }, "The global models");
   studyId = picker.value;
 
-  const fileInput = h("input", { type: "file", accept: ".pcd,.ply", "data-testid": "field-cloud" }) as HTMLInputElement;
-  const recordInput = h("input", { type: "number", min: "1", placeholder: "record #", "data-testid": "field-record", value: args[0] ?? "" }) as HTMLInputElement;
+  const fileInput = h("input", { type: "file", accept: ".pcd,.ply", "data-testid": "field-cloud", style: "display:inline-block;width:auto;margin:0" }) as HTMLInputElement;
+  const recordInput = h("input", { type: "number", min: "1", placeholder: "record #", "data-testid": "field-record", value: args[0] ?? "", style: "display:inline-block;width:8rem;margin:0" }) as HTMLInputElement;
   const openSet = h("input", { type: "checkbox", checked: "", "data-testid": "field-open_set" }) as HTMLInputElement;
   const uploadButton = h("button", { type: "button", class: "primary", "data-testid": "recognize-upload" }, "Recognise the file") as HTMLButtonElement;
   const recordButton = h("button", { type: "button", "data-testid": "recognize-record" }, "Recognise the record") as HTMLButtonElement;
   const status = h("div", { "data-testid": "recognize-status", role: "status" });
   const answer = h("div", { "data-testid": "recognize-answer" });
+  const candidatesHost = h("section", { "data-testid": "recognize-candidates" });
   const viewerHost = h("div", { class: "viewer-host" });
   const viewer = new CloudViewer(viewerHost, "recognize-viewer");
 
   async function recognise(data: ArrayBuffer, name: string): Promise<void> {
     answer.replaceChildren();
+    candidatesHost.replaceChildren();
     viewer.clearClouds();
     viewer.setGrasps([]);
     try {
@@ -72,7 +74,7 @@ export async function mount(root: HTMLElement, args: string[]): Promise<() => vo
     const unknown = !r.label || r.label === "unknown";
     const candidates = [...(r.candidates ?? [])];
     const { root: t, body } = table("candidates-table", ["rank", "label", "model", "s_err", "distance error", "colour error", "overlap", "score"]);
-    candidates.forEach((c, i) => body.append(h("tr", { "data-testid": `candidates-row-${i}`, ...(!unknown && c.model_id === r.model_id ? { class: "active-row" } : {}) },
+    candidates.forEach((c, i) => body.append(h("tr", { "data-testid": `candidates-row-${i}`, ...(!unknown && c.model_id === r.model_id ? { style: HIGHLIGHT_ROW } : {}) },
       h("td", {}, String(i + 1)), h("td", { class: "crowd-text" }, c.label ?? ""),
       h("td", {}, c.model_id === null || c.model_id === undefined ? "–" : h("a", { href: `#/dash/models/${c.model_id}` }, `#${c.model_id}`)),
       h("td", { class: "num" }, num(c.s_err, 3)), h("td", { class: "num" }, num(c.d_err, 4)), h("td", { class: "num" }, num(c.c_err, 3)),
@@ -84,8 +86,10 @@ export async function mount(root: HTMLElement, args: string[]): Promise<() => vo
         h("p", { class: "big" }, `${name} is `, h("strong", { class: "crowd-text", "data-testid": "recognize-label" }, unknown ? "unknown" : r.label ?? ""),
           unknown ? "" : ` (model #${r.model_id}, score ${num(r.score, 3)})`),
         unknown ? h("p", { "data-testid": "recognize-reason" }, r.reason ?? "It resembles no model closely enough.") : null,
-        h("p", { class: "muted small" }, `${marks.length} grasp${marks.length === 1 ? "" : "s"} of the model drawn on the cloud (green: best success rate) · worker ${num(r.ms, 0)} ms, round trip ${wallMs.toFixed(0)} ms`)),
-      h("h2", {}, "Candidates, best first"), candidates.length ? t : h("p", { class: "muted" }, "No candidates."));
+        h("p", { class: "muted small" }, `${marks.length} grasp${marks.length === 1 ? "" : "s"} of the model drawn on the cloud (green: best success rate) · worker ${num(r.ms, 0)} ms, round trip ${wallMs.toFixed(0)} ms`)));
+    candidatesHost.replaceChildren(h("h2", {}, "Candidates, best first"),
+      h("p", { class: "muted small" }, "s_err = α·norm(distance error) + (1 − α)·norm(colour error), α = 0.5: lowest wins."),
+      candidates.length ? t : h("p", { class: "muted" }, "No candidates."));
   }
 
   uploadButton.onclick = () => void withProgress(uploadButton, "Recognising…", status, async () => {
@@ -104,10 +108,9 @@ export async function mount(root: HTMLElement, args: string[]): Promise<() => vo
     h("h1", {}, "Recognition playground"),
     h("p", { class: "muted" }, "What would a robot make of this cloud? Upload a segmented object cloud (PCD or PLY, metres) or pick a stored record."),
     h("div", { class: "card" },
-      h("div", { class: "row" }, picker.root, h("label", {}, openSet, " answer \"unknown\" when nothing fits")),
-      h("div", { class: "row" }, fileInput, uploadButton),
-      h("div", { class: "row" }, recordInput, recordButton), status),
-    h("div", { class: "dash-columns" }, viewerHost, answer)));
+      h("div", { class: "row" }, picker.root, checkboxLabel(openSet, "answer \"unknown\" when nothing fits")),
+      h("div", { class: "row" }, fileInput, uploadButton, h("span", { class: "muted" }, "or"), recordInput, recordButton), status),
+    h("div", { class: "dash-columns" }, viewerHost, answer), candidatesHost));
   if (args[0]) recordButton.click();
   return () => viewer.dispose();
 }

@@ -111,8 +111,7 @@ export class CloudViewer {
     this.renderer = new WebGLRenderer({ antialias: true, preserveDrawingBuffer: true });
     this.renderer.setPixelRatio(Math.min(window.devicePixelRatio, 2));
     this.element.append(this.renderer.domElement);
-    this.controls = new OrbitControls(this.camera, this.renderer.domElement);
-    this.controls.addEventListener("change", () => { this.dirty = true; });
+    this.makeControls();
     this.resizeObserver = new ResizeObserver(() => this.resize());
     this.resizeObserver.observe(this.element);
     this.resize();
@@ -173,24 +172,53 @@ export class CloudViewer {
     this.dirty = true;
   }
 
-  /** Point the camera at the clouds (grippers included only when there is no cloud), from the front-left, above. */
+  /** Point the camera at the clouds (grippers included only when there is no cloud), from where the sensor
+   * saw them. Clouds come in the robot's base frame (z up, the object in front of the robot: seen from the
+   * robot's side, above) or in a camera's optical frame (the object straight ahead along +z, y down: seen
+   * from the camera). */
   fit(): void {
-    const box = new Box3().setFromObject(this.clouds.children.length ? this.clouds : this.grippers);
+    const cloudBox = new Box3().setFromObject(this.clouds);
+    const box = cloudBox.clone().union(new Box3().setFromObject(this.grippers));
     if (box.isEmpty()) return;
     const sphere = box.getBoundingSphere(new Sphere());
     const radius = Math.max(sphere.radius, 0.02);
-    // point size follows the cloud's scale: about 1/150 of its diameter
-    this.pointSize = Math.min(0.01, Math.max(0.0015, radius / 75));
+    // points about as wide as their spacing on a surface of the cloud's size, so sparse clouds stay solid
+    if (!cloudBox.isEmpty()) {
+      const cloudRadius = cloudBox.getBoundingSphere(new Sphere()).radius;
+      this.pointSize = Math.min(0.012, Math.max(0.0015, 1.6 * Math.sqrt((Math.PI * cloudRadius ** 2) / Math.max(1, this.pointCount))));
+    }
     for (const child of this.clouds.children) ((child as Points).material as PointsMaterial).size = this.pointSize;
+    const centre = sphere.center;
+    // which frame: judged from where the cloud itself lies (grippers may reach far above it)
+    const cloudCentre = cloudBox.isEmpty() ? centre : cloudBox.getCenter(new Vector3());
+    const range = cloudCentre.length();
+    const optical = range > 0.25 && cloudCentre.z > 0.8 * range;
+    const up = new Vector3(0, optical ? -1 : 0, optical ? 0 : 1);
+    if (!up.equals(this.camera.up)) {
+      // OrbitControls keeps the up direction it was made with: new controls for a new up
+      this.camera.up.copy(up);
+      this.makeControls();
+    }
+    let direction: Vector3;
+    if (optical) direction = cloudCentre.clone().normalize().negate().add(new Vector3(0, -0.25, 0)).normalize();
+    else if (range > 0.25) direction = new Vector3(-cloudCentre.x, -cloudCentre.y, 0).normalize().add(new Vector3(0, 0, 0.9)).normalize();
+    else direction = new Vector3(-1, -0.8, 0.75).normalize();
     const distance = radius / Math.sin((this.camera.fov * Math.PI) / 360) * 1.15;
-    const direction = new Vector3(-1, -0.8, 0.75).normalize();
-    this.camera.position.copy(sphere.center).addScaledVector(direction, distance);
+    this.camera.position.copy(centre).addScaledVector(direction, distance);
     this.camera.near = Math.max(0.001, distance / 100);
     this.camera.far = distance * 20;
     this.camera.updateProjectionMatrix();
-    this.controls?.target.copy(sphere.center);
+    this.controls?.target.copy(centre);
     this.controls?.update();
+    this.element.dataset.frame = optical ? "optical" : "z-up";
     this.dirty = true;
+  }
+
+  private makeControls(): void {
+    if (!this.renderer) return;
+    this.controls?.dispose();
+    this.controls = new OrbitControls(this.camera, this.renderer.domElement);
+    this.controls.addEventListener("change", () => { this.dirty = true; });
   }
 
   private resize(): void {

@@ -21,8 +21,9 @@ const COLOURS: Record<GripperLook, number> = { plain: 0x8a94a6, highlight: 0x24b
 
 /** A gripper model, open `gap` metres between the pads, posed at `pose`. */
 export function gripperAt(pose: GripperPose, look: GripperLook = "plain", gap = DEFAULT_GAP): Group {
+  // see-through, so the cloud behind the gripper stays visible
   const material = new MeshLambertMaterial({
-    color: COLOURS[look], transparent: look === "faded", opacity: look === "faded" ? 0.45 : 1, depthWrite: look !== "faded",
+    color: COLOURS[look], transparent: true, opacity: look === "faded" ? 0.35 : 0.8, depthWrite: look === "highlight",
   });
   const group = new Group();
   // palm: a block behind the fingers, from the wrist to the finger pivots
