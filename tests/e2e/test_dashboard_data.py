@@ -93,6 +93,26 @@ def _dataset(directory: Path) -> Path:
     return directory
 
 
+def _as_if_grasped_by_the_robot(data_dir: Path) -> None:
+    """Give the first imported record what a bridge's record carries and an import cannot: finger forces
+    around the grasp (the recorder's ``{finger: [[t, N], …]}``), a lift height and a placement."""
+    import numpy as np
+    from sqlalchemy import select
+
+    from backend.core.config import Settings
+    from backend.core.db import session_scope
+    from backend.models import Grasp
+
+    t = np.round(np.linspace(-0.4, 1.6, 41), 3)
+    squeeze = np.clip((t - 0.1) / 0.25, 0, 1)  # the pads close on the tin from 0.1 s, full grip by 0.35 s
+    forces = {finger: [[float(a), round(float(f), 2)] for a, f in zip(t, peak * squeeze + 0.4 * np.sin(7 * t + phase) * squeeze, strict=True)]
+              for finger, peak, phase in (("left", 24.0, 0.0), ("right", 21.5, 1.3))}
+    with session_scope(Settings(data_dir=data_dir).sqlalchemy_url) as db:
+        grasp = db.scalars(select(Grasp).order_by(Grasp.id)).first()
+        assert grasp is not None and grasp.raw_label == "cookie_tin"
+        grasp.finger_forces, grasp.lift_height, grasp.placement_section, grasp.placement_hit = forces, 0.12, 3, True
+
+
 @pytest.fixture(scope="module")
 def data_server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[DataServer]:
     """``crowdgrasp serve`` with its Celery worker, a researcher's study and the imported views in it."""
@@ -132,6 +152,7 @@ def data_server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[DataServer
              "--data-dir", str(data_dir)], cwd=ROOT, env=env, capture_output=True, text=True, timeout=120)
         assert imported.returncode == 0, imported.stderr
         assert f"imported {sum(len(v) for v in VIEWS.values())} clouds" in imported.stdout
+        _as_if_grasped_by_the_robot(data_dir)
         yield DataServer(url, data_dir, study["id"], email, password, api, dataset)
         api.close()
     finally:
@@ -240,7 +261,8 @@ def test_researcher_curates_builds_judges_evaluates_and_recognises(researcher: P
     _shot(page, "grasps")
     page.get_by_test_id("grasps-table").locator("a[data-testid^=grasp-link-]").last.click()
     _wait_for_cloud(page, "grasp-viewer")
-    expect(page.get_by_test_id("grasp-no-forces")).to_be_visible()  # imported records carry no finger forces
+    expect(page.get_by_test_id("force-chart")).to_be_visible()
+    expect(page.get_by_test_id("grasp-facts")).to_contain_text("section 3, hit the highlighted one")
     _shot(page, "grasp")
 
     # labels: tick the two spellings and put them onto one new object
@@ -275,6 +297,7 @@ def test_researcher_curates_builds_judges_evaluates_and_recognises(researcher: P
     _open(page, "/dash/merges", "page-merges")
     expect(page.get_by_test_id("merge-label")).to_be_visible()
     _wait_for_cloud(page, "merge-viewer")
+    expect(page.get_by_test_id("classifier-rules")).to_contain_text("then merge")
     _shot(page, "merges")
     judged = 0
     for key in ("m", "r", "s"):

@@ -70,8 +70,8 @@ export function forceChart(host: HTMLElement, forces: Record<string, number[][]>
         return `${escapeHtml(p.seriesName)}: ${Number(f).toFixed(2)} ${escapeHtml(unit)} at ${Number(t).toFixed(2)} s`;
       }).join("<br>"),
     },
-    xAxis: { type: "value", name: "time (s)", nameLocation: "middle", nameGap: 26 },
-    yAxis: { type: "value", name: `force (${unit})` },
+    xAxis: { type: "value", name: "time (s)", nameLocation: "middle", nameGap: 26, min: "dataMin", max: "dataMax" },
+    yAxis: { type: "value", name: `force (${unit})`, axisLine: { onZero: false } },
     series: fingers.map((finger) => ({ name: finger, type: "line", showSymbol: false, data: forces[finger] })),
   });
 }

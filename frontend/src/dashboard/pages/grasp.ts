@@ -86,7 +86,7 @@ export async function mount(root: HTMLElement, args: string[]): Promise<() => vo
   root.replaceChildren(h("section", { "data-testid": "page-grasp", "data-grasp-id": String(id) },
     h("p", {}, h("a", { href: "#/dash/grasps", "data-testid": "grasp-back" }, "‹ All records")),
     h("h1", {}, `Grasp record #${id}`),
-    h("div", { class: "dash-columns" },
+    h("div", { class: "dash-columns", style: "grid-template-columns:minmax(0,3fr) minmax(0,2fr)" },
       h("div", {}, viewerHost, cloudNote),
       h("div", { class: "card" },
         facts("grasp-facts", [

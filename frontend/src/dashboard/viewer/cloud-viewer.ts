@@ -203,7 +203,7 @@ export class CloudViewer {
     if (optical) direction = cloudCentre.clone().normalize().negate().add(new Vector3(0, -0.25, 0)).normalize();
     else if (range > 0.25) direction = new Vector3(-cloudCentre.x, -cloudCentre.y, 0).normalize().add(new Vector3(0, 0, 0.9)).normalize();
     else direction = new Vector3(-1, -0.8, 0.75).normalize();
-    const distance = radius / Math.sin((this.camera.fov * Math.PI) / 360) * 1.15;
+    const distance = radius / Math.sin((this.camera.fov * Math.PI) / 360);
     this.camera.position.copy(centre).addScaledVector(direction, distance);
     this.camera.near = Math.max(0.001, distance / 100);
     this.camera.far = distance * 20;
