@@ -16,6 +16,7 @@ from backend.api.errors import install_error_handlers
 from backend.api.routes import (
     appointments,
     auth,
+    curation,
     exports,
     grasps,
     merges,
@@ -84,7 +85,8 @@ class _TooLarge(Exception):
 
 def api_router() -> APIRouter:
     router = APIRouter()
-    for module in (auth, users, robots, studies, appointments, queue, sessions, grasps, objects, perception, merges, exports):
+    for module in (auth, users, robots, studies, appointments, queue, sessions, grasps, objects, perception, merges, exports,
+                   curation):
         router.include_router(module.router)
     router.include_router(objects.wanted_router)
 

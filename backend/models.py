@@ -122,6 +122,11 @@ class Robot(Base):
     token_hash: Mapped[str] = mapped_column(String(64), unique=True)
     description: Mapped[str] = mapped_column(Text, default="")
     created_at: Mapped[datetime] = mapped_column(UTCDateTime, default=utcnow)
+    # What the bridge last reported (POST /robot/heartbeat); None until its first heartbeat.
+    last_heartbeat_at: Mapped[datetime | None] = mapped_column(UTCDateTime)
+    sim_rate_hz: Mapped[float | None] = mapped_column(Float)
+    spooled_records: Mapped[int | None] = mapped_column(Integer)
+    connected_clients: Mapped[int | None] = mapped_column(Integer)
 
 
 class Study(Base):
@@ -137,10 +142,23 @@ class Study(Base):
     on_the_fly_allowed: Mapped[bool] = mapped_column(Boolean, default=False)
     parallel_allowed: Mapped[bool] = mapped_column(Boolean, default=False)
     repeatable: Mapped[bool] = mapped_column(Boolean, default=False)
-    owner_id: Mapped[int | None] = mapped_column(ForeignKey("users.id", ondelete="SET NULL"))
+    owner_id: Mapped[int | None] = mapped_column(ForeignKey("users.id", ondelete="SET NULL"), index=True)
     created_at: Mapped[datetime] = mapped_column(UTCDateTime, default=utcnow)
 
     conditions: Mapped[list[Condition]] = relationship(back_populates="study", cascade="all, delete-orphan")
+    members: Mapped[list[StudyMember]] = relationship(cascade="all, delete-orphan")
+
+
+class StudyMember(Base):
+    """A researcher the study's owner added: members see and change the study and its data as the owner does."""
+
+    __tablename__ = "study_members"
+
+    study_id: Mapped[int] = mapped_column(ForeignKey("studies.id", ondelete="CASCADE"), primary_key=True)
+    user_id: Mapped[int] = mapped_column(ForeignKey("users.id", ondelete="CASCADE"), primary_key=True, index=True)
+    added_at: Mapped[datetime] = mapped_column(UTCDateTime, default=utcnow)
+
+    user: Mapped[User] = relationship()
 
 
 class Condition(Base):
@@ -204,7 +222,9 @@ class RobotSession(Base):
     started_at: Mapped[datetime] = mapped_column(UTCDateTime, default=utcnow)
     ends_at: Mapped[datetime | None] = mapped_column(UTCDateTime)
     ended_at: Mapped[datetime | None] = mapped_column(UTCDateTime)
-    end_reason: Mapped[str | None] = mapped_column(String(40))
+    # A machine-readable cause (time_up, ended_by_participant, ended_by_researcher), then ": " and the
+    # researcher's own words when they gave a reason.
+    end_reason: Mapped[str | None] = mapped_column(String(300))
 
     appointment: Mapped[Appointment] = relationship()
     condition: Mapped[Condition] = relationship()

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from datetime import datetime
+from datetime import date, datetime
 from typing import Annotated, Any, Literal
 
 from pydantic import AfterValidator, BaseModel, ConfigDict, EmailStr, Field, field_validator
@@ -63,6 +63,13 @@ class LoginOut(BaseModel):
     user: UserOut
 
 
+class UserPage(BaseModel):
+    items: list[UserOut]
+    total: int = Field(description="Every account matching the filters, whatever `limit` says.")
+    limit: int
+    offset: int
+
+
 class UserUpdate(BaseModel):
     """Admins change roles and activation; users change their own display name and tutorial flag."""
 
@@ -100,6 +107,32 @@ class RobotOut(ORMModel):
     bridge_url: str
     description: str
     created_at: datetime
+
+
+class HeartbeatIn(BaseModel):
+    """What a bridge reports every few seconds (robot token)."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    sim_rate_hz: float | None = Field(None, ge=0, le=100_000, description="Simulation steps per second; null for a real robot.")
+    spooled_records: int = Field(0, ge=0, le=10_000_000, description="Grasp records waiting in the bridge's spool to be posted.")
+    connected_clients: int = Field(0, ge=0, le=100_000, description="Browser clients connected to the bridge now.")
+
+
+class RobotHealthOut(BaseModel):
+    robot_id: int
+    name: str
+    kind: RobotKind
+    bridge_url: str
+    reachable: bool = Field(description="Whether the backend could open a TCP connection to the bridge URL just now.")
+    reachable_detail: str = Field("", description="Why not, when it could not.")
+    checked_at: datetime
+    sim_rate_hz: float | None
+    spooled_records: int | None
+    connected_clients: int | None
+    last_heartbeat_at: datetime | None
+    heartbeat_age_seconds: float | None = Field(description="Seconds since the last heartbeat; null: never.")
+    last_grasp_at: datetime | None = Field(description="When the newest grasp record from this robot was captured.")
 
 
 class RobotCredentials(RobotOut):
@@ -167,6 +200,24 @@ class StudyOut(ORMModel, StudyBase):
     created_at: datetime
     conditions: list[ConditionOut]
     points: PointsOut | None = None
+    can_edit: bool = Field(False, description="Whether the caller may change the study and see its data (owner, member, admin).")
+    can_manage_members: bool = Field(False, description="Whether the caller may add or remove members (owner, admin).")
+
+
+class MemberIn(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    email: Annotated[str, Field(min_length=3, max_length=320), AfterValidator(_no_nul)]
+
+
+class MemberOut(BaseModel):
+    study_id: int
+    user_id: int
+    email: str | None
+    display_name: str
+    role: Role
+    owner: bool = Field(description="True for the study's owner (listed first; not removable).")
+    added_at: datetime | None
 
 
 class SlotSeries(BaseModel):
@@ -175,12 +226,50 @@ class SlotSeries(BaseModel):
     gap_minutes: int = Field(0, ge=0, le=7 * 24 * 60, description="Minutes between one slot's end and the next one's start.")
 
 
+HHMM = Annotated[str, Field(pattern=r"^([01][0-9]|2[0-3]):[0-5][0-9]$", description="Local wall-clock time, HH:MM.")]
+
+
+class SlotPattern(BaseModel):
+    """Slots on chosen weekdays between two local times, back to back (`gap_minutes` apart), on every
+    day from `from_date` to `to_date` (both included), in the given IANA time zone."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    from_date: date
+    to_date: date
+    weekdays: list[Annotated[int, Field(ge=0, le=6)]] = Field(min_length=1, max_length=7, description="0 = Monday … 6 = Sunday.")
+    day_start: HHMM = "09:00"
+    day_end: HHMM = "17:00"
+    timezone: Annotated[str, Field(min_length=1, max_length=64)] = Field("UTC", description="IANA name, e.g. Europe/Berlin (the browser's).")
+    gap_minutes: int = Field(0, ge=0, le=24 * 60, description="Minutes between one slot's end and the next one's start.")
+
+
 class SlotsIn(BaseModel):
-    """Either explicit `starts`, or a `series`; each slot lasts the study's session length."""
+    """Exactly one of explicit `starts`, a `series` or a weekly `pattern`; each slot lasts the study's session length."""
 
     condition_id: DbInt
     starts: list[AwareDatetime] | None = Field(None, max_length=500)
     series: SlotSeries | None = None
+    pattern: SlotPattern | None = None
+
+
+class SlotPreview(BaseModel):
+    """A would-be slot of a `dry_run`, and why it would be refused."""
+
+    start: datetime
+    end: datetime
+    condition_id: int
+    robot_id: int
+    conflict: str | None = Field(description="null, or a sentence: an overlap (with which slot on which robot), "
+                                             "outside the study's dates, in the past.")
+
+
+class BookingOut(BaseModel):
+    appointment_id: int
+    user_id: int
+    display_name: str
+    email: str | None
+    status: AppointmentStatus
 
 
 class SlotOut(ORMModel):
@@ -192,6 +281,8 @@ class SlotOut(ORMModel):
     end: datetime | None
     on_the_fly: bool
     booked: bool = False
+    bookings: list[BookingOut] | None = Field(None, description="Staff of the study only: every appointment on the slot, "
+                                                                 "cancelled ones included; null for participants.")
 
 
 # --- booking, queue, sessions -----------------------------------------------------------------
@@ -275,6 +366,26 @@ class SessionOut(ORMModel):
     end_reason: str | None
     score: float = 0
     grasps: list[GraspSummary] = []
+    grasp_count: int = 0
+    participant: str | None = Field(None, description="The participant's display name (email when they set none).")
+    condition: str | None = Field(None, description="The condition's name.")
+    robot: str | None = Field(None, description="The robot's name.")
+    seconds_left: float | None = Field(None, description="Until ends_at, for a live session; null when unlimited or ended.")
+
+
+class SessionEndIn(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    reason: Annotated[str, Field(max_length=250), AfterValidator(_no_nul)] | None = Field(
+        None, description="Why the session was ended; stored after the cause in `end_reason`.")
+
+
+class WatchOut(BaseModel):
+    session_id: int
+    robot_url: str
+    robot_id: int
+    ends_at: datetime | None
+    auth: MacOut = Field(description="Send as the rosbridge `auth` op; `level` is `watch`: the bridge refuses control.")
 
 
 # --- grasps -----------------------------------------------------------------------------------
@@ -378,6 +489,52 @@ class ObjectOut(ORMModel):
     created_at: datetime
 
 
+class LabelSuggestion(BaseModel):
+    object_id: int | None = Field(description="The canonical object to map onto; null: another label with no object yet.")
+    name: str = Field(description="The object's name, or the other label.")
+    reason: Literal["spelling", "clouds"] = Field(
+        description="`spelling`: case, plural, punctuation or a typo; `clouds`: its records merged into one model with the other's.")
+    detail: str = Field(description="The evidence, in words.")
+
+
+class LabelGroupOut(BaseModel):
+    raw_label: str = Field(description="A crowd label exactly as written (trimmed).")
+    records: int
+    object_id: int | None = Field(description="The object most of its records are mapped to, if any.")
+    object_name: str | None
+    suggestions: list[LabelSuggestion]
+
+
+class LabelAssignIn(BaseModel):
+    """Map every record of these labels onto one object: an existing `object_id`, or a `new_object_name`."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    raw_labels: list[Annotated[str, Field(min_length=1, max_length=200), AfterValidator(_no_nul)]] = Field(
+        min_length=1, max_length=500)
+    object_id: DbInt | None = None
+    new_object_name: Name | None = None
+
+
+class LabelAssignOut(BaseModel):
+    updated: int = Field(description="Records now mapped onto the object.")
+    object: ObjectOut = Field(description="The object, with the labels added to its aliases.")
+
+
+class LabelCount(BaseModel):
+    raw_label: str
+    count: int
+
+
+class ObjectAgreementOut(BaseModel):
+    object_id: int
+    name: str
+    records: int = Field(description="The study's records mapped onto the object.")
+    labels: list[LabelCount] = Field(description="The labels those records carry, most used first.")
+    agreement: float | None = Field(description="Share of its labelled records whose normalised label (case, "
+                                                "punctuation and plurals aside) is the most common one; null: none labelled.")
+
+
 class WantedOut(BaseModel):
     object_id: int
     name: str
@@ -410,6 +567,14 @@ class ModelBuildIn(BaseModel):
         "incremental", description="`incremental`: new views merge into the active models (Algorithm 1); `full`: rebuild.")
 
 
+class GraspStats(BaseModel):
+    grasps: int = Field(description="Distinct grasps mapped onto the model.")
+    attempts: int
+    successes: int
+    success_rate: float | None = Field(description="successes / attempts over every grasp; null without attempts.")
+    best_index: int | None = Field(description="Index in `grasps` of the best success rate (ties: more attempts).")
+
+
 class ModelOut(ORMModel):
     id: int
     job_id: int | None
@@ -421,6 +586,7 @@ class ModelOut(ORMModel):
     created_at: datetime
     views: list[dict[str, Any]] = Field(description="Source views: `view_id` (the grasp id) and the view→model transform.")
     grasps: list[dict[str, Any]] = Field(description="Grasps in the model frame, with attempts and successes.")
+    grasp_stats: GraspStats | None = None
 
 
 class EvaluationIn(BaseModel):
@@ -519,6 +685,7 @@ class MergeClassifierOut(BaseModel):
 
 class MergeClassifierDetail(MergeClassifierOut):
     tree: str = Field(description="The decision tree as indented text rules.")
+    rules: list[str] = Field(description="One rule per leaf: `if <conditions> then merge|reject (p=…)`.")
     depth: int
     provenance: dict[str, Any] = Field(description="Where the training pairs came from (long lists left out).")
 

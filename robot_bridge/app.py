@@ -40,6 +40,7 @@ class Bridge:
         self.http_transport = http_transport
         self._watch: asyncio.Task[None] | None = None
         self._watch_stop = asyncio.Event()
+        self._heartbeat: asyncio.Task[None] | None = None
 
     async def start(self) -> int:
         config = self.config
@@ -79,7 +80,23 @@ class Bridge:
             self._watch_stop = asyncio.Event()
             self._watch = loop.create_task(watch_sessions(self.server, config.backend_url, config.robot_token,
                                                           config.session_check_s, self._watch_stop, self.http_transport))
+            self._start_heartbeat(loop)
         return self.port
+
+    def _start_heartbeat(self, loop: asyncio.AbstractEventLoop) -> None:
+        from robot_bridge.heartbeat import StepRate, send_heartbeats
+
+        world = self.world
+        sim_rate = StepRate(lambda: world.steps) if world is not None else None
+
+        def report() -> dict[str, Any]:
+            return {"sim_rate_hz": sim_rate() if sim_rate is not None else None,
+                    "spooled_records": len(self.uploader.pending()) if self.uploader is not None else 0,
+                    "connected_clients": len(self.server.clients) if self.server is not None else 0}
+
+        self._heartbeat = loop.create_task(send_heartbeats(
+            self.config.backend_url or "", self.config.robot_token or "", self.config.heartbeat_s, self._watch_stop,
+            report, self.http_transport), name="bridge-heartbeat")
 
     async def _start_sim(self, loop: asyncio.AbstractEventLoop) -> GraspSource:
         from robot_bridge.sim.physics import SimWorld
@@ -140,6 +157,8 @@ class Bridge:
         if self._watch is not None:
             self._watch_stop.set()
             await self._watch
+        if self._heartbeat is not None:
+            await self._heartbeat
         if self.server is not None:
             await self.server.close()
         if self.recorder is not None:

@@ -94,3 +94,4 @@ class BridgeConfig:
     upload_retry_max_s: float = 60.0
     upload_timeout_s: float = 15.0
     session_check_s: float = 2.0  # how often the controller's session is checked with the backend
+    heartbeat_s: float = 5.0  # how often the bridge reports its health to the backend (POST /robot/heartbeat)

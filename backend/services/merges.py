@@ -21,7 +21,7 @@ from functools import lru_cache
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Literal
 
-from sqlalchemy import Select, func, select, update
+from sqlalchemy import ColumnElement, Select, func, select, update
 from sqlalchemy.orm import Session
 
 from backend.core.blobstore import BlobCorrupt, BlobStore
@@ -195,10 +195,14 @@ def candidate_query(verdict: VerdictFilter | None = None, label: str | None = No
 
 def list_candidates(db: Session, *, verdict: VerdictFilter | None = None, label: str | None = None,
                     job_id: int | None = None, study_id: int | None = None, registration: RegistrationKind | None = None,
-                    order: CandidateOrder = "uncertain", limit: int = 50, offset: int = 0) -> tuple[list[MergeCandidate], int]:
+                    order: CandidateOrder = "uncertain", limit: int = 50, offset: int = 0,
+                    visible: ColumnElement[bool] | None = None) -> tuple[list[MergeCandidate], int]:
     """A page of candidates and the total matching. ``uncertain``: those whose P(success) is closest
-    to the deciding classifier's threshold first (what most needs a human); ``newest``: newest first."""
+    to the deciding classifier's threshold first (what most needs a human); ``newest``: newest first.
+    ``visible`` limits the candidates to those the caller may see (their studies)."""
     query = candidate_query(verdict, label, job_id, study_id, registration)
+    if visible is not None:
+        query = query.where(visible)
     total = db.scalar(select(func.count()).select_from(query.subquery())) or 0
     if order == "uncertain":
         margin = func.abs(MergeCandidate.p_success - MergeCandidate.accept_threshold)
@@ -329,6 +333,27 @@ def classifier_document(blobs: BlobStore, row: MergeClassifierRow) -> dict[str, 
         raise conflict(f"merge classifier {row.id}: its file is missing from the blob store") from exc
     except (BlobCorrupt, ValueError, UnicodeDecodeError) as exc:
         raise conflict(f"merge classifier {row.id}: its stored file is unreadable ({exc})") from exc
+
+
+def tree_rules(model: MergeClassifier) -> list[str]:
+    """The tree as one rule per leaf, root to leaf: ``if overlap > 0.41 and d_err <= 0.0032 then merge
+    (p=0.93)``; a tree that is a single leaf gives ``always merge|reject (p=…)``."""
+    rules: list[str] = []
+
+    def walk(node: int, conditions: list[str]) -> None:
+        if model.left[node] < 0:
+            p = float(model.p_success[node])
+            verdict = "merge" if p >= model.accept_threshold else "reject"
+            head = f"if {' and '.join(conditions)} then" if conditions else "always"
+            rules.append(f"{head} {verdict} (p={p:.2f})")
+            return
+        name = model.features[model.feature[node]]
+        threshold = f"{float(model.threshold[node]):.5g}"
+        walk(model.left[node], [*conditions, f"{name} <= {threshold}"])
+        walk(model.right[node], [*conditions, f"{name} > {threshold}"])
+
+    walk(0, [])
+    return rules
 
 
 def classifier_from_document(document: dict[str, Any], what: str) -> MergeClassifier:

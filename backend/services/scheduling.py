@@ -17,7 +17,8 @@ from __future__ import annotations
 import logging
 import random
 from dataclasses import dataclass
-from datetime import datetime, timedelta
+from datetime import UTC, date, datetime, time, timedelta
+from zoneinfo import ZoneInfo, ZoneInfoNotFoundError
 
 from sqlalchemy import func, or_, select, update
 from sqlalchemy.orm import Session
@@ -63,39 +64,111 @@ def _overlapping_slots(db: Session, start: datetime, end: datetime | None, *, ro
     return list(db.scalars(query))
 
 
-def create_slots(db: Session, study: Study, condition: Condition, starts: list[datetime]) -> list[Slot]:
-    """Create all the slots or none: any overlap or out-of-range start refuses the whole request."""
+@dataclass(frozen=True)
+class PlannedSlot:
+    """A would-be slot and why it would be refused (None: it would be created)."""
+
+    start: datetime
+    end: datetime
+    conflict: str | None = None
+    # "invalid" (past, outside the dates: 422) or "overlap" (409), when there is a conflict.
+    kind: str | None = None
+
+
+def _fmt(moment: datetime) -> str:
+    return moment.isoformat()
+
+
+def plan_slots(db: Session, study: Study, condition: Condition, starts: list[datetime]) -> list[PlannedSlot]:
+    """Every requested slot with its conflict, if any: in the past, outside the study's dates, overlapping
+    another requested slot, a slot on the robot (any study) or, in a non-parallel study, one of the study's."""
     length = session_length(study)
     if length is None:
         raise ServiceError(422, "this study has unlimited session length: it runs on-the-fly sessions only, not slots")
     if not starts:
-        raise ServiceError(422, "no slot starts given: send `starts` or a `series`")
+        raise ServiceError(422, "no slot starts given: send `starts`, a `series` or a `pattern`")
     now = utcnow()
     wanted = sorted(starts)
+    first, last_end = wanted[0], wanted[-1] + length
+    # One query per scope for the whole request, then the checks in memory.
+    on_robot = _overlapping_slots(db, first, last_end, robot_id=condition.robot_id)
+    in_study = [] if study.parallel_allowed else _overlapping_slots(db, first, last_end, study_id=study.id)
+    planned: list[PlannedSlot] = []
+    previous: datetime | None = None
     for start in wanted:
         end = start + length
+        conflict, kind = None, None
         if start < now:
-            raise ServiceError(422, f"slot start {start.isoformat()} is in the past")
-        if start < study.start_date or end > study.end_date:
-            raise ServiceError(422, f"slot {start.isoformat()}–{end.isoformat()} lies outside the study's dates "
-                                    f"({study.start_date.isoformat()} to {study.end_date.isoformat()})")
-    for earlier, later in zip(wanted, wanted[1:]):
-        if later < earlier + length:
-            raise conflict(f"the requested slots at {earlier.isoformat()} and {later.isoformat()} overlap")
-    for start in wanted:
-        end = start + length
-        clash = _overlapping_slots(db, start, end, robot_id=condition.robot_id)
-        if clash:
-            raise conflict(f"slot at {start.isoformat()} overlaps slot {clash[0].id} on robot {condition.robot_id}")
-        if not study.parallel_allowed:
-            clash = _overlapping_slots(db, start, end, study_id=study.id)
-            if clash:
-                raise conflict(f"slot at {start.isoformat()} overlaps slot {clash[0].id}; the study is not parallel")
-    slots = [Slot(condition_id=condition.id, study_id=study.id, robot_id=condition.robot_id, start=s, end=s + length)
-             for s in wanted]
+            conflict, kind = f"slot start {_fmt(start)} is in the past", "invalid"
+        elif start < study.start_date or end > study.end_date:
+            conflict, kind = (f"slot {_fmt(start)}–{_fmt(end)} lies outside the study's dates "
+                              f"({_fmt(study.start_date)} to {_fmt(study.end_date)})"), "invalid"
+        elif previous is not None and start < previous + length:
+            conflict, kind = f"the requested slots at {_fmt(previous)} and {_fmt(start)} overlap", "overlap"
+        else:
+            clash = next((s for s in on_robot if s.start < end and (s.end is None or s.end > start)), None)
+            if clash is not None:
+                conflict, kind = (f"slot at {_fmt(start)} overlaps slot {clash.id} on robot {condition.robot_id}",
+                                  "overlap")
+            else:
+                clash = next((s for s in in_study if s.start < end and (s.end is None or s.end > start)), None)
+                if clash is not None:
+                    conflict, kind = (f"slot at {_fmt(start)} overlaps slot {clash.id} (robot {clash.robot_id}); "
+                                      "the study is not parallel"), "overlap"
+        planned.append(PlannedSlot(start, end, conflict, kind))
+        previous = start
+    return planned
+
+
+def create_slots(db: Session, study: Study, condition: Condition, starts: list[datetime]) -> list[Slot]:
+    """Create all the slots or none: a start in the past or outside the study's dates refuses the whole
+    request with 422, any overlap with 409, naming the offending start."""
+    planned = plan_slots(db, study, condition, starts)
+    for kind, status_code in (("invalid", 422), ("overlap", 409)):
+        refused = next((p for p in planned if p.kind == kind), None)
+        if refused is not None:
+            raise ServiceError(status_code, refused.conflict or "slot refused")
+    slots = [Slot(condition_id=condition.id, study_id=study.id, robot_id=condition.robot_id, start=p.start, end=p.end)
+             for p in planned]
     db.add_all(slots)
     db.flush()
     return slots
+
+
+def pattern_starts(from_date: date, to_date: date, weekdays: list[int], day_start: str, day_end: str,
+                   timezone: str, length: timedelta, gap: timedelta, limit: int = 500) -> list[datetime]:
+    """The starts of a weekly pattern: on each chosen weekday from `from_date` to `to_date`, slots back to
+    back (`gap` apart) from `day_start` until the last one that ends by `day_end`, local time in the IANA
+    `timezone` (so daylight-saving changes keep the local hours), returned in UTC."""
+    try:
+        zone = ZoneInfo(timezone)
+    except (ZoneInfoNotFoundError, ValueError, OSError) as exc:
+        raise ServiceError(422, f"pattern.timezone: unknown time zone {timezone!r} (use an IANA name such as "
+                                "Europe/Berlin)") from exc
+    if to_date < from_date:
+        raise ServiceError(422, "pattern.to_date must not be before pattern.from_date")
+    if (to_date - from_date).days > 366:
+        raise ServiceError(422, "pattern: at most a year of days at once")
+    open_at, close_at = (time.fromisoformat(day_start), time.fromisoformat(day_end))
+    if close_at <= open_at:
+        raise ServiceError(422, "pattern.day_end must be after pattern.day_start")
+    days = set(weekdays)
+    starts: list[datetime] = []
+    day = from_date
+    while day <= to_date:
+        if day.weekday() in days:
+            cursor = datetime.combine(day, open_at)
+            closing = datetime.combine(day, close_at)
+            while cursor + length <= closing:
+                starts.append(cursor.replace(tzinfo=zone).astimezone(UTC))
+                if len(starts) > limit:
+                    raise ServiceError(422, f"pattern: more than {limit} slots; shorten the date range or the day")
+                cursor += length + gap
+        day += timedelta(days=1)
+    if not starts:
+        raise ServiceError(422, "pattern: no slot fits (check the weekdays, and that day_start to day_end holds "
+                                "at least one session)")
+    return starts
 
 
 def _study_open(study: Study, now: datetime) -> None:

@@ -268,7 +268,7 @@ def test_train_and_activate_merge_classifiers(api: Api, world: tuple[World, str,
     assert shipped["n_pairs"] == len(DEFAULT.training_set["y"]) and "pairs" not in shipped["provenance"]
 
     # nothing judged yet: a clear 409 and no job
-    refused = api.post("/merge-classifiers", w.researcher, json={})
+    refused = api.post("/merge-classifiers", w.researcher, json={"study_id": study})
     assert refused.status_code == 409 and "no judged merge candidates" in refused.json()["detail"]
     assert api.post("/merge-classifiers", w.researcher, json={"study_id": 999999}).status_code == 404
     assert api.post("/merge-classifiers", w.researcher, json={"max_fpr": 2}).status_code == 422
@@ -430,7 +430,8 @@ def test_retrain_from_verdicts_with_a_real_worker(worker_api: Api) -> None:
     assert active_id == (result["classifier_id"] if result["activated"] else None)
 
     # asked not to activate: stored, inactive, and the job says why
-    again = wait_for_job(api, w.researcher, api.post("/merge-classifiers", w.researcher, json={"activate": False}).json()["id"])
+    again = wait_for_job(api, w.researcher, api.post("/merge-classifiers", w.researcher,
+                                                     json={"study_id": w.study["id"], "activate": False}).json()["id"])
     assert again["status"] == "succeeded" and not again["result"]["activated"]
     assert "activate=false" in again["result"]["not_activated_because"]
     listing = api.get("/merge-classifiers", w.researcher).json()

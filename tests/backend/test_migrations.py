@@ -19,4 +19,4 @@ def test_downgrade_to_base_and_back(database_url: str) -> None:
     downgrade(database_url, "base")
     upgrade(database_url)
     with engine_for(database_url).connect() as connection:
-        assert MigrationContext.configure(connection).get_current_revision() == "0006"
+        assert MigrationContext.configure(connection).get_current_revision() == "0007"

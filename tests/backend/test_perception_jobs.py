@@ -165,7 +165,7 @@ def test_jobs_are_researcher_only_and_validated(api: Api) -> None:
     assert api.post("/model-builds", w.researcher, json={"mode": "sometimes"}).status_code == 422
     assert api.post("/evaluations", w.researcher, json={"study_id": w.study["id"], "iterations": 0}).status_code == 422
     assert api.get("/jobs/77", w.researcher).status_code == 404
-    assert api.get("/models", p).json() == []
+    assert api.get("/models", p).status_code == 403  # models are staff data: their studies' or global ones
 
 
 def _corrupt_a_model_blob(api: Api, model: dict) -> None:

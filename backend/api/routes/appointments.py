@@ -5,6 +5,7 @@ from __future__ import annotations
 from fastapi import APIRouter, Request, status
 from sqlalchemy import select
 
+from backend.api import access
 from backend.api.deps import CurrentUser, ItemId, SessionDep, SettingsDep, get_or_404, is_staff
 from backend.api.routes.auth import client_ip
 from backend.models import Appointment, Condition, Robot, Slot
@@ -17,8 +18,10 @@ router = APIRouter(tags=["booking"])
 
 def _own_appointment(db: SessionDep, appointment_id: int, user: CurrentUser, staff_ok: bool) -> Appointment:
     appointment: Appointment = get_or_404(db, Appointment, appointment_id, "appointment")
-    if appointment.user_id != user.id and not (staff_ok and is_staff(user)):
-        raise forbidden(f"appointment {appointment_id} belongs to another participant")
+    if appointment.user_id != user.id:
+        if not (staff_ok and is_staff(user)):
+            raise forbidden(f"appointment {appointment_id} belongs to another participant")
+        access.require_row_access(db, user, appointment.study_id, f"appointment {appointment_id}")
     return appointment
 
 
@@ -35,9 +38,12 @@ def book(slot_id: ItemId, user: CurrentUser, db: SessionDep) -> Appointment:
 @router.get("/appointments", response_model=list[AppointmentOut])
 def list_appointments(user: CurrentUser, db: SessionDep, study_id: ItemId | None = None,
                       all_users: bool = False) -> list[Appointment]:
-    """Your appointments; researchers may pass `all_users=true` (with `study_id`) to see everyone's."""
+    """Your appointments; researchers may pass `all_users=true` (with `study_id`) to see everyone's in
+    their studies (admins: all)."""
     query = select(Appointment).order_by(Appointment.id.desc())
-    if not (all_users and is_staff(user)):
+    if all_users and is_staff(user):
+        query = query.where(access.visible_study_clause(Appointment.study_id, user, include_unowned=False))
+    else:
         query = query.where(Appointment.user_id == user.id)
     if study_id is not None:
         query = query.where(Appointment.study_id == study_id)
@@ -46,13 +52,13 @@ def list_appointments(user: CurrentUser, db: SessionDep, study_id: ItemId | None
 
 @router.get("/appointments/{appointment_id}", response_model=AppointmentOut)
 def read_appointment(appointment_id: ItemId, user: CurrentUser, db: SessionDep) -> Appointment:
-    """One appointment (its owner or a researcher)."""
+    """One appointment (its owner, or staff of its study)."""
     return _own_appointment(db, appointment_id, user, staff_ok=True)
 
 
 @router.delete("/appointments/{appointment_id}", response_model=Message)
 def cancel(appointment_id: ItemId, user: CurrentUser, db: SessionDep) -> Message:
-    """Cancel a booked (not yet begun) appointment: its owner or a researcher. The slot becomes free."""
+    """Cancel a booked (not yet begun) appointment: its owner, or staff of its study. The slot becomes free."""
     appointment = _own_appointment(db, appointment_id, user, staff_ok=True)
     scheduling.cancel_appointment(db, appointment)
     db.commit()

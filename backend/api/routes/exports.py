@@ -8,8 +8,9 @@ import io
 from fastapi import APIRouter, Response
 from sqlalchemy import select
 
-from backend.api.deps import BlobsDep, ItemId, ResearcherUser, SessionDep, get_or_404
-from backend.models import Condition, RobotSession, SessionLog, Study
+from backend.api import access
+from backend.api.deps import BlobsDep, ItemId, ResearcherUser, SessionDep
+from backend.models import Condition, RobotSession, SessionLog
 from backend.services import datasets
 
 router = APIRouter(tags=["exports"])
@@ -20,10 +21,10 @@ COLUMNS = ["study_id", "session_id", "user_id", "condition", "interface", "robot
 
 @router.get("/studies/{study_id}/export.csv", response_class=Response,
             responses={200: {"content": {"text/csv": {}}, "description": "One row per log entry"}})
-def export_logs(study_id: ItemId, _: ResearcherUser, db: SessionDep) -> Response:
+def export_logs(study_id: ItemId, user: ResearcherUser, db: SessionDep) -> Response:
     """Every session of the study with its log entries, one row per entry (a session without entries gets
-    one row with empty log columns). Researcher only."""
-    study: Study = get_or_404(db, Study, study_id, "study")
+    one row with empty log columns). The study's owner, members and admins."""
+    study = access.require_study_access(db, user, study_id)
     out = io.StringIO()
     writer = csv.writer(out)
     writer.writerow(COLUMNS)
@@ -44,9 +45,10 @@ def export_logs(study_id: ItemId, _: ResearcherUser, db: SessionDep) -> Response
 
 @router.get("/studies/{study_id}/dataset.zip", response_class=Response,
             responses={200: {"content": {"application/zip": {}}, "description": "The dataset folder, zipped"}})
-def export_dataset(study_id: ItemId, _: ResearcherUser, db: SessionDep, blobs: BlobsDep) -> Response:
+def export_dataset(study_id: ItemId, user: ResearcherUser, db: SessionDep, blobs: BlobsDep) -> Response:
     """The study's labelled, successful grasps in the dataset folder format (manifest.csv with
-    cloud,label,… and PCD clouds), as a zip. Researcher only."""
+    cloud,label,… and PCD clouds), as a zip. The study's owner, members and admins."""
+    access.require_study_access(db, user, study_id)
     data = datasets.export_zip(db, blobs, study_id)
     return Response(data, media_type="application/zip",
                     headers={"Content-Disposition": f'attachment; filename="study-{study_id}-dataset.zip"'})

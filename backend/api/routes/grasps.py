@@ -9,6 +9,7 @@ from fastapi import APIRouter, File, Form, Header, Query, Response, UploadFile
 from pydantic import ValidationError
 from sqlalchemy import func, select
 
+from backend.api import access
 from backend.api.deps import (
     BlobsDep,
     CurrentRobot,
@@ -23,7 +24,7 @@ from backend.api.deps import (
 )
 from backend.core.blobstore import BlobCorrupt
 from backend.models import CanonicalObject, Grasp, RobotSession, SessionStatus, User
-from backend.schemas import GraspMetadata, GraspOut, GraspPage, GraspUpdate
+from backend.schemas import AwareDatetime, GraspMetadata, GraspOut, GraspPage, GraspUpdate
 from backend.services import grasps as grasp_service
 from backend.services import sessions
 from backend.services.errors import ServiceError, forbidden
@@ -34,6 +35,7 @@ router = APIRouter(prefix="/grasps", tags=["grasps"])
 
 
 def _visible_grasp(db: SessionDep, grasp_id: int, user: User | None) -> Grasp:
+    """Participants: grasps of their own sessions; staff: those of their studies and those of no study."""
     grasp: Grasp = get_or_404(db, Grasp, grasp_id, "grasp")
     if user is None:
         raise not_logged_in()
@@ -41,6 +43,8 @@ def _visible_grasp(db: SessionDep, grasp_id: int, user: User | None) -> Grasp:
         owner = db.scalar(select(RobotSession.user_id).where(RobotSession.id == grasp.session_id))
         if owner != user.id:
             raise forbidden(f"grasp {grasp_id} belongs to another participant's session")
+    else:
+        access.require_row_access(db, user, grasp.study_id, f"grasp {grasp_id}")
     return grasp
 
 
@@ -88,15 +92,25 @@ def list_grasps(
     label: Annotated[str | None, Query(max_length=200)] = None,
     success: bool | None = None,
     unlabelled: bool = False,
+    since: Annotated[AwareDatetime | None, Query(description="Captured at or after (with a time zone).")] = None,
+    until: Annotated[AwareDatetime | None, Query(description="Captured before (with a time zone).")] = None,
     limit: Annotated[int, Query(ge=1, le=1000)] = 100,
     offset: Annotated[int, Query(ge=0, le=2_147_483_647)] = 0,
 ) -> GraspPage:
-    """Grasp records, newest first, filtered. Participants see their own; researchers see all."""
+    """Grasp records, newest first, filtered and paged (`total` counts every match). Participants see
+    their own; researchers those of their studies and those of no study (imported without a study);
+    admins all. `label` matches the crowd label case-insensitively; `since`/`until` bound `captured_at`."""
     if user is None:
         raise not_logged_in()
     query = select(Grasp)
     if not is_staff(user):
         query = query.join(RobotSession, RobotSession.id == Grasp.session_id).where(RobotSession.user_id == user.id)
+    else:
+        query = query.where(access.visible_study_clause(Grasp.study_id, user))
+    if since is not None:
+        query = query.where(Grasp.captured_at >= since)
+    if until is not None:
+        query = query.where(Grasp.captured_at < until)
     for column, value in ((Grasp.study_id, study_id), (Grasp.session_id, session_id), (Grasp.robot_id, robot_id),
                           (Grasp.object_id, object_id), (Grasp.success, success)):
         if value is not None:
@@ -168,6 +182,7 @@ def update_grasp(grasp_id: ItemId, body: GraspUpdate, db: SessionDep, settings: 
             raise forbidden(f"grasp {grasp_id} was recorded by another robot")
         allowed = {"raw_label", "placement_section", "placement_hit"}
     elif user is not None and is_staff(user):
+        access.require_row_access(db, user, grasp.study_id, f"grasp {grasp_id}")
         allowed = set(changes)
     else:
         assert user is not None

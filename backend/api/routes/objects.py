@@ -5,7 +5,8 @@ from __future__ import annotations
 from fastapi import APIRouter, status
 from sqlalchemy import select, update
 
-from backend.api.deps import CurrentUser, ItemId, ResearcherUser, SessionDep, SettingsDep, get_or_404
+from backend.api import access
+from backend.api.deps import CurrentUser, ItemId, ResearcherUser, SessionDep, SettingsDep, get_or_404, is_staff
 from backend.models import CanonicalObject, Grasp, Study
 from backend.schemas import ObjectIn, ObjectOut, WantedOut
 from backend.services.errors import conflict
@@ -66,8 +67,12 @@ wanted_router = APIRouter(tags=["objects"])
 
 
 @wanted_router.get("/studies/{study_id}/wanted", response_model=list[WantedOut])
-def study_wanted(study_id: ItemId, _: CurrentUser, db: SessionDep, settings: SettingsDep) -> list[WantedOut]:
+def study_wanted(study_id: ItemId, user: CurrentUser, db: SessionDep, settings: SettingsDep) -> list[WantedOut]:
     """The objects this study's database needs most (fewest views so far): a pickup of one earns
-    `bonus_points` on top of the usual points. Empty until researchers define canonical objects."""
-    get_or_404(db, Study, study_id, "study")
+    `bonus_points` on top of the usual points. Empty until researchers define canonical objects.
+    Participants read any study's; researchers their own studies'."""
+    if is_staff(user):
+        access.require_study_access(db, user, study_id)
+    else:
+        get_or_404(db, Study, study_id, "study")
     return [WantedOut(**w.__dict__) for w in wanted_objects(db, study_id, settings)]

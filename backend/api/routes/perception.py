@@ -15,6 +15,7 @@ from fastapi.concurrency import run_in_threadpool
 from sqlalchemy import func, select
 from sqlalchemy.orm import Session
 
+from backend.api import access
 from backend.api.capacity import RETRY_AFTER_S, overloaded
 from backend.api.deps import (
     BlobsDep,
@@ -29,10 +30,11 @@ from backend.api.deps import (
 from backend.core.blobstore import BlobCorrupt, BlobStore
 from backend.core.celery_app import QUEUE_BUILDS, QUEUE_RECOGNITION, get_celery
 from backend.core.config import Settings
-from backend.models import Job, JobKind, ObjectModelRow, Study
-from backend.schemas import EvaluationIn, JobOut, ModelBuildIn, ModelOut, RecognitionOut
+from backend.models import Job, JobKind, ObjectModelRow, User
+from backend.schemas import EvaluationIn, GraspStats, JobOut, ModelBuildIn, ModelOut, RecognitionOut
 from backend.services.errors import ServiceError
 from backend.services.grasps import validate_cloud
+from backend.services.object_models import grasp_stats
 
 router = APIRouter(tags=["perception"])
 
@@ -54,42 +56,61 @@ def _enqueue(request: Request, db: SessionDep, job: Job, task: str, queue: str) 
 @router.post("/model-builds", response_model=JobOut, status_code=status.HTTP_202_ACCEPTED)
 def start_model_build(body: ModelBuildIn, request: Request, user: ResearcherUser, db: SessionDep) -> Job:
     """Build object models from the grasp records (researcher). Answers 202 with the job; poll
-    `GET /jobs/{id}` for its progress. The previous models stay active until the build succeeds."""
+    `GET /jobs/{id}` for its progress. The previous models stay active until the build succeeds.
+    Researchers build one of their studies (`study_id`); a global build over every grasp is admin-only."""
     if body.study_id is not None:
-        get_or_404(db, Study, body.study_id, "study")
+        access.require_study_access(db, user, body.study_id)
+    else:
+        access.require_global_scope(user, "a model build")
     job = Job(kind=JobKind.model_build, params=body.model_dump(), created_by=user.id)
     return _enqueue(request, db, job, "worker.tasks.build_models", QUEUE_BUILDS)
 
 
 @router.get("/jobs/{job_id}", response_model=JobOut)
-def read_job(job_id: ItemId, _: ResearcherUser, db: SessionDep) -> Job:
-    """A job's state (queued, running, succeeded, failed), progress (0–1), message and result."""
-    return get_or_404(db, Job, job_id, "job")
+def read_job(job_id: ItemId, user: ResearcherUser, db: SessionDep) -> Job:
+    """A job's state (queued, running, succeeded, failed), progress (0–1), message and result (staff of
+    the job's study; a job over every study: any researcher)."""
+    job: Job = get_or_404(db, Job, job_id, "job")
+    access.require_job_access(db, user, job.id, job.params)
+    return job
 
 
 @router.get("/models", response_model=list[ModelOut])
-def list_models(_: CurrentUser, db: SessionDep, study_id: ItemId | None = None, label: str | None = None,
-                include_retired: bool = False) -> list[ObjectModelRow]:
-    """The object models: active ones (those recognition uses) unless `include_retired=true`."""
-    query = select(ObjectModelRow).order_by(ObjectModelRow.label, ObjectModelRow.id)
+def list_models(user: ResearcherUser, db: SessionDep, study_id: ItemId | None = None, label: str | None = None,
+                include_retired: bool = False) -> list[ModelOut]:
+    """The object models: active ones (those recognition uses) unless `include_retired=true`; those of
+    the caller's studies and the global ones (no study); admins all."""
+    query = select(ObjectModelRow).order_by(ObjectModelRow.label, ObjectModelRow.id).where(
+        access.visible_study_clause(ObjectModelRow.study_id, user))
     if not include_retired:
         query = query.where(ObjectModelRow.active.is_(True))
     if study_id is not None:
         query = query.where(ObjectModelRow.study_id == study_id)
     if label is not None:
         query = query.where(ObjectModelRow.label == label[:200])
-    return list(db.scalars(query))
+    return [_model_out(row) for row in db.scalars(query)]
+
+
+def _model_out(row: ObjectModelRow) -> ModelOut:
+    return ModelOut.model_validate(row).model_copy(update={"grasp_stats": GraspStats(**grasp_stats(row.grasps or []))})
+
+
+def _visible_model(db: Session, user: User, model_id: int) -> ObjectModelRow:
+    row: ObjectModelRow = get_or_404(db, ObjectModelRow, model_id, "model")
+    access.require_row_access(db, user, row.study_id, f"model {model_id}")
+    return row
 
 
 @router.get("/models/{model_id}", response_model=ModelOut)
-def read_model(model_id: ItemId, _: CurrentUser, db: SessionDep) -> ObjectModelRow:
-    """One object model with its source views and grasps."""
-    return get_or_404(db, ObjectModelRow, model_id, "model")
+def read_model(model_id: ItemId, user: ResearcherUser, db: SessionDep) -> ModelOut:
+    """One object model with its source views, its grasps in the model frame (attempts, successes,
+    success rate each) and `grasp_stats` (totals and the best grasp's index)."""
+    return _model_out(_visible_model(db, user, model_id))
 
 
 @router.get("/models/{model_id}/cloud.ply", response_class=Response,
             responses={200: {"content": {"application/octet-stream": {}}, "description": "PLY file"}})
-def model_cloud(model_id: ItemId, _: CurrentUser, db: SessionDep, blobs: BlobsDep) -> Response:
+def model_cloud(model_id: ItemId, user: ResearcherUser, db: SessionDep, blobs: BlobsDep) -> Response:
     """The merged model cloud as binary PLY with vertex colours (model frame, metres)."""
     import io
 
@@ -98,7 +119,7 @@ def model_cloud(model_id: ItemId, _: CurrentUser, db: SessionDep, blobs: BlobsDe
     from worker.perception.cloud import Cloud
     from worker.perception.io import ply_bytes
 
-    row: ObjectModelRow = get_or_404(db, ObjectModelRow, model_id, "model")
+    row = _visible_model(db, user, model_id)
     try:
         archive = np.load(io.BytesIO(blobs.get(row.blob_sha256)), allow_pickle=False)
         points = archive["points"].astype(np.float64)
@@ -200,17 +221,19 @@ async def _recognise(request: Request, db: Session, blobs: BlobStore, settings: 
 @router.post("/evaluations", response_model=JobOut, status_code=status.HTTP_202_ACCEPTED)
 def start_evaluation(body: EvaluationIn, request: Request, user: ResearcherUser, db: SessionDep) -> Job:
     """Run the paper's protocol on a study's labelled grasps (researcher): per object a random
-    train/test split, build models from the training views, recognise the test views, repeat."""
-    get_or_404(db, Study, body.study_id, "study")
+    train/test split, build models from the training views, recognise the test views, repeat. The
+    study's owner, members and admins."""
+    access.require_study_access(db, user, body.study_id)
     job = Job(kind=JobKind.evaluation, params=body.model_dump(), created_by=user.id)
     return _enqueue(request, db, job, "worker.tasks.evaluate", QUEUE_BUILDS)
 
 
 @router.get("/evaluations/{job_id}", response_model=JobOut)
-def read_evaluation(job_id: ItemId, _: ResearcherUser, db: SessionDep) -> Job:
+def read_evaluation(job_id: ItemId, user: ResearcherUser, db: SessionDep) -> Job:
     """An evaluation: `result` holds accuracy_mean, accuracy_std, iterations, confusion
     (labels, matrix), models_per_object and timing once `status` is succeeded."""
     job: Job = get_or_404(db, Job, job_id, "evaluation")
     if job.kind != JobKind.evaluation:
         raise ServiceError(404, f"evaluation {job_id} not found (job {job_id} is a {job.kind.value})")
+    access.require_job_access(db, user, job.id, job.params, "evaluation")
     return job

@@ -12,6 +12,7 @@ from fastapi.responses import StreamingResponse
 from sqlalchemy import select
 from sqlalchemy.orm import Session
 
+from backend.api import access
 from backend.api.deps import (
     CurrentUser,
     ItemId,
@@ -89,9 +90,9 @@ def leave(study_id: ItemId, user: CurrentUser, db: SessionDep) -> Message:
 
 
 @router.get("/studies/{study_id}/queue", response_model=list[QueueOut])
-def whole_queue(study_id: ItemId, _: ResearcherUser, db: SessionDep, settings: SettingsDep) -> list[QueueOut]:
-    """Everyone waiting or called in this study, in order (researcher)."""
-    study: Study = get_or_404(db, Study, study_id, "study")
+def whole_queue(study_id: ItemId, user: ResearcherUser, db: SessionDep, settings: SettingsDep) -> list[QueueOut]:
+    """Everyone waiting or called in this study, in order (the study's owner, members, admins)."""
+    study = access.require_study_access(db, user, study_id)
     entries = db.scalars(select(QueueEntry).where(QueueEntry.study_id == study_id, QueueEntry.status.in_(ACTIVE))
                          .order_by(QueueEntry.id))
     return [queue_state(db, e, study, settings) for e in entries]

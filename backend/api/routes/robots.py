@@ -2,16 +2,37 @@
 
 from __future__ import annotations
 
+import asyncio
+import logging
 import secrets
+from datetime import datetime
 from typing import Annotated
+from urllib.parse import urlsplit
 
 from fastapi import APIRouter, HTTPException, Path, status
-from sqlalchemy import select
+from sqlalchemy import func, select
+from starlette.concurrency import run_in_threadpool
 
-from backend.api.deps import AdminUser, CurrentRobot, ItemId, ResearcherUser, SessionDep, get_or_404
+from backend.api.deps import AdminUser, CurrentRobot, ItemId, ResearcherUser, SessionDep, SettingsDep, get_or_404
+from backend.api.routes.sessions import session_out
+from backend.core.db import utcnow
 from backend.core.security import new_token, token_digest
-from backend.models import Robot, RobotSession, SessionGrant, SessionStatus
-from backend.schemas import RobotCredentials, RobotIn, RobotOut, RobotUpdate, SessionOut
+from backend.models import Grasp, Robot, RobotSession, SessionGrant, SessionStatus
+from backend.schemas import (
+    HeartbeatIn,
+    Message,
+    RobotCredentials,
+    RobotHealthOut,
+    RobotIn,
+    RobotOut,
+    RobotUpdate,
+    SessionOut,
+)
+
+log = logging.getLogger(__name__)
+
+#: How long the health page waits for a bridge to accept a TCP connection before calling it unreachable.
+PROBE_TIMEOUT_S = 1.0
 
 router = APIRouter(tags=["robots"])
 
@@ -24,6 +45,55 @@ def _credentials(robot: Robot, token: str) -> RobotCredentials:
 def list_robots(_: ResearcherUser, db: SessionDep) -> list[Robot]:
     """Registered robots (researcher or admin). Secrets are never listed."""
     return list(db.scalars(select(Robot).order_by(Robot.id)))
+
+
+async def probe_bridge(url: str, timeout_s: float = PROBE_TIMEOUT_S) -> tuple[bool, str]:
+    """Whether a TCP connection to the bridge URL's host and port opens within the timeout (on the event
+    loop, without blocking it), and why not."""
+    try:
+        parts = urlsplit(url)
+        host = parts.hostname
+        port = parts.port or (443 if parts.scheme == "wss" else 80)
+    except ValueError as exc:
+        return False, f"bad bridge URL: {exc}"
+    if not host:
+        return False, "the bridge URL names no host"
+    try:
+        _, writer = await asyncio.wait_for(asyncio.open_connection(host, port), timeout_s)
+    except TimeoutError:
+        return False, f"no answer from {host}:{port} within {timeout_s:g} s"
+    except OSError as exc:
+        return False, f"{host}:{port}: {exc.strerror or exc}"
+    writer.close()
+    try:
+        await writer.wait_closed()
+    except OSError:
+        pass
+    return True, ""
+
+
+def _health_rows(db: SessionDep) -> tuple[list[Robot], dict[int, datetime]]:
+    robots = list(db.scalars(select(Robot).order_by(Robot.id)))
+    last = {robot_id: at for robot_id, at in db.execute(
+        select(Grasp.robot_id, func.max(Grasp.captured_at)).where(Grasp.robot_id.is_not(None)).group_by(Grasp.robot_id))
+        if robot_id is not None}
+    return robots, last
+
+
+@router.get("/robots/health", response_model=list[RobotHealthOut])
+async def robots_health(_: ResearcherUser, db: SessionDep) -> list[RobotHealthOut]:
+    """Per robot (researcher or admin): whether its bridge accepts a connection now (probed by the
+    backend, all robots at once, at most a second each), what its last heartbeat reported (simulation
+    rate, spooled records, connected clients) and when, and its newest grasp record."""
+    robots, last_grasp = await run_in_threadpool(_health_rows, db)
+    probes = await asyncio.gather(*(probe_bridge(r.bridge_url) for r in robots))
+    now = utcnow()
+    return [RobotHealthOut(
+        robot_id=r.id, name=r.name, kind=r.kind, bridge_url=r.bridge_url, reachable=ok, reachable_detail=why,
+        checked_at=now, sim_rate_hz=r.sim_rate_hz, spooled_records=r.spooled_records,
+        connected_clients=r.connected_clients, last_heartbeat_at=r.last_heartbeat_at,
+        heartbeat_age_seconds=(now - r.last_heartbeat_at).total_seconds() if r.last_heartbeat_at else None,
+        last_grasp_at=last_grasp.get(r.id)) for r, (ok, why) in zip(robots, probes)]
 
 
 @router.post("/robots", response_model=RobotCredentials, status_code=status.HTTP_201_CREATED)
@@ -73,21 +143,34 @@ def rotate_credentials(robot_id: ItemId, _: AdminUser, db: SessionDep) -> RobotC
 
 
 @router.get("/robot/session", response_model=SessionOut, tags=["robots"])
-def current_robot_session(robot: CurrentRobot, db: SessionDep) -> RobotSession:
+def current_robot_session(robot: CurrentRobot, db: SessionDep, settings: SettingsDep) -> SessionOut:
     """For bridges (robot token): the session live on this robot now, or 404 when none is."""
     session = db.scalar(select(RobotSession).where(RobotSession.robot_id == robot.id,
                                                    RobotSession.status == SessionStatus.live))
     if session is None:
         raise HTTPException(status.HTTP_404_NOT_FOUND, f"no session is live on robot {robot.id}")
-    return session
+    return session_out(db, session, settings)
 
 
 @router.get("/robot/grants/{rand}", response_model=SessionOut, tags=["robots"])
 def grant_session(rand: Annotated[str, Path(min_length=1, max_length=64)], robot: CurrentRobot,
-                  db: SessionDep) -> RobotSession:
+                  db: SessionDep, settings: SettingsDep) -> SessionOut:
     """For bridges (robot token): the session behind MAC fields this backend issued for this robot,
     found by their `rand` (is it still live?). 404 when this backend never issued them."""
     grant = db.get(SessionGrant, rand)
     if grant is None or grant.robot_id != robot.id:
         raise HTTPException(status.HTTP_404_NOT_FOUND, "this backend issued no such MAC for this robot")
-    return db.get(RobotSession, grant.session_id)
+    session: RobotSession = get_or_404(db, RobotSession, grant.session_id, "session")
+    return session_out(db, session, settings)
+
+
+@router.post("/robot/heartbeat", response_model=Message, tags=["robots"])
+def heartbeat(body: HeartbeatIn, robot: CurrentRobot, db: SessionDep) -> Message:
+    """For bridges (robot token), every few seconds: the simulation rate, the grasp records waiting in
+    the spool and the connected clients, shown on the robot health page."""
+    robot.last_heartbeat_at = utcnow()
+    robot.sim_rate_hz = body.sim_rate_hz
+    robot.spooled_records = body.spooled_records
+    robot.connected_clients = body.connected_clients
+    db.commit()
+    return Message(detail=f"heartbeat of robot {robot.id} recorded")

@@ -5,11 +5,11 @@ from __future__ import annotations
 from typing import Annotated
 
 from fastapi import APIRouter, HTTPException, Query, status
-from sqlalchemy import select
+from sqlalchemy import func, or_, select
 
 from backend.api.deps import AdminUser, CurrentUser, ItemId, SessionDep, get_or_404
 from backend.models import Role, User
-from backend.schemas import UserOut, UserUpdate
+from backend.schemas import UserOut, UserPage, UserUpdate
 
 router = APIRouter(prefix="/users", tags=["users"])
 
@@ -33,15 +33,22 @@ def update_me(body: UserUpdate, user: CurrentUser, db: SessionDep) -> User:
     return user
 
 
-@router.get("", response_model=list[UserOut])
+@router.get("", response_model=UserPage)
 def list_users(_: AdminUser, db: SessionDep, role: Role | None = None,
+               q: Annotated[str | None, Query(max_length=320, description="Part of the email or display name (any case).")] = None,
                limit: Annotated[int, Query(ge=1, le=1000)] = 100,
-               offset: Annotated[int, Query(ge=0, le=2_147_483_647)] = 0) -> list[User]:
-    """All accounts (admin)."""
-    query = select(User).order_by(User.id).limit(limit).offset(offset)
+               offset: Annotated[int, Query(ge=0, le=2_147_483_647)] = 0) -> UserPage:
+    """Accounts, oldest first, paged (admin): `total` counts every match."""
+    query = select(User)
     if role is not None:
         query = query.where(User.role == role)
-    return list(db.scalars(query))
+    if q is not None and q.strip():
+        needle = "%" + q.strip().lower().replace("\\", "\\\\").replace("%", "\\%").replace("_", "\\_") + "%"
+        query = query.where(or_(func.lower(User.email).like(needle, escape="\\"),
+                                func.lower(User.display_name).like(needle, escape="\\")))
+    total = db.scalar(select(func.count()).select_from(query.subquery())) or 0
+    items = list(db.scalars(query.order_by(User.id).limit(limit).offset(offset)))
+    return UserPage(items=[UserOut.model_validate(u) for u in items], total=total, limit=limit, offset=offset)
 
 
 @router.patch("/{user_id}", response_model=UserOut)
