@@ -10,12 +10,17 @@ import importlib.util
 from functools import lru_cache
 
 from celery import Celery
+from kombu.transport import TRANSPORT_ALIASES
 
 from backend.core.config import Settings, get_settings
 
 QUEUE_BUILDS = "builds"
 QUEUE_RECOGNITION = "recognition"
 QUEUE_REGISTRATION = "registration"
+
+# `sqla+sqlite://` URLs (the embedded broker) name their transport by this alias: kombu's SQL transport
+# with a visibility timeout (backend/core/embedded_broker.py), so a dead worker's task comes back.
+TRANSPORT_ALIASES["sqla"] = "backend.core.embedded_broker:EmbeddedTransport"
 
 
 def make_celery(settings: Settings | None = None) -> Celery:
