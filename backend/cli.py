@@ -119,7 +119,10 @@ def seed(settings: Settings, sim_bridge_url: str) -> tuple[str, str | None, int,
 @click.option("--bridge-port", default=9090, show_default=True, type=int, help="Port of the simulated robot.")
 @click.option("--no-bridge", is_flag=True, help="Do not start the simulated robot.")
 @click.option("--no-worker", is_flag=True, help="Do not start a Celery worker.")
-def serve(host: str, port: int, data_dir: Path | None, bridge_port: int, no_bridge: bool, no_worker: bool) -> None:
+@click.option("--workers", "web_workers", type=click.IntRange(min=1), default=None,
+              help="Uvicorn worker processes (default CROWDGRASP_WEB_WORKERS, 1).")
+def serve(host: str, port: int, data_dir: Path | None, bridge_port: int, no_bridge: bool, no_worker: bool,
+          web_workers: int | None) -> None:
     """Run the whole platform on the embedded default: API + frontend, a Celery worker, the simulated PR2.
 
     SIGTERM or SIGINT stops every child (worker, simulated robot) before this command exits."""
@@ -145,13 +148,13 @@ def serve(host: str, port: int, data_dir: Path | None, bridge_port: int, no_brid
                 [*exe, "bridge", "--robot-id", str(robot_id), "--sim", "--host", host, "--port", str(bridge_port),
                  "--backend-url", f"http://{host}:{port}", "--spool-dir", str(settings.data_dir / "bridge-spool")],
                 env={**env, "CROWDGRASP_ROBOT_TOKEN": token, "CROWDGRASP_ROBOT_SECRET": secret}, start_new_session=True))
-        _run_web(settings, host, port, bridge_url, email, password, robot_id, no_bridge)
+        _run_web(settings, host, port, bridge_url, email, password, robot_id, no_bridge, web_workers)
     finally:
         _stop_children(children)
 
 
 def _run_web(settings: Settings, host: str, port: int, bridge_url: str, email: str, password: str | None, robot_id: int,
-             no_bridge: bool) -> None:
+             no_bridge: bool, web_workers: int | None) -> None:
     import uvicorn
 
     from backend.main import create_app
@@ -165,7 +168,13 @@ def _run_web(settings: Settings, host: str, port: int, bridge_url: str, email: s
     if not no_bridge:
         click.echo(f"Simulated PR2 (robot {robot_id}) at {bridge_url}")
     click.echo("")
-    uvicorn.run(create_app(settings), host=host, port=port, log_level="info")
+    workers = web_workers or settings.web_workers
+    if workers > 1:  # each process builds its app from the same environment (backend.asgi)
+        uvicorn.run("backend.asgi:app", host=host, port=port, workers=workers, log_level="info",
+                    access_log=settings.web_access_log)
+    else:
+        uvicorn.run(create_app(settings), host=host, port=port, log_level="info",
+                    access_log=settings.web_access_log)
 
 
 def _exit_on_signal(signum: int, frame: object) -> None:

@@ -2,13 +2,13 @@
 
 from __future__ import annotations
 
-from collections.abc import Iterator
+from collections.abc import AsyncIterator
 from typing import Annotated
 
+import anyio
 from fastapi import Depends, HTTPException, Path, Request, status
-from fastapi.concurrency import run_in_threadpool
 from sqlalchemy import select
-from sqlalchemy.orm import Session
+from sqlalchemy.orm import Session, joinedload
 
 from backend.core.blobstore import BlobStore
 from backend.core.config import Settings
@@ -16,20 +16,34 @@ from backend.core.db import utcnow
 from backend.core.security import token_digest
 from backend.models import AuthToken, Robot, Role, User
 
+# Dependencies that do no I/O are `async def`: FastAPI runs a sync one on a pool thread, a hop per
+# dependency per request that costs time and takes threads the routes need.
 
-def get_settings(request: Request) -> Settings:
+async def get_settings(request: Request) -> Settings:
     return request.app.state.settings
 
 
-def get_db(request: Request) -> Iterator[Session]:
-    """One session per request; its connection is taken on the first query and given back at the end
-    (FastAPI runs this teardown outside the thread limit, so it never waits behind other requests)."""
+# Teardowns give connections back: they must never wait behind requests for a thread (a request
+# waiting for a connection would then wait for itself), so they have threads of their own.
+_TEARDOWN_THREADS = anyio.CapacityLimiter(64)
+
+
+def _end_session(session: Session) -> None:
+    try:
+        session.rollback()  # anything a route did not commit explicitly is discarded
+    finally:
+        session.close()
+
+
+async def get_db(request: Request) -> AsyncIterator[Session]:
+    """One session per request; its connection is taken on the route's first query (making the
+    session does no I/O) and given back at the end, on the teardown threads."""
     session: Session = request.app.state.sessionmaker()
     try:
         yield session
     finally:
-        session.rollback()  # anything a route did not commit explicitly is discarded
-        session.close()
+        with anyio.CancelScope(shield=True):  # a client that went away still gives the connection back
+            await anyio.to_thread.run_sync(_end_session, session, limiter=_TEARDOWN_THREADS)
 
 
 async def release_request_capacity(request: Request, db: Session) -> None:
@@ -37,13 +51,13 @@ async def release_request_capacity(request: Request, db: Session) -> None:
     needs neither (a queue stream, a recognition waiting for its worker), so the wait does not count
     against the requests the process can serve. The session stays usable: a later query takes a
     connection again."""
-    await run_in_threadpool(db.close)
+    await anyio.to_thread.run_sync(db.close, limiter=_TEARDOWN_THREADS)
     ticket = getattr(request.state, "admission", None)
     if ticket is not None:
         ticket.release()
 
 
-def get_blobs(request: Request) -> BlobStore:
+async def get_blobs(request: Request) -> BlobStore:
     return request.app.state.blobs
 
 
@@ -52,7 +66,7 @@ SessionDep = Annotated[Session, Depends(get_db)]
 BlobsDep = Annotated[BlobStore, Depends(get_blobs)]
 
 
-def bearer_or_cookie(request: Request, settings: SettingsDep) -> str | None:
+async def bearer_or_cookie(request: Request, settings: SettingsDep) -> str | None:
     header = request.headers.get("authorization", "")
     if header.lower().startswith("bearer "):
         return header[7:].strip() or None
@@ -62,7 +76,9 @@ def bearer_or_cookie(request: Request, settings: SettingsDep) -> str | None:
 def _login_token(db: Session, token: str | None) -> AuthToken | None:
     if not token:
         return None
-    row = db.scalar(select(AuthToken).where(AuthToken.token_hash == token_digest(token)))
+    # the user comes in the same query: every authenticated request reads it
+    row = db.scalar(select(AuthToken).options(joinedload(AuthToken.user))
+                    .where(AuthToken.token_hash == token_digest(token)))
     if row is None or row.revoked or row.expires_at <= utcnow():
         return None
     return row

@@ -134,3 +134,7 @@ class EmbeddedTransport(SqlTransport):
     """kombu's SQLAlchemy transport with the channel above (``sqla+sqlite://`` names it, see celery_app)."""
 
     Channel = EmbeddedChannel
+    # An idle worker polls its queue table every 0.1 s rather than kombu's 1 s, so a recognition does
+    # not wait half a second on average to be picked up (ten small SELECTs a second; a busy worker
+    # drains without waiting). Not a transport option: this transport hands those to create_engine.
+    polling_interval = 0.1

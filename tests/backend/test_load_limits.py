@@ -24,6 +24,7 @@ import uvicorn
 from fastapi.testclient import TestClient
 from sqlalchemy.orm import Session
 
+from backend.api.capacity import Ticket
 from backend.core.config import Settings
 from backend.core.db import pool_limits, sessionmaker_for
 from backend.main import create_app
@@ -144,8 +145,8 @@ def test_saturation_sheds_load_with_503_and_recovers(database_url: str, tmp_path
         assert refused and len(refused) < len(responses), (len(refused), len(responses))
         for response in refused:
             _assert_clear_503(response)
-        # /health waits for no admission place, thread or connection, even while saturated
-        assert statistics.median(health_waits) < 0.25 and max(health_waits) < 1.0, health_waits
+        # /health answers while the others are refused (its exemption itself: the test below)
+        assert statistics.median(health_waits) < 0.5 and max(health_waits) < 2.0, health_waits
 
         # once the burst is over, everything is served again
         with httpx.Client(base_url=base, timeout=5) as client:
@@ -153,20 +154,38 @@ def test_saturation_sheds_load_with_503_and_recovers(database_url: str, tmp_path
         assert all(r.status_code == 200 for r in after)
 
 
-def test_no_free_connection_is_a_503_not_a_500(database_url: str, tmp_path: Path) -> None:
-    """Something outside the admitted requests holds every connection: the pool timeout is a clear 503."""
+def test_health_answers_and_others_get_a_clear_503_when_places_or_connections_run_out(
+        database_url: str, tmp_path: Path) -> None:
     _truncate(database_url)
-    settings = make_settings(database_url, tmp_path, db_pool_size=1, db_max_overflow=0, db_pool_timeout_seconds=0.3)
+    settings = make_settings(database_url, tmp_path, db_pool_size=1, db_max_overflow=0, db_pool_timeout_seconds=0.3,
+                             web_max_concurrent_requests=2, web_admission_wait_seconds=1.5)
     app = create_app(settings, run_reaper=False)
     engine = sessionmaker_for(settings.sqlalchemy_url, pool_limits(settings)).kw["bind"]
     with TestClient(app) as client:
-        token = _participant_token(app.state.sessionmaker, "held@example.org")
-        with engine.connect():  # the only connection
+        me = {"headers": {"Authorization": f"Bearer {_participant_token(app.state.sessionmaker, 'held@example.org')}"}}
+        # every admission place taken (as by two slow requests): /health is not admitted through the
+        # limit and answers at once; a request waits its 1.5 s for a place, then 503
+        held = [client.portal.call(app.state.admission.acquire) for _ in range(2)]
+        t0 = time.perf_counter()
+        assert client.get("/api/v1/health").json() == {"status": "ok"}
+        assert time.perf_counter() - t0 < 1.0
+        t0 = time.perf_counter()
+        _assert_clear_503(client.get("/api/v1/users/me", **me))
+        assert 1.4 < time.perf_counter() - t0 < 5
+        for ticket in held:
+            client.portal.call(_release, ticket)
+        assert client.get("/api/v1/users/me", **me).status_code == 200
+
+        # the only connection held outside any request: the pool timeout is a clear 503 too
+        with engine.connect():
             t0 = time.perf_counter()
-            response = client.get("/api/v1/users/me", headers={"Authorization": f"Bearer {token}"})
+            _assert_clear_503(client.get("/api/v1/users/me", **me))
             assert time.perf_counter() - t0 < 3
-            _assert_clear_503(response)
-        assert client.get("/api/v1/users/me", headers={"Authorization": f"Bearer {token}"}).status_code == 200
+        assert client.get("/api/v1/users/me", **me).status_code == 200
+
+
+async def _release(ticket: Ticket) -> None:
+    ticket.release()
 
 
 def test_recognition_that_cannot_succeed_is_refused_before_the_broker(database_url: str, tmp_path: Path) -> None:
