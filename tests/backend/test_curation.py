@@ -7,8 +7,8 @@ import pytest
 
 from backend.models import CanonicalObject, Grasp, ObjectModelRow
 from backend.services.curation import edit_distance, normalise, spelling_detail
-from tests.backend.conftest import Api, make_study, now, staff, table_counts
-from tests.backend.test_grasps import live_world
+from tests.backend.conftest import Api, make_study, now, table_counts
+from tests.backend.test_dashboard_api import account, live_world
 
 
 @pytest.mark.parametrize(("label", "expected"), [
@@ -103,7 +103,7 @@ def test_labels_suggest_assign_in_bulk_and_measure_agreement(api: Api) -> None:
     assert agreement["mug"]["agreement"] == pytest.approx(4 / 7)  # Mug ×3 and mugs read as one label
     assert agreement["cereal bowl"]["agreement"] == 1.0
 
-    stranger = staff(api, "researcher")
+    stranger = account(api, "researcher")
     for path in (f"/studies/{study}/labels", f"/studies/{study}/objects/agreement"):
         assert api.get(path, stranger).status_code == 403
     assert api.post(f"/studies/{study}/labels/assign", stranger,

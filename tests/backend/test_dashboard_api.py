@@ -7,15 +7,54 @@ from __future__ import annotations
 import asyncio
 import socket
 import time
+import uuid
 from datetime import date, datetime, timedelta
 from zoneinfo import ZoneInfo
 
 from backend.api.routes.robots import probe_bridge
-from backend.models import Grasp, ObjectModelRow
+from backend.models import Grasp, ObjectModelRow, Role
+from backend.services import accounts
 from backend.services.object_models import grasp_stats
 from robot_bridge.auth import compute_mac
-from tests.backend.conftest import Api, make_robot, make_world, now, register, staff, table_counts
-from tests.backend.test_grasps import live_world
+from tests.backend.conftest import (
+    Api,
+    World,
+    live_slot,
+    make_condition,
+    make_robot,
+    make_study,
+    now,
+    table_counts,
+)
+
+_UNUSABLE_HASH = "!"  # no password verifies against it: these accounts log in by token only
+
+
+def account(api: Api, role: str = "participant", email: str | None = None, display_name: str = "") -> str:
+    """A user and a login token, written directly: the login path has its own tests, and skipping its
+    password hashing keeps these tests fast."""
+    with api.session() as db:
+        user = accounts.create_user(db, email or f"{role}-{uuid.uuid4().hex[:8]}@example.org", None, Role(role),
+                                    display_name, password_hash=_UNUSABLE_HASH)
+        token, _ = accounts.issue_login_token(db, user, api.settings)
+        db.commit()
+    return token
+
+
+def fast_world(api: Api, **study_fields: object) -> World:
+    """conftest's ``make_world`` with accounts made by :func:`account`."""
+    admin, researcher = account(api, "admin"), account(api, "researcher")
+    robot = make_robot(api, admin)
+    study = make_study(api, researcher, **study_fields)
+    return World(admin, researcher, robot, study, make_condition(api, researcher, study["id"], robot["id"]))
+
+
+def live_world(api: Api, display_name: str = "") -> tuple[World, str, int]:
+    """A world with a participant whose session is live now."""
+    w = fast_world(api)
+    p = account(api, display_name=display_name)
+    session_id = api.post(f"/appointments/{live_slot(api, w, p)}/begin", p).json()["session_id"]
+    return w, p, session_id
 
 
 def _next_weekday(weekday: int, after_days: int = 2) -> date:
@@ -26,7 +65,7 @@ def _next_weekday(weekday: int, after_days: int = 2) -> date:
 
 
 def test_a_weekly_pattern_previews_conflicts_then_creates_all_or_nothing(api: Api) -> None:
-    w = make_world(api, session_minutes=20)
+    w = fast_world(api, session_minutes=20)
     monday = _next_weekday(0)
     pattern = {"from_date": monday.isoformat(), "to_date": (monday + timedelta(days=6)).isoformat(),
                "weekdays": [0, 2], "day_start": "09:00", "day_end": "10:05", "timezone": "Europe/Berlin",
@@ -73,12 +112,11 @@ def test_a_weekly_pattern_previews_conflicts_then_creates_all_or_nothing(api: Ap
 
 
 def test_staff_see_who_booked_each_slot(api: Api) -> None:
-    w = make_world(api)
+    w = fast_world(api)
     start = now() + timedelta(hours=3)
     slot = api.post(f"/studies/{w.study['id']}/slots", w.researcher,
                     json={"condition_id": w.condition["id"], "starts": [start.isoformat()]}).json()[0]
-    p = register(api, "booker@example.org")
-    api.patch("/users/me", p, json={"display_name": "Booker"})
+    p = account(api, email="booker@example.org", display_name="Booker")
     appointment = api.post(f"/slots/{slot['id']}/book", p).json()
     listed = api.get(f"/studies/{w.study['id']}/slots", w.researcher).json()[0]
     assert listed["booked"] and listed["condition_id"] == w.condition["id"]
@@ -90,8 +128,7 @@ def test_staff_see_who_booked_each_slot(api: Api) -> None:
 
 
 def test_live_sessions_are_watched_with_a_watch_mac_and_ended_with_a_reason(api: Api) -> None:
-    w, p, session_id = live_world(api)
-    api.patch("/users/me", p, json={"display_name": "Pat"})
+    w, p, session_id = live_world(api, display_name="Pat")
     live = api.get(f"/sessions?status=live&study_id={w.study['id']}", w.researcher)
     assert live.status_code == 200, live.text
     [item] = live.json()
@@ -139,9 +176,9 @@ def test_grasps_filter_by_capture_time_label_success_and_page(api: Api) -> None:
 
 
 def test_users_are_paged_and_searched(api: Api) -> None:
-    admin = staff(api, "admin", "boss@example.org")
+    admin = account(api, "admin", "boss@example.org")
     for i in range(3):
-        register(api, f"walker{i}@example.org")
+        account(api, email=f"walker{i}@example.org")
     page = api.get("/users", admin, params={"q": "WALKER", "limit": 2}).json()
     assert page["total"] == 3 and [u["email"] for u in page["items"]] == ["walker0@example.org", "walker1@example.org"]
     assert api.get("/users", admin, params={"q": "walker", "offset": 2}).json()["items"][0]["email"] == "walker2@example.org"
@@ -150,8 +187,8 @@ def test_users_are_paged_and_searched(api: Api) -> None:
 
 
 def test_robot_health_combines_heartbeats_probes_and_the_last_grasp(api: Api) -> None:
-    admin = staff(api, "admin")
-    researcher = staff(api, "researcher")
+    admin = account(api, "admin")
+    researcher = account(api, "researcher")
     listener = socket.socket()
     listener.bind(("127.0.0.1", 0))
     listener.listen()
@@ -177,7 +214,7 @@ def test_robot_health_combines_heartbeats_probes_and_the_last_grasp(api: Api) ->
     assert 0 <= health["up"]["heartbeat_age_seconds"] < 60 and health["up"]["last_grasp_at"] is None
     assert not health["down"]["reachable"] and str(closed_port) in health["down"]["reachable_detail"]
     assert health["down"]["last_heartbeat_at"] is None
-    assert api.get("/robots/health", register(api)).status_code == 403
+    assert api.get("/robots/health", account(api)).status_code == 403
 
 
 def test_the_bridge_probe_leaves_the_event_loop_free() -> None:
@@ -222,7 +259,7 @@ def test_the_bridge_probe_leaves_the_event_loop_free() -> None:
 
 
 def test_merge_classifier_detail_has_one_rule_per_leaf(api: Api) -> None:
-    researcher = staff(api, "researcher")
+    researcher = account(api, "researcher")
     detail = api.get("/merge-classifiers/default", researcher).json()
     leaves = detail["tree"].count("->")
     assert len(detail["rules"]) == leaves > 0
@@ -230,7 +267,7 @@ def test_merge_classifier_detail_has_one_rule_per_leaf(api: Api) -> None:
 
 
 def test_models_carry_their_grasp_figures(api: Api) -> None:
-    w = make_world(api)
+    w = fast_world(api)
     with api.session() as db:
         row = ObjectModelRow(study_id=w.study["id"], label="mug", blob_sha256="0" * 64, points=5, views=[], grasps=[
             {"attempts": 4, "successes": 2}, {"attempts": 2, "successes": 2}, {"attempts": 3, "successes": 3}])
@@ -247,7 +284,7 @@ def test_the_bridges_heartbeat_reaches_the_health_page(api: Api) -> None:
 
     from robot_bridge.heartbeat import StepRate, send_heartbeats
 
-    admin = staff(api, "admin")
+    admin = account(api, "admin")
     robot = make_robot(api, admin, "beating")
     steps = iter([0, 480, 960])
     clock = iter([10.0, 12.0, 14.0])

@@ -37,7 +37,8 @@ from backend.models import (
     SessionStatus,
     Slot,
 )
-from tests.backend.conftest import Api, make_condition, make_robot, make_settings, make_study, now, register, staff
+from tests.backend.conftest import Api, make_condition, make_robot, make_settings, make_study, now
+from tests.backend.test_dashboard_api import account
 from tests.conftest import POSTGRES_URL, REALDATA
 
 CLOUD = REALDATA / "mosd_dev" / "clouds" / "cookie_tin_00.pcd"
@@ -142,10 +143,10 @@ def world(own_database: str, tmp_path_factory: pytest.TempPathFactory) -> Iterat
         client.cookies.clear()
         api = Api(client, settings, app)
         emails = {role: f"{role}-{uuid.uuid4().hex[:6]}@example.org" for role in ("owner", "member", "other", "admin")}
-        tokens = {role: staff(api, "admin" if role == "admin" else "researcher", emails[role]) for role in emails}
+        tokens = {role: account(api, "admin" if role == "admin" else "researcher", emails[role]) for role in emails}
         emails["participant"] = "stranger@example.org"
-        tokens["participant"] = register(api, emails["participant"])
-        doer = register(api, "doer@example.org")
+        tokens["participant"] = account(api, email=emails["participant"])
+        doer = account(api, email="doer@example.org")
         doer_id = api.get("/users/me", doer).json()["id"]
         robot = make_robot(api, tokens["admin"])
         mine = make_study(api, tokens["owner"], name="Mine")

@@ -87,6 +87,9 @@ async def robots_health(_: ResearcherUser, db: SessionDep) -> list[RobotHealthOu
     rate, spooled records, connected clients) and when, and its newest grasp record."""
     robots, last_grasp = await run_in_threadpool(_health_rows, db)
     probes = await asyncio.gather(*(probe_bridge(r.bridge_url) for r in robots))
+    for robot, (ok, why) in zip(robots, probes):
+        if not ok:
+            log.info("robot %d's bridge %s is unreachable: %s", robot.id, robot.bridge_url, why)
     now = utcnow()
     return [RobotHealthOut(
         robot_id=r.id, name=r.name, kind=r.kind, bridge_url=r.bridge_url, reachable=ok, reachable_detail=why,
