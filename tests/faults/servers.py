@@ -38,6 +38,8 @@ class PrivateRedis:
         directory.mkdir(parents=True, exist_ok=True)
 
     def start(self) -> None:
+        if shutil.which("redis-server") is None:
+            raise RuntimeError("redis-server is not installed (Debian's redis-server package; `make services` uses it too)")
         self.process = subprocess.Popen(
             ["redis-server", "--port", str(self.port), "--bind", "127.0.0.1", "--save", "", "--appendonly", "yes",
              "--appendfsync", "always", "--dir", str(self.directory)],
