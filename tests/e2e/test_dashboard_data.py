@@ -258,6 +258,12 @@ def test_researcher_curates_builds_judges_evaluates_and_recognises(researcher: P
     expect(page.get_by_test_id("grasps-total")).to_have_text("3 records")
     page.get_by_test_id("field-label").fill("")
     expect(page.get_by_test_id("grasps-total")).to_have_text("13 records")
+    tomorrow = (datetime.now() + timedelta(days=1)).strftime("%Y-%m-%d")
+    page.get_by_test_id("field-since").fill(tomorrow)
+    expect(page.get_by_test_id("grasps-total")).to_have_text("0 records")
+    page.get_by_test_id("field-since").fill("")
+    page.get_by_test_id("field-until").fill(tomorrow)
+    expect(page.get_by_test_id("grasps-total")).to_have_text("13 records")
     _shot(page, "grasps")
     page.get_by_test_id("grasps-table").locator("a[data-testid^=grasp-link-]").last.click()
     _wait_for_cloud(page, "grasp-viewer")
@@ -299,6 +305,14 @@ def test_researcher_curates_builds_judges_evaluates_and_recognises(researcher: P
     _wait_for_cloud(page, "merge-viewer")
     expect(page.get_by_test_id("classifier-rules")).to_contain_text("then merge")
     _shot(page, "merges")
+    # a slip of the key is taken back: the candidate is pending again and shown again
+    first = page.get_by_test_id("merge-label").text_content()
+    page.keyboard.press("m")
+    expect(page.get_by_test_id("merge-last-verdict")).to_contain_text("saved")
+    page.keyboard.press("u")
+    expect(page.get_by_test_id("merge-last-verdict")).to_contain_text("taken back")
+    expect(page.get_by_test_id("merge-label")).to_have_text(first or "")
+    assert data_server.api.get(f"/merges?study_id={study}&verdict=judged").json()["total"] == 0
     judged = 0
     for key in ("m", "r", "s"):
         first = page.get_by_test_id("merge-label").text_content()

@@ -64,6 +64,10 @@ export async function mount(root: HTMLElement, _args: string[]): Promise<() => v
   judgeButtons.merge.onclick = () => void judge(true);
   judgeButtons.reject.onclick = () => void judge(false);
   judgeButtons.skip.onclick = () => void judge(null);
+  /** the last verdict given here, so a slip of the key can be taken back */
+  let lastJudged: { candidate: Candidate; at: number } | null = null;
+  const undoButton = h("button", { type: "button", class: "link", "data-testid": "merge-undo", title: "key u" }, "Undo the last verdict (u)") as HTMLButtonElement;
+  undoButton.onclick = () => void undo();
 
   function current(): Candidate | null {
     return queue[index] ?? null;
@@ -76,6 +80,7 @@ export async function mount(root: HTMLElement, _args: string[]): Promise<() => v
       : `Candidate ${Math.min(index + 1, n)} of ${n} in this batch · ${judgedHere} judged here · ${pendingTotal} still pending in all`;
     progressBar.style.width = `${n ? Math.round((index / n) * 100) : 100}%`;
     for (const b of Object.values(judgeButtons)) b.disabled = busy || !current();
+    undoButton.hidden = !lastJudged;
   }
 
   async function showCandidate(): Promise<void> {
@@ -116,6 +121,7 @@ export async function mount(root: HTMLElement, _args: string[]): Promise<() => v
     try {
       const page = await apiJson<CandidatePage>("GET", `/api/v1/merges${query({ verdict: "pending", order: "uncertain", study_id: studyId, registration: registration.value, limit: BATCH })}`);
       queue = page.items;
+      lastJudged = null;
       pendingTotal = page.total;
       index = 0;
       await showCandidate();
@@ -134,12 +140,32 @@ export async function mount(root: HTMLElement, _args: string[]): Promise<() => v
         await call(client.PUT("/api/v1/merges/{candidate_id}/verdict", { params: { path: { candidate_id: candidate.id } }, body: { merge } }));
         judgedHere += 1;
         pendingTotal = Math.max(0, pendingTotal - 1);
+        lastJudged = { candidate, at: index };
         judgeStatus.replaceChildren(h("span", { class: "small", "data-testid": "merge-last-verdict" },
           `#${candidate.id}: ${merge ? "merge" : "reject"} saved.`));
       } else {
         judgeStatus.replaceChildren(h("span", { class: "small muted", "data-testid": "merge-last-verdict" }, `#${candidate.id} skipped.`));
       }
       index += 1;
+    } catch (error) {
+      judgeStatus.replaceChildren(errorLine(messageOf(error)));
+    } finally {
+      busy = false;
+    }
+    await showCandidate();
+  }
+
+  async function undo(): Promise<void> {
+    if (!lastJudged || busy) return;
+    const { candidate, at } = lastJudged;
+    busy = true;
+    try {
+      await call(client.DELETE("/api/v1/merges/{candidate_id}/verdict", { params: { path: { candidate_id: candidate.id } } }));
+      judgedHere = Math.max(0, judgedHere - 1);
+      pendingTotal += 1;
+      index = at;
+      lastJudged = null;
+      judgeStatus.replaceChildren(h("span", { class: "small muted", "data-testid": "merge-last-verdict" }, `#${candidate.id}: verdict taken back, pending again.`));
     } catch (error) {
       judgeStatus.replaceChildren(errorLine(messageOf(error)));
     } finally {
@@ -155,6 +181,7 @@ export async function mount(root: HTMLElement, _args: string[]): Promise<() => v
     if (key === "m") void judge(true);
     else if (key === "r") void judge(false);
     else if (key === "s") void judge(null);
+    else if (key === "u") void undo();
     else return;
     event.preventDefault();
   };
@@ -246,7 +273,7 @@ export async function mount(root: HTMLElement, _args: string[]): Promise<() => v
     h("div", { class: "dash-columns" },
       h("div", {}, viewerHost, legend),
       h("div", { class: "card" }, detail, h("div", { class: "row" }, judgeButtons.merge, judgeButtons.reject, judgeButtons.skip),
-        h("p", { class: "muted small" }, "Keys: m merge, r reject, s skip."), judgeStatus)),
+        h("p", { class: "muted small" }, "Keys: m merge, r reject, s skip, u undo."), judgeStatus, undoButton)),
     h("section", { class: "card" },
       h("h2", {}, "Merge classifier"),
       h("div", { class: "row" },
