@@ -114,17 +114,31 @@ def end_if_time_up(db: Session, session: RobotSession, settings: Settings) -> bo
     return False
 
 
+def scores(db: Session, session_ids: list[int], settings: Settings) -> dict[int, float]:
+    """Points per session, for many sessions in two queries: each successful pickup, each placement in
+    the highlighted section, bonuses for wanted objects, plus `score` log entries."""
+    totals = {sid: 0.0 for sid in session_ids}
+    if not session_ids:
+        return totals
+    for sid, successes, hits, bonus in db.execute(select(
+            Grasp.session_id,
+            func.count().filter(Grasp.success.is_(True)),
+            func.count().filter(Grasp.placement_hit.is_(True)),
+            func.coalesce(func.sum(Grasp.bonus_points), 0)).where(
+            Grasp.session_id.in_(session_ids)).group_by(Grasp.session_id)):
+        if sid is None:
+            continue
+        totals[sid] += (successes or 0) * settings.points_per_grasp + (hits or 0) * settings.points_per_placement_hit \
+            + (bonus or 0)
+    for sid, entry in db.execute(select(SessionLog.session_id, SessionLog.entry).where(
+            SessionLog.session_id.in_(session_ids), SessionLog.type == LogType.score)):
+        totals[sid] += float(entry)
+    return totals
+
+
 def score(db: Session, session: RobotSession, settings: Settings) -> float:
-    """Points: each successful pickup, each placement in the highlighted section, bonuses for wanted
-    objects, plus `score` log entries."""
-    grasps = db.scalar(select(func.count()).select_from(Grasp).where(Grasp.session_id == session.id,
-                                                                      Grasp.success.is_(True))) or 0
-    hits = db.scalar(select(func.count()).select_from(Grasp).where(Grasp.session_id == session.id,
-                                                                    Grasp.placement_hit.is_(True))) or 0
-    bonus = db.scalar(select(func.coalesce(func.sum(Grasp.bonus_points), 0)).where(Grasp.session_id == session.id)) or 0
-    logged = sum(float(e) for e in db.scalars(select(SessionLog.entry).where(
-        SessionLog.session_id == session.id, SessionLog.type == LogType.score)))
-    return grasps * settings.points_per_grasp + hits * settings.points_per_placement_hit + bonus + logged
+    """One session's points (see :func:`scores`)."""
+    return scores(db, [session.id], settings)[session.id]
 
 
 def add_log(db: Session, session: RobotSession, log_type: LogType, label: str, entry: object) -> SessionLog:

@@ -43,27 +43,46 @@ def _visible_session(db: Session, session_id: int, user: User, settings: Setting
     return session
 
 
+def session_outs(db: Session, found: list[RobotSession], settings: Settings) -> list[SessionOut]:
+    """The sessions with their score, grasps and names, in a fixed number of queries however many."""
+    ids = [s.id for s in found]
+    if not ids:
+        return []
+    grasps: dict[int, list[Grasp]] = {i: [] for i in ids}
+    for grasp in db.scalars(select(Grasp).where(Grasp.session_id.in_(ids)).order_by(Grasp.id)):
+        if grasp.session_id is not None:
+            grasps[grasp.session_id].append(grasp)
+    points = sessions.scores(db, ids, settings)
+    users = {u.id: u for u in db.scalars(select(User).where(User.id.in_({s.user_id for s in found})))}
+    conditions = dict(db.execute(select(Condition.id, Condition.name).where(
+        Condition.id.in_({s.condition_id for s in found}))).all())
+    robots = dict(db.execute(select(Robot.id, Robot.name).where(Robot.id.in_({s.robot_id for s in found}))).all())
+    now = utcnow()
+    out = []
+    for session in found:
+        participant = users.get(session.user_id)
+        seconds_left = None
+        if session.status == SessionStatus.live and session.ends_at is not None:
+            seconds_left = max(0.0, (session.ends_at - now).total_seconds())
+        fields = {name: getattr(session, name) for name in (
+            "id", "appointment_id", "study_id", "condition_id", "robot_id", "user_id", "status", "started_at",
+            "ends_at", "ended_at", "end_reason")}
+        out.append(SessionOut(
+            **fields,
+            score=points[session.id],
+            grasps=[GraspSummary.model_validate(g) for g in grasps[session.id]],
+            grasp_count=len(grasps[session.id]),
+            participant=(participant.display_name or participant.email or f"participant {participant.id}")
+            if participant else None,
+            condition=conditions.get(session.condition_id),
+            robot=robots.get(session.robot_id),
+            seconds_left=seconds_left,
+        ))
+    return out
+
+
 def session_out(db: Session, session: RobotSession, settings: Settings) -> SessionOut:
-    grasps = list(db.scalars(select(Grasp).where(Grasp.session_id == session.id).order_by(Grasp.id)))
-    participant = db.get(User, session.user_id)
-    condition = db.get(Condition, session.condition_id)
-    robot = db.get(Robot, session.robot_id)
-    seconds_left = None
-    if session.status == SessionStatus.live and session.ends_at is not None:
-        seconds_left = max(0.0, (session.ends_at - utcnow()).total_seconds())
-    fields = {name: getattr(session, name) for name in (
-        "id", "appointment_id", "study_id", "condition_id", "robot_id", "user_id", "status", "started_at", "ends_at",
-        "ended_at", "end_reason")}
-    return SessionOut(
-        **fields,
-        score=sessions.score(db, session, settings),
-        grasps=[GraspSummary.model_validate(g) for g in grasps],
-        grasp_count=len(grasps),
-        participant=(participant.display_name or participant.email or f"participant {participant.id}") if participant else None,
-        condition=condition.name if condition else None,
-        robot=robot.name if robot else None,
-        seconds_left=seconds_left,
-    )
+    return session_outs(db, [session], settings)[0]
 
 
 @router.get("", response_model=list[SessionOut])
@@ -89,7 +108,7 @@ def list_sessions(user: CurrentUser, db: SessionDep, settings: SettingsDep, stud
         db.commit()
         if status == "live":
             found = [s for s in found if s.status == SessionStatus.live]
-    return [session_out(db, s, settings) for s in found]
+    return session_outs(db, found, settings)
 
 
 @router.get("/{session_id}", response_model=SessionOut)
