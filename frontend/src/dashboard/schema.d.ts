@@ -120,7 +120,7 @@ export interface paths {
         };
         /**
          * List Users
-         * @description All accounts (admin).
+         * @description Accounts, oldest first, paged (admin): `total` counts every match.
          */
         get: operations["list_users_api_v1_users_get"];
         put?: never;
@@ -169,6 +169,28 @@ export interface paths {
          * @description Register a robot (admin). The answer carries the MAC secret and the robot token, once: give them to the bridge.
          */
         post: operations["create_robot_api_v1_robots_post"];
+        delete?: never;
+        options?: never;
+        head?: never;
+        patch?: never;
+        trace?: never;
+    };
+    "/api/v1/robots/health": {
+        parameters: {
+            query?: never;
+            header?: never;
+            path?: never;
+            cookie?: never;
+        };
+        /**
+         * Robots Health
+         * @description Per robot (researcher or admin): whether its bridge accepts a connection now (probed by the
+         *     backend, all robots at once, at most a second each), what its last heartbeat reported (simulation
+         *     rate, spooled records, connected clients) and when, and its newest grasp record.
+         */
+        get: operations["robots_health_api_v1_robots_health_get"];
+        put?: never;
+        post?: never;
         delete?: never;
         options?: never;
         head?: never;
@@ -254,6 +276,27 @@ export interface paths {
         get: operations["grant_session_api_v1_robot_grants__rand__get"];
         put?: never;
         post?: never;
+        delete?: never;
+        options?: never;
+        head?: never;
+        patch?: never;
+        trace?: never;
+    };
+    "/api/v1/robot/heartbeat": {
+        parameters: {
+            query?: never;
+            header?: never;
+            path?: never;
+            cookie?: never;
+        };
+        get?: never;
+        put?: never;
+        /**
+         * Heartbeat
+         * @description For bridges (robot token), every few seconds: the simulation rate, the grasp records waiting in
+         *     the spool and the connected clients, shown on the robot health page.
+         */
+        post: operations["heartbeat_api_v1_robot_heartbeat_post"];
         delete?: never;
         options?: never;
         head?: never;
@@ -487,7 +530,8 @@ export interface paths {
         };
         /**
          * List Appointments
-         * @description Your appointments; researchers may pass `all_users=true` (with `study_id`) to see everyone's.
+         * @description Your appointments; researchers may pass `all_users=true` (with `study_id`) to see everyone's in
+         *     their studies (admins: all).
          */
         get: operations["list_appointments_api_v1_appointments_get"];
         put?: never;
@@ -507,14 +551,14 @@ export interface paths {
         };
         /**
          * Read Appointment
-         * @description One appointment (its owner or a researcher).
+         * @description One appointment (its owner, or staff of its study).
          */
         get: operations["read_appointment_api_v1_appointments__appointment_id__get"];
         put?: never;
         post?: never;
         /**
          * Cancel
-         * @description Cancel a booked (not yet begun) appointment: its owner or a researcher. The slot becomes free.
+         * @description Cancel a booked (not yet begun) appointment: its owner, or staff of its study. The slot becomes free.
          */
         delete: operations["cancel_api_v1_appointments__appointment_id__delete"];
         options?: never;
@@ -599,7 +643,7 @@ export interface paths {
         };
         /**
          * Whole Queue
-         * @description Everyone waiting or called in this study, in order (researcher).
+         * @description Everyone waiting or called in this study, in order (the study's owner, members, admins).
          */
         get: operations["whole_queue_api_v1_studies__study_id__queue_get"];
         put?: never;
@@ -640,7 +684,8 @@ export interface paths {
         };
         /**
          * List Sessions
-         * @description Your sessions, newest first; researchers may pass `all_users=true`.
+         * @description Your sessions, newest first. Researchers with `all_users=true` or a `status` (e.g. `status=live`,
+         *     the live monitor) see everyone's sessions in their studies (admins: all studies).
          */
         get: operations["list_sessions_api_v1_sessions_get"];
         put?: never;
@@ -660,7 +705,7 @@ export interface paths {
         };
         /**
          * Read Session
-         * @description A session with its score and grasps (its participant or a researcher).
+         * @description A session with its score and grasps (its participant, or staff of its study).
          */
         get: operations["read_session_api_v1_sessions__session_id__get"];
         put?: never;
@@ -682,9 +727,33 @@ export interface paths {
         put?: never;
         /**
          * End Session
-         * @description End a session early (its participant or a researcher). Ending an ended session changes nothing.
+         * @description End a session early: its participant, or staff of its study (any session of their studies). An
+         *     optional `{"reason": "…"}` is stored after the cause: `end_reason` is `ended_by_researcher: <reason>`
+         *     (or `ended_by_participant…`). Ending an ended session changes nothing.
          */
         post: operations["end_session_api_v1_sessions__session_id__end_post"];
+        delete?: never;
+        options?: never;
+        head?: never;
+        patch?: never;
+        trace?: never;
+    };
+    "/api/v1/sessions/{session_id}/watch": {
+        parameters: {
+            query?: never;
+            header?: never;
+            path?: never;
+            cookie?: never;
+        };
+        get?: never;
+        put?: never;
+        /**
+         * Watch Session
+         * @description Watch a live session (staff of its study): the robot's URL and rosauth MAC fields with
+         *     `level: "watch"`, valid until the session ends. The bridge lets a watcher see the cameras and the
+         *     robot's state and refuses it every control op. 409 when the session is not live.
+         */
+        post: operations["watch_session_api_v1_sessions__session_id__watch_post"];
         delete?: never;
         options?: never;
         head?: never;
@@ -700,7 +769,7 @@ export interface paths {
         };
         /**
          * List Logs
-         * @description A session's log entries in order.
+         * @description A session's log entries in order (its participant, or staff of its study).
          */
         get: operations["list_logs_api_v1_sessions__session_id__logs_get"];
         put?: never;
@@ -724,7 +793,9 @@ export interface paths {
         };
         /**
          * List Grasps
-         * @description Grasp records, newest first, filtered. Participants see their own; researchers see all.
+         * @description Grasp records, newest first, filtered and paged (`total` counts every match). Participants see
+         *     their own; researchers those of their studies and those of no study (imported without a study);
+         *     admins all. `label` matches the crowd label case-insensitively; `since`/`until` bound `captured_at`.
          */
         get: operations["list_grasps_api_v1_grasps_get"];
         put?: never;
@@ -870,6 +941,7 @@ export interface paths {
          * Start Model Build
          * @description Build object models from the grasp records (researcher). Answers 202 with the job; poll
          *     `GET /jobs/{id}` for its progress. The previous models stay active until the build succeeds.
+         *     Researchers build one of their studies (`study_id`); a global build over every grasp is admin-only.
          */
         post: operations["start_model_build_api_v1_model_builds_post"];
         delete?: never;
@@ -887,7 +959,8 @@ export interface paths {
         };
         /**
          * Read Job
-         * @description A job's state (queued, running, succeeded, failed), progress (0–1), message and result.
+         * @description A job's state (queued, running, succeeded, failed), progress (0–1), message and result (staff of
+         *     the job's study; a job over every study: any researcher).
          */
         get: operations["read_job_api_v1_jobs__job_id__get"];
         put?: never;
@@ -907,7 +980,8 @@ export interface paths {
         };
         /**
          * List Models
-         * @description The object models: active ones (those recognition uses) unless `include_retired=true`.
+         * @description The object models: active ones (those recognition uses) unless `include_retired=true`; those of
+         *     the caller's studies and the global ones (no study); admins all.
          */
         get: operations["list_models_api_v1_models_get"];
         put?: never;
@@ -927,7 +1001,8 @@ export interface paths {
         };
         /**
          * Read Model
-         * @description One object model with its source views and grasps.
+         * @description One object model with its source views, its grasps in the model frame (attempts, successes,
+         *     success rate each) and `grasp_stats` (totals and the best grasp's index).
          */
         get: operations["read_model_api_v1_models__model_id__get"];
         put?: never;
@@ -973,6 +1048,11 @@ export interface paths {
          *     model's grasps transformed into the query cloud's frame, best success rate first: what a robot
          *     needs to pick it up. With `segment=true`, one such answer per object in the scene, with centroid
          *     and bounding box.
+         *
+         *     Refused before any work is queued: 422 for a cloud that cannot be read or checked, 409 when the
+         *     scope has no active models. Each API process waits on at most `CROWDGRASP_RECOGNITION_MAX_IN_FLIGHT`
+         *     recognitions at once; beyond that it answers 503 with `Retry-After` at once, as it does when no
+         *     worker answers within `CROWDGRASP_RECOGNITION_TIMEOUT_SECONDS`.
          */
         post: operations["recognise_api_v1_recognitions_post"];
         delete?: never;
@@ -993,7 +1073,8 @@ export interface paths {
         /**
          * Start Evaluation
          * @description Run the paper's protocol on a study's labelled grasps (researcher): per object a random
-         *     train/test split, build models from the training views, recognise the test views, repeat.
+         *     train/test split, build models from the training views, recognise the test views, repeat. The
+         *     study's owner, members and admins.
          */
         post: operations["start_evaluation_api_v1_evaluations_post"];
         delete?: never;
@@ -1033,7 +1114,8 @@ export interface paths {
         /**
          * List Merges
          * @description Candidate merges from model builds (researcher). By default those that most need a human come
-         *     first: the classifier was least sure about them. `total` counts every match.
+         *     first: the classifier was least sure about them. `total` counts every match. Researchers see the
+         *     candidates of their studies' builds and of global builds (no study); admins all.
          */
         get: operations["list_merges_api_v1_merges_get"];
         put?: never;
@@ -1120,8 +1202,9 @@ export interface paths {
         };
         /**
          * List Merge Classifiers
-         * @description The shipped classifier and every one trained here, newest first; `active` marks the one model
-         *     builds use (the shipped one when no trained one is active).
+         * @description The shipped classifier and every one trained here that the caller may see (from their studies'
+         *     verdicts, or from every study's), newest first; `active` marks the one model builds use (the shipped
+         *     one when no trained one is active).
          */
         get: operations["list_merge_classifiers_api_v1_merge_classifiers_get"];
         put?: never;
@@ -1133,7 +1216,8 @@ export interface paths {
          *     Verdicts on six-degree-of-freedom candidates are left out and counted: the free tree decides
          *     those. Answers 202 with the job; its `result` says the cross-validated accuracy, fpr and tpr, the
          *     pairs and verdicts used, and whether the new classifier was activated (only if `activate` and its
-         *     fpr ≤ `max_fpr`) or why not.
+         *     fpr ≤ `max_fpr`) or why not. Researchers retrain from one of their studies (`study_id`); over every
+         *     study's verdicts (no `study_id`) is admin-only.
          */
         post: operations["train_merge_classifier_api_v1_merge_classifiers_post"];
         delete?: never;
@@ -1192,7 +1276,7 @@ export interface paths {
         };
         /**
          * Read Merge Classifier
-         * @description A trained classifier: cross-validated figures, settings, provenance and the tree as text.
+         * @description A trained classifier: cross-validated figures, settings, provenance, the tree as text and its rules.
          */
         get: operations["read_merge_classifier_api_v1_merge_classifiers__classifier_id__get"];
         put?: never;
@@ -1234,7 +1318,7 @@ export interface paths {
         /**
          * Export Logs
          * @description Every session of the study with its log entries, one row per entry (a session without entries gets
-         *     one row with empty log columns). Researcher only.
+         *     one row with empty log columns). The study's owner, members and admins.
          */
         get: operations["export_logs_api_v1_studies__study_id__export_csv_get"];
         put?: never;
@@ -1255,9 +1339,76 @@ export interface paths {
         /**
          * Export Dataset
          * @description The study's labelled, successful grasps in the dataset folder format (manifest.csv with
-         *     cloud,label,… and PCD clouds), as a zip. Researcher only.
+         *     cloud,label,… and PCD clouds), as a zip. The study's owner, members and admins.
          */
         get: operations["export_dataset_api_v1_studies__study_id__dataset_zip_get"];
+        put?: never;
+        post?: never;
+        delete?: never;
+        options?: never;
+        head?: never;
+        patch?: never;
+        trace?: never;
+    };
+    "/api/v1/studies/{study_id}/labels": {
+        parameters: {
+            query?: never;
+            header?: never;
+            path?: never;
+            cookie?: never;
+        };
+        /**
+         * Study Labels
+         * @description Every distinct crowd label of the study, most records first, with the object most of its records
+         *     map to and suggestions: `spelling` (case, plurals, punctuation, typos) against the canonical objects'
+         *     names and aliases and against the study's more used labels; `clouds` (its records merged into one
+         *     built model with another label's records).
+         */
+        get: operations["study_labels_api_v1_studies__study_id__labels_get"];
+        put?: never;
+        post?: never;
+        delete?: never;
+        options?: never;
+        head?: never;
+        patch?: never;
+        trace?: never;
+    };
+    "/api/v1/studies/{study_id}/labels/assign": {
+        parameters: {
+            query?: never;
+            header?: never;
+            path?: never;
+            cookie?: never;
+        };
+        get?: never;
+        put?: never;
+        /**
+         * Assign Labels
+         * @description Map every record of the study carrying one of `raw_labels` onto an object (`object_id`, or a new
+         *     one named `new_object_name`), in one transaction; the labels join the object's aliases, so later
+         *     uploads with them are mapped by themselves. 422 a label no record of the study carries (nothing
+         *     changed), 404 unknown object, 409 `new_object_name` taken.
+         */
+        post: operations["assign_labels_api_v1_studies__study_id__labels_assign_post"];
+        delete?: never;
+        options?: never;
+        head?: never;
+        patch?: never;
+        trace?: never;
+    };
+    "/api/v1/studies/{study_id}/objects/agreement": {
+        parameters: {
+            query?: never;
+            header?: never;
+            path?: never;
+            cookie?: never;
+        };
+        /**
+         * Object Agreement
+         * @description Per canonical object with records in the study: how many, the labels they carry, and the share
+         *     whose normalised label is the most common one (labeller agreement).
+         */
+        get: operations["object_agreement_api_v1_studies__study_id__objects_agreement_get"];
         put?: never;
         post?: never;
         delete?: never;
@@ -1277,6 +1428,7 @@ export interface paths {
          * Study Wanted
          * @description The objects this study's database needs most (fewest views so far): a pickup of one earns
          *     `bonus_points` on top of the usual points. Empty until researchers define canonical objects.
+         *     Participants read any study's; researchers their own studies'.
          */
         get: operations["study_wanted_api_v1_studies__study_id__wanted_get"];
         put?: never;
@@ -1296,8 +1448,9 @@ export interface paths {
         };
         /**
          * Health
-         * @description Liveness probe. With `workers=true`, also asks a Celery worker to answer within 5 s
-         *     (`workers: "ok"` with who answered, or `"unreachable"`).
+         * @description Liveness probe: answers at once whatever the load (it touches neither the database nor a
+         *     thread, and is never held back by the admission limit). With `workers=true`, also asks a
+         *     Celery worker to answer within 5 s (`workers: "ok"` with who answered, or `"unreachable"`).
          */
         get: operations["health_api_v1_health_get"];
         put?: never;
@@ -1575,6 +1728,29 @@ export interface components {
             /** Detail */
             detail?: components["schemas"]["ValidationError"][];
         };
+        /**
+         * HeartbeatIn
+         * @description What a bridge reports every few seconds (robot token).
+         */
+        HeartbeatIn: {
+            /**
+             * Sim Rate Hz
+             * @description Simulation steps per second; null for a real robot.
+             */
+            sim_rate_hz?: number | null;
+            /**
+             * Spooled Records
+             * @description Grasp records waiting in the bridge's spool to be posted.
+             * @default 0
+             */
+            spooled_records: number;
+            /**
+             * Connected Clients
+             * @description Browser clients connected to the bridge now.
+             * @default 0
+             */
+            connected_clients: number;
+        };
         /** JobOut */
         JobOut: {
             /** Id */
@@ -1612,6 +1788,78 @@ export interface components {
             started_at: string | null;
             /** Finished At */
             finished_at: string | null;
+        };
+        /**
+         * LabelAssignIn
+         * @description Map every record of these labels onto one object: an existing `object_id`, or a `new_object_name`.
+         */
+        LabelAssignIn: {
+            /** Raw Labels */
+            raw_labels: string[];
+            /** Object Id */
+            object_id?: number | null;
+            /** New Object Name */
+            new_object_name?: string | null;
+        };
+        /** LabelAssignOut */
+        LabelAssignOut: {
+            /**
+             * Updated
+             * @description Records now mapped onto the object.
+             */
+            updated: number;
+            /** @description The object, with the labels added to its aliases. */
+            object: components["schemas"]["ObjectOut"];
+        };
+        /** LabelCount */
+        LabelCount: {
+            /** Raw Label */
+            raw_label: string;
+            /** Count */
+            count: number;
+        };
+        /** LabelGroupOut */
+        LabelGroupOut: {
+            /**
+             * Raw Label
+             * @description A crowd label exactly as written (trimmed).
+             */
+            raw_label: string;
+            /** Records */
+            records: number;
+            /**
+             * Object Id
+             * @description The object most of its records are mapped to, if any.
+             */
+            object_id: number | null;
+            /** Object Name */
+            object_name: string | null;
+            /** Suggestions */
+            suggestions: components["schemas"]["LabelSuggestion"][];
+        };
+        /** LabelSuggestion */
+        LabelSuggestion: {
+            /**
+             * Object Id
+             * @description The canonical object to map onto; null: another label with no object yet.
+             */
+            object_id: number | null;
+            /**
+             * Name
+             * @description The object's name, or the other label.
+             */
+            name: string;
+            /**
+             * Reason
+             * @description `spelling`: case, plural, punctuation or a typo; `clouds`: its records merged into one model with the other's.
+             * @enum {string}
+             */
+            reason: "spelling" | "clouds";
+            /**
+             * Detail
+             * @description The evidence, in words.
+             */
+            detail: string;
         };
         /** LogIn */
         LogIn: {
@@ -2043,6 +2291,28 @@ export interface components {
             }[];
             grasp_stats?: components["schemas"]["GraspStats"] | null;
         };
+        /** ObjectAgreementOut */
+        ObjectAgreementOut: {
+            /** Object Id */
+            object_id: number;
+            /** Name */
+            name: string;
+            /**
+             * Records
+             * @description The study's records mapped onto the object.
+             */
+            records: number;
+            /**
+             * Labels
+             * @description The labels those records carry, most used first.
+             */
+            labels: components["schemas"]["LabelCount"][];
+            /**
+             * Agreement
+             * @description Share of its labelled records whose normalised label (case, punctuation and plurals aside) is the most common one; null: none labelled.
+             */
+            agreement: number | null;
+        };
         /** ObjectIn */
         ObjectIn: {
             /** Name */
@@ -2199,6 +2469,50 @@ export interface components {
             /** Token */
             token: string;
         };
+        /** RobotHealthOut */
+        RobotHealthOut: {
+            /** Robot Id */
+            robot_id: number;
+            /** Name */
+            name: string;
+            kind: components["schemas"]["RobotKind"];
+            /** Bridge Url */
+            bridge_url: string;
+            /**
+             * Reachable
+             * @description Whether the backend could open a TCP connection to the bridge URL just now.
+             */
+            reachable: boolean;
+            /**
+             * Reachable Detail
+             * @description Why not, when it could not.
+             * @default
+             */
+            reachable_detail: string;
+            /**
+             * Checked At
+             * Format: date-time
+             */
+            checked_at: string;
+            /** Sim Rate Hz */
+            sim_rate_hz: number | null;
+            /** Spooled Records */
+            spooled_records: number | null;
+            /** Connected Clients */
+            connected_clients: number | null;
+            /** Last Heartbeat At */
+            last_heartbeat_at: string | null;
+            /**
+             * Heartbeat Age Seconds
+             * @description Seconds since the last heartbeat; null: never.
+             */
+            heartbeat_age_seconds: number | null;
+            /**
+             * Last Grasp At
+             * @description When the newest grasp record from this robot was captured.
+             */
+            last_grasp_at: string | null;
+        };
         /** RobotIn */
         RobotIn: {
             /** Name */
@@ -2253,6 +2567,14 @@ export interface components {
          * @enum {string}
          */
         Role: "participant" | "researcher" | "admin";
+        /** SessionEndIn */
+        SessionEndIn: {
+            /**
+             * Reason
+             * @description Why the session was ended; stored after the cause in `end_reason`.
+             */
+            reason?: string | null;
+        };
         /** SessionOut */
         SessionOut: {
             /** Id */
@@ -2622,6 +2944,20 @@ export interface components {
              */
             created_at: string;
         };
+        /** UserPage */
+        UserPage: {
+            /** Items */
+            items: components["schemas"]["UserOut"][];
+            /**
+             * Total
+             * @description Every account matching the filters, whatever `limit` says.
+             */
+            total: number;
+            /** Limit */
+            limit: number;
+            /** Offset */
+            offset: number;
+        };
         /**
          * UserUpdate
          * @description Admins change roles and activation; users change their own display name and tutorial flag.
@@ -2669,6 +3005,19 @@ export interface components {
             views: number;
             /** Bonus Points */
             bonus_points: number;
+        };
+        /** WatchOut */
+        WatchOut: {
+            /** Session Id */
+            session_id: number;
+            /** Robot Url */
+            robot_url: string;
+            /** Robot Id */
+            robot_id: number;
+            /** Ends At */
+            ends_at: string | null;
+            /** @description Send as the rosbridge `auth` op; `level` is `watch`: the bridge refuses control. */
+            auth: components["schemas"]["MacOut"];
         };
     };
     responses: never;
@@ -2842,6 +3191,8 @@ export interface operations {
         parameters: {
             query?: {
                 role?: components["schemas"]["Role"] | null;
+                /** @description Part of the email or display name (any case). */
+                q?: string | null;
                 limit?: number;
                 offset?: number;
             };
@@ -2857,7 +3208,7 @@ export interface operations {
                     [name: string]: unknown;
                 };
                 content: {
-                    "application/json": components["schemas"]["UserOut"][];
+                    "application/json": components["schemas"]["UserPage"];
                 };
             };
             /** @description Validation Error */
@@ -2955,6 +3306,26 @@ export interface operations {
                 };
                 content: {
                     "application/json": components["schemas"]["HTTPValidationError"];
+                };
+            };
+        };
+    };
+    robots_health_api_v1_robots_health_get: {
+        parameters: {
+            query?: never;
+            header?: never;
+            path?: never;
+            cookie?: never;
+        };
+        requestBody?: never;
+        responses: {
+            /** @description Successful Response */
+            200: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["RobotHealthOut"][];
                 };
             };
         };
@@ -3094,6 +3465,39 @@ export interface operations {
                 };
                 content: {
                     "application/json": components["schemas"]["SessionOut"];
+                };
+            };
+            /** @description Validation Error */
+            422: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["HTTPValidationError"];
+                };
+            };
+        };
+    };
+    heartbeat_api_v1_robot_heartbeat_post: {
+        parameters: {
+            query?: never;
+            header?: never;
+            path?: never;
+            cookie?: never;
+        };
+        requestBody: {
+            content: {
+                "application/json": components["schemas"]["HeartbeatIn"];
+            };
+        };
+        responses: {
+            /** @description Successful Response */
+            200: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["Message"];
                 };
             };
             /** @description Validation Error */
@@ -3898,6 +4302,9 @@ export interface operations {
             query?: {
                 study_id?: number | null;
                 all_users?: boolean;
+                /** @description Only live (running now) or ended sessions. */
+                status?: ("live" | "ended") | null;
+                limit?: number;
             };
             header?: never;
             path?: never;
@@ -3965,7 +4372,11 @@ export interface operations {
             };
             cookie?: never;
         };
-        requestBody?: never;
+        requestBody?: {
+            content: {
+                "application/json": components["schemas"]["SessionEndIn"] | null;
+            };
+        };
         responses: {
             /** @description Successful Response */
             200: {
@@ -3974,6 +4385,37 @@ export interface operations {
                 };
                 content: {
                     "application/json": components["schemas"]["SessionOut"];
+                };
+            };
+            /** @description Validation Error */
+            422: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["HTTPValidationError"];
+                };
+            };
+        };
+    };
+    watch_session_api_v1_sessions__session_id__watch_post: {
+        parameters: {
+            query?: never;
+            header?: never;
+            path: {
+                session_id: number;
+            };
+            cookie?: never;
+        };
+        requestBody?: never;
+        responses: {
+            /** @description Successful Response */
+            200: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["WatchOut"];
                 };
             };
             /** @description Validation Error */
@@ -4063,6 +4505,10 @@ export interface operations {
                 label?: string | null;
                 success?: boolean | null;
                 unlabelled?: boolean;
+                /** @description Captured at or after (with a time zone). */
+                since?: string | null;
+                /** @description Captured before (with a time zone). */
+                until?: string | null;
                 limit?: number;
                 offset?: number;
             };
@@ -4564,6 +5010,13 @@ export interface operations {
                     "application/json": components["schemas"]["RecognitionOut"];
                 };
             };
+            /** @description No active models in the scope */
+            409: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content?: never;
+            };
             /** @description Validation Error */
             422: {
                 headers: {
@@ -4572,6 +5025,13 @@ export interface operations {
                 content: {
                     "application/json": components["schemas"]["HTTPValidationError"];
                 };
+            };
+            /** @description At capacity or no worker answered in time; see Retry-After */
+            503: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content?: never;
             };
         };
     };
@@ -5046,6 +5506,103 @@ export interface operations {
                 };
                 content: {
                     "application/zip": unknown;
+                };
+            };
+            /** @description Validation Error */
+            422: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["HTTPValidationError"];
+                };
+            };
+        };
+    };
+    study_labels_api_v1_studies__study_id__labels_get: {
+        parameters: {
+            query?: never;
+            header?: never;
+            path: {
+                study_id: number;
+            };
+            cookie?: never;
+        };
+        requestBody?: never;
+        responses: {
+            /** @description Successful Response */
+            200: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["LabelGroupOut"][];
+                };
+            };
+            /** @description Validation Error */
+            422: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["HTTPValidationError"];
+                };
+            };
+        };
+    };
+    assign_labels_api_v1_studies__study_id__labels_assign_post: {
+        parameters: {
+            query?: never;
+            header?: never;
+            path: {
+                study_id: number;
+            };
+            cookie?: never;
+        };
+        requestBody: {
+            content: {
+                "application/json": components["schemas"]["LabelAssignIn"];
+            };
+        };
+        responses: {
+            /** @description Successful Response */
+            200: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["LabelAssignOut"];
+                };
+            };
+            /** @description Validation Error */
+            422: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["HTTPValidationError"];
+                };
+            };
+        };
+    };
+    object_agreement_api_v1_studies__study_id__objects_agreement_get: {
+        parameters: {
+            query?: never;
+            header?: never;
+            path: {
+                study_id: number;
+            };
+            cookie?: never;
+        };
+        requestBody?: never;
+        responses: {
+            /** @description Successful Response */
+            200: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["ObjectAgreementOut"][];
                 };
             };
             /** @description Validation Error */
