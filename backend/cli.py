@@ -85,9 +85,11 @@ def seed(settings: Settings, sim_bridge_url: str) -> tuple[str, str | None, int,
     login_file = settings.data_dir / "researcher-login.txt"
     password = None
     with session_scope(settings.sqlalchemy_url) as session:
-        if session.scalar(select(User.id).where(User.email == SEED_EMAIL)) is None:
+        researcher_id = session.scalar(select(User.id).where(User.email == SEED_EMAIL))
+        if researcher_id is None:
             password = secrets.token_urlsafe(9)
-            accounts.create_user(session, SEED_EMAIL, password, Role.researcher, display_name="Researcher")
+            researcher_id = accounts.create_user(session, SEED_EMAIL, password, Role.researcher,
+                                                 display_name="Researcher").id
             login_file.write_text(f"{SEED_EMAIL}\n{password}\n")
             login_file.chmod(0o600)
         robot = session.scalar(select(Robot).where(Robot.name == SIM_ROBOT_NAME))
@@ -102,7 +104,8 @@ def seed(settings: Settings, sim_bridge_url: str) -> tuple[str, str | None, int,
                           description="Drive the robot, pick up an object, tell us what it is, place it in the "
                                       "highlighted section.",
                           start_date=now - timedelta(minutes=1), end_date=now + timedelta(days=365),
-                          session_minutes=10, on_the_fly_allowed=True, anonymous_allowed=True, repeatable=True)
+                          session_minutes=10, on_the_fly_allowed=True, anonymous_allowed=True, repeatable=True,
+                          owner_id=researcher_id)  # the seeded researcher sees and runs it from the dashboard
             session.add(study)
             session.flush()
             session.add(Condition(study_id=study.id, name="teleop", interface="teleop", robot_id=robot.id))

@@ -353,3 +353,13 @@ def test_no_token_is_401_on_staff_listings(world: OwnedWorld) -> None:
     for path, _, _ in LISTINGS:
         assert world.api.get(path).status_code == 401, path
     assert Path(CLOUD).is_file()
+
+
+def test_the_seeded_demo_study_is_the_seeded_researchers(api: Api) -> None:
+    from backend.cli import SEED_EMAIL, seed
+    from backend.models import Study, User
+
+    seed(api.settings, "ws://127.0.0.1:9090")
+    with api.session() as db:
+        researcher = db.query(User).filter(User.email == SEED_EMAIL).one()
+        assert [s.owner_id for s in db.query(Study).all()] == [researcher.id]
