@@ -17,6 +17,7 @@ import logging
 import re
 from collections import Counter, defaultdict
 from dataclasses import dataclass, field
+from functools import lru_cache
 from typing import Any
 
 from sqlalchemy import select, update
@@ -31,6 +32,7 @@ _PUNCTUATION = re.compile(r"[^\w\s]+", re.UNICODE)
 _SPACES = re.compile(r"\s+")
 
 
+@lru_cache(maxsize=8192)  # the same labels and names are compared with each other many times
 def normalise(label: str) -> str:
     """Lower case, punctuation and repeated spaces dropped, each word singular (simple English rules):
     ``"Coffee  Mugs!"`` → ``"coffee mug"``."""
@@ -68,6 +70,19 @@ def edit_distance(a: str, b: str, limit: int) -> int:
     return previous[-1]
 
 
+@lru_cache(maxsize=8192)
+def _letters(text: str) -> dict[str, int]:
+    return dict(Counter(text))
+
+
+def _letter_gap(a: str, b: str) -> int:
+    """Letters in one string and not the other, counted with multiplicity: a lower bound on twice the
+    edit distance (a substitution changes two, an insertion or deletion one, a swap none)."""
+    ca, cb = _letters(a), _letters(b)
+    gap = sum(abs(n - cb.get(ch, 0)) for ch, n in ca.items())
+    return gap + sum(n for ch, n in cb.items() if ch not in ca)
+
+
 def typo_limit(text: str) -> int:
     """How many edits still count as a typo: one for short words, two from nine letters on."""
     return 1 if len(text) < 9 else 2
@@ -85,6 +100,8 @@ def spelling_detail(label: str, target: str) -> str | None:
             return f"{label!r} differs from {target!r} only in case or spacing"
         return f"{label!r} is {target!r} but for case, punctuation or a plural"
     limit = typo_limit(b)
+    if abs(len(a) - len(b)) > limit or _letter_gap(a, b) > 2 * limit:
+        return None  # cheap bounds first: no edit sequence within the limit can bridge these
     distance = edit_distance(a, b, limit)
     if distance <= limit and min(len(a), len(b)) >= 3:
         return f"{label!r} is {distance} letter{'s' if distance > 1 else ''} away from {target!r} (a typo?)"
