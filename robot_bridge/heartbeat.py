@@ -43,10 +43,13 @@ async def send_heartbeats(backend_url: str, robot_token: str, interval_s: float,
     headers = {"Authorization": f"Bearer {robot_token}"}
     async with httpx.AsyncClient(base_url=backend_url, headers=headers, timeout=min(5.0, interval_s),
                                  transport=transport) as http:
+        refused_before: set[int] = set()
         while not stop.is_set():
             try:
                 answer = await http.post(HEARTBEAT_PATH, json=report())
-                if answer.status_code != 200:
+                if answer.status_code != 200 and answer.status_code not in refused_before:
+                    # Once per kind of refusal (an older backend without the endpoint answers 404 each time).
+                    refused_before.add(answer.status_code)
                     log.warning("heartbeat refused by the backend: %s %s", answer.status_code, answer.text[:200])
             except httpx.HTTPError as exc:
                 log.debug("heartbeat not delivered (%s); next try in %.0f s", exc, interval_s)
