@@ -15,6 +15,7 @@ import statistics
 import tempfile
 import threading
 import time
+from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 from datetime import timedelta
 from pathlib import Path
@@ -44,7 +45,7 @@ def _stats(samples: list[float]) -> str:
     return f"p50 {1000 * statistics.median(ordered):7.1f} ms   p95 {1000 * p95:7.1f} ms   n={len(ordered)}"
 
 
-def _time(call, n: int) -> list[float]:  # noqa: ANN001
+def _time(call: Callable[[int], object], n: int) -> list[float]:
     samples = []
     for i in range(n):
         t0 = time.perf_counter()

@@ -6,6 +6,7 @@ from __future__ import annotations
 import json
 import sys
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import click
 from tqdm import tqdm
@@ -16,13 +17,16 @@ from backend.core.db import session_scope, utcnow
 from backend.core.migrate import upgrade
 from backend.models import Job, JobKind, JobStatus, ObjectModelRow, Study
 
+if TYPE_CHECKING:  # worker.tasks loads the perception library: only when a command needs it
+    from worker.tasks import CollectedViews
+
 
 @click.group()
 def models() -> None:
     """Object models: build them, list them."""
 
 
-def _dataset_views(directory: Path):  # noqa: ANN202 - worker.tasks.CollectedViews
+def _dataset_views(directory: Path) -> CollectedViews:
     from worker.datasets import load_dataset
     from worker.perception.builder import ViewItem
     from worker.tasks import CollectedViews

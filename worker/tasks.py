@@ -14,11 +14,12 @@ import socket
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from celery import Task
 from sqlalchemy import select
+from sqlalchemy.orm import Session
 
 from backend.core.blobstore import BlobStore
 from backend.core.celery_app import QUEUE_BUILDS, QUEUE_REGISTRATION, get_celery
@@ -29,6 +30,9 @@ from backend.models import CanonicalObject, Grasp, Job, JobStatus, ObjectModelRo
 from backend.services.datasets import grasp_up
 from backend.services.merges import record_candidates
 from worker.jobs import PROGRESS_EVERY_S, TRANSIENT, JobProgress, fail_job, job_row, jsonable, run_job
+
+if TYPE_CHECKING:  # Open3D loads only where a task needs it
+    from worker.perception.recognition import ModelIndex
 
 log = logging.getLogger(__name__)
 app = get_celery()
@@ -66,7 +70,8 @@ class CollectedViews:
     labels: set[str]
 
 
-def collect_views(db, blobs: BlobStore, params: dict[str, Any], exclude_view_ids: frozenset[str] | set[str] = frozenset()) -> CollectedViews:  # noqa: ANN001
+def collect_views(db: Session, blobs: BlobStore, params: dict[str, Any],
+                  exclude_view_ids: frozenset[str] | set[str] = frozenset()) -> CollectedViews:
     """Every successful, labelled grasp in scope as a view (cloud + its grasp, in the robot base frame)."""
     objects = dict(db.execute(select(CanonicalObject.id, CanonicalObject.name)).all())
     query = select(Grasp).where(Grasp.success.is_(True)).order_by(Grasp.id)
@@ -120,7 +125,7 @@ def view_item(row: Grasp, label: str, blobs: BlobStore) -> tuple[Any | None, str
 # Labels are independent graphs, so this is where the pairwise registrations parallelise; a label's
 # own pair tests stay in one task because each merge decides which pairs are tested next.
 
-def _active_models(db, study_id: int | None):  # noqa: ANN001, ANN202
+def _active_models(db: Session, study_id: int | None) -> list[ObjectModelRow]:
     query = select(ObjectModelRow).where(ObjectModelRow.active.is_(True))
     query = query.where(ObjectModelRow.study_id.is_(None) if study_id is None else ObjectModelRow.study_id == study_id)
     return list(db.scalars(query))
@@ -193,7 +198,7 @@ def plan_build(params: dict[str, Any], settings: Settings) -> BuildPlan:
     return BuildPlan(labels, skipped)
 
 
-def _view_items(db, blobs: BlobStore, grasp_ids: list[int], label: str) -> tuple[list[Any], list[tuple[str, str]]]:  # noqa: ANN001
+def _view_items(db: Session, blobs: BlobStore, grasp_ids: list[int], label: str) -> tuple[list[Any], list[tuple[str, str]]]:
     items, skipped = [], []
     for row in db.scalars(select(Grasp).where(Grasp.id.in_(grasp_ids)).order_by(Grasp.id)):
         item, problem = view_item(row, label, blobs)
@@ -460,7 +465,7 @@ def finish_build_task(self: Task, results: list[dict[str, Any]], job_id: int, pa
 _index_cache: dict[tuple, Any] = {}
 
 
-def _index_for(rows: list[ObjectModelRow], blobs: BlobStore):  # noqa: ANN202
+def _index_for(rows: list[ObjectModelRow], blobs: BlobStore) -> ModelIndex:
     """The recognition index of these model rows, built once per set of models in this worker."""
     from worker.perception.recognition import build_index
     from worker.perception.store import model_from_bytes

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from collections.abc import AsyncIterator
-from typing import Annotated
+from typing import Annotated, TypeVar
 
 import anyio
 from fastapi import Depends, HTTPException, Path, Request, status
@@ -15,6 +15,8 @@ from backend.core.config import Settings
 from backend.core.db import utcnow
 from backend.core.security import token_digest
 from backend.models import AuthToken, Robot, Role, User
+
+Row = TypeVar("Row")
 
 # Dependencies that do no I/O are `async def`: FastAPI runs a sync one on a pool thread, a hop per
 # dependency per request that costs time and takes threads the routes need.
@@ -152,7 +154,7 @@ def is_staff(user: User) -> bool:
     return user.role in (Role.researcher, Role.admin)
 
 
-def get_or_404(db: Session, model: type, item_id: int, what: str):  # noqa: ANN201 - returns the model instance
+def get_or_404(db: Session, model: type[Row], item_id: int, what: str) -> Row:
     obj = db.get(model, item_id)
     if obj is None:
         raise HTTPException(status.HTTP_404_NOT_FOUND, f"{what} {item_id} not found")

@@ -24,6 +24,7 @@ import json
 import logging
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike
@@ -158,7 +159,7 @@ def load_free_default() -> MergeClassifier:
     return MergeClassifier.load(FREE_PATH)
 
 
-def _from_sklearn(tree, accept_threshold: float) -> MergeClassifier:
+def _from_sklearn(tree: Any, accept_threshold: float) -> MergeClassifier:  # a fitted sklearn tree
     t = tree.tree_
     values = t.value[:, 0, :]
     classes = list(tree.classes_)
