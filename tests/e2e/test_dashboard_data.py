@@ -297,6 +297,12 @@ def test_researcher_curates_builds_judges_evaluates_and_recognises(researcher: P
     expect(page.get_by_test_id("models-table")).to_contain_text("Toffifee")
     _wait_for_cloud(page, "model-viewer")
     expect(page.get_by_test_id("model-viewer")).to_have_attribute("data-highlighted", "1")
+    # the model merged from most views, with every view's grasp carried onto it
+    merged = max(data_server.api.get(f"/models?study_id={study}").json(), key=lambda m: len(m["views"]))
+    page.get_by_test_id(f"model-open-{merged['id']}").click()
+    expect(page.get_by_test_id("model-title")).to_contain_text(f"Model #{merged['id']}")
+    expect(page.get_by_test_id("model-viewer")).to_have_attribute("data-grippers", str(len(merged["grasps"])))
+    _wait_for_cloud(page, "model-viewer")
     _shot(page, "models")
 
     # merges: judge three with the keys, then retrain from the verdicts

@@ -7,23 +7,11 @@ import { call, client, DashboardApiError, detailToFields, type Schemas } from ".
 export type Job = Schemas["JobOut"];
 export type StudyOut = Schemas["StudyOut"];
 
-/** JSON call for an endpoint (method, `/api/v1…` path, body); a 4xx throws DashboardApiError with its detail. */
-export async function apiJson<T>(method: string, path: string, body?: unknown): Promise<T> {
-  return send<T>(path, {
-    method, headers: body === undefined ? {} : { "Content-Type": "application/json" },
-    body: body === undefined ? undefined : JSON.stringify(body),
-  });
-}
-
-/** POST a multipart form (a file upload); errors as apiJson's. */
+/** POST a multipart form (a file upload); a 4xx throws DashboardApiError with the API's detail, as `call` does. */
 export async function postForm<T>(path: string, form: FormData): Promise<T> {
-  return send<T>(path, { method: "POST", body: form });
-}
-
-async function send<T>(path: string, init: RequestInit): Promise<T> {
   let response: Response;
   try {
-    response = await fetch(path, { ...init, credentials: "same-origin" });
+    response = await fetch(path, { method: "POST", body: form, credentials: "same-origin" });
   } catch {
     throw new DashboardApiError(0, "The server could not be reached. Check your connection and try again.");
   }
@@ -41,14 +29,6 @@ async function send<T>(path: string, init: RequestInit): Promise<T> {
     throw new DashboardApiError(response.status, message, fields, detail);
   }
   return data as T;
-}
-
-/** A query string from the set values (skips null, undefined and ""). */
-export function query(params: Record<string, string | number | boolean | null | undefined>): string {
-  const q = new URLSearchParams();
-  for (const [key, value] of Object.entries(params)) if (value !== null && value !== undefined && value !== "") q.set(key, String(value));
-  const s = q.toString();
-  return s ? `?${s}` : "";
 }
 
 const STUDY_KEY = "crowdgrasp.dash.study";

@@ -4,9 +4,8 @@
 import { h } from "../../dom";
 import { call, client, messageOf, type Schemas } from "../client";
 import { Pager, table } from "../forms";
-import { apiJson, currentStudyId, errorLine, listStudies, query, setCurrentStudyId, yesNo } from "./data-common";
+import { currentStudyId, errorLine, listStudies, setCurrentStudyId, yesNo } from "./data-common";
 
-type GraspPage = Schemas["GraspPage"];
 type ObjectOut = Schemas["ObjectOut"];
 
 const PAGE_SIZE = 25;
@@ -53,13 +52,15 @@ export async function mount(root: HTMLElement, _args: string[]): Promise<() => v
   const pager = new Pager("grasps-pager", PAGE_SIZE, () => void load());
   let request = 0;
 
-  function filters(): Record<string, string | number | boolean | null> {
+  const id = (value: string): number | null => (value ? Number(value) : null);
+
+  function filters() {
     return {
-      study_id: controls.study_id.value || null,
-      session_id: controls.session_id.value || null,
+      study_id: id(controls.study_id.value),
+      session_id: id(controls.session_id.value),
       label: controls.label.value.trim() || null,
-      object_id: controls.object_id.value || null,
-      success: controls.success.value || null,
+      object_id: id(controls.object_id.value),
+      success: controls.success.value ? controls.success.value === "true" : null,
       since: dayBound(controls.since.value),
       until: dayBound(controls.until.value, true),
     };
@@ -69,7 +70,7 @@ export async function mount(root: HTMLElement, _args: string[]): Promise<() => v
     const mine = ++request;
     status.replaceChildren(h("span", { class: "muted small busy" }, "Loading records"));
     try {
-      const page = await apiJson<GraspPage>("GET", `/api/v1/grasps${query({ ...filters(), limit: PAGE_SIZE, offset: pager.offset })}`);
+      const page = await call(client.GET("/api/v1/grasps", { params: { query: { ...filters(), limit: PAGE_SIZE, offset: pager.offset } } }));
       if (mine !== request) return;
       body.replaceChildren(...page.items.map((g) => h("tr", { "data-testid": `grasps-row-${g.id}` },
         h("td", {}, h("a", { href: `#/dash/grasp/${g.id}`, "data-testid": `grasp-link-${g.id}` }, `#${g.id}`)),

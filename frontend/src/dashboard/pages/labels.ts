@@ -7,33 +7,13 @@ import { h } from "../../dom";
 import { agreementChart, type Chart } from "../charts";
 import { call, client, messageOf, type Schemas } from "../client";
 import { table, withProgress } from "../forms";
-import { apiJson, errorLine, pct, studyPicker } from "./data-common";
+import { errorLine, pct, studyPicker } from "./data-common";
 
 type ObjectOut = Schemas["ObjectOut"];
-
-interface Suggestion {
-  object_id: number | null;
-  name: string;
-  reason: "spelling" | "clouds" | string;
-  detail?: string;
-}
-
-interface LabelGroup {
-  raw_label: string;
-  records: number;
-  object_id: number | null;
-  object_name: string | null;
-  suggestions: Suggestion[];
-}
-
-interface Agreement {
-  object_id: number;
-  name: string;
-  records: number;
-  labels: { raw_label: string; count: number }[];
-  /** null: none of its records is labelled */
-  agreement: number | null;
-}
+type Suggestion = Schemas["LabelSuggestion"];
+type LabelGroup = Schemas["LabelGroupOut"];
+/** `agreement` null: none of its records is labelled */
+type Agreement = Schemas["ObjectAgreementOut"];
 
 type Target = { object_id: number } | { new_object_name: string };
 
@@ -70,7 +50,8 @@ export async function mount(root: HTMLElement, _args: string[]): Promise<() => v
 
   async function assign(rawLabels: string[], target: Target): Promise<void> {
     if (studyId === null) throw new Error("Pick a study first.");
-    const out = await apiJson<{ updated: number; object: { id: number; name: string } }>("POST", `/api/v1/studies/${studyId}/labels/assign`, { raw_labels: rawLabels, ...target });
+    const out = await call(client.POST("/api/v1/studies/{study_id}/labels/assign", {
+      params: { path: { study_id: studyId } }, body: { raw_labels: rawLabels, ...target } }));
     for (const label of rawLabels) ticked.delete(label);
     newName.value = "";
     await load();
@@ -136,7 +117,7 @@ export async function mount(root: HTMLElement, _args: string[]): Promise<() => v
     chart = null;
     if (studyId === null) return;
     try {
-      const rows = await apiJson<Agreement[]>("GET", `/api/v1/studies/${studyId}/objects/agreement`);
+      const rows = await call(client.GET("/api/v1/studies/{study_id}/objects/agreement", { params: { path: { study_id: studyId } } }));
       const { root: t, body } = table("agreement-table", ["object", "records", "labels used", "agreement"]);
       for (const row of rows) body.append(h("tr", { "data-testid": `agreement-row-${row.object_id}` },
         h("td", { class: "crowd-text" }, row.name), h("td", { class: "num" }, String(row.records)),
@@ -158,7 +139,7 @@ export async function mount(root: HTMLElement, _args: string[]): Promise<() => v
     }
     try {
       const [found, objs] = await Promise.all([
-        apiJson<LabelGroup[]>("GET", `/api/v1/studies/${studyId}/labels`),
+        call(client.GET("/api/v1/studies/{study_id}/labels", { params: { path: { study_id: studyId } } })),
         call(client.GET("/api/v1/objects")) as Promise<ObjectOut[]>,
       ]);
       labels = found;

@@ -7,10 +7,9 @@ import { h } from "../../dom";
 import { call, client, messageOf, type Schemas } from "../client";
 import { table, withProgress } from "../forms";
 import { BASE_TINT, CloudViewer, fetchCloud, TARGET_TINT } from "../viewer/cloud-viewer";
-import { apiJson, checkboxLabel, errorLine, HIGHLIGHT_ROW, inlineField, JobProgress, num, pct, query, studyPicker } from "./data-common";
+import { checkboxLabel, errorLine, HIGHLIGHT_ROW, inlineField, JobProgress, num, pct, studyPicker } from "./data-common";
 
 type Candidate = Schemas["MergeCandidateOut"];
-type CandidatePage = Schemas["MergeCandidatePage"];
 type ClassifierList = Schemas["MergeClassifierList"];
 type ClassifierOut = Schemas["MergeClassifierOut"];
 type ClassifierDetail = Schemas["MergeClassifierDetail"];
@@ -119,7 +118,10 @@ export async function mount(root: HTMLElement, _args: string[]): Promise<() => v
   async function loadQueue(): Promise<void> {
     judgeStatus.replaceChildren();
     try {
-      const page = await apiJson<CandidatePage>("GET", `/api/v1/merges${query({ verdict: "pending", order: "uncertain", study_id: studyId, registration: registration.value, limit: BATCH })}`);
+      const page = await call(client.GET("/api/v1/merges", { params: { query: {
+        verdict: "pending", order: "uncertain", study_id: studyId, limit: BATCH,
+        registration: (registration.value || null) as "upright" | "free" | null,
+      } } }));
       queue = page.items;
       lastJudged = null;
       pendingTotal = page.total;
@@ -203,10 +205,9 @@ export async function mount(root: HTMLElement, _args: string[]): Promise<() => v
       const detailOut = id === null
         ? await call(client.GET("/api/v1/merge-classifiers/default"))
         : await call(client.GET("/api/v1/merge-classifiers/{classifier_id}", { params: { path: { classifier_id: id } } }));
-      const d = detailOut as ClassifierDetail & { rules?: string[] | string };
-      const leaves = Array.isArray(d.rules) ? d.rules : null;
-      rulesTitle.textContent = `Rules of ${id === null ? "the shipped tree" : `classifier #${id}`} (depth ${d.depth}${leaves ? `, ${leaves.length} leaves` : ""})`;
-      rules.textContent = leaves ? leaves.join("\n") : typeof d.rules === "string" ? d.rules : d.tree;
+      const d: ClassifierDetail = detailOut;
+      rulesTitle.textContent = `Rules of ${id === null ? "the shipped tree" : `classifier #${id}`} (depth ${d.depth}, ${d.rules.length} leaves)`;
+      rules.textContent = d.rules.join("\n");
       tree.textContent = d.tree;
     } catch (error) {
       rules.textContent = messageOf(error);

@@ -6,7 +6,7 @@ import { h } from "../../dom";
 import { call, client, messageOf, type Schemas } from "../client";
 import { table, withProgress } from "../forms";
 import { CloudViewer, fetchCloud, type GraspMark } from "../viewer/cloud-viewer";
-import { apiJson, errorLine, HIGHLIGHT_ROW, inlineField, JobProgress, pct, query, studyPicker, type Job } from "./data-common";
+import { errorLine, HIGHLIGHT_ROW, inlineField, JobProgress, pct, studyPicker, type Job } from "./data-common";
 
 type ModelOut = Schemas["ModelOut"];
 type ObjectOut = Schemas["ObjectOut"];
@@ -116,7 +116,7 @@ export async function mount(root: HTMLElement, args: string[]): Promise<() => vo
 
   async function loadModels(): Promise<void> {
     try {
-      const models = await apiJson<ModelOut[]>("GET", `/api/v1/models${query({ study_id: studyId })}`);
+      const models = await call(client.GET("/api/v1/models", { params: { query: { study_id: studyId } } }));
       const byObject = new Map<string, ModelOut[]>();
       for (const m of models) {
         const key = m.object_id !== null ? objectName.get(m.object_id) ?? m.label : m.label;
