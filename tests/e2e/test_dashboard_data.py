@@ -4,7 +4,8 @@ Real Kinect views (``mosd_dev``) are imported into the server's data dir with ``
 --study``; a researcher then relabels two records onto one object, builds models with the progress bar,
 judges merges and retrains the classifier, runs an evaluation and reads its confusion matrix, and
 recognises an uploaded cloud. Crowd-written text (a label and a display name that are HTML) must show as
-text everywhere, charts included: no dialog, no ``img`` element. Every page is photographed into docs/img/.
+text everywhere, charts included: no dialog, no ``img`` element. Every page is photographed (into docs/img/
+with ``CROWDGRASP_UPDATE_DOCS_IMG=1``).
 """
 
 from __future__ import annotations
@@ -26,7 +27,7 @@ import pytest
 from playwright.sync_api import Page, expect
 
 from tests.conftest import REALDATA
-from tests.e2e.conftest import GL_ARGS, ROOT, _launch, _page, free_port
+from tests.e2e.conftest import ARTIFACTS, GL_ARGS, ROOT, _launch, _page, free_port
 from worker.perception.io import read_cloud
 
 pytestmark = pytest.mark.slow
@@ -197,8 +198,11 @@ def _no_markup_ran(page: Page) -> None:
 
 
 def _shot(page: Page, name: str) -> None:
-    DOCS_IMG.mkdir(parents=True, exist_ok=True)
-    page.screenshot(path=str(DOCS_IMG / f"dashboard-data-{name}.png"), full_page=True)
+    """A full-page screenshot into test-artifacts/, or with CROWDGRASP_UPDATE_DOCS_IMG=1 into docs/img/
+    (the pictures docs/researcher-dashboard.md shows), so that a test run leaves the checkout as it was."""
+    directory = DOCS_IMG if os.environ.get("CROWDGRASP_UPDATE_DOCS_IMG") == "1" else ARTIFACTS
+    directory.mkdir(parents=True, exist_ok=True)
+    page.screenshot(path=str(directory / f"dashboard-data-{name}.png"), full_page=True)
 
 
 def _wait_for_cloud(page: Page, viewer_testid: str) -> None:
