@@ -229,7 +229,7 @@ def _hover_chart(page: Page, testid: str, fractions: list[tuple[float, float]]) 
     return " ".join(seen)
 
 
-def test_crowd_text_stays_text_in_tables_and_curation(researcher: Page, data_server: DataServer) -> None:
+def test_crowd_text_stays_text_in_tables_and_curation(researcher: Page, data_server: DataServer, gl_browser) -> None:  # noqa: ANN001
     page = researcher
     _open(page, "/dash/grasps", "grasps-table")
     expect(page.get_by_test_id("grasps-total")).to_have_text("13 records")
@@ -249,6 +249,21 @@ def test_crowd_text_stays_text_in_tables_and_curation(researcher: Page, data_ser
     _open(page, "/dash/labels", "labels-table")
     expect(page.get_by_test_id("labels-table").get_by_text(XSS, exact=True)).to_be_visible()
     _no_markup_ran(page)
+
+    # the display name in a table: an admin's list of users
+    subprocess.run([sys.executable, "-m", "crowdgrasp.cli", "users", "create", "--email", "admin@dash.test", "--password",
+                    "an-admin-password", "--role", "admin", "--data-dir", str(data_server.data_dir)],
+                   check=True, cwd=ROOT, capture_output=True, timeout=60)
+    for admin in _page(gl_browser, 1360, 900):
+        admin.on("dialog", lambda dialog: (DIALOGS.append(dialog.message), dialog.dismiss()))
+        admin.goto(f"{data_server.url}/#/login")
+        admin.get_by_test_id("email").fill("admin@dash.test")
+        admin.get_by_test_id("password").fill("an-admin-password")
+        admin.get_by_test_id("submit").click()
+        expect(admin.get_by_test_id("dashboard")).to_be_visible()
+        _open(admin, "/dash/admin/users", "users-table")
+        expect(admin.get_by_test_id("users-table").get_by_text(XSS_NAME, exact=True)).to_be_visible()
+        _no_markup_ran(admin)
 
 
 def test_researcher_curates_builds_judges_evaluates_and_recognises(researcher: Page, data_server: DataServer) -> None:
