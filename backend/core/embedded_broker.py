@@ -42,6 +42,9 @@ class EmbeddedChannel(SqlChannel):
         self.visibility_timeout_s = float(get_settings().broker_visibility_timeout_seconds)
         self._rows: dict[str, int] = {}  # delivery tag -> message row, for this channel's deliveries
         self._last_restore = 0.0
+        # A prefork worker polls on its main thread but acknowledges on the pool's result thread:
+        # both use this channel's one session, which must never run two transactions at once.
+        self._session_lock = threading.RLock()
 
     def _open(self) -> Any:
         opened = super()._open()
@@ -63,6 +66,10 @@ class EmbeddedChannel(SqlChannel):
         """kombu's ``_get`` (kombu 5.7), plus the delivery row written in the same transaction."""
         from kombu.transport.virtual import Empty
 
+        with self._session_lock:
+            return self._get_locked(queue, Empty)
+
+    def _get_locked(self, queue: str, Empty: type[Exception]) -> Any:  # noqa: N803 - kombu's exception class
         self._maybe_restore()
         obj = self._get_or_create(queue)
         self._begin()
@@ -93,20 +100,26 @@ class EmbeddedChannel(SqlChannel):
         self._forget(delivery_tag)
 
     def _restore(self, message: Any) -> None:
-        super()._restore(message)  # a fresh copy back in the queue (shutdown, reject with requeue)
-        self._forget(message.delivery_tag)
+        with self._session_lock:
+            super()._restore(message)  # a fresh copy back in the queue (shutdown, reject with requeue)
+            self._forget(message.delivery_tag)
+
+    def _put(self, queue: Any, payload: Any, **kwargs: Any) -> Any:  # type: ignore[override]  # as kombu's own
+        with self._session_lock:
+            return super()._put(queue, payload, **kwargs)
 
     def _forget(self, delivery_tag: str) -> None:
         """The delivered message is done with: remove it and its delivery."""
         row = self._rows.pop(delivery_tag, None)
         if row is None:
             return
-        self._begin()
-        try:
-            self.session.execute(text(f"DELETE FROM {DELIVERIES} WHERE message_id = :id"), {"id": row})
-            self.session.execute(text(f"DELETE FROM {self.message_tablename} WHERE id = :id"), {"id": row})
-        finally:
-            self.session.commit()
+        with self._session_lock:
+            self._begin()
+            try:
+                self.session.execute(text(f"DELETE FROM {DELIVERIES} WHERE message_id = :id"), {"id": row})
+                self.session.execute(text(f"DELETE FROM {self.message_tablename} WHERE id = :id"), {"id": row})
+            finally:
+                self.session.commit()
 
     def _maybe_restore(self) -> None:
         """Every few seconds: deliveries older than the visibility timeout go back to their queue."""
