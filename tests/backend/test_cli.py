@@ -109,9 +109,9 @@ def test_dataset_zip_over_rest(data_dir: Path) -> None:
 
     run("db", "upgrade")
     with session_scope(get_settings().sqlalchemy_url) as db:
-        study = Study(name="Zip", start_date=now(), end_date=now())
+        researcher = accounts.create_user(db, "r@example.org", "research-pw", Role.researcher)
+        study = Study(name="Zip", start_date=now(), end_date=now(), owner_id=researcher.id)  # exports are the owner's
         db.add(study)
-        accounts.create_user(db, "r@example.org", "research-pw", Role.researcher)
         db.flush()
         study_id = study.id
     run("dataset", "import", str(MOSD), "--study", str(study_id))
