@@ -2,7 +2,7 @@
 // over the grasp, the participant's label, pickup and placement, and the researcher's fixes to them.
 
 import { h } from "../../dom";
-import { forceChart, type Chart } from "../charts";
+import type { Chart } from "../charts";
 import { call, client, messageOf, type Schemas } from "../client";
 import { withProgress } from "../forms";
 import { CloudViewer, fetchCloud } from "../viewer/cloud-viewer";
@@ -58,8 +58,12 @@ export async function mount(root: HTMLElement, args: string[]): Promise<() => vo
 
   const forces = forceSeries(grasp);
   const forcesHost = h("div", { "data-testid": "grasp-forces" });
-  if (Object.keys(forces).length) chart = forceChart(forcesHost, forces);
-  else forcesHost.append(h("p", { class: "muted", "data-testid": "grasp-no-forces" }, "No finger forces were recorded with this grasp (imported records carry none)."));
+  // ECharts is fetched only for a record that has forces to plot
+  if (Object.keys(forces).length) {
+    void import("../charts").then(({ forceChart }) => {
+      if (forcesHost.isConnected) chart = forceChart(forcesHost, forces);
+    }).catch((error) => forcesHost.replaceChildren(errorLine(messageOf(error))));
+  } else forcesHost.append(h("p", { class: "muted", "data-testid": "grasp-no-forces" }, "No finger forces were recorded with this grasp (imported records carry none)."));
 
   // the researcher's corrections: the label and the canonical object
   const labelInput = h("input", { type: "text", "data-testid": "field-raw_label", value: grasp.raw_label ?? "" }) as HTMLInputElement;

@@ -4,7 +4,7 @@
 // labellers agree. Every label is crowd-written: shown as text only.
 
 import { h } from "../../dom";
-import { agreementChart, type Chart } from "../charts";
+import type { Chart } from "../charts";
 import { call, client, messageOf, type Schemas } from "../client";
 import { table, withProgress } from "../forms";
 import { errorLine, pct, studyPicker } from "./data-common";
@@ -126,7 +126,10 @@ export async function mount(root: HTMLElement, _args: string[]): Promise<() => v
       const chartHost = h("div", {});
       agreementHost.replaceChildren(rows.length ? t : h("p", { class: "muted" }, "No record maps to an object yet."), chartHost);
       const charted = rows.filter((r): r is Agreement & { agreement: number } => r.agreement !== null);
-      if (charted.length) chart = agreementChart(chartHost, charted);
+      if (charted.length) {
+        const { agreementChart } = await import("../charts");
+        if (chartHost.isConnected) chart = agreementChart(chartHost, charted);
+      }
     } catch (error) {
       agreementHost.replaceChildren(errorLine(messageOf(error)));
     }
