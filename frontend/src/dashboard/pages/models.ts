@@ -22,16 +22,16 @@ interface ModelGrasp {
 
 const LAST_BUILD_KEY = "crowdgrasp.dash.last-build";
 
-/** The model's grasps as gripper marks: the best success rate highlighted, the rest faded. */
+/** Best first: the highest success rate, then the most attempts (as the worker ranks them). */
+export function rankGrasps<T extends ModelGrasp>(grasps: T[]): T[] {
+  return [...grasps].sort((a, b) => (b.success_rate ?? 0) - (a.success_rate ?? 0) || (b.attempts ?? 0) - (a.attempts ?? 0));
+}
+
+/** The model's grasps as gripper marks: the best one (rankGrasps) highlighted, the rest faded. */
 export function graspMarks(grasps: ModelGrasp[]): GraspMark[] {
-  const valid = grasps.filter((g) => Array.isArray(g.position) && g.position.length === 3 && Array.isArray(g.quaternion_xyzw) && g.quaternion_xyzw.length === 4);
-  const best = Math.max(-1, ...valid.map((g) => g.success_rate ?? 0));
-  let highlighted = false;
-  return valid.map((g) => {
-    const isBest = !highlighted && (g.success_rate ?? 0) === best;
-    if (isBest) highlighted = true;
-    return { position: g.position!, quaternion: g.quaternion_xyzw!, look: isBest ? "highlight" : "faded" };
-  });
+  const valid = rankGrasps(grasps.filter((g) => Array.isArray(g.position) && g.position.length === 3
+    && Array.isArray(g.quaternion_xyzw) && g.quaternion_xyzw.length === 4));
+  return valid.map((g, i) => ({ position: g.position!, quaternion: g.quaternion_xyzw!, look: i === 0 ? "highlight" : "faded" }));
 }
 
 export async function mount(root: HTMLElement, args: string[]): Promise<() => void> {
@@ -93,7 +93,7 @@ export async function mount(root: HTMLElement, args: string[]): Promise<() => vo
     const marks = graspMarks(grasps);
     viewer.clearClouds();
     viewer.setGrasps(marks);
-    const ranked = [...grasps].sort((a, b) => (b.success_rate ?? 0) - (a.success_rate ?? 0) || (b.attempts ?? 0) - (a.attempts ?? 0));
+    const ranked = rankGrasps(grasps);
     const { root: graspTable, body } = table("model-grasps-table", ["grasp (from record)", "successes / attempts", "rate"]);
     ranked.forEach((g, i) => body.append(h("tr", { ...(i === 0 ? { style: HIGHLIGHT_ROW } : {}) },
       h("td", {}, i === 0 ? "best, green " : `${i + 1} `, g.grasp_id ? h("a", { href: `#/dash/grasp/${g.grasp_id}` }, `(#${g.grasp_id})`) : ""),
