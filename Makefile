@@ -14,7 +14,7 @@ help:
 	@echo "make demo   - install, build the frontend, run the platform (embedded default)"
 	@echo "make test   - install, then run the static checks and every test (SQLite and PostgreSQL, Redis, Chromium)"
 	@echo "make lint   - ruff and mypy over the Python code (configured in pyproject.toml)"
-	@echo "make bench  - print the perception and robot-bridge benchmark figures"
+	@echo "make bench  - print the perception, robot-bridge and load benchmark figures"
 
 $(PY):
 	@command -v $(PYTHON) >/dev/null 2>&1 || { echo "need $(PYTHON)"; exit 1; }
@@ -68,11 +68,12 @@ test: install frontend services lint
 test-fast: install services
 	$(PY) -m pytest -q -m "not slow" $(PYTEST_ARGS)
 
-bench: install
+bench: install services
 	$(PY) -m backend.bench
 	$(PY) -m worker.bench
 	$(PY) -m worker.bench_build
 	$(PY) -m robot_bridge.bench
+	$(PY) -m backend.bench_load --plot docs/img/load-latency.png
 
 clean:
 	rm -rf $(VENV) frontend/node_modules frontend/dist var

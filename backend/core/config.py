@@ -51,7 +51,7 @@ class Settings(BaseSettings):
         1800.0, gt=0, description="Redis broker: a task a worker took but never acknowledged (the worker died) goes "
                                   "back to the queue after this long. Keep it above the longest task (a model build's "
                                   "label): a task still running past it is delivered twice (stored once).")
-    recognition_max_in_flight: int = Field(8, ge=1, description="Recognitions one API process waits on at once; "
+    recognition_max_in_flight: int = Field(4, ge=1, description="Recognitions one API process waits on at once; "
                                                                 "more answer 503 with Retry-After at once.")
 
     # Capacity of one API process. Every admitted request holds at most one pooled connection and one
