@@ -245,6 +245,8 @@ export async function mount(root: HTMLElement, args: string[]): Promise<() => vo
       headerToolbar: { left: "prev,next today", center: "title", right: "timeGridWeek,timeGridDay,dayGridMonth" },
       selectable: true,
       selectMirror: true,
+      // a drag snaps to whole sessions
+      snapDuration: { minutes },
       eventTimeFormat: { hour: "2-digit", minute: "2-digit", hour12: false },
       slotLabelFormat: { hour: "2-digit", minute: "2-digit", hour12: false },
       select: (info: DateSelectArg) => void dragged(info),
