@@ -19,6 +19,7 @@ from backend.api.deps import (
     get_or_404,
     is_staff,
 )
+from backend.core.config import Settings
 from backend.core.db import utcnow
 from backend.models import Appointment, Condition, Robot, RobotSession, Slot, Study, StudyMember, User
 from backend.schemas import (
@@ -58,12 +59,11 @@ def _readable_study(db: Session, user: User, study_id: int) -> Study:
     return _study(db, study_id)
 
 
-def study_out(study: Study, settings: SettingsDep, user: User | None = None,
-              editable: bool | None = None) -> StudyOut:
+def study_out(study: Study, settings: Settings, user: User, can_edit: bool) -> StudyOut:
+    """``can_edit``: the caller is staff of the study (the routes have checked it)."""
     points = PointsOut(grasp=settings.points_per_grasp, placement_hit=settings.points_per_placement_hit,
                        wanted_bonus=settings.points_wanted_bonus)
-    can_edit = bool(editable) if editable is not None else False
-    manage = user is not None and can_edit and access.can_manage_members(user, study)
+    manage = can_edit and access.can_manage_members(user, study)
     return StudyOut.model_validate(study).model_copy(update={"points": points, "can_edit": can_edit,
                                                              "can_manage_members": manage})
 
@@ -85,8 +85,7 @@ def list_studies(user: CurrentUser, db: SessionDep, settings: SettingsDep, inclu
         query = query.where(Study.anonymous_allowed.is_(True))
     if is_staff(user):
         query = query.where(access.visible_study_clause(Study.id, user, include_unowned=False))
-    staff = is_staff(user)
-    return [study_out(s, settings, user, editable=staff) for s in db.scalars(query)]
+    return [study_out(s, settings, user, can_edit=is_staff(user)) for s in db.scalars(query)]
 
 
 @router.post("/studies", response_model=StudyOut, status_code=status.HTTP_201_CREATED)
@@ -96,7 +95,7 @@ def create_study(body: StudyIn, user: ResearcherUser, db: SessionDep, settings: 
     _check_dates(study)
     db.add(study)
     db.commit()
-    return study_out(study, settings, user, editable=True)
+    return study_out(study, settings, user, can_edit=True)
 
 
 @router.get("/studies/{study_id}", response_model=StudyOut)
@@ -104,7 +103,7 @@ def read_study(study_id: ItemId, user: CurrentUser, db: SessionDep, settings: Se
     """One study with its conditions and what each achievement scores. Participants read any study;
     researchers their own and those they are members of (403 for another's)."""
     study = _readable_study(db, user, study_id)
-    return study_out(study, settings, user, editable=is_staff(user))
+    return study_out(study, settings, user, can_edit=is_staff(user))
 
 
 @router.patch("/studies/{study_id}", response_model=StudyOut)
@@ -120,7 +119,7 @@ def update_study(study_id: ItemId, body: StudyUpdate, user: ResearcherUser, db: 
         setattr(study, key, value)
     _check_dates(study)
     db.commit()
-    return study_out(study, settings, user, editable=True)
+    return study_out(study, settings, user, can_edit=True)
 
 
 @router.delete("/studies/{study_id}", response_model=Message)
