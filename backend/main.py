@@ -11,7 +11,7 @@ from fastapi import APIRouter, FastAPI, Request
 from fastapi.responses import FileResponse, HTMLResponse, JSONResponse, Response
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
-from backend.api.capacity import Admission, AdmissionLimit
+from backend.api.capacity import Admission, AdmissionLimit, RecognitionLimit
 from backend.api.errors import install_error_handlers
 from backend.api.routes import (
     appointments,
@@ -149,6 +149,8 @@ def create_app(settings: Settings | None = None, *, run_reaper: bool = True) -> 
     app.include_router(api_router(), prefix=settings.api_prefix)
     # Leave room for multipart framing around the largest allowed cloud.
     app.add_middleware(AdmissionLimit, admission=app.state.admission, api_prefix=settings.api_prefix)
+    app.add_middleware(RecognitionLimit, state=app.state, limit=settings.recognition_max_in_flight,
+                       api_prefix=settings.api_prefix)
     app.add_middleware(BodySizeLimit, limit=settings.max_upload_bytes + 1024 * 1024)
     _mount_frontend(app, settings)
     return app

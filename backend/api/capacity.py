@@ -112,6 +112,26 @@ class AdmissionLimit:
                 current.release()
 
 
+class RecognitionLimit:
+    """ASGI middleware: ``POST /recognitions`` beyond the process's in-flight limit is refused before
+    its upload is read or parsed (the route checks again, for the requests that got past at once)."""
+
+    def __init__(self, app: ASGIApp, state: Any, limit: int, api_prefix: str) -> None:
+        self.app, self.state, self.limit = app, state, limit
+        self.path = api_prefix.rstrip("/") + "/recognitions"
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if (scope["type"] == "http" and scope.get("method") == "POST" and scope.get("path") == self.path
+                and self.state.recognitions_in_flight >= self.limit):
+            await overloaded(recognitions_busy(self.limit))(scope, receive, send)
+            return
+        await self.app(scope, receive, send)
+
+
+def recognitions_busy(limit: int) -> str:
+    return f"{limit} recognitions are already waiting for a worker in this server process; retry in {RETRY_AFTER_S} s"
+
+
 @asynccontextmanager
 async def admission_suspended(request: Request) -> AsyncIterator[None]:
     """Give the request's admission place back while it waits for something that needs no database

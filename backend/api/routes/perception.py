@@ -16,7 +16,7 @@ from sqlalchemy import func, select
 from sqlalchemy.orm import Session
 
 from backend.api import access
-from backend.api.capacity import RETRY_AFTER_S, overloaded
+from backend.api.capacity import overloaded, recognitions_busy
 from backend.api.deps import (
     BlobsDep,
     CurrentUser,
@@ -168,8 +168,7 @@ async def recognise(
     worker answers within `CROWDGRASP_RECOGNITION_TIMEOUT_SECONDS`."""
     state = request.app.state
     if state.recognitions_in_flight >= settings.recognition_max_in_flight:
-        return overloaded(f"{settings.recognition_max_in_flight} recognitions are already waiting for a worker "
-                          f"in this server process; retry in {RETRY_AFTER_S} s")  # type: ignore[return-value]
+        return overloaded(recognitions_busy(settings.recognition_max_in_flight))  # type: ignore[return-value]
     state.recognitions_in_flight += 1
     try:
         return await _recognise(request, db, blobs, settings, cloud, {
