@@ -47,6 +47,7 @@ pytestmark = [pytest.mark.slow, pytest.mark.timeout(400)]
 SHOTS = ROOT / "docs" / "img" if os.environ.get("CROWDGRASP_DOCS_SCREENSHOTS") == "1" else ARTIFACTS / "dashboard"
 PASSWORD = "a-good-password"
 COLLEAGUE = "colleague@example.com"
+ADMIN = "admin@example.com"
 OUTSIDER = "outsider@example.com"
 
 
@@ -97,9 +98,9 @@ def platform(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Platform]:
 
     try:
         wait_until(up, 120, "crowdgrasp serve and its simulated robot", every=0.3)
-        for email in (COLLEAGUE, OUTSIDER):
+        for email, role in ((COLLEAGUE, "researcher"), (OUTSIDER, "researcher"), (ADMIN, "admin")):
             subprocess.run([sys.executable, "-m", "crowdgrasp.cli", "users", "create", "--email", email, "--password", PASSWORD,
-                            "--role", "researcher", "--data-dir", str(data_dir)], check=True, cwd=ROOT, env=env, capture_output=True)
+                            "--role", role, "--data-dir", str(data_dir)], check=True, cwd=ROOT, env=env, capture_output=True)
         yield Platform(url, data_dir, bridge_port)
     finally:
         process.terminate()
@@ -256,8 +257,8 @@ def fill(page: Page, form: str, field: str, value: str) -> None:
 
 
 def drag_on_calendar(page: Page, day: date, start: str, end: str) -> None:
-    """Press on the calendar's half-hour cell for `day` at `start` (HH:MM) and release in the cell at `end`,
-    as a researcher drags: the selection runs from `start` to the end of the `end` cell."""
+    """Press on the calendar's cell for `day` at `start` (HH:MM) and release in the cell at `end`, as a
+    researcher drags: the selection runs from `start` to the end of the `end` cell."""
     column = page.locator(f".fc-timegrid-col[data-date='{day.isoformat()}']")
     first = page.locator(f".fc-timegrid-slot-lane[data-time='{start}:00']")
     last = page.locator(f".fc-timegrid-slot-lane[data-time='{end}:00']")
@@ -309,6 +310,12 @@ def test_researcher_runs_a_study_from_the_dashboard(platform: Platform, gl_brows
     page.locator("[data-testid=study-form] [data-testid=field-repeatable]").check()
     page.get_by_test_id("study-form-submit").click()
     expect(page.get_by_test_id("study-conditions")).to_be_visible()
+    page.get_by_test_id("dash-nav-studies").click()
+    expect(page.get_by_test_id("studies-table")).to_contain_text("Kitchen objects")
+    shot(page, "studies")
+    page.locator("[data-testid^=open-study-]").first.click()
+    page.get_by_test_id("study-tab-conditions").click()
+    expect(page.get_by_test_id("study-conditions")).to_be_visible()
     study_id = int(page.get_by_test_id("page-study").get_attribute("data-study-id") or 0)
 
     # two conditions on the simulated robot
@@ -348,7 +355,7 @@ def test_researcher_runs_a_study_from_the_dashboard(platform: Platform, gl_brows
     participant.start()
 
     # drag over the calendar late this afternoon, 16:00 to 17:00: six 10-minute slots, previewed, then created
-    drag_on_calendar(page, first_start.date(), "16:00", "16:30")
+    drag_on_calendar(page, first_start.date(), "16:00", "16:50")
     expect(page.get_by_test_id("preview-summary")).to_contain_text("6 slots requested: 6 free of conflicts")
     page.get_by_test_id("create-slots").click()
     expect(page.get_by_test_id("slots-created")).to_contain_text("Created 6 slots")
@@ -458,6 +465,28 @@ def test_researcher_runs_a_study_from_the_dashboard(platform: Platform, gl_brows
                               cwd=ROOT, capture_output=True, text=True, timeout=120)
     assert imported.returncode == 0, imported.stderr[-2000:]
     assert re.search(r"imported 2 clouds", imported.stdout), imported.stdout + imported.stderr
+
+    # an admin: users and roles (paged, searchable); a robot added, its credentials shown once
+    page.get_by_test_id("logout").click()
+    page.get_by_test_id("email").fill(ADMIN)
+    page.get_by_test_id("password").fill(PASSWORD)
+    page.get_by_test_id("submit").click()
+    page.get_by_test_id("dash-nav-admin").click()
+    page.get_by_test_id("admin-tab-users").click()
+    expect(page.get_by_test_id("users-table")).to_contain_text("pat@example.com")
+    page.get_by_test_id("users-search").fill("colleague")
+    expect(page.locator("[data-testid^=users-row-]")).to_have_count(1)
+    shot(page, "users")
+    page.get_by_test_id("admin-tab-robots").click()
+    fill(page, "robot-form", "name", "lab-pr2")
+    fill(page, "robot-form", "bridge_url", "http://lab.example.org")
+    page.get_by_test_id("robot-form-submit").click()
+    expect(page.get_by_test_id("error-bridge_url")).to_be_visible()
+    fill(page, "robot-form", "bridge_url", "wss://lab.example.org:9090")
+    page.get_by_test_id("robot-form-submit").click()
+    expect(page.get_by_test_id("robot-token")).not_to_be_empty()
+    expect(page.get_by_test_id("robots-table")).to_contain_text("lab-pr2")
+    shot(page, "robots")
 
     assert errors == [], errors
     context.close()

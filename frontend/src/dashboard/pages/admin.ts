@@ -50,7 +50,7 @@ async function exportsTab(body: HTMLElement, initialStudy: number | null): Promi
     const models = h("div", {}, h("p", { class: "muted" }, "Loading models…"));
     area.replaceChildren(
       h("div", { class: "card" }, h("h2", {}, "Session logs"),
-        h("p", { class: "muted small" }, "Every session of the study with its participant, condition, times, end reason and log entries, as CSV."),
+        h("p", { class: "muted small" }, "Every session's log entries, one row each, with the participant's account number, condition, robot, times and end reason, as CSV."),
         downloadButton("Download session logs (CSV)", "export-csv", `/api/v1/studies/${study.id}/export.csv`, `${slug}-sessions.csv`, csvStatus), csvStatus),
       h("div", { class: "card" }, h("h2", {}, "Dataset"),
         h("p", { class: "muted small" }, "The grasp records as a dataset folder (manifest.csv and the clouds), zipped. ",

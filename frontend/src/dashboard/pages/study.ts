@@ -239,6 +239,9 @@ export async function mount(root: HTMLElement, args: string[]): Promise<() => vo
       firstDay: 1,
       nowIndicator: true,
       allDaySlot: false,
+      // lanes as long as a session (10 to 30 minutes), so each slot reads as its own block
+      slotDuration: { minutes: Math.min(30, Math.max(10, minutes)) },
+      scrollTime: "08:00:00",
       slotMinTime: "07:00:00",
       slotMaxTime: "21:00:00",
       height: 620,
