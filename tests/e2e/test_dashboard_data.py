@@ -5,7 +5,7 @@ Real Kinect views (``mosd_dev``) are imported into the server's data dir with ``
 judges merges and retrains the classifier, runs an evaluation and reads its confusion matrix, and
 recognises an uploaded cloud. Crowd-written text (a label and a display name that are HTML) must show as
 text everywhere, charts included: no dialog, no ``img`` element. Every page is photographed (into docs/img/
-with ``CROWDGRASP_UPDATE_DOCS_IMG=1``).
+with ``CROWDGRASP_DOCS_SCREENSHOTS=1``).
 """
 
 from __future__ import annotations
@@ -198,9 +198,9 @@ def _no_markup_ran(page: Page) -> None:
 
 
 def _shot(page: Page, name: str) -> None:
-    """A full-page screenshot into test-artifacts/, or with CROWDGRASP_UPDATE_DOCS_IMG=1 into docs/img/
+    """A full-page screenshot into test-artifacts/, or with CROWDGRASP_DOCS_SCREENSHOTS=1 into docs/img/
     (the pictures docs/researcher-dashboard.md shows), so that a test run leaves the checkout as it was."""
-    directory = DOCS_IMG if os.environ.get("CROWDGRASP_UPDATE_DOCS_IMG") == "1" else ARTIFACTS
+    directory = DOCS_IMG if os.environ.get("CROWDGRASP_DOCS_SCREENSHOTS") == "1" else ARTIFACTS
     directory.mkdir(parents=True, exist_ok=True)
     page.screenshot(path=str(directory / f"dashboard-data-{name}.png"), full_page=True)
 
