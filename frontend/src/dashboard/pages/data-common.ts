@@ -3,6 +3,7 @@
 
 import { h } from "../../dom";
 import { call, client, DashboardApiError, detailToFields, type Schemas } from "../client";
+import type { FrameHint } from "../viewer/cloud-viewer";
 
 export type Job = Schemas["JobOut"];
 export type StudyOut = Schemas["StudyOut"];
@@ -29,6 +30,17 @@ export async function postForm<T>(path: string, form: FormData): Promise<T> {
     throw new DashboardApiError(response.status, message, fields, detail);
   }
   return data as T;
+}
+
+/** The frame a record's cloud is in: a robot's uploads are in its base frame (z up, as the API requires);
+ * an imported cloud may be in any frame, so the viewer judges it. */
+export async function frameOfRecord(id: number | string): Promise<FrameHint> {
+  try {
+    const grasp = await call(client.GET("/api/v1/grasps/{grasp_id}", { params: { path: { grasp_id: Number(id) } } }));
+    return grasp.source === "import" ? "auto" : "z-up";
+  } catch {
+    return "auto";
+  }
 }
 
 const STUDY_KEY = "crowdgrasp.dash.study";

@@ -47,6 +47,7 @@ export async function mount(root: HTMLElement, args: string[]): Promise<() => vo
 
   const viewerHost = h("div", { class: "viewer-host" });
   const viewer = new CloudViewer(viewerHost, "grasp-viewer");
+  viewer.setFrame(grasp.source === "import" ? "auto" : "z-up");
   const cloudNote = h("p", { class: "muted small", "data-testid": "grasp-cloud-note" }, "Loading the point cloud…");
   const pose = grasp.gripper_pose as PoseRecord | null;
   if (validPose(pose)) viewer.setGrasps([{ position: pose.position, quaternion: pose.orientation, look: "highlight" }]);

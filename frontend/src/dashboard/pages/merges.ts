@@ -7,7 +7,7 @@ import { h } from "../../dom";
 import { call, client, messageOf, type Schemas } from "../client";
 import { table, withProgress } from "../forms";
 import { BASE_TINT, CloudViewer, fetchCloud, TARGET_TINT } from "../viewer/cloud-viewer";
-import { checkboxLabel, errorLine, HIGHLIGHT_ROW, inlineField, JobProgress, num, pct, studyPicker } from "./data-common";
+import { checkboxLabel, errorLine, frameOfRecord, HIGHLIGHT_ROW, inlineField, JobProgress, num, pct, studyPicker } from "./data-common";
 
 type Candidate = Schemas["MergeCandidateOut"];
 type ClassifierList = Schemas["MergeClassifierList"];
@@ -103,8 +103,10 @@ export async function mount(root: HTMLElement, _args: string[]): Promise<() => v
         return t;
       })());
     try {
-      const { data, headers } = await fetchCloud(`/api/v1/merges/${candidate.id}/cloud.ply`);
+      const [{ data, headers }, frame] = await Promise.all([
+        fetchCloud(`/api/v1/merges/${candidate.id}/cloud.ply`), frameOfRecord(candidate.base_view_ids[0])]);
       if (current() !== candidate) return;
+      viewer.setFrame(frame);
       const basePoints = Number(headers.get("X-Base-Points") ?? "0");
       viewer.addCloud(data, "ply", { tints: [
         { from: 0, to: basePoints, colour: BASE_TINT, amount: 0.55 },

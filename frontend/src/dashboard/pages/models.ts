@@ -6,7 +6,7 @@ import { h } from "../../dom";
 import { call, client, messageOf, type Schemas } from "../client";
 import { table, withProgress } from "../forms";
 import { CloudViewer, fetchCloud, type GraspMark } from "../viewer/cloud-viewer";
-import { errorLine, HIGHLIGHT_ROW, inlineField, JobProgress, pct, studyPicker, type Job } from "./data-common";
+import { errorLine, frameOfRecord, HIGHLIGHT_ROW, inlineField, JobProgress, pct, studyPicker, type Job } from "./data-common";
 
 type ModelOut = Schemas["ModelOut"];
 type ObjectOut = Schemas["ObjectOut"];
@@ -107,8 +107,12 @@ export async function mount(root: HTMLElement, args: string[]): Promise<() => vo
       h("p", { class: "small" }, "Views: ", ...views.flatMap((v, i) => [i ? ", " : "", h("a", { href: `#/dash/grasp/${String(v.view_id)}` }, `#${String(v.view_id)}`)])),
       grasps.length ? graspTable : h("p", { class: "muted small" }, "No grasps were carried onto this model (its views have no gripper pose)."));
     try {
-      const { data } = await fetchCloud(`/api/v1/models/${model.id}/cloud.ply`);
-      if (selected === model.id) viewer.addCloud(data, "ply");
+      // the model's frame is its first view's
+      const [{ data }, frame] = await Promise.all([fetchCloud(`/api/v1/models/${model.id}/cloud.ply`),
+        views[0]?.view_id !== undefined ? frameOfRecord(String(views[0].view_id)) : Promise.resolve("auto" as const)]);
+      if (selected !== model.id) return;
+      viewer.setFrame(frame);
+      viewer.addCloud(data, "ply");
     } catch (error) {
       modelInfo.append(errorLine(messageOf(error), "model-cloud-error"));
     }

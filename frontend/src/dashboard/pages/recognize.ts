@@ -5,9 +5,9 @@
 import { h } from "../../dom";
 import { messageOf } from "../client";
 import { table, withProgress } from "../forms";
-import { CloudViewer, fetchCloud, type CloudFormat } from "../viewer/cloud-viewer";
+import { CloudViewer, fetchCloud, type CloudFormat, type FrameHint } from "../viewer/cloud-viewer";
 import { graspMarks } from "./models";
-import { checkboxLabel, HIGHLIGHT_ROW, num, pct, postForm, studyPicker } from "./data-common";
+import { checkboxLabel, frameOfRecord, HIGHLIGHT_ROW, num, pct, postForm, studyPicker } from "./data-common";
 
 interface Candidate {
   label?: string;
@@ -51,11 +51,12 @@ export async function mount(root: HTMLElement, args: string[]): Promise<() => vo
   const viewerHost = h("div", { class: "viewer-host" });
   const viewer = new CloudViewer(viewerHost, "recognize-viewer");
 
-  async function recognise(data: ArrayBuffer, name: string): Promise<void> {
+  async function recognise(data: ArrayBuffer, name: string, frame: FrameHint = "auto"): Promise<void> {
     answer.replaceChildren();
     candidatesHost.replaceChildren();
     viewer.clearClouds();
     viewer.setGrasps([]);
+    viewer.setFrame(frame);
     try {
       viewer.addCloud(data, formatOf(data, name));
     } catch (error) {
@@ -100,8 +101,8 @@ export async function mount(root: HTMLElement, args: string[]): Promise<() => vo
   recordButton.onclick = () => void withProgress(recordButton, "Recognising…", status, async () => {
     const id = Number(recordInput.value);
     if (!Number.isInteger(id) || id < 1) throw new Error("record: give a grasp record's number.");
-    const { data } = await fetchCloud(`/api/v1/grasps/${id}/cloud.pcd`);
-    await recognise(data, `record #${id}`);
+    const [{ data }, frame] = await Promise.all([fetchCloud(`/api/v1/grasps/${id}/cloud.pcd`), frameOfRecord(id)]);
+    await recognise(data, `record #${id}`, frame);
   });
 
   root.replaceChildren(h("section", { "data-testid": "page-recognize" },

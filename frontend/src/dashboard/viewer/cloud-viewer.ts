@@ -32,6 +32,11 @@ export interface GraspMark extends GripperPose {
   look?: GripperLook;
 }
 
+/** Which frame the clouds are in: the robot's base (z up), a camera's optical frame (z ahead, y down), or
+ * "auto": optical when the cloud lies straight ahead along +z, far from the origin (within about 20°),
+ * as a camera's does and an object on a table in front of a robot does not. */
+export type FrameHint = "auto" | "z-up" | "optical";
+
 /** The tints a merge's overlay uses: the base node blue, the registered target orange. */
 export const BASE_TINT = 0x2f6fdd;
 export const TARGET_TINT = 0xf08a24;
@@ -82,6 +87,7 @@ export class CloudViewer {
   private clouds = new Group();
   private grippers = new Group();
   private pointSize = 0.004;
+  private frameHint: FrameHint = "auto";
   private dirty = true;
   private frame = 0;
   private resizeObserver: ResizeObserver | null = null;
@@ -152,6 +158,12 @@ export class CloudViewer {
     return geometry.getAttribute("position").count;
   }
 
+  /** Say which frame the next clouds are in (pages know it for robot records: always the base frame). */
+  setFrame(hint: FrameHint): void {
+    this.frameHint = hint;
+    this.fit();
+  }
+
   clearClouds(): void {
     for (const child of [...this.clouds.children]) {
       const points = child as Points;
@@ -192,7 +204,7 @@ export class CloudViewer {
     // which frame: judged from where the cloud itself lies (grippers may reach far above it)
     const cloudCentre = cloudBox.isEmpty() ? centre : cloudBox.getCenter(new Vector3());
     const range = cloudCentre.length();
-    const optical = range > 0.25 && cloudCentre.z > 0.8 * range;
+    const optical = this.frameHint === "optical" || (this.frameHint === "auto" && range > 0.25 && cloudCentre.z > 0.94 * range);
     const up = new Vector3(0, optical ? -1 : 0, optical ? 0 : 1);
     if (!up.equals(this.camera.up)) {
       // OrbitControls keeps the up direction it was made with: new controls for a new up
