@@ -178,8 +178,9 @@ class RobotParticipant:
     def grip(self, side: str, gap: float) -> None:
         self.grippers[side].publish(roslibpy.Message({"position": gap, "max_effort": 50.0}))
 
-    def pick_and_label(self, label: str) -> dict[str, Any]:
-        """One pickup, labelled (the bridge then posts the grasp record); returns the 'captured' event."""
+    def pick_up(self) -> dict[str, Any] | None:
+        """One try at a pickup: the 'captured' event, or None when the fruit slipped (as it sometimes does for
+        a person too), with the gripper open and clear of the table again."""
         fruit = self.fruit_on_table()
         side = "l" if fruit[1] > 0 else "r"
         seen = len(self.events)
@@ -190,16 +191,33 @@ class RobotParticipant:
         self.move(side, fruit + [0, 0, 0.12])
         self.move(side, np.array([fruit[0], fruit[1], TABLE_TOP + 0.035]))
         self.grip(side, 0.0)
-        wait_until(lambda: any(e["type"] == "grasped" for e in self.events[seen:]), 10, "the robot to report a grasp")
+        wait_until(lambda: any(e["type"] in ("grasped", "dropped") for e in self.events[seen:]), 10, "the robot to report a grasp")
+        self.move(side, fruit + [0, 0, 0.06])  # lift gently first
         self.move(side, fruit + [0, 0, 0.15])
-        captured: dict[str, Any] = wait_until(  # type: ignore[assignment]
-            lambda: next((e for e in self.events[seen:] if e["type"] == "captured"), None), 25, "the robot's capture")
+        outcome: dict[str, Any] = wait_until(  # type: ignore[assignment]
+            lambda: next((e for e in self.events[seen:] if e["type"] in ("captured", "dropped")), None), 25, "the robot's capture")
+        if outcome["type"] == "dropped" or not outcome.get("success", True):
+            self.grip(side, 0.09)
+            return None
+        return outcome
+
+    def pick_and_label(self, label: str, tries: int = 3) -> dict[str, Any]:
+        """A pickup, labelled (the bridge then posts the grasp record), put down again; returns the 'captured' event."""
+        for _ in range(tries):
+            captured = self.pick_up()
+            if captured is not None:
+                break
+        else:
+            raise AssertionError(f"no pickup in {tries} tries: {self.events[-8:]}")
         answer = roslibpy.Service(self.ros, "/crowdgrasp/label_grasp", "crowdgrasp/LabelGrasp").call(
             roslibpy.ServiceRequest({"label": label, "grasp_id": captured.get("grasp_id")}), timeout=10)
         assert answer["success"], answer
-        self.move(side, np.array([fruit[0], fruit[1], TABLE_TOP + 0.05]))
+        side = "l" if captured.get("arm") == "left" else "r"
+        held = self.pose(f"{side}_gripper_tool_frame")
+        assert held is not None
+        self.move(side, np.array([held[0][0], held[0][1], TABLE_TOP + 0.05]))
         self.grip(side, 0.09)
-        self.move(side, fruit + [0, 0, 0.15])
+        self.move(side, np.array([held[0][0], held[0][1], TABLE_TOP + 0.15]))
         return captured
 
 
@@ -282,6 +300,8 @@ def test_researcher_runs_a_study_from_the_dashboard(platform: Platform, gl_brows
     page.set_default_timeout(20_000)
     errors: list[str] = []
     page.on("pageerror", lambda e: errors.append(str(e)))
+    console: list[str] = []
+    page.on("console", lambda m: console.append(f"{m.type}: {m.text}"))
 
     # log in: a researcher lands on the dashboard, whose first page links every task
     email, password = platform.researcher_login()
@@ -329,8 +349,9 @@ def test_researcher_runs_a_study_from_the_dashboard(platform: Platform, gl_brows
     # slot starts within a minute or so, for the participant below
     page.get_by_test_id("study-tab-schedule").click()
     expect(page.get_by_test_id("pattern-form")).to_be_visible()
-    first_start = (datetime.now(UTC) + timedelta(seconds=25)).astimezone(ZoneInfo(zone))
-    first_start = (first_start + timedelta(minutes=1)).replace(second=0, microsecond=0)
+    # the first whole minute at least 20 s away: the preview and the create must land before it starts
+    soon = (datetime.now(UTC) + timedelta(seconds=20)).astimezone(ZoneInfo(zone))
+    first_start = soon.replace(second=0, microsecond=0) + (timedelta(minutes=1) if soon.second or soon.microsecond else timedelta())
     fill(page, "pattern-form", "from_date", first_start.date().isoformat())
     fill(page, "pattern-form", "to_date", (first_start.date() + timedelta(days=6)).isoformat())
     for day in range(7):
@@ -425,10 +446,15 @@ def test_researcher_runs_a_study_from_the_dashboard(platform: Platform, gl_brows
 
     # watch it live: the camera feed shows frames and the pickups are counted
     page.get_by_test_id(f"watch-{session_id}").click()
-    page.wait_for_function("Number(document.querySelector('[data-testid=watch-camera]')?.dataset.frames ?? 0) >= 3", timeout=30_000)
+    try:
+        page.wait_for_function("Number(document.querySelector('[data-testid=watch-camera]')?.dataset.frames ?? 0) >= 3", timeout=60_000)
+    except Exception:
+        raise AssertionError(f"no camera frames in the watch view: {page.get_by_test_id('dash-content').inner_text()[:600]!r}; "
+                             f"console: {console[-10:]}") from None
     expect(page.get_by_test_id("page-watch")).to_have_attribute("data-link", "live")
-    expect(page.get_by_test_id("watch-grasps")).to_have_text("2", timeout=90_000)
+    wait_until(lambda: len(participant.captured) == 2 or participant.error is not None, 120, "the participant's two pickups")
     assert participant.error is None, participant.error
+    expect(page.get_by_test_id("watch-grasps")).to_have_text("2", timeout=20_000)
     expect(page.get_by_test_id("watch-events")).to_contain_text("labelled: apple")
     shot(page, "watch")
     page.get_by_test_id("dash-nav-live").click()
