@@ -118,7 +118,7 @@ class Platform:
     def __init__(self, db: str, data_dir: Path, web_workers: int, recognition_workers: int, dataset: Path,
                  worker_nice: int) -> None:
         self.db, self.data_dir, self.dataset, self.worker_nice = db, data_dir, dataset, worker_nice
-        self.web_workers = web_workers if db == "postgres" else 1
+        self.web_workers = web_workers
         self.recognition_workers = recognition_workers
         self.port = _free_port()
         self.base = f"http://127.0.0.1:{self.port}"
@@ -166,7 +166,8 @@ class Platform:
         exe = [sys.executable, "-m", "crowdgrasp.cli"]
         if self.db == "embedded":
             # the platform as a new user starts it; serve runs the API and one worker itself
-            self._spawn("serve", [*exe, "serve", "--no-bridge", "--port", str(self.port)])
+            self._spawn("serve", [*exe, "serve", "--no-bridge", "--port", str(self.port),
+                                  "--workers", str(self.web_workers)])
             extra = self.recognition_workers - 1
         else:
             self._spawn("uvicorn", [sys.executable, "-m", "uvicorn", "backend.asgi:app", "--host", "127.0.0.1",
@@ -301,7 +302,8 @@ def bench_database(db: str, args: argparse.Namespace, work: Path) -> dict[str, A
     dataset = work / "dataset"
     if not (dataset / "manifest.csv").exists():
         subset_dataset(DATASET, dataset, args.views_per_object)
-    platform = Platform(db, work / f"data-{db}", args.web_workers, args.recognition_workers, dataset, args.worker_nice)
+    web_workers = args.web_workers if db == "postgres" else args.embedded_web_workers
+    platform = Platform(db, work / f"data-{db}", web_workers, args.recognition_workers, dataset, args.worker_nice)
     log.info("%s: importing %d views per object of mosd_dev and building their models", db, args.views_per_object)
     build_s = platform.prepare()
     results: list[RunResult] = []
@@ -352,8 +354,8 @@ def plot(report: list[dict[str, Any]], path: Path) -> None:
         paced = sorted((r for r in doc["runs"] if r["shape"] == "paced"), key=lambda r: r["clients"])
         if not paced:
             continue
-        label = "embedded (SQLite, 1 process)" if doc["db"] == "embedded" else \
-            f"PostgreSQL + Redis ({doc['web_processes']} processes)"
+        label = (f"embedded (SQLite, {doc['web_processes']} process{'es' if doc['web_processes'] > 1 else ''})"
+                 if doc["db"] == "embedded" else f"PostgreSQL + Redis ({doc['web_processes']} processes)")
         xs = [r["clients"] for r in paced]
         ax.plot(xs, [r["read_p99_ms"] for r in paced], "o-", color=colour, label=f"{label}: p99")
         ax.plot(xs, [r["read_p50_ms"] for r in paced], "s--", color=colour, alpha=0.7, label=f"{label}: p50")
@@ -379,6 +381,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--sweep", default="25,50,100,200", help="Participant counts of the paced runs.")
     parser.add_argument("--duration", type=int, default=30, help="Seconds each run is measured.")
     parser.add_argument("--web-workers", type=int, default=4, help="Uvicorn processes on PostgreSQL.")
+    parser.add_argument("--embedded-web-workers", type=int, default=1,
+                        help="Uvicorn processes of crowdgrasp serve on the embedded default (its default: 1).")
     parser.add_argument("--recognition-workers", type=int, default=2, help="Worker processes serving recognitions.")
     parser.add_argument("--worker-nice", type=int, default=10, help="Niceness of the extra recognition workers.")
     parser.add_argument("--views-per-object", type=int, default=4, help="Views of each mosd_dev object to build from.")
