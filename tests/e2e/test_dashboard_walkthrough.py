@@ -75,7 +75,7 @@ class Platform:
 
 
 @pytest.fixture(scope="module")
-def platform(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Platform]:
+def served(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Platform]:
     data_dir = tmp_path_factory.mktemp("dashboard-serve")
     port, bridge_port = free_port(), free_port()
     env = {**os.environ, "CROWDGRASP_SESSION_REAPER_INTERVAL_SECONDS": "0.5"}
@@ -290,7 +290,7 @@ def drag_on_calendar(page: Page, day: date, start: str, end: str) -> None:
     page.mouse.up()
 
 
-def test_researcher_runs_a_study_from_the_dashboard(platform: Platform, gl_browser, tmp_path: Path) -> None:  # noqa: ANN001
+def test_researcher_runs_a_study_from_the_dashboard(served: Platform, gl_browser, tmp_path: Path) -> None:  # noqa: ANN001
     started = time.time()
     now = datetime.now(UTC)
     zone = local_zone_mid_morning(now)
@@ -304,8 +304,8 @@ def test_researcher_runs_a_study_from_the_dashboard(platform: Platform, gl_brows
     page.on("console", lambda m: console.append(f"{m.type}: {m.text}"))
 
     # log in: a researcher lands on the dashboard, whose first page links every task
-    email, password = platform.researcher_login()
-    page.goto(f"{platform.url}/#/login")
+    email, password = served.researcher_login()
+    page.goto(f"{served.url}/#/login")
     page.get_by_test_id("email").fill(email)
     page.get_by_test_id("password").fill(password)
     page.get_by_test_id("submit").click()
@@ -372,7 +372,7 @@ def test_researcher_runs_a_study_from_the_dashboard(platform: Platform, gl_brows
     page.get_by_test_id("discard-preview").click()
 
     # the participant books the first slot while the researcher goes on
-    participant = ParticipantRun(platform, study_id)
+    participant = ParticipantRun(served, study_id)
     participant.start()
 
     # drag over the calendar late this afternoon, 16:00 to 17:00: six 10-minute slots, previewed, then created
@@ -380,7 +380,7 @@ def test_researcher_runs_a_study_from_the_dashboard(platform: Platform, gl_brows
     expect(page.get_by_test_id("preview-summary")).to_contain_text("6 slots requested: 6 free of conflicts")
     page.get_by_test_id("create-slots").click()
     expect(page.get_by_test_id("slots-created")).to_contain_text("Created 6 slots")
-    researcher = platform.api(email, password)
+    researcher = served.api(email, password)
     slots = researcher.get(f"/studies/{study_id}/slots").raise_for_status().json()
     assert len(slots) == 132
 
@@ -423,14 +423,14 @@ def test_researcher_runs_a_study_from_the_dashboard(platform: Platform, gl_brows
     expect(page.get_by_test_id("health-row-1")).to_have_attribute("data-reachable", "true")
 
     # a second researcher sees none of it: not the study, not its sessions, not its slots
-    outsider = platform.api(OUTSIDER, PASSWORD)
+    outsider = served.api(OUTSIDER, PASSWORD)
     assert study_id not in [s["id"] for s in outsider.get("/studies", params={"include_past": True}).json()]
     assert outsider.get("/sessions", params={"status": "live"}).json() == []
     assert outsider.get(f"/studies/{study_id}/slots").status_code == 403
     assert outsider.post(f"/sessions/{session_id}/watch").status_code in (403, 404)
     other = context.browser.new_context(viewport={"width": 1300, "height": 900})
     other_page = other.new_page()
-    other_page.goto(f"{platform.url}/#/login")
+    other_page.goto(f"{served.url}/#/login")
     other_page.get_by_test_id("email").fill(OUTSIDER)
     other_page.get_by_test_id("password").fill(PASSWORD)
     other_page.get_by_test_id("submit").click()
@@ -438,11 +438,11 @@ def test_researcher_runs_a_study_from_the_dashboard(platform: Platform, gl_brows
     expect(other_page.get_by_test_id("live-empty")).to_be_visible()
     other_page.get_by_test_id("dash-nav-studies").click()
     expect(other_page.get_by_test_id("studies-empty")).to_be_visible()
-    other_page.goto(f"{platform.url}/#/dash/study/{study_id}")
+    other_page.goto(f"{served.url}/#/dash/study/{study_id}")
     expect(other_page.get_by_test_id("error")).to_contain_text("another researcher")
     other.close()
     # the member does see it
-    assert study_id in [s["id"] for s in platform.api(COLLEAGUE, PASSWORD).get("/studies").json()]
+    assert study_id in [s["id"] for s in served.api(COLLEAGUE, PASSWORD).get("/studies").json()]
 
     # watch it live: the camera feed shows frames and the pickups are counted
     page.get_by_test_id(f"watch-{session_id}").click()
