@@ -420,7 +420,8 @@ def test_researcher_runs_a_study_from_the_dashboard(served: Platform, gl_browser
     row = page.get_by_test_id(f"live-row-{session_id}")
     expect(row).to_contain_text("Pat Participant", timeout=15_000)
     expect(row).to_contain_text("with assist")
-    expect(page.get_by_test_id("health-row-1")).to_have_attribute("data-reachable", "true")
+    # the health check runs every 10 s; a loaded machine may miss one connect to the bridge
+    expect(page.get_by_test_id("health-row-1")).to_have_attribute("data-reachable", "true", timeout=25_000)
 
     # a second researcher sees none of it: not the study, not its sessions, not its slots
     outsider = served.api(OUTSIDER, PASSWORD)
