@@ -2,12 +2,14 @@
 
 from __future__ import annotations
 
+import logging
 from collections.abc import AsyncIterator
 from typing import Annotated, TypeVar
 
 import anyio
 from fastapi import Depends, HTTPException, Path, Request, status
 from sqlalchemy import select
+from sqlalchemy.exc import SQLAlchemyError
 from sqlalchemy.orm import Session, joinedload
 
 from backend.core.blobstore import BlobStore
@@ -15,6 +17,8 @@ from backend.core.config import Settings
 from backend.core.db import utcnow
 from backend.core.security import token_digest
 from backend.models import AuthToken, Robot, Role, User
+
+log = logging.getLogger(__name__)
 
 Row = TypeVar("Row")
 
@@ -33,6 +37,8 @@ _TEARDOWN_THREADS = anyio.CapacityLimiter(64)
 def _end_session(session: Session) -> None:
     try:
         session.rollback()  # anything a route did not commit explicitly is discarded
+    except SQLAlchemyError as exc:  # the database went away mid-request: the pool discards the connection
+        log.info("rolling back a request's session failed: %s", exc)
     finally:
         session.close()
 
