@@ -318,6 +318,18 @@ def test_watching_and_ending_another_researchers_session_is_refused(world: Owned
     assert world.api.get(f"/sessions/{session}", world.tokens["other"]).json()["status"] == "live"
 
 
+def test_recognising_against_another_researchers_models_is_refused(world: OwnedWorld) -> None:
+    """A study's models are its researchers' data: recognising with its study_id is refused before any work."""
+    theirs = world.rows["theirs"].study
+    upload = {"cloud": ("tin.pcd", CLOUD.read_bytes(), "application/octet-stream")}
+    for role in ("owner", "participant"):
+        refused = world.api.post("/recognitions", world.tokens[role], files=upload, data={"study_id": str(theirs)})
+        assert refused.status_code == 403, (role, refused.text)
+        assert f"study {theirs}" in refused.json()["detail"] or role == "participant", refused.text
+    unknown = world.api.post("/recognitions", world.tokens["owner"], files=upload, data={"study_id": "999999"})
+    assert unknown.status_code == 404, unknown.text
+
+
 # --- members --------------------------------------------------------------------------------------
 
 def test_members_are_managed_by_the_owner_or_an_admin(world: OwnedWorld) -> None:

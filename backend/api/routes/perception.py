@@ -146,7 +146,7 @@ def _check_and_store(data: bytes, filename: str | None, settings: Settings, blob
                         503: {"description": "At capacity or no worker answered in time; see Retry-After"}})
 async def recognise(
     request: Request,
-    _: CurrentUser,
+    user: CurrentUser,
     db: SessionDep,
     blobs: BlobsDep,
     settings: SettingsDep,
@@ -163,9 +163,13 @@ async def recognise(
     and bounding box.
 
     Refused before any work is queued: 422 for a cloud that cannot be read or checked, 409 when the
-    scope has no active models. Each API process waits on at most `CROWDGRASP_RECOGNITION_MAX_IN_FLIGHT`
-    recognitions at once; beyond that it answers 503 with `Retry-After` at once, as it does when no
-    worker answers within `CROWDGRASP_RECOGNITION_TIMEOUT_SECONDS`."""
+    scope has no active models, 403 for a `study_id` of a study that is not the caller's. Each API
+    process waits on at most `CROWDGRASP_RECOGNITION_MAX_IN_FLIGHT` recognitions at once; beyond that
+    it answers 503 with `Retry-After` at once, as it does when no worker answers within
+    `CROWDGRASP_RECOGNITION_TIMEOUT_SECONDS`."""
+    if study_id is not None:
+        # A study's models are its researchers' data, like its grasps: 404 unknown, 403 someone else's.
+        await run_in_threadpool(access.require_study_access, db, user, study_id)
     state = request.app.state
     if state.recognitions_in_flight >= settings.recognition_max_in_flight:
         return overloaded(recognitions_busy(settings.recognition_max_in_flight))  # type: ignore[return-value]

@@ -1050,9 +1050,10 @@ export interface paths {
          *     and bounding box.
          *
          *     Refused before any work is queued: 422 for a cloud that cannot be read or checked, 409 when the
-         *     scope has no active models. Each API process waits on at most `CROWDGRASP_RECOGNITION_MAX_IN_FLIGHT`
-         *     recognitions at once; beyond that it answers 503 with `Retry-After` at once, as it does when no
-         *     worker answers within `CROWDGRASP_RECOGNITION_TIMEOUT_SECONDS`.
+         *     scope has no active models, 403 for a `study_id` of a study that is not the caller's. Each API
+         *     process waits on at most `CROWDGRASP_RECOGNITION_MAX_IN_FLIGHT` recognitions at once; beyond that
+         *     it answers 503 with `Retry-After` at once, as it does when no worker answers within
+         *     `CROWDGRASP_RECOGNITION_TIMEOUT_SECONDS`.
          */
         post: operations["recognise_api_v1_recognitions_post"];
         delete?: never;
