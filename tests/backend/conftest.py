@@ -26,15 +26,16 @@ from backend.main import create_app
 from tests.conftest import POSTGRES_URL, REDIS_URL
 
 
-@pytest.fixture(scope="session", params=["sqlite", "postgres"])
-def database_url(request: pytest.FixtureRequest, tmp_path_factory: pytest.TempPathFactory) -> Iterator[str]:
-    if request.param == "sqlite":
-        url = f"sqlite:///{tmp_path_factory.mktemp('sqlite') / 'test.db'}"
+@contextmanager
+def fresh_database(kind: str, tmp_path_factory: pytest.TempPathFactory, prefix: str = "test") -> Iterator[str]:
+    """A new, migrated database of this kind ("sqlite" or "postgres"), dropped afterwards (PostgreSQL)."""
+    if kind == "sqlite":
+        url = f"sqlite:///{tmp_path_factory.mktemp(prefix) / 'test.db'}"
         upgrade(url)
         yield url
         return
     base = make_url(POSTGRES_URL)
-    name = f"crowdgrasp_test_{os.getpid()}_{uuid.uuid4().hex[:6]}"
+    name = f"crowdgrasp_{prefix}_{os.getpid()}_{uuid.uuid4().hex[:6]}"
     admin = base.set(drivername="postgresql").render_as_string(hide_password=False)
     try:
         conn = psycopg.connect(admin, autocommit=True, connect_timeout=5)
@@ -49,6 +50,12 @@ def database_url(request: pytest.FixtureRequest, tmp_path_factory: pytest.TempPa
         engine_for(url).dispose()
         conn.execute(f'DROP DATABASE IF EXISTS "{name}" WITH (FORCE)')
         conn.close()
+
+
+@pytest.fixture(scope="session", params=["sqlite", "postgres"])
+def database_url(request: pytest.FixtureRequest, tmp_path_factory: pytest.TempPathFactory) -> Iterator[str]:
+    with fresh_database(request.param, tmp_path_factory, "sqlite" if request.param == "sqlite" else "test") as url:
+        yield url
 
 
 def _truncate(url: str) -> None:

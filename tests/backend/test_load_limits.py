@@ -31,7 +31,7 @@ from backend.main import create_app
 from backend.models import ObjectModelRow, Role
 from backend.services import accounts
 from tests.backend.conftest import _truncate, make_settings
-from tests.conftest import REALDATA
+from tests.conftest import REALDATA, stop_process
 
 CLOUD = REALDATA / "mosd_dev" / "clouds"
 
@@ -102,11 +102,7 @@ def server_process(database_url: str, data_dir: Path, **overrides: object) -> It
             time.sleep(0.1)
         yield base
     finally:
-        server.terminate()
-        try:
-            server.wait(timeout=10)
-        except subprocess.TimeoutExpired:
-            server.kill()
+        stop_process(server, timeout=10)
         sock.close()
 
 

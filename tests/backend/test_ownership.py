@@ -9,20 +9,15 @@ rule is a parametrised case against it: reads are checked for every role, listin
 from __future__ import annotations
 
 import hashlib
-import os
 import uuid
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from datetime import timedelta
 from pathlib import Path
 
-import psycopg
 import pytest
 from fastapi.testclient import TestClient
-from sqlalchemy.engine import make_url
 
-from backend.core.db import engine_for
-from backend.core.migrate import upgrade
 from backend.main import create_app
 from backend.models import (
     Appointment,
@@ -37,9 +32,9 @@ from backend.models import (
     SessionStatus,
     Slot,
 )
-from tests.backend.conftest import Api, make_condition, make_robot, make_settings, make_study, now
+from tests.backend.conftest import Api, fresh_database, make_condition, make_robot, make_settings, make_study, now
 from tests.backend.test_dashboard_api import account
-from tests.conftest import POSTGRES_URL, REALDATA
+from tests.conftest import REALDATA
 
 CLOUD = REALDATA / "mosd_dev" / "clouds" / "cookie_tin_00.pcd"
 EYE = [[1.0, 0.0, 0.0, 0.0], [0.0, 1.0, 0.0, 0.0], [0.0, 0.0, 1.0, 0.0], [0.0, 0.0, 0.0, 1.0]]
@@ -47,24 +42,8 @@ EYE = [[1.0, 0.0, 0.0, 0.0], [0.0, 1.0, 0.0, 0.0], [0.0, 0.0, 1.0, 0.0], [0.0, 0
 
 @pytest.fixture(scope="module", params=["sqlite", "postgres"])
 def own_database(request: pytest.FixtureRequest, tmp_path_factory: pytest.TempPathFactory) -> Iterator[str]:
-    if request.param == "sqlite":
-        url = f"sqlite:///{tmp_path_factory.mktemp('ownership') / 'test.db'}"
-        upgrade(url)
+    with fresh_database(request.param, tmp_path_factory, "owner") as url:
         yield url
-        return
-    base = make_url(POSTGRES_URL)
-    name = f"crowdgrasp_owner_{os.getpid()}_{uuid.uuid4().hex[:6]}"
-    conn = psycopg.connect(base.set(drivername="postgresql").render_as_string(hide_password=False),
-                           autocommit=True, connect_timeout=5)
-    conn.execute(f'CREATE DATABASE "{name}"')
-    url = base.set(database=name).render_as_string(hide_password=False)
-    try:
-        upgrade(url)
-        yield url
-    finally:
-        engine_for(url).dispose()
-        conn.execute(f'DROP DATABASE IF EXISTS "{name}" WITH (FORCE)')
-        conn.close()
 
 
 @dataclass

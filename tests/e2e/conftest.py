@@ -15,6 +15,8 @@ from pathlib import Path
 import httpx
 import pytest
 
+from tests.conftest import stop_process
+
 ROOT = Path(__file__).resolve().parents[2]
 ARTIFACTS = ROOT / "test-artifacts"
 CHROMIUM = "/usr/bin/chromium"
@@ -64,11 +66,7 @@ def live_server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[LiveServer
     try:
         yield LiveServer(url, data_dir, process)
     finally:
-        process.terminate()
-        try:
-            process.wait(timeout=15)
-        except subprocess.TimeoutExpired:
-            process.kill()
+        stop_process(process)
         log.close()
 
 
@@ -165,12 +163,7 @@ class RobotPlatform:
     def stop_bridge(self) -> None:
         if self.bridge is None:
             return
-        self.bridge.terminate()
-        try:
-            self.bridge.wait(timeout=20)
-        except subprocess.TimeoutExpired:
-            self.bridge.kill()
-            self.bridge.wait(timeout=10)
+        stop_process(self.bridge, timeout=20)
         self.bridge = None
 
 
@@ -209,11 +202,7 @@ def running_robot_platform(data_dir: Path) -> Iterator[RobotPlatform]:
     finally:
         if platform is not None:
             platform.stop_bridge()
-        server.terminate()
-        try:
-            server.wait(timeout=15)
-        except subprocess.TimeoutExpired:
-            server.kill()
+        stop_process(server)
         log.close()
 
 

@@ -26,7 +26,7 @@ import httpx
 import pytest
 from playwright.sync_api import Page, expect
 
-from tests.conftest import REALDATA
+from tests.conftest import REALDATA, stop_process
 from tests.e2e.conftest import ARTIFACTS, GL_ARGS, ROOT, _launch, _page, free_port
 from worker.perception.io import read_cloud
 
@@ -157,11 +157,7 @@ def data_server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[DataServer
         yield DataServer(url, data_dir, study["id"], email, password, api, dataset)
         api.close()
     finally:
-        server.terminate()
-        try:
-            server.wait(timeout=20)
-        except subprocess.TimeoutExpired:
-            server.kill()
+        stop_process(server, timeout=20)
         log.close()
 
 

@@ -39,6 +39,7 @@ from playwright.sync_api import Page, expect
 from scipy.spatial.transform import Rotation
 
 from robot_bridge.tf import TfBuffer
+from tests.conftest import stop_process
 from tests.e2e.conftest import ARTIFACTS, ROOT, free_port
 from tests.e2e.participant import find_round_fruit, wait_until
 
@@ -103,11 +104,7 @@ def served(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Platform]:
                             "--role", role, "--data-dir", str(data_dir)], check=True, cwd=ROOT, env=env, capture_output=True)
         yield Platform(url, data_dir, bridge_port)
     finally:
-        process.terminate()
-        try:
-            process.wait(timeout=20)
-        except subprocess.TimeoutExpired:
-            process.kill()
+        stop_process(process, timeout=20)
         log.close()
 
 
