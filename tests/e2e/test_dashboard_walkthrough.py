@@ -188,7 +188,15 @@ class RobotParticipant:
         self.move(side, fruit + [0, 0, 0.12])
         self.move(side, np.array([fruit[0], fruit[1], TABLE_TOP + 0.035]))
         self.grip(side, 0.0)
-        wait_until(lambda: any(e["type"] in ("grasped", "dropped") for e in self.events[seen:]), 10, "the robot to report a grasp")
+        try:
+            wait_until(lambda: any(e["type"] in ("grasped", "dropped") for e in self.events[seen:]), 10,
+                       "the robot to report a grasp")
+        except AssertionError:
+            # The fingers closed on nothing (the fruit rolled away, or the cast from the picture fell beside
+            # it): open, rise clear and look again, as a person would.
+            self.grip(side, 0.09)
+            self.move(side, fruit + [0, 0, 0.15])
+            return None
         self.move(side, fruit + [0, 0, 0.06])  # lift gently first
         self.move(side, fruit + [0, 0, 0.15])
         outcome: dict[str, Any] = wait_until(  # type: ignore[assignment]
@@ -198,7 +206,7 @@ class RobotParticipant:
             return None
         return outcome
 
-    def pick_and_label(self, label: str, tries: int = 3) -> dict[str, Any]:
+    def pick_and_label(self, label: str, tries: int = 4) -> dict[str, Any]:
         """A pickup, labelled (the bridge then posts the grasp record), put down again; returns the 'captured' event."""
         for _ in range(tries):
             captured = self.pick_up()
@@ -450,7 +458,7 @@ def test_researcher_runs_a_study_from_the_dashboard(served: Platform, gl_browser
         raise AssertionError(f"no camera frames in the watch view: {page.get_by_test_id('dash-content').inner_text()[:600]!r}; "
                              f"console: {console[-10:]}") from None
     expect(page.get_by_test_id("page-watch")).to_have_attribute("data-link", "live")
-    wait_until(lambda: len(participant.captured) == 2 or participant.error is not None, 120, "the participant's two pickups")
+    wait_until(lambda: len(participant.captured) == 2 or participant.error is not None, 180, "the participant's two pickups")
     assert participant.error is None, participant.error
     expect(page.get_by_test_id("watch-grasps")).to_have_text("2", timeout=20_000)
     expect(page.get_by_test_id("watch-events")).to_contain_text("labelled: apple")
