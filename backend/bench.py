@@ -29,8 +29,9 @@ from backend.core.migrate import upgrade
 from backend.main import create_app
 from backend.models import Appointment, AppointmentStatus, Role, Slot
 from backend.services import accounts
+from crowdgrasp.shared_data import shared_dir
 
-MILK = Path(__file__).resolve().parents[1].parent / "shared" / "realdata" / "milk_color.pcd"
+MILK = shared_dir() / "realdata" / "milk_color.pcd"
 
 
 def _port() -> int:

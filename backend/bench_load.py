@@ -38,9 +38,11 @@ from typing import Any
 
 import httpx
 
+from crowdgrasp.shared_data import shared_dir
+
 log = logging.getLogger("bench_load")
 ROOT = Path(__file__).resolve().parents[1]
-DATASET = ROOT.parent / "shared" / "realdata" / "mosd_dev"
+DATASET = shared_dir() / "realdata" / "mosd_dev"
 PG_ADMIN_URL = "postgresql://postgres@127.0.0.1:5432/postgres"
 PG_BENCH_DB = "crowdgrasp_bench"
 REDIS_BENCH_URL = "redis://127.0.0.1:6379/14"

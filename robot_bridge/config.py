@@ -6,6 +6,8 @@ import os
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from crowdgrasp.shared_data import shared_dir
+
 # Ten objects the PR2 gripper (0.09 m opening) can hold, from ../shared/objects.
 DEFAULT_OBJECTS: tuple[str, ...] = (
     "plastic_apple",
@@ -22,11 +24,11 @@ DEFAULT_OBJECTS: tuple[str, ...] = (
 
 
 def default_objects_dir() -> Path:
-    """``$CROWDGRASP_OBJECTS_DIR``, else ``../shared/objects`` next to the checkout."""
+    """``$CROWDGRASP_OBJECTS_DIR``, else ``objects/`` in the shared data folder (``crowdgrasp.shared_data``)."""
     env = os.environ.get("CROWDGRASP_OBJECTS_DIR")
     if env:
         return Path(env)
-    return Path(__file__).resolve().parents[2] / "shared" / "objects"
+    return shared_dir() / "objects"
 
 
 @dataclass(frozen=True)

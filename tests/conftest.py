@@ -10,12 +10,13 @@ from pathlib import Path
 import pytest
 
 from backend.core.config import get_settings
+from crowdgrasp.shared_data import shared_dir
 
 POSTGRES_URL = os.environ.get("CROWDGRASP_TEST_POSTGRES_URL", "postgresql+psycopg://postgres@127.0.0.1:5432/test")
 REDIS_URL = os.environ.get("CROWDGRASP_TEST_REDIS_URL", "redis://127.0.0.1:6379/15")
 
-# ../shared beside the checkout: real sensor clouds and scanned objects (see their SOURCES.md).
-SHARED = Path(__file__).resolve().parents[1].parent / "shared"
+# Real sensor clouds and scanned objects (see their SOURCES.md).
+SHARED = shared_dir()
 REALDATA = SHARED / "realdata"
 
 

@@ -32,6 +32,8 @@ from pathlib import Path
 
 import numpy as np
 
+from crowdgrasp.shared_data import shared_dir
+
 from .datasets import EVAL10_OBJECTS, load_dataset
 from .evaluate import EvalConfig, evaluate, evaluate_open_set
 from .perception.classifier import fill_missing, load_default, load_free_default, rates
@@ -39,9 +41,7 @@ from .render import list_objects, render_dataset
 
 log = logging.getLogger(__name__)
 
-REALDATA = Path(__file__).resolve().parents[1].parent / "shared" / "realdata"
-if not REALDATA.exists():
-    REALDATA = Path("/work/shared/realdata")
+REALDATA = shared_dir() / "realdata"
 
 
 def heatmap(result: dict, path: Path, title: str) -> None:

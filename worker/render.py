@@ -28,14 +28,14 @@ from pathlib import Path
 
 import numpy as np
 
+from crowdgrasp.shared_data import shared_dir
+
 from .perception.cloud import Cloud
 from .perception.io import write_pcd
 
 log = logging.getLogger(__name__)
 
-OBJECTS_DIR = Path(__file__).resolve().parents[1].parent / "shared" / "objects"
-if not OBJECTS_DIR.exists():  # the checkout sits next to shared/
-    OBJECTS_DIR = Path("/work/shared/objects")
+OBJECTS_DIR = shared_dir() / "objects"
 WIDTH, HEIGHT = 640, 480
 FX = FY = 525.0
 CX, CY = 319.5, 239.5

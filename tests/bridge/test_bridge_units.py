@@ -15,6 +15,7 @@ from robot_bridge.perception import gripper_filter_boxes, kinect_depth_noise, se
 from robot_bridge.sim.objects import decimate_obj, mass_properties, read_convex_parts
 from robot_bridge.sim.scene import section_at, table_sections
 from robot_bridge.tf import TfBuffer
+from tests.conftest import SHARED
 
 pytestmark = pytest.mark.timeout(60)
 
@@ -55,7 +56,7 @@ def test_mass_properties_of_a_cube(tmp_path: Path) -> None:
 
 
 def test_decimation_keeps_texture_coordinates(tmp_path: Path) -> None:
-    source = Path(__file__).resolve().parents[3] / "shared" / "objects" / "plastic_apple" / "textured.obj"
+    source = SHARED / "objects" / "plastic_apple" / "textured.obj"
     if not source.exists():
         pytest.skip("scanned objects not available")
     faces = decimate_obj(source, tmp_path / "apple.obj", 12)

@@ -5,9 +5,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-REALDATA = Path(__file__).resolve().parents[2].parent / "shared" / "realdata"
-if not REALDATA.exists():
-    REALDATA = Path("/work/shared/realdata")
+from tests.conftest import REALDATA
 
 
 @pytest.fixture
