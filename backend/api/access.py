@@ -17,17 +17,13 @@ from typing import Any
 from sqlalchemy import ColumnElement, Select, false, or_, select, true, union
 from sqlalchemy.orm import Session
 
-from backend.api.deps import get_or_404
+from backend.api.deps import get_or_404, is_staff
 from backend.models import Role, Study, StudyMember, User
 from backend.services.errors import forbidden
 
 
 def is_admin(user: User) -> bool:
     return user.role == Role.admin
-
-
-def _is_staff(user: User) -> bool:
-    return user.role in (Role.researcher, Role.admin)
 
 
 def study_ids_query(user: User) -> Select[Any]:
@@ -41,7 +37,7 @@ def accessible_study_ids(db: Session, user: User) -> set[int] | None:
     """The studies this user may see as staff; None means every study (admins). Participants: none."""
     if is_admin(user):
         return None
-    if not _is_staff(user):
+    if not is_staff(user):
         return set()
     return set(db.scalars(study_ids_query(user)))
 
@@ -51,7 +47,7 @@ def visible_study_clause(column: Any, user: User, *, include_unowned: bool = Tru
     rows with no study when ``include_unowned``."""
     if is_admin(user):
         return true()
-    if not _is_staff(user):
+    if not is_staff(user):
         return false()
     clause = column.in_(study_ids_query(user))
     return or_(clause, column.is_(None)) if include_unowned else clause
@@ -59,7 +55,7 @@ def visible_study_clause(column: Any, user: User, *, include_unowned: bool = Tru
 
 def can_access_study(db: Session, user: User, study_id: int | None) -> bool:
     """Whether this staff user may see and change the study's data (no study: every researcher may)."""
-    if not _is_staff(user):
+    if not is_staff(user):
         return False
     if study_id is None or is_admin(user):
         return True
@@ -79,7 +75,7 @@ def require_study_access(db: Session, user: User, study_id: int) -> Study:
     """The study, if this staff user may see and change it: 404 when unknown, 403 when it is another
     researcher's (or the caller is no researcher)."""
     study: Study = get_or_404(db, Study, study_id, "study")
-    if not _is_staff(user):
+    if not is_staff(user):
         raise forbidden("this needs a researcher or admin account")
     if not can_access_study(db, user, study.id):
         raise _refusal(study.id)
@@ -88,7 +84,7 @@ def require_study_access(db: Session, user: User, study_id: int) -> Study:
 
 def require_row_access(db: Session, user: User, study_id: int | None, what: str) -> None:
     """403 unless the staff user may see a row of this study (``what`` names the row, e.g. "grasp 7")."""
-    if not _is_staff(user):
+    if not is_staff(user):
         raise forbidden("this needs a researcher or admin account")
     if not can_access_study(db, user, study_id):
         raise forbidden(f"{what} belongs to study {study_id}, which is another researcher's: "
