@@ -243,7 +243,8 @@ def assign_labels(db: Session, study_id: int, raw_labels: list[str], object_id: 
     wanted = list(dict.fromkeys(label.strip() for label in raw_labels if label.strip()))
     if not wanted:
         raise ServiceError(422, "raw_labels: give at least one non-empty label")
-    present = {label for _, label, _ in _study_records(db, study_id)}
+    records = _study_records(db, study_id)
+    present = {label for _, label, _ in records}
     missing = [label for label in wanted if label not in present]
     if missing:
         raise ServiceError(422, f"raw_labels: {', '.join(repr(m) for m in missing[:5])} label no record in "
@@ -264,7 +265,7 @@ def assign_labels(db: Session, study_id: int, raw_labels: list[str], object_id: 
         db.add(obj)
         db.flush()
     chosen = set(wanted)
-    ids = [gid for gid, label, _ in _study_records(db, study_id) if label in chosen]
+    ids = [gid for gid, label, _ in records if label in chosen]
     db.execute(update(Grasp).where(Grasp.id.in_(ids)).values(object_id=obj.id).execution_options(
         synchronize_session=False))
     known = {a.lower() for a in obj.aliases} | {obj.name.lower()}
