@@ -9,11 +9,15 @@ from fastapi.responses import JSONResponse
 from sqlalchemy.exc import DataError, DisconnectionError, IntegrityError, InterfaceError, OperationalError
 from sqlalchemy.exc import TimeoutError as PoolTimeout
 
+from backend.api.capacity import overloaded
 from backend.services.accounts import AccountError
 from backend.services.errors import ServiceError
 from worker.perception.errors import CloudError
 
 log = logging.getLogger(__name__)
+
+# How long a client should wait before retrying when the database is down, restarting or exhausted.
+DATABASE_RETRY_AFTER_S = 2
 
 
 def raise_http(exc: ServiceError) -> None:
@@ -54,20 +58,15 @@ def install_error_handlers(app: FastAPI) -> None:
     @app.exception_handler(OperationalError)
     async def _operational(request: Request, exc: OperationalError) -> JSONResponse:
         log.warning("database unavailable on %s %s: %s", request.method, request.url.path, exc.orig)
-        return JSONResponse({"detail": "the database is unavailable or busy; retry shortly"}, status_code=503,
-                            headers={"Retry-After": "2"})
+        return overloaded("the database is unavailable or busy; retry shortly", DATABASE_RETRY_AFTER_S)
 
-    @app.exception_handler(InterfaceError)
-    async def _interface(request: Request, exc: InterfaceError) -> JSONResponse:
-        log.warning("database connection lost on %s %s: %s", request.method, request.url.path, exc.orig)
-        return JSONResponse({"detail": "the connection to the database was lost; retry shortly"}, status_code=503,
-                            headers={"Retry-After": "2"})
+    async def _connection_lost(request: Request, exc: Exception) -> JSONResponse:
+        log.warning("database connection lost on %s %s: %s", request.method, request.url.path,
+                    getattr(exc, "orig", None) or exc)
+        return overloaded("the connection to the database was lost; retry shortly", DATABASE_RETRY_AFTER_S)
 
-    @app.exception_handler(DisconnectionError)
-    async def _disconnected(request: Request, exc: DisconnectionError) -> JSONResponse:
-        log.warning("database connection lost on %s %s: %s", request.method, request.url.path, exc)
-        return JSONResponse({"detail": "the connection to the database was lost; retry shortly"}, status_code=503,
-                            headers={"Retry-After": "2"})
+    app.add_exception_handler(InterfaceError, _connection_lost)
+    app.add_exception_handler(DisconnectionError, _connection_lost)
 
     @app.exception_handler(PoolTimeout)
     async def _pool_timeout(request: Request, exc: PoolTimeout) -> JSONResponse:
@@ -75,5 +74,5 @@ def install_error_handlers(app: FastAPI) -> None:
         # connections (a long transaction, a leak): say so in the log, answer like any overload.
         log.error("no database connection free within the pool timeout on %s %s: %s",
                   request.method, request.url.path, exc)
-        return JSONResponse({"detail": "the server is at capacity: no database connection was free in time; "
-                                       "retry shortly"}, status_code=503, headers={"Retry-After": "2"})
+        return overloaded("the server is at capacity: no database connection was free in time; retry shortly",
+                          DATABASE_RETRY_AFTER_S)
