@@ -176,10 +176,18 @@ class RobotParticipant:
         self.grippers[side].publish(roslibpy.Message({"position": gap, "max_effort": 50.0}))
 
     def pick_up(self) -> dict[str, Any] | None:
-        """One try at a pickup: the 'captured' event, or None when the fruit slipped (as it sometimes does for
-        a person too), with the gripper open and clear of the table again."""
+        """One try at a pickup: the 'captured' event, or None when it failed as it sometimes does for a
+        person too (the fruit slipped or rolled away, the fingers closed on nothing, the arm stopped short
+        against the table or the fruit), with the gripper open again."""
         fruit = self.fruit_on_table()
         side = "l" if fruit[1] > 0 else "r"
+        try:
+            return self._try_pick(side, fruit)
+        except AssertionError:  # a wait that timed out: the next try starts from the arm's own side again
+            self.grip(side, 0.09)
+            return None
+
+    def _try_pick(self, side: str, fruit: np.ndarray) -> dict[str, Any] | None:
         seen = len(self.events)
         self.grip(side, 0.09)
         # over the table on the arm's own side first: a joint-space move from the tucked pose straight to a
@@ -188,15 +196,8 @@ class RobotParticipant:
         self.move(side, fruit + [0, 0, 0.12])
         self.move(side, np.array([fruit[0], fruit[1], TABLE_TOP + 0.035]))
         self.grip(side, 0.0)
-        try:
-            wait_until(lambda: any(e["type"] in ("grasped", "dropped") for e in self.events[seen:]), 10,
-                       "the robot to report a grasp")
-        except AssertionError:
-            # The fingers closed on nothing (the fruit rolled away, or the cast from the picture fell beside
-            # it): open, rise clear and look again, as a person would.
-            self.grip(side, 0.09)
-            self.move(side, fruit + [0, 0, 0.15])
-            return None
+        wait_until(lambda: any(e["type"] in ("grasped", "dropped") for e in self.events[seen:]), 10,
+                   "the robot to report a grasp")
         self.move(side, fruit + [0, 0, 0.06])  # lift gently first
         self.move(side, fruit + [0, 0, 0.15])
         outcome: dict[str, Any] = wait_until(  # type: ignore[assignment]
