@@ -52,9 +52,25 @@ class TopicNames:
     state_service: str = "/crowdgrasp/get_state"
     reset_service: str = "/crowdgrasp/reset_table"
     robot_description_service: str = "/crowdgrasp/robot_description"
+    robot_description: str = "/robot_description"  # ROS 2: the URDF as robot_state_publisher offers it
+    gripper_joint: str = "{side}_gripper_joint"  # in /joint_states: position = finger gap (m), effort (N)
 
     def side(self, template: str, side: str) -> str:
         return template.format(side=side[0])
+
+
+@dataclass(frozen=True)
+class Ros2TopicTypes:
+    """kind "ros2": the DDS types of the robot's own topics (standard ones: no PR2 message wheels exist)."""
+
+    joint_states: str = "sensor_msgs/msg/JointState"
+    robot_description: str = "std_msgs/msg/String"  # reliable, transient-local
+    head_points: str = "sensor_msgs/msg/PointCloud2"  # fields x, y, z, rgb (float32)
+    pressure: str = "std_msgs/msg/Int16MultiArray"  # 22 cells of the left finger tip, then 22 of the right
+    gripper_command: str = "sensor_msgs/msg/JointState"  # name [{side}_gripper_joint], position [gap], effort [max N]
+    pose_goal: str = "geometry_msgs/msg/PoseStamped"
+    head_command: str = "trajectory_msgs/msg/JointTrajectory"
+    goal_status: str = "std_msgs/msg/String"
 
 
 @dataclass
@@ -74,6 +90,7 @@ class BridgeConfig:
     spool_dir: Path = field(default_factory=lambda: Path("var/grasp-spool"))  # also holds the table state
     clock_skew_s: float = 30.0
     topics: TopicNames = field(default_factory=TopicNames)
+    ros2_types: Ros2TopicTypes = field(default_factory=Ros2TopicTypes)
     # simulation
     objects_dir: Path = field(default_factory=default_objects_dir)
     object_names: tuple[str, ...] = DEFAULT_OBJECTS
