@@ -46,6 +46,7 @@ class LazyGroup(click.Group):
         "recognize": "worker.platform_cli:recognize",
         "evaluate": "worker.cli:evaluate",
         "bridge": "robot_bridge.cli:bridge",
+        "sim": "robot_bridge.sim_ros2.cli:sim",
     },
 )
 @click.option("-v", "--verbose", is_flag=True, help="Log debug messages.")
