@@ -1,0 +1,195 @@
+"""The grasp recorder's ``GraspSource`` on a ROS 2 robot, from its own DDS topics.
+
+It mirrors ``proxy.RosGraspSource`` (the same observations from a robot's rosbridge): the gripper
+pose comes from forward kinematics of ``/joint_states`` on ``/robot_description`` (tf2_msgs has no
+wheel here), the gap and effort from the ``{side}_gripper_joint`` entries, the commanded gap from
+the gripper command topic (whoever publishes on it), the pad forces from the pressure topic, and
+each capture is the first head-Kinect PointCloud2 taken after the moment of capture, subscribed
+only for the capture so the robot renders clouds only when they are needed.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import time
+from typing import Any
+
+import numpy as np
+
+from robot_bridge.config import Ros2TopicTypes, TopicNames
+from robot_bridge.pcd import unpack_rgb
+from robot_bridge.perception import transform_points
+from robot_bridge.recorder import ArmObservation, Capture
+from robot_bridge.ros2.robot_state import RobotState, command_qos, sensor_qos, stamp_of
+from robot_bridge.ros2.runtime import Ros2Runtime
+from robot_bridge.ros2.types import message_class
+
+log = logging.getLogger(__name__)
+
+PAD_CELLS = 22  # per finger tip, as pr2_msgs/PressureState
+FRONT_CELLS = slice(7, 22)  # the 15 cells facing the object
+PAD_RAW_PER_NEWTON = 1600.0  # fingertip_pressure's force_per_unit for the front cells
+PRESSURE_STALE_S = 1.0  # older pressure than this: use the gripper joint's effort instead
+STAMP_TOLERANCE_S = 0.05  # a cloud stamped this much before the capture moment still counts (clock granularity)
+_POINT_FIELD_FLOAT32 = 7
+
+
+class PointCloudError(ValueError):
+    """A PointCloud2 that cannot be decoded as x, y, z (and rgb) float32 fields."""
+
+
+def decode_point_cloud2(msg: Any) -> tuple[np.ndarray, np.ndarray]:
+    """(points (N,3) float64, colours (N,3) uint8) of the finite points of an rclpy sensor_msgs/PointCloud2."""
+    fields = {field.name: field for field in msg.fields}
+    for name in ("x", "y", "z"):
+        if name not in fields or fields[name].datatype != _POINT_FIELD_FLOAT32:
+            raise PointCloudError(f"PointCloud2 needs float32 fields x, y and z (has {', '.join(fields) or 'none'})")
+    if msg.is_bigendian:
+        raise PointCloudError("big-endian PointCloud2 is not supported")
+    step, count = int(msg.point_step), int(msg.width) * int(msg.height)
+    data = np.frombuffer(msg.data, dtype=np.uint8)
+    if step <= 0 or len(data) < step * count:
+        raise PointCloudError(f"PointCloud2 data holds {len(data)} bytes, not {count} points of {step}")
+    records = data[: step * count].reshape(count, step)
+
+    def column(name: str) -> np.ndarray:
+        start = int(fields[name].offset)
+        return records[:, start:start + 4].copy().view("<f4").reshape(-1)
+
+    points = np.stack([column("x"), column("y"), column("z")], axis=1)
+    rgb = fields.get("rgb") or fields.get("rgba")
+    colours = unpack_rgb(column(rgb.name)) if rgb is not None else np.full((count, 3), 128, np.uint8)
+    finite = np.all(np.isfinite(points), axis=1)
+    return points[finite].astype(np.float64), colours[finite]
+
+
+class Ros2GraspSource:
+    """Arm observations and head-camera captures of a ROS 2 robot (PR2 frames and names by default)."""
+
+    arms: tuple[str, ...] = ("l", "r")
+    base_frame = "base_link"
+    tool_frame = "{side}_gripper_tool_frame"
+    palm_frame = "{side}_gripper_palm_link"
+
+    def __init__(self, runtime: Ros2Runtime, robot: RobotState, topics: TopicNames, types: Ros2TopicTypes,
+                 capture_timeout_s: float = 10.0) -> None:
+        self.runtime = runtime
+        self.robot = robot
+        self.topics = topics
+        self.types = types
+        self.capture_timeout_s = capture_timeout_s
+        self.targets: dict[str, float] = {}
+        self.forces: dict[str, tuple[float, tuple[float, float]]] = {}  # side -> (monotonic, (left, right) N)
+        self._subscriptions: list[Any] = []
+        self._capture_lock = asyncio.Lock()  # one cloud subscription at a time (capture and placement may overlap)
+
+    async def start(self) -> None:
+        node, t = self.runtime.node, self.topics
+        pressure_type = message_class(self.types.pressure)
+        command_type = message_class(self.types.gripper_command)
+
+        def subscribe() -> None:
+            for side in self.arms:
+                self._subscriptions.append(node.create_subscription(
+                    pressure_type, t.side(t.pressure, side), lambda msg, side=side: self._on_pressure(side, msg), sensor_qos()))
+                self._subscriptions.append(node.create_subscription(
+                    command_type, t.side(t.gripper_command, side), lambda msg, side=side: self._on_command(side, msg),
+                    command_qos()))
+
+        await self.runtime.run(subscribe)
+
+    async def stop(self) -> None:
+        node, subscriptions = self.runtime.node, list(self._subscriptions)
+        self._subscriptions.clear()
+        await self.runtime.run(lambda: [node.destroy_subscription(s) for s in subscriptions])
+
+    # -- rclpy thread ---------------------------------------------------------------------
+    def _on_pressure(self, side: str, msg: Any) -> None:
+        data = list(msg.data)
+        if len(data) < 2 * PAD_CELLS:
+            return
+
+        def newtons(cells: list[int]) -> float:
+            return float(sum(cells[FRONT_CELLS])) / PAD_RAW_PER_NEWTON
+
+        self.forces[side] = (time.monotonic(), (newtons(data[:PAD_CELLS]), newtons(data[PAD_CELLS:2 * PAD_CELLS])))
+
+    def _on_command(self, side: str, msg: Any) -> None:
+        joint = self.topics.side(self.topics.gripper_joint, side)
+        for name, position in zip(msg.name, msg.position):
+            if name == joint:
+                self.targets[side] = float(position)
+
+    # -- GraspSource ------------------------------------------------------------------------
+    def observe(self) -> dict[str, ArmObservation] | None:
+        sample = self.robot.latest
+        poses = self.robot.poses(self.base_frame, sample)
+        if sample is None or poses is None:
+            return None
+        out = {}
+        now = time.monotonic()
+        for side in self.arms:
+            joint = self.topics.side(self.topics.gripper_joint, side)
+            tool = poses.get(self.tool_frame.format(side=side))
+            if tool is None or joint not in sample.positions:
+                continue
+            pressure = self.forces.get(side)
+            if pressure is not None and now - pressure[0] <= PRESSURE_STALE_S:
+                forces: tuple[float, float] | None = pressure[1]
+            elif joint in sample.efforts:  # no pressure sensing: the gripper's effort, shared by the pads
+                forces = (sample.efforts[joint], sample.efforts[joint])
+            else:
+                forces = None
+            out[side] = ArmObservation(sample.stamp, sample.positions[joint], self.targets.get(side), forces,
+                                       tool[0], tool[1])
+        return out or None
+
+    async def capture(self) -> Capture | None:
+        """The first head-Kinect cloud taken after now, in base_link, with the palm poses for the self-filter."""
+        async with self._capture_lock:
+            return await self._capture(time.time())
+
+    async def _capture(self, moment: float) -> Capture | None:
+        loop = asyncio.get_running_loop()
+        future: asyncio.Future[Any] = loop.create_future()
+        topic = self.topics.head_points
+
+        def take(msg: Any) -> None:  # event loop
+            if not future.done():
+                future.set_result(msg)
+
+        def arrived(msg: Any) -> None:  # rclpy thread
+            if stamp_of(msg.header) >= moment - STAMP_TOLERANCE_S or stamp_of(msg.header) == 0.0:
+                self.runtime.call_in_loop(take, msg)
+
+        node, cloud_type = self.runtime.node, message_class(self.types.head_points)
+        subscription = await self.runtime.run(lambda: node.create_subscription(cloud_type, topic, arrived, sensor_qos(1)))
+        try:
+            msg = await asyncio.wait_for(future, self.capture_timeout_s)
+        except TimeoutError:
+            log.warning("no point cloud on %s within %.0f s (is the robot's Kinect driver running?)", topic,
+                        self.capture_timeout_s)
+            return None
+        finally:
+            await self.runtime.run(lambda: node.destroy_subscription(subscription))
+        frame = str(msg.header.frame_id).lstrip("/")
+        stamp = stamp_of(msg.header) or time.time()
+        poses = self.robot.poses(self.base_frame, self.robot.sample_near(stamp))
+        if poses is None or frame not in poses:
+            log.warning("cannot place the cloud's frame %r in %s: %s", frame, self.base_frame,
+                        "no robot description or joint states yet" if poses is None else "not a link of the robot description")
+            return None
+        try:
+            points, colours = await asyncio.to_thread(decode_point_cloud2, msg)
+        except PointCloudError as exc:
+            log.warning("point cloud on %s unusable: %s", topic, exc)
+            return None
+        camera_position, camera_orientation = poses[frame]
+        points = await asyncio.to_thread(transform_points, points, camera_position, camera_orientation)
+        links = {name: poses[name] for name in (self.palm_frame.format(side=s) for s in self.arms) if name in poses}
+        return Capture(points, colours, frame, camera_position, camera_orientation, links, stamp)
+
+    def set_highlight(self, section: int | None) -> None:
+        """The highlight is the bridge's own topic; a robot's table (the sim's too, over DDS) shows nothing."""
+        return None
