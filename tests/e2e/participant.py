@@ -77,9 +77,9 @@ def camera_image(page: Page) -> np.ndarray:
     return np.asarray(Image.open(io.BytesIO(data)).convert("RGB"))
 
 
-def find_round_fruit(image: np.ndarray) -> tuple[float, float, float]:
-    """Where a person would click: the centre of a compact, strongly coloured (red/orange/yellow) blob on
-    the table. Returns (u, v, area) in image pixels."""
+def round_fruits(image: np.ndarray) -> list[tuple[float, float, float]]:
+    """Where a person would click, best first: the centres of compact, strongly coloured (red/orange/yellow)
+    round blobs on the table, as (u, v, area) in image pixels."""
     from scipy import ndimage
 
     rgb = image.astype(float) / 255
@@ -88,23 +88,31 @@ def find_round_fruit(image: np.ndarray) -> tuple[float, float, float]:
     red, green, blue = rgb[..., 0], rgb[..., 1], rgb[..., 2]
     warm = (saturation > 0.5) & (red > 0.45) & (blue < 0.45) & (red >= green)
     labels, count = ndimage.label(warm)
-    best: tuple[float, float, float, float] | None = None
     height, width = warm.shape
+    # a fruit anywhere on the table covers well over 0.1% of the picture; a bottle's coloured cap does not
+    min_area = 0.001 * width * height
+    ranked: list[tuple[float, float, float, float]] = []
     for index in range(1, count + 1):
         vs, us = np.nonzero(labels == index)
         area = len(us)
-        if area < 25:
+        if area < min_area:
             continue
         extent_u, extent_v = us.max() - us.min() + 1, vs.max() - vs.min() + 1
         if max(extent_u, extent_v) > 2.2 * min(extent_u, extent_v):
             continue  # elongated: a banana or a marker is harder to grip
+        if area < 0.55 * extent_u * extent_v:
+            continue  # not a filled disc (a disc fills pi/4 of its box): a curved banana seen end-on, a label
         u, v = float(us.mean()), float(vs.mean())
         # prefer the one nearest the robot (lower in the picture) and near the middle
-        cost = -v + 0.6 * abs(u - width / 2)
-        if best is None or cost < best[0]:
-            best = (cost, u, v, float(area))
-    assert best is not None, "no round fruit on the table in the head camera picture"
-    return best[1], best[2], best[3]
+        ranked.append((-v + 0.6 * abs(u - width / 2), u, v, float(area)))
+    return [(u, v, area) for _, u, v, area in sorted(ranked)]
+
+
+def find_round_fruit(image: np.ndarray) -> tuple[float, float, float]:
+    """The round fruit a person would click first (see ``round_fruits``): (u, v, area) in image pixels."""
+    fruits = round_fruits(image)
+    assert fruits, "no round fruit on the table in the head camera picture"
+    return fruits[0]
 
 
 def click_in_image(page: Page, u: float, v: float) -> None:

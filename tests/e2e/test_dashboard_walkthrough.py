@@ -41,7 +41,7 @@ from scipy.spatial.transform import Rotation
 from robot_bridge.tf import TfBuffer
 from tests.conftest import stop_process
 from tests.e2e.conftest import ARTIFACTS, ROOT, free_port
-from tests.e2e.participant import find_round_fruit, wait_until
+from tests.e2e.participant import round_fruits, wait_until
 
 pytestmark = [pytest.mark.slow, pytest.mark.timeout(400)]
 
@@ -150,16 +150,22 @@ class RobotParticipant:
     def close(self) -> None:
         self.ros.close()
 
-    def fruit_on_table(self) -> np.ndarray:
-        """Where a round fruit lies (base_footprint): its pixel in the head camera picture, cast onto the table."""
+    def fruit_on_table(self, avoid: list[np.ndarray]) -> np.ndarray:
+        """Where a round fruit lies (base_footprint): its pixel in the head camera picture, cast onto the table.
+        Fruits within 5 cm of a point in ``avoid`` (where earlier tries failed) are passed over, as a person
+        tries another fruit after one keeps slipping."""
         wait_until(lambda: self.frame is not None and self.pose(HEAD_OPTICAL) is not None, 20, "a head camera picture and its pose")
         image = np.asarray(Image.open(io.BytesIO(self.frame or b"")).convert("RGB"))
-        u, v, _ = find_round_fruit(image)
         height, width = image.shape[:2]
         position, quaternion = self.pose(HEAD_OPTICAL)  # type: ignore[misc]
         f = KINECT_FOCAL_PER_WIDTH * width
-        ray = Rotation.from_quat(quaternion).apply([(u - width / 2 + 0.5) / f, (v - height / 2 + 0.5) / f, 1.0])
-        return position + ((TABLE_TOP + 0.03 - position[2]) / ray[2]) * ray
+        candidates = []
+        for u, v, _ in round_fruits(image):
+            ray = Rotation.from_quat(quaternion).apply([(u - width / 2 + 0.5) / f, (v - height / 2 + 0.5) / f, 1.0])
+            candidates.append(position + ((TABLE_TOP + 0.03 - position[2]) / ray[2]) * ray)
+        fresh = [c for c in candidates if all(np.linalg.norm((c - a)[:2]) > 0.05 for a in avoid)]
+        assert candidates, "no round fruit on the table in the head camera picture"
+        return (fresh or candidates)[0]
 
     def move(self, side: str, target: np.ndarray, timeout: float = 15) -> None:
         x, y, z = (float(c) for c in target)
@@ -175,17 +181,21 @@ class RobotParticipant:
     def grip(self, side: str, gap: float) -> None:
         self.grippers[side].publish(roslibpy.Message({"position": gap, "max_effort": 50.0}))
 
-    def pick_up(self) -> dict[str, Any] | None:
+    def pick_up(self, failed: list[np.ndarray]) -> dict[str, Any] | None:
         """One try at a pickup: the 'captured' event, or None when it failed as it sometimes does for a
         person too (the fruit slipped or rolled away, the fingers closed on nothing, the arm stopped short
-        against the table or the fruit), with the gripper open again."""
-        fruit = self.fruit_on_table()
+        against the table or the fruit), with the gripper open again and the fruit's place added to
+        ``failed``."""
+        fruit = self.fruit_on_table(failed)
         side = "l" if fruit[1] > 0 else "r"
         try:
-            return self._try_pick(side, fruit)
+            captured = self._try_pick(side, fruit)
         except AssertionError:  # a wait that timed out: the next try starts from the arm's own side again
             self.grip(side, 0.09)
-            return None
+            captured = None
+        if captured is None:
+            failed.append(fruit)
+        return captured
 
     def _try_pick(self, side: str, fruit: np.ndarray) -> dict[str, Any] | None:
         seen = len(self.events)
@@ -209,8 +219,9 @@ class RobotParticipant:
 
     def pick_and_label(self, label: str, tries: int = 4) -> dict[str, Any]:
         """A pickup, labelled (the bridge then posts the grasp record), put down again; returns the 'captured' event."""
+        failed: list[np.ndarray] = []
         for _ in range(tries):
-            captured = self.pick_up()
+            captured = self.pick_up(failed)
             if captured is not None:
                 break
         else:
