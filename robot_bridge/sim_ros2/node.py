@@ -34,7 +34,6 @@ from robot_bridge.sim_ros2.streams import FeedStream
 log = logging.getLogger(__name__)
 
 NODE_NAME = "crowdgrasp_sim"
-ROBOT_DESCRIPTION_TOPIC = "/robot_description"
 KINECT_CLOUD_HZ = 1.0
 RELIABLE = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10, reliability=ReliabilityPolicy.RELIABLE,
                       durability=DurabilityPolicy.VOLATILE)
@@ -57,7 +56,7 @@ class SimNode:
         self.body = SimBody(config, world, renderer, self._publish_goal_status)
         topics = config.topics
         self._joint_states = node.create_publisher(JointState, topics.joint_states, RELIABLE)
-        self._description = node.create_publisher(String, ROBOT_DESCRIPTION_TOPIC, LATCHED)
+        self._description = node.create_publisher(String, topics.robot_description, LATCHED)
         self._goal_status = node.create_publisher(String, topics.goal_status, RELIABLE)
         self._pressure = {side: node.create_publisher(Int16MultiArray, topics.side(topics.pressure, side), RELIABLE)
                           for side in SIDES}
