@@ -21,7 +21,7 @@ from robot_bridge.config import Ros2TopicTypes, TopicNames
 from robot_bridge.pcd import unpack_rgb
 from robot_bridge.perception import transform_points
 from robot_bridge.recorder import ArmObservation, Capture
-from robot_bridge.ros2.robot_state import RobotState, command_qos, sensor_qos, stamp_of
+from robot_bridge.ros2.robot_state import RobotState, command_qos, quiet_events, sensor_qos, stamp_of
 from robot_bridge.ros2.runtime import Ros2Runtime
 from robot_bridge.ros2.types import message_class
 
@@ -100,9 +100,8 @@ class Ros2GraspSource:
         await self.runtime.run(subscribe)
 
     async def stop(self) -> None:
-        node, subscriptions = self.runtime.node, list(self._subscriptions)
-        self._subscriptions.clear()
-        await self.runtime.run(lambda: [node.destroy_subscription(s) for s in subscriptions])
+        """Nothing to undo: the long-lived subscriptions end with the runtime's node (see ``quiet_events``)."""
+        return None
 
     # -- rclpy thread ---------------------------------------------------------------------
     def _on_pressure(self, side: str, msg: Any) -> None:
@@ -164,7 +163,8 @@ class Ros2GraspSource:
                 self.runtime.call_in_loop(take, msg)
 
         node, cloud_type = self.runtime.node, message_class(self.types.head_points)
-        subscription = await self.runtime.run(lambda: node.create_subscription(cloud_type, topic, arrived, sensor_qos(1)))
+        subscription = await self.runtime.run(lambda: node.create_subscription(
+            cloud_type, topic, arrived, sensor_qos(1), event_callbacks=quiet_events()))
         try:
             msg = await asyncio.wait_for(future, self.capture_timeout_s)
         except TimeoutError:

@@ -87,18 +87,7 @@ class Pr2Adapter:
                 await task
             except asyncio.CancelledError:
                 pass
-        node = self.runtime.node
-        entities = list(self._subscriptions), list(self._publishers.values())
-        self._subscriptions.clear()
-        self._publishers.clear()
-
-        def destroy() -> None:
-            for subscription in entities[0]:
-                node.destroy_subscription(subscription)
-            for publisher in entities[1]:
-                node.destroy_publisher(publisher)
-
-        await self.runtime.run(destroy)
+        # the DDS entities end with the runtime's node (see robot_state.quiet_events)
 
     def _register(self) -> None:
         g, t = self.graph, self.topics

@@ -55,6 +55,19 @@ def latched_qos() -> Any:
                       durability=DurabilityPolicy.TRANSIENT_LOCAL)
 
 
+def quiet_events() -> Any:
+    """Event callbacks for a subscription destroyed while the executor spins.
+
+    rclpy 9.1's executor keeps a QoS event handler in its wait set after failing to enter it (its
+    destruction was requested) and then raises InvalidHandle, which ends ``spin()``; a subscription
+    without event handlers is skipped safely. Long-lived entities keep the default handlers (they
+    log incompatible QoS) and are never destroyed before the node.
+    """
+    from rclpy.event_handler import SubscriptionEventCallbacks
+
+    return SubscriptionEventCallbacks(use_default_callbacks=False)
+
+
 def command_qos() -> Any:
     """Reliable, volatile, depth 10: what controllers subscribe their command topics with."""
     from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
@@ -92,9 +105,8 @@ class RobotState:
         await self.runtime.run(subscribe)
 
     async def stop(self) -> None:
-        node, subscriptions = self.runtime.node, list(self._subscriptions)
-        self._subscriptions.clear()
-        await self.runtime.run(lambda: [node.destroy_subscription(s) for s in subscriptions])
+        """Stop listening; the subscriptions themselves end with the runtime's node (see ``quiet_events``)."""
+        self._description_listeners.clear()
 
     def on_description(self, listener: Callable[[UrdfKinematics], None]) -> None:
         """``listener(kinematics)`` on the event loop each time a (new) robot description arrives."""
