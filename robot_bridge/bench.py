@@ -289,11 +289,16 @@ def measure_capture(repetitions: int) -> tuple[float, int]:
 @click.option("--seconds", type=float, default=8.0, show_default=True, help="Length of each streaming measurement.")
 @click.option("--samples", type=int, default=20, show_default=True, help="Pose goals per latency measurement.")
 @click.option("--watchers", type=int, default=20, show_default=True)
-def main(seconds: float, samples: int, watchers: int) -> None:
+@click.option("--ros2/--no-ros2", "with_ros2", default=True, show_default=True,
+              help="Also measure the sim as its own ROS 2 process over DDS (needs crowdgrasp[ros2]).")
+def main(seconds: float, samples: int, watchers: int, with_ros2: bool) -> None:
     """Measure the simulated robot against the issue's targets and print a table."""
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(message)s", stream=sys.stderr)
     rows: list[tuple[str, str, str, bool]] = []
+    dds = None
     with tempfile.TemporaryDirectory() as spool:
+        if with_ros2:
+            dds = _measure_dds(seconds, samples, Path(spool), rows)
         log.info("320x240 stream, real-time factor and latency")
         bridge = BridgeProcess(320, 240, 30.0, Path(spool) / "a")
         try:
@@ -322,6 +327,8 @@ def main(seconds: float, samples: int, watchers: int) -> None:
                  alone.p95 <= 50))
     rows.append((f"same, {watchers} clients watching camera + joint states", f"p50 {crowded.p50:.0f} ms, p95 {crowded.p95:.0f} ms",
                  "p95 <= 100 ms", crowded.p95 <= 100))
+    if dds is not None:
+        _dds_rows(dds, rows)
     rows.append(("Kinect capture 640x480 + segmentation", f"{capture_s * 1000:.0f} ms ({capture_points} object points)",
                  "full 640x480", True))
     width = max(len(r[0]) for r in rows)
@@ -329,6 +336,34 @@ def main(seconds: float, samples: int, watchers: int) -> None:
     for name, result, goal, ok in rows:
         click.echo(f"{name.ljust(width)}  {result:42}  {goal:14}  {('yes' if ok else 'NO') if goal else ''}")
     click.echo(f"(cores: {os.cpu_count()}, load average: {', '.join(f'{v:.1f}' for v in os.getloadavg())})")
+
+
+def _measure_dds(seconds: float, samples: int, spool: Path, rows: list[tuple[str, str, str, bool]]) -> Any:
+    """The sim over DDS (robot_bridge.sim_ros2.bench), or a row saying why it was not measured."""
+    from robot_bridge.ros2.runtime import require_rclpy
+
+    try:
+        require_rclpy()
+    except RuntimeError as exc:
+        rows.append(("ROS 2 sim process over DDS", "not measured", str(exc)[:60], False))
+        return None
+    from robot_bridge.sim_ros2 import bench as dds_bench
+
+    return dds_bench.measure(seconds, samples, spool)
+
+
+def _dds_rows(dds: Any, rows: list[tuple[str, str, str, bool]]) -> None:
+    """Rows of the DDS figures, beside the in-process ones of the same run."""
+    rows.append(("DDS: /joint_states received by an rclpy node", f"{dds.joint_state_hz:.0f} Hz", "~100 Hz",
+                 dds.joint_state_hz >= 90))
+    latency = dds.latency
+    missed = f", {latency.missed} missed" if latency.missed else ""
+    rows.append(("DDS: pose goal -> first /joint_states change", f"p50 {latency.p50:.0f} ms, p95 {latency.p95:.0f} ms{missed}",
+                 "p95 <= 50 ms", latency.p95 <= 50 and not latency.missed))
+    for size, figures, target in (("320x240", dds.small, 15), ("640x480", dds.large, 6)):
+        rows.append((f"DDS: watched camera feed {size} (CompressedImage)", f"{figures.fps:.1f} fps", f">= {target} fps",
+                     figures.fps >= target))
+        rows.append((f"  render CPU per {size} frame", f"{figures.render_ms_cpu_per_frame:.0f} ms", "", True))
 
 
 if __name__ == "__main__":
