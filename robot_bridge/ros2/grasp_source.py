@@ -31,6 +31,7 @@ PAD_CELLS = 22  # per finger tip, as pr2_msgs/PressureState
 FRONT_CELLS = slice(7, 22)  # the 15 cells facing the object
 PAD_RAW_PER_NEWTON = 1600.0  # fingertip_pressure's force_per_unit for the front cells
 PRESSURE_STALE_S = 1.0  # older pressure than this: use the gripper joint's effort instead
+ROBOT_STALE_S = 1.0  # no joint state for this long: the robot is gone, observe nothing
 STAMP_TOLERANCE_S = 0.05  # a cloud stamped this much before the capture moment still counts (clock granularity)
 _POINT_FIELD_FLOAT32 = 7
 
@@ -122,6 +123,9 @@ class Ros2GraspSource:
 
     # -- GraspSource ------------------------------------------------------------------------
     def observe(self) -> dict[str, ArmObservation] | None:
+        """None while the robot's joint states are stale: a dead robot's last reading is not a grasp."""
+        if self.robot.age() > ROBOT_STALE_S:
+            return None
         sample = self.robot.latest
         poses = self.robot.poses(self.base_frame, sample)
         if sample is None or poses is None:
