@@ -5,6 +5,7 @@ from __future__ import annotations
 import asyncio
 import json
 import logging
+import re
 from collections.abc import Callable
 from typing import Any
 
@@ -23,7 +24,7 @@ class Bridge:
 
     def __init__(self, config: BridgeConfig, http_transport: Any = None) -> None:
         """``http_transport``: an httpx transport for the uploader (e.g. ASGI, to test against the app)."""
-        if config.kind not in ("sim", "ros"):
+        if config.kind not in ("sim", "ros", "ros2"):
             raise ValueError(f"unknown robot kind {config.kind!r}")
         if config.kind == "ros" and not config.upstream_url:
             raise ValueError("kind 'ros' needs upstream_url (the robot's rosbridge_server)")
@@ -36,6 +37,9 @@ class Bridge:
         self.renderer: Any = None
         self.robot: Any = None
         self.proxy: Any = None
+        self.ros2_runtime: Any = None  # kind "ros2": robot_bridge.ros2.runtime.Ros2Runtime
+        self.ros2_graph: Any = None  # kind "ros2": robot_bridge.ros2.graph.Ros2Graph, the op handler
+        self.ros2_robot: Any = None  # kind "ros2": what _attach_ros2_robot attached (stopped with the bridge)
         self.port: int | None = None
         self.http_transport = http_transport
         self._watch: asyncio.Task[None] | None = None
@@ -50,6 +54,9 @@ class Bridge:
         if config.kind == "sim":
             source = await self._start_sim(loop)
             handler = self.graph
+        elif config.kind == "ros2":
+            source = await self._start_ros2(loop)
+            handler = self.ros2_graph
         else:
             from robot_bridge.proxy import RosGraspSource, UpstreamLink, UpstreamProxy
 
@@ -118,6 +125,29 @@ class Bridge:
         self.world.start()
         return self.robot
 
+    async def _start_ros2(self, loop: asyncio.AbstractEventLoop) -> GraspSource:
+        """Join the robot's ROS 2 graph as one rclpy node; generic topics and services go onto DDS."""
+        from robot_bridge.ros2.graph import Ros2Graph
+        from robot_bridge.ros2.runtime import Ros2Runtime, require_rclpy
+
+        require_rclpy()
+        self.ros2_runtime = Ros2Runtime(ros2_node_name(self.config.robot_id), domain_id=self.config.domain_id)
+        await asyncio.to_thread(self.ros2_runtime.start, loop)  # DDS participant start-up takes a moment
+        self.ros2_graph = Ros2Graph(self.ros2_runtime, self.graph)
+        return await self._attach_ros2_robot(self.ros2_runtime)
+
+    async def _attach_ros2_robot(self, runtime: Any) -> GraspSource:
+        """The robot adapter hook of kind "ros2": register the robot's browser interface on ``self.graph``
+        and return the grasp source the recorder reads. Today the PR2 profile (robot_bridge.ros2.pr2)."""
+        from robot_bridge.ros2.pr2 import attach_pr2
+
+        def notify(level: str, message: str) -> None:
+            for client in list(self.server.clients if self.server is not None else ()):
+                client.status(level, message)
+
+        self.ros2_robot = await attach_pr2(runtime, self.graph, self.config, notify)
+        return self.ros2_robot.source
+
     def _control_lost(self) -> None:
         """Nobody is in control: the arms stop where they are (the grippers keep what they hold)."""
         if self.world is not None:
@@ -169,10 +199,21 @@ class Bridge:
             await self.robot.stop()
         if self.proxy is not None:
             await self.proxy.close()
+        if self.ros2_robot is not None:
+            await self.ros2_robot.stop()
+        if self.ros2_graph is not None:
+            await self.ros2_graph.close()
+        if self.ros2_runtime is not None:
+            await asyncio.to_thread(self.ros2_runtime.stop)
         if self.world is not None:
             await asyncio.to_thread(self.world.stop)
         if self.renderer is not None:
             await asyncio.to_thread(self.renderer.close)
+
+
+def ros2_node_name(robot_id: str) -> str:
+    """``crowdgrasp_bridge_<robot id>``, with what ROS 2 names do not allow as underscores."""
+    return "crowdgrasp_bridge_" + re.sub(r"[^A-Za-z0-9_]", "_", robot_id)
 
 
 async def run_bridge(config: BridgeConfig, stop: asyncio.Event, on_ready: Callable[[int], None] | None = None) -> None:

@@ -41,6 +41,8 @@ def _topics(overrides: tuple[str, ...]) -> TopicNames:
 @click.option("--robot-id", required=True, help="The backend's id for this robot; MACs name it as dest 'robot:<id>'.")
 @click.option("--sim", "use_sim", is_flag=True, help="Serve the simulated PR2 (the default).")
 @click.option("--upstream", metavar="WS_URL", help="Proxy to this rosbridge_server of a real robot (kind ros).")
+@click.option("--ros2", "use_ros2", is_flag=True, help="Join the robot's ROS 2 graph as an rclpy node (crowdgrasp[ros2]).")
+@click.option("--domain-id", type=click.IntRange(0, 232), help="ROS 2 domain id with --ros2 [$ROS_DOMAIN_ID, else 0].")
 @click.option("--port", type=int, default=9090, show_default=True, help="Port to listen on (0: any free port).")
 @click.option("--host", default="127.0.0.1", show_default=True)
 @click.option("--backend-url", envvar="CROWDGRASP_BACKEND_URL", help="Where grasp records go (…/api/v1/grasps).")
@@ -54,20 +56,30 @@ def _topics(overrides: tuple[str, ...]) -> TopicNames:
 @click.option("--seed", type=int, help="Random seed for object placement and highlighted sections (sim).")
 @click.option("--topic", "topic_overrides", multiple=True, metavar="FIELD=NAME",
               help="Override a topic or service name, e.g. head_points=/camera/depth/points (see TopicNames).")
-def bridge(robot_id: str, use_sim: bool, upstream: str | None, port: int, host: str, backend_url: str | None,
+def bridge(robot_id: str, use_sim: bool, upstream: str | None, use_ros2: bool, domain_id: int | None, port: int, host: str, backend_url: str | None,
            robot_token: str | None, secret: str, spool_dir: Path | None, upstream_secret: str | None,
            objects_dir: Path | None, camera_size: str, camera_fps: float, seed: int | None,
            topic_overrides: tuple[str, ...]) -> None:
     """Serve a robot over rosbridge v2 to authenticated browsers, and post its grasp records."""
-    if use_sim and upstream:
-        raise click.UsageError("give either --sim or --upstream, not both")
+    if sum((use_sim, bool(upstream), use_ros2)) > 1:
+        raise click.UsageError("give one of --sim, --upstream and --ros2")
+    if domain_id is not None and not use_ros2:
+        raise click.UsageError("--domain-id goes with --ros2")
+    if use_ros2:
+        from robot_bridge.ros2.runtime import require_rclpy
+
+        try:
+            require_rclpy()
+        except RuntimeError as exc:
+            raise click.ClickException(str(exc)) from exc
     if upstream and not upstream.startswith(("ws://", "wss://")):
         raise click.BadParameter("must be a ws:// or wss:// URL", param_hint="--upstream")
     if backend_url and not robot_token:
         raise click.UsageError("--backend-url needs --robot-token (or CROWDGRASP_ROBOT_TOKEN)")
     width, height = _size(camera_size)
     config = BridgeConfig(
-        robot_id=robot_id, secret=secret, port=port, host=host, kind="ros" if upstream else "sim", upstream_url=upstream,
+        robot_id=robot_id, secret=secret, port=port, host=host, kind="ros2" if use_ros2 else "ros" if upstream else "sim",
+        upstream_url=upstream, domain_id=domain_id,
         upstream_secret=upstream_secret, backend_url=backend_url, robot_token=robot_token,
         spool_dir=spool_dir or Path("var") / f"bridge-{robot_id}", objects_dir=objects_dir or default_objects_dir(),
         camera_width=width, camera_height=height, camera_fps=camera_fps, seed=seed, topics=_topics(topic_overrides),

@@ -75,7 +75,7 @@ class Ros2TopicTypes:
 
 @dataclass
 class BridgeConfig:
-    """One bridge in front of one robot (``kind`` "sim" or "ros")."""
+    """One bridge in front of one robot (``kind`` "sim", "ros" (upstream rosbridge) or "ros2" (an rclpy node))."""
 
     robot_id: str
     secret: str
@@ -85,6 +85,7 @@ class BridgeConfig:
     upstream_url: str | None = None  # kind "ros": the robot's own rosbridge_server
     upstream_secret: str | None = None  # if that rosbridge runs rosauth: the proxy authenticates with it
     upstream_robot_id: str | None = None  # dest robot id for that MAC (default: robot_id)
+    domain_id: int | None = None  # kind "ros2": the robot's ROS 2 domain (None: $ROS_DOMAIN_ID, else 0)
     backend_url: str | None = None  # None: records are spooled but not posted
     robot_token: str | None = None
     spool_dir: Path = field(default_factory=lambda: Path("var/grasp-spool"))  # also holds the table state

@@ -70,10 +70,18 @@ class ServiceEntry:
 
 @dataclass
 class _PendingCall:
-    caller: ClientConnection
+    """A call relayed to the client that provides the service, waiting for its service_response."""
+
+    caller: ClientConnection | None  # None: a caller outside the bridge's clients (a ROS 2 node)
     caller_id: Any
     service: str
-    future: asyncio.Future[None]
+    future: asyncio.Future[tuple[bool, Any]]
+
+    def reply(self, result: bool, values: Any) -> None:
+        if not self.future.done():
+            self.future.set_result((result, values))
+        if self.caller is not None:
+            self.caller.send(_service_response(self.service, self.caller_id, result, values))
 
 
 class LocalGraph:
@@ -147,8 +155,7 @@ class LocalGraph:
             if pending.caller is client:
                 self._pending.pop(call_id)
             elif self.services.get(pending.service) is None and not pending.future.done():
-                pending.future.set_result(None)
-                pending.caller.send(_service_response(pending.service, pending.caller_id, False, "service provider left"))
+                pending.reply(False, "service provider left")
                 self._pending.pop(call_id)
 
     async def handle(self, client: ClientConnection, message: dict[str, Any]) -> None:
@@ -313,12 +320,34 @@ class LocalGraph:
         client.send(_service_response(name, id, True, values))
 
     async def _forward_call(self, client: ClientConnection, message: dict[str, Any], service: ServiceEntry, args: Any) -> None:
+        self._relay(client, message.get("id"), service, args, float(message.get("timeout") or SERVICE_CALL_TIMEOUT_S))
+
+    def _relay(self, caller: ClientConnection | None, caller_id: Any, service: ServiceEntry, args: Any,
+               timeout: float) -> asyncio.Future[tuple[bool, Any]]:
+        """Hand a call to the client providing ``service``; the future gets (result, values)."""
         assert service.provider is not None
         call_id = f"relay:{next(self._call_numbers)}"
-        future: asyncio.Future[None] = asyncio.get_running_loop().create_future()
-        self._pending[call_id] = _PendingCall(client, message.get("id"), service.name, future)
+        future: asyncio.Future[tuple[bool, Any]] = asyncio.get_running_loop().create_future()
+        self._pending[call_id] = _PendingCall(caller, caller_id, service.name, future)
         service.provider.send({"op": "call_service", "id": call_id, "service": service.name, "args": args})
-        asyncio.get_running_loop().create_task(self._time_out_call(call_id, float(message.get("timeout") or SERVICE_CALL_TIMEOUT_S)))
+        asyncio.get_running_loop().create_task(self._time_out_call(call_id, timeout))
+        return future
+
+    def provides(self, name: str) -> bool:
+        """Whether a client of this bridge provides service ``name`` (advertise_service)."""
+        service = self.services.get(normalise_name(name))
+        return service is not None and service.provider is not None
+
+    def is_pending_relay(self, call_id: Any) -> bool:
+        """Whether ``call_id`` names a relayed call awaiting a provider's service_response."""
+        return isinstance(call_id, str) and call_id in self._pending
+
+    async def call_provided(self, name: str, args: dict[str, Any], timeout: float = SERVICE_CALL_TIMEOUT_S) -> tuple[bool, Any]:
+        """Call a client-provided service on behalf of a caller outside the bridge (e.g. a ROS 2 node)."""
+        service = self.services.get(normalise_name(name))
+        if service is None or service.provider is None:
+            return False, f"service {name} is not provided by any client"
+        return await self._relay(None, None, service, args, timeout)
 
     async def _time_out_call(self, call_id: str, timeout: float) -> None:
         pending = self._pending.get(call_id)
@@ -328,7 +357,7 @@ class LocalGraph:
             await asyncio.wait_for(asyncio.shield(pending.future), timeout)
         except TimeoutError:
             if self._pending.pop(call_id, None) is not None:
-                pending.caller.send(_service_response(pending.service, pending.caller_id, False, "service call timed out"))
+                pending.reply(False, "service call timed out")
 
     async def _op_advertise_service(self, client: ClientConnection, message: dict[str, Any]) -> None:
         name, type_name, id = message.get("service"), message.get("type"), message.get("id")
@@ -362,9 +391,7 @@ class LocalGraph:
             client.status("error", f"service_response: no pending call with id {call_id}", call_id)
             return
         del self._pending[call_id]
-        if not pending.future.done():
-            pending.future.set_result(None)
-        pending.caller.send(_service_response(pending.service, pending.caller_id, bool(message.get("result", True)), message.get("values", {})))
+        pending.reply(bool(message.get("result", True)), message.get("values", {}))
 
     # -- rosapi -----------------------------------------------------------------------------
     def _register_rosapi(self) -> None:

@@ -229,6 +229,7 @@ class UpstreamProxy:
         return isinstance(topic, str) and topic in self.local.topics
 
     def _is_local_service(self, name: str) -> bool:
+        """The bridge's own services, and those its clients provide (relayed here, not through the robot)."""
         return name in self.local.services and not name.startswith("/rosapi/")
 
     async def client_joined(self, client: ClientConnection) -> None:
@@ -266,7 +267,9 @@ class UpstreamProxy:
                 return
             self.link.unsubscribe(topic, listener)
             client.subscriptions.pop(topic, None)
-        elif op in ("advertise", "unadvertise", "publish", "advertise_service", "unadvertise_service"):
+        elif op in ("advertise_service", "unadvertise_service"):
+            await self._provide_service(client, message)
+        elif op in ("advertise", "unadvertise", "publish"):
             if not client.can_control:
                 client.status("error", f"{op}: this session may only watch", id)
                 return
@@ -274,7 +277,10 @@ class UpstreamProxy:
         elif op == "call_service":
             await self._call_service(client, message)
         elif op == "service_response":
-            self._service_response(client, message)
+            if self.local.is_pending_relay(id):
+                await self.local.handle(client, message)  # answer to another client of this bridge
+            else:
+                self._service_response(client, message)
         else:
             client.status("error", f"Unknown operation: {op}", id)
 
@@ -321,13 +327,20 @@ class UpstreamProxy:
         if not self.link.publish(topic, msg):
             client.status("error", "publish: the robot is not connected", message.get("id"))
 
-    def _advertise_service(self, client: ClientConnection, message: dict[str, Any]) -> None:
-        name, type_name = message.get("service"), message.get("type")
-        if not isinstance(name, str) or not isinstance(type_name, str):
-            client.status("error", "advertise_service: 'service' and 'type' must be strings", message.get("id"))
+    async def _provide_service(self, client: ClientConnection, message: dict[str, Any]) -> None:
+        """A client's service is served to the bridge's other clients locally and to the robot's graph upstream."""
+        name = message.get("service")
+        before = dict(client.advertised_services)
+        await self.local.handle(client, message)  # checks control, relays calls between this bridge's clients
+        if not isinstance(name, str):
             return
         name = normalise_name(name)
-        client.advertised_services[name] = type_name
+        if message["op"] == "advertise_service" and name in client.advertised_services and name not in before:
+            self._advertise_service(client, name, client.advertised_services[name])
+        elif message["op"] == "unadvertise_service" and name in before and name not in client.advertised_services:
+            self.link.unadvertise_service(name)
+
+    def _advertise_service(self, client: ClientConnection, name: str, type_name: str) -> None:
 
         async def forward(call: dict[str, Any], client: ClientConnection = client, name: str = name) -> None:
             call_id = f"proxy:{next(self._ids)}"
@@ -335,11 +348,6 @@ class UpstreamProxy:
             client.send({"op": "call_service", "id": call_id, "service": name, "args": call.get("args", {})})
 
         self.link.advertise_service(name, type_name, forward)
-
-    def _unadvertise_service(self, client: ClientConnection, message: dict[str, Any]) -> None:
-        name = normalise_name(str(message.get("service", "")))
-        if client.advertised_services.pop(name, None) is not None:
-            self.link.unadvertise_service(name)
 
     def _service_response(self, client: ClientConnection, message: dict[str, Any]) -> None:
         pending = self._pending.get(str(message.get("id")))

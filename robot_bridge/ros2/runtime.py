@@ -67,6 +67,11 @@ class Ros2Runtime:
         return self._node
 
     @property
+    def executor(self) -> Any:
+        """The rclpy executor spinning the node (for rclpy Futures that must wake it)."""
+        return self._executor
+
+    @property
     def started(self) -> bool:
         return self._node is not None
 
