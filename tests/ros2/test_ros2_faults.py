@@ -1,0 +1,169 @@
+"""Bad input and faults on the ``--ros2`` bridge: unknown types, misfit messages, a 1 kHz publisher,
+two bridges on one domain, a node that goes away and comes back."""
+
+from __future__ import annotations
+
+import json
+import time
+from collections.abc import Iterator
+from typing import Any
+
+import pytest
+import roslibpy
+from bridge_helpers import recv_until
+from websockets.sync.client import connect
+
+from tests.ros2.conftest import PlainNode
+from tests.ros2.generic_harness import LOCAL_TOPIC, GenericBridge, auth_raw, wait_until
+
+pytestmark = pytest.mark.timeout(60)
+
+
+@pytest.fixture(scope="module")
+def bridge() -> Iterator[GenericBridge]:
+    bridge = GenericBridge("crowdgrasp_bridge_faults")
+    yield bridge
+    bridge.close()
+
+
+def test_unknown_types_get_an_error_naming_the_package(bridge: GenericBridge) -> None:
+    with connect(bridge.url) as ws:
+        auth_raw(ws)
+        ws.send(json.dumps({"op": "subscribe", "id": "tf", "topic": "/tf", "type": "tf2_msgs/TFMessage"}))
+        reply = recv_until(ws, lambda m: m.get("id") == "tf")
+        assert reply["op"] == "status" and reply["level"] == "error"
+        assert "tf2_msgs" in reply["msg"] and "no PyPI wheel" in reply["msg"]
+        ws.send(json.dumps({"op": "subscribe", "id": "odom", "topic": "/odom", "type": "nav_msgs/msg/Odometry"}))
+        assert "pip install ros-nav-msgs" in recv_until(ws, lambda m: m.get("id") == "odom")["msg"]
+        ws.send(json.dumps({"op": "subscribe", "id": "typo", "topic": "/x", "type": "std_msgs/Strin"}))
+        assert "has no msg named Strin" in recv_until(ws, lambda m: m.get("id") == "typo")["msg"]
+        ws.send(json.dumps({"op": "subscribe", "id": "none", "topic": "/nobody_publishes_this"}))
+        assert "does not exist and no type was given" in recv_until(ws, lambda m: m.get("id") == "none")["msg"]
+        ws.send(json.dumps({"op": "call_service", "id": "srv", "service": "/s", "type": "rospy_tutorials/AddTwoInts", "args": {}}))
+        status = recv_until(ws, lambda m: m.get("id") == "srv" and m["op"] == "status")
+        assert "pip install ros-rospy-tutorials" in status["msg"]
+        response = recv_until(ws, lambda m: m.get("id") == "srv" and m["op"] == "service_response")
+        assert response["result"] is False
+        ws.send(json.dumps({"op": "call_service", "id": "gone", "service": "/no/such/service"}))
+        assert "does not exist" in recv_until(ws, lambda m: m.get("id") == "gone", timeout=10)["values"]
+        # the bridge is still up and answering
+        ws.send(json.dumps({"op": "call_service", "id": "ok", "service": "/rosapi/topics"}))
+        assert recv_until(ws, lambda m: m.get("id") == "ok")["result"] is True
+
+
+def test_a_message_that_does_not_fit_names_the_field(bridge: GenericBridge, rclpy_node: PlainNode) -> None:
+    from sensor_msgs.msg import JointState
+
+    heard: list[Any] = []
+    rclpy_node.node.create_subscription(JointState, "/misfit", heard.append, 10)
+    with connect(bridge.url) as ws:
+        auth_raw(ws)
+        ws.send(json.dumps({"op": "advertise", "id": "adv", "topic": "/misfit", "type": "sensor_msgs/JointState"}))
+        wait_until(lambda: rclpy_node.node.count_publishers("/misfit") > 0, 10, "the bridge's publisher")
+        for id, msg, expected in (
+            ("p1", {"name": ["a"], "position": ["not a number"]}, "field 'position[0]': expected a number"),
+            ("p2", {"header": {"stamp": {"sec": "soon"}}}, "field 'header.stamp.sec': expected an integer"),
+            ("p3", {"header": {"stamp": {"nanosec": -1}}}, "field 'header.stamp.nanosec': -1 is out of range for uint32"),
+            ("p4", {"nmae": ["a"]}, "field 'nmae': sensor_msgs/JointState has no such field"),
+            ("p5", {"name": "a"}, "field 'name': expected a list"),
+        ):
+            ws.send(json.dumps({"op": "publish", "id": id, "topic": "/misfit", "msg": msg}))
+            reply = recv_until(ws, lambda m, id=id: m.get("id") == id)
+            assert reply["level"] == "error" and expected in reply["msg"], reply
+        ws.send(json.dumps({"op": "publish", "id": "good", "topic": "/misfit", "msg": {"name": ["a"], "position": [1]}}))
+        wait_until(lambda: heard, 10, "the good message after the bad ones")
+    assert [list(m.position) for m in heard] == [[1.0]]  # nothing of the misfits was published
+
+
+def test_a_1khz_publisher_leaves_the_bridge_responsive(bridge: GenericBridge, make_rclpy_node: Any) -> None:
+    from std_msgs.msg import String
+
+    node = make_rclpy_node("flood")
+    fast = node.node.create_publisher(String, "/fast", 10)
+    slow = node.node.create_publisher(String, "/slow", 10)
+    counter = iter(range(10**9))
+    node.node.create_timer(0.001, lambda: fast.publish(String(data=str(next(counter)))))
+    node.node.create_timer(0.1, lambda: slow.publish(String(data="tick")))
+    throttled: list[dict[str, Any]] = []
+    unthrottled: list[dict[str, Any]] = []
+    ticks: list[dict[str, Any]] = []
+    controller = bridge.control_client()
+    watcher = bridge.watch_client()
+    try:
+        roslibpy.Topic(controller, "/fast", "std_msgs/String", throttle_rate=100).subscribe(throttled.append)
+        roslibpy.Topic(watcher, "/fast", "std_msgs/String").subscribe(unthrottled.append)
+        roslibpy.Topic(watcher, "/slow", "std_msgs/String").subscribe(ticks.append)
+        wait_until(lambda: throttled and len(unthrottled) > 50 and ticks, 10, "frames of /fast and /slow")
+        start_throttled, start_ticks, start_unthrottled = len(throttled), len(ticks), len(unthrottled)
+        latencies = []
+        started = time.monotonic()
+        while time.monotonic() - started < 2.0:
+            t0 = time.monotonic()
+            assert "/fast" in controller.get_topics()
+            latencies.append(time.monotonic() - t0)
+        elapsed = time.monotonic() - started
+        throttled_rate = (len(throttled) - start_throttled) / elapsed
+        assert throttled_rate <= 11.5, f"throttle_rate 100 ms not honoured: {throttled_rate:.1f} Hz"
+        assert throttled_rate >= 5, f"throttled subscriber starved: {throttled_rate:.1f} Hz"
+        assert (len(ticks) - start_ticks) / elapsed >= 7, "the 10 Hz topic of another client fell behind"
+        assert (len(unthrottled) - start_unthrottled) / elapsed >= 200, "the unthrottled subscriber got too little"
+        assert max(latencies) < 1.0 and sorted(latencies)[len(latencies) // 2] < 0.2, f"rosapi latency {max(latencies):.2f} s"
+    finally:
+        controller.close()
+        watcher.close()
+
+
+def test_two_bridges_on_one_domain(bridge: GenericBridge, rclpy_node: PlainNode) -> None:
+    """Each bridge's local topics stay its own; both reach the same graph."""
+    from std_msgs.msg import String
+
+    other = GenericBridge("crowdgrasp_bridge_second")
+    try:
+        publisher = rclpy_node.node.create_publisher(String, "/shared_graph", 10)
+        first_client, second_client = bridge.control_client(), other.control_client()
+        try:
+            mine: list[dict[str, Any]] = []
+            theirs: list[dict[str, Any]] = []
+            roslibpy.Topic(first_client, LOCAL_TOPIC, "std_msgs/String").subscribe(mine.append)
+            roslibpy.Topic(second_client, LOCAL_TOPIC, "std_msgs/String").subscribe(theirs.append)
+            shared_a: list[dict[str, Any]] = []
+            shared_b: list[dict[str, Any]] = []
+            roslibpy.Topic(first_client, "/shared_graph", "std_msgs/String").subscribe(shared_a.append)
+            roslibpy.Topic(second_client, "/shared_graph", "std_msgs/String").subscribe(shared_b.append)
+            deadline = time.monotonic() + 10
+            while not (shared_a and shared_b) and time.monotonic() < deadline:
+                publisher.publish(String(data="to both"))
+                time.sleep(0.05)
+            assert shared_a and shared_b, "both bridges hear the graph"
+            time.sleep(0.2)
+            bridge.publish_local("first bridge's event")
+            other.publish_local("second bridge's event")
+            wait_until(lambda: mine and theirs, 5, "each bridge's own grasp event")
+            time.sleep(0.3)
+            assert mine == [{"data": "first bridge's event"}] and theirs == [{"data": "second bridge's event"}]
+        finally:
+            first_client.close()
+            second_client.close()
+    finally:
+        other.close()
+
+
+def test_a_node_going_away_and_coming_back(bridge: GenericBridge, make_rclpy_node: Any) -> None:
+    from std_msgs.msg import String
+
+    got: list[dict[str, Any]] = []
+    client = bridge.control_client()
+    try:
+        roslibpy.Topic(client, "/comes_and_goes", "std_msgs/String").subscribe(got.append)
+        for round in ("first", "second"):
+            node = make_rclpy_node(f"comes_and_goes_{round}")
+            publisher = node.node.create_publisher(String, "/comes_and_goes", 10)
+            deadline = time.monotonic() + 10
+            while not any(m["data"] == round for m in got) and time.monotonic() < deadline:
+                publisher.publish(String(data=round))
+                time.sleep(0.05)
+            assert any(m["data"] == round for m in got), f"the {round} node's messages"
+            node.close()
+            wait_until(lambda: bridge.runtime.node.count_publishers("/comes_and_goes") == 0, 10, "the node gone from the graph")
+    finally:
+        client.close()
