@@ -32,6 +32,7 @@ def sim(use_ros2: bool, domain_id: int | None, objects_dir: Path | None, seed: i
         raise click.UsageError("the simulated PR2 runs in its own process only on ROS 2: add --ros2 "
                                "(for the sim inside the bridge, run 'crowdgrasp bridge --sim')")
     width, height = _size(camera_size)
+    # BridgeConfig carries the simulation's settings; the sim serves no browsers, so it needs no real secret
     config = BridgeConfig(robot_id="sim", secret="unused-by-the-sim", objects_dir=objects_dir or default_objects_dir(),
                           seed=seed, camera_width=width, camera_height=height, camera_fps=camera_fps, spool_dir=spool_dir)
     try:
