@@ -11,7 +11,9 @@ only for the capture so the robot renders clouds only when they are needed.
 from __future__ import annotations
 
 import asyncio
+import functools
 import logging
+import math
 import time
 from typing import Any
 
@@ -32,7 +34,10 @@ FRONT_CELLS = slice(7, 22)  # the 15 cells facing the object
 PAD_RAW_PER_NEWTON = 1600.0  # fingertip_pressure's force_per_unit for the front cells
 PRESSURE_STALE_S = 1.0  # older pressure than this: use the gripper joint's effort instead
 ROBOT_STALE_S = 1.0  # no joint state for this long: the robot is gone, observe nothing
-STAMP_TOLERANCE_S = 0.05  # a cloud stamped this much before the capture moment still counts (clock granularity)
+STAMP_TOLERANCE_S = 0.05
+CLOSED_ON_SOMETHING_M = 0.003  # commanded gap this far below the actual one: the fingers are blocked (a grasp)
+CLOUD_LINGER_S = 5.0  # the cloud subscription outlives the last closed gripper by this (placement comes 1 s after opening)
+WARMER_PERIOD_S = 0.25  # a cloud stamped this much before the capture moment still counts (clock granularity)
 _POINT_FIELD_FLOAT32 = 7
 
 
@@ -74,7 +79,7 @@ class Ros2GraspSource:
     palm_frame = "{side}_gripper_palm_link"
 
     def __init__(self, runtime: Ros2Runtime, robot: RobotState, topics: TopicNames, types: Ros2TopicTypes,
-                 capture_timeout_s: float = 10.0) -> None:
+                 capture_timeout_s: float = 15.0) -> None:
         self.runtime = runtime
         self.robot = robot
         self.topics = topics
@@ -83,7 +88,10 @@ class Ros2GraspSource:
         self.targets: dict[str, float] = {}
         self.forces: dict[str, tuple[float, tuple[float, float]]] = {}  # side -> (monotonic, (left, right) N)
         self._subscriptions: list[Any] = []
-        self._capture_lock = asyncio.Lock()  # one cloud subscription at a time (capture and placement may overlap)
+        self._waiters: list[tuple[float, asyncio.Future[Any]]] = []  # (capture moment, its cloud) on the event loop
+        self._warm_until = 0.0  # time.monotonic() until which the cloud subscription is kept
+        self._wake_warmer = asyncio.Event()
+        self._warmer: asyncio.Task[None] | None = None
 
     async def start(self) -> None:
         node, t = self.runtime.node, self.topics
@@ -99,10 +107,16 @@ class Ros2GraspSource:
                     command_qos()))
 
         await self.runtime.run(subscribe)
+        self._warmer = asyncio.get_running_loop().create_task(self._keep_cloud_subscription(), name="ros2-cloud-subscription")
 
     async def stop(self) -> None:
-        """Nothing to undo: the long-lived subscriptions end with the runtime's node (see ``quiet_events``)."""
-        return None
+        """Stop the cloud subscription's keeper; the long-lived subscriptions end with the runtime's node."""
+        if self._warmer is not None:
+            self._warmer.cancel()
+            try:
+                await self._warmer
+            except asyncio.CancelledError:
+                pass
 
     # -- rclpy thread ---------------------------------------------------------------------
     def _on_pressure(self, side: str, msg: Any) -> None:
@@ -144,39 +158,71 @@ class Ros2GraspSource:
                 forces = (sample.efforts[joint], sample.efforts[joint])
             else:
                 forces = None
-            out[side] = ArmObservation(sample.stamp, sample.positions[joint], self.targets.get(side), forces,
-                                       tool[0], tool[1])
+            # no command seen yet (the bridge started after it): count the gripper as open, so that open
+            # pads pressing on an object while the arm lowers are not taken for a grasp
+            target = self.targets.get(side, math.inf)
+            if target < sample.positions[joint] - CLOSED_ON_SOMETHING_M:
+                self.keep_cloud_warm(CLOUD_LINGER_S)
+            out[side] = ArmObservation(sample.stamp, sample.positions[joint], target, forces, tool[0], tool[1])
         return out or None
 
     async def capture(self) -> Capture | None:
         """The first head-Kinect cloud taken after now, in base_link, with the palm poses for the self-filter."""
-        async with self._capture_lock:
-            return await self._capture(time.time())
-
-    async def _capture(self, moment: float) -> Capture | None:
         loop = asyncio.get_running_loop()
-        future: asyncio.Future[Any] = loop.create_future()
-        topic = self.topics.head_points
-
-        def take(msg: Any) -> None:  # event loop
-            if not future.done():
-                future.set_result(msg)
-
-        def arrived(msg: Any) -> None:  # rclpy thread
-            if stamp_of(msg.header) >= moment - STAMP_TOLERANCE_S or stamp_of(msg.header) == 0.0:
-                self.runtime.call_in_loop(take, msg)
-
-        node, cloud_type = self.runtime.node, message_class(self.types.head_points)
-        subscription = await self.runtime.run(lambda: node.create_subscription(
-            cloud_type, topic, arrived, sensor_qos(1), event_callbacks=quiet_events()))
+        waiter: tuple[float, asyncio.Future[Any]] = (time.time(), loop.create_future())
+        self._waiters.append(waiter)
+        self.keep_cloud_warm(CLOUD_LINGER_S)
+        self._wake_warmer.set()
         try:
-            msg = await asyncio.wait_for(future, self.capture_timeout_s)
+            msg = await asyncio.wait_for(waiter[1], self.capture_timeout_s)
         except TimeoutError:
-            log.warning("no point cloud on %s within %.0f s (is the robot's Kinect driver running?)", topic,
+            log.warning("no point cloud on %s within %.0f s (is the robot's Kinect driver running?)", self.topics.head_points,
                         self.capture_timeout_s)
             return None
         finally:
-            await self.runtime.run(lambda: node.destroy_subscription(subscription))
+            self._waiters.remove(waiter)
+        return await self._to_capture(msg)
+
+    def keep_cloud_warm(self, seconds: float) -> None:
+        """Keep the cloud subscription for at least ``seconds`` more: a capture is coming."""
+        self._warm_until = max(self._warm_until, time.monotonic() + seconds)
+
+    def _on_cloud(self, msg: Any) -> None:  # rclpy thread
+        if self._waiters:
+            self.runtime.call_in_loop(self._deliver_cloud, msg)
+
+    def _deliver_cloud(self, msg: Any) -> None:  # event loop
+        stamp = stamp_of(msg.header)
+        for moment, future in self._waiters:
+            if not future.done() and (stamp >= moment - STAMP_TOLERANCE_S or stamp == 0.0):
+                future.set_result(msg)
+
+    async def _keep_cloud_subscription(self) -> None:
+        """Subscribe to the Kinect cloud only around grasps (the robot renders it only while subscribed).
+
+        A cloud takes the robot a second or more to render and a big best-effort message can be
+        lost on a loaded machine, so the stream starts when a gripper closes on something (see
+        ``observe``), not at the capture, and lingers a few seconds after it opens (placement).
+        """
+        node, cloud_type, topic = self.runtime.node, message_class(self.types.head_points), self.topics.head_points
+        subscription: Any = None
+        while True:
+            wanted = bool(self._waiters) or time.monotonic() < self._warm_until
+            if wanted and subscription is None:
+                subscription = await self.runtime.run(lambda: node.create_subscription(
+                    cloud_type, topic, self._on_cloud, sensor_qos(1), event_callbacks=quiet_events()))
+                log.info("subscribed to %s for grasp captures", topic)
+            elif not wanted and subscription is not None:
+                done, subscription = subscription, None
+                await self.runtime.run(functools.partial(node.destroy_subscription, done))
+                log.info("unsubscribed from %s (no grasp under way)", topic)
+            self._wake_warmer.clear()
+            try:
+                await asyncio.wait_for(self._wake_warmer.wait(), WARMER_PERIOD_S)
+            except TimeoutError:
+                pass
+
+    async def _to_capture(self, msg: Any) -> Capture | None:
         frame = str(msg.header.frame_id).lstrip("/")
         stamp = stamp_of(msg.header) or time.time()
         poses = self.robot.poses(self.base_frame, self.robot.sample_near(stamp))
@@ -187,7 +233,7 @@ class Ros2GraspSource:
         try:
             points, colours = await asyncio.to_thread(decode_point_cloud2, msg)
         except PointCloudError as exc:
-            log.warning("point cloud on %s unusable: %s", topic, exc)
+            log.warning("point cloud on %s unusable: %s", self.topics.head_points, exc)
             return None
         camera_position, camera_orientation = poses[frame]
         points = await asyncio.to_thread(transform_points, points, camera_position, camera_orientation)
