@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import asyncio
 import collections
+import functools
 import json
 import logging
 import threading
@@ -40,6 +41,7 @@ DEFAULT_CALL_TIMEOUT_S = 10.0
 SERVICE_DISCOVERY_S = 3.0  # how long a call waits for a just-started server to be discovered
 PROVIDER_TIMEOUT_S = 30.0  # a browser answering a ROS 2 node's call
 FRAME_BACKLOG = 64  # frames of one topic waiting for the event loop; beyond it the oldest go
+QOS_RECHECK_S = 1.0  # how often subscriptions are matched again to the publishers on the graph
 
 
 @dataclass
@@ -50,6 +52,7 @@ class _DdsTopic:
     type: str  # pkg/msg/Type
     cls: Any
     subscription: Any = None
+    qos: Any = None  # the subscription's QoSProfile
     subscribers: set[ClientConnection] = field(default_factory=set)
     latched_frames: collections.deque[str] | None = None  # transient-local topics: for late subscribers
     min_interval_s: float = 0.0  # no subscriber wants frames faster: skip conversion of the rest
@@ -87,9 +90,17 @@ class Ros2Graph:
         self._services: dict[str, _DdsService] = {}
         self._entities = asyncio.Lock()  # creation and destruction of rclpy entities, in order
         self._callback_group: Any = None
+        self._qos_watch: asyncio.Task[None] | None = None
 
     async def close(self) -> None:
         """Destroy every entity; the runtime itself is stopped by its owner."""
+        if self._qos_watch is not None:
+            self._qos_watch.cancel()
+            try:
+                await self._qos_watch
+            except asyncio.CancelledError:
+                pass
+            self._qos_watch = None
         if not self.runtime.started:
             return
         node = self.runtime.node
@@ -200,6 +211,8 @@ class Ros2Graph:
             subscription.configure(throttle, queue, client.default_queue_length)
             entry.subscribers.add(client)
             self._update_interval(entry)
+            if self._qos_watch is None:
+                self._qos_watch = asyncio.get_running_loop().create_task(self._watch_qos(), name="ros2-qos-watch")
             if entry.subscription is None:
                 try:
                     await self._create_subscription(entry)
@@ -214,9 +227,10 @@ class Ros2Graph:
                 for frame in list(entry.latched_frames):
                     client.deliver(topic, frame)
 
-    async def _create_subscription(self, entry: _DdsTopic) -> None:
+    async def _create_subscription(self, entry: _DdsTopic, known_publishers: list[Any] | None = None) -> None:
         node = self.runtime.node
-        publishers = await self.runtime.run(lambda: node.get_publishers_info_by_topic(entry.name))
+        publishers: list[Any] = known_publishers if known_publishers is not None else \
+            await self.runtime.run(functools.partial(node.get_publishers_info_by_topic, entry.name))
         qos = subscription_qos(publishers)
         from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
         from rclpy.qos import DurabilityPolicy
@@ -230,7 +244,33 @@ class Ros2Graph:
         # its own callback group: one topic's callbacks in order, different topics side by side
         entry.subscription = await self.runtime.run(lambda: node.create_subscription(
             entry.cls, entry.name, on_message, qos, callback_group=MutuallyExclusiveCallbackGroup()))
+        entry.qos = qos
         log.info("subscribed to %s (%s) on DDS with %s, %d publisher(s)", entry.name, entry.type, describe(qos), len(publishers))
+
+    async def _watch_qos(self) -> None:
+        """Match each subscription again to the publishers it should hear: a browser may subscribe before
+        the robot is up (or while it restarts), and a best-effort or latched publisher appearing later
+        would not match (or not replay) a subscription made without it."""
+        node = self.runtime.node
+        while True:
+            await asyncio.sleep(QOS_RECHECK_S)
+            for entry in [e for e in self._topics.values() if e.subscription is not None]:
+                try:
+                    publishers = await self.runtime.run(functools.partial(node.get_publishers_info_by_topic, entry.name))
+                    wanted = subscription_qos(publishers)
+                    current = entry.qos
+                    if not publishers or current is None or (wanted.reliability, wanted.durability) == (
+                            current.reliability, current.durability):
+                        continue
+                    async with self._entities:
+                        if entry.subscription is None or self._topics.get(entry.name) is not entry:
+                            continue
+                        old, entry.subscription = entry.subscription, None
+                        await self.runtime.run(functools.partial(node.destroy_subscription, old))
+                        log.info("publishers of %s now offer %s: subscribing again", entry.name, describe(wanted))
+                        await self._create_subscription(entry, publishers)
+                except Exception:  # noqa: BLE001 - one topic's trouble must not end the watch of the others
+                    log.exception("matching the QoS of %s again failed", entry.name)
 
     def _on_message(self, entry: _DdsTopic, msg: Any) -> None:
         """On an executor thread: serialise once for every subscriber and hand the frame to the loop."""
