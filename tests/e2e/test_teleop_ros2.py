@@ -24,6 +24,7 @@ from playwright.sync_api import Page, expect
 from tests.conftest import stop_process
 from tests.e2e.conftest import ROOT, free_port, screenshot
 from tests.e2e.participant import join_and_begin, pick_label_place, sign_up, wait_for_frames, wait_until
+from tests.ros2.sim_table import lay_the_table
 
 pytestmark = [pytest.mark.slow, pytest.mark.timeout(240)]
 
@@ -47,6 +48,7 @@ class Ros2Platform:
 def ros2_platform(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Ros2Platform]:
     data_dir = tmp_path_factory.mktemp("serve-ros2")
     port, bridge_port = free_port(), free_port()
+    lay_the_table(data_dir / "sim-ros2", seed=5)  # serve's sim restores it: the layout test_teleop.py's sim has
     env = {**os.environ, "ROS_AUTOMATIC_DISCOVERY_RANGE": "LOCALHOST", "ROS_DOMAIN_ID": str(DOMAIN_ID),
            "CROWDGRASP_SESSION_REAPER_INTERVAL_SECONDS": "0.5"}
     with (data_dir / "serve.log").open("wb") as log:

@@ -15,18 +15,18 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-import pybullet as p
 import pytest
 import roslibpy
 from bridge_fake_backend import TOKEN, FakeBackend
 from bridge_helpers import ROBOT_ID, SECRET, LoopThread, grant, recv_until, roslibpy_client
 
 from robot_bridge.app import Bridge
-from robot_bridge.config import DEFAULT_OBJECTS, BridgeConfig, default_objects_dir
+from robot_bridge.config import BridgeConfig
 from robot_bridge.pcd import read_pcd
 from robot_bridge.sim.scene import TABLE_TOP_Z
 from tests.ros2.conftest import DOMAIN_ID
 from tests.ros2.pr2_harness import kill_sim, start_sim, stop_sim, top_down_goal, wait_until
+from tests.ros2.sim_table import lay_the_table
 
 pytestmark = [pytest.mark.timeout(240), pytest.mark.slow]
 
@@ -36,26 +36,10 @@ ROUND_FRUIT = ("plastic_orange", "plastic_apple", "plastic_lemon")
 SEED = 11
 
 
-def lay_the_table(spool: Path) -> dict[str, tuple[float, float, float]]:
-    """Deal the objects here and save them where the sim process restores them from: name -> (x, y, height)."""
-    from robot_bridge.sim.physics import SimWorld
-
-    world = SimWorld([default_objects_dir() / name for name in DEFAULT_OBJECTS], seed=SEED,
-                     state_path=spool / "table-state.json", realtime=False)
-    try:
-        out = {}
-        for name, body in zip(world.spec.object_names, world.scene.objects):
-            low, high = p.getAABB(body, physicsClientId=world.client)
-            out[name] = ((low[0] + high[0]) / 2, (low[1] + high[1]) / 2, high[2] - TABLE_TOP_Z)
-    finally:
-        world.stop()  # saves the table state
-    return out
-
-
 class Platform:
     def __init__(self, tmp: Path) -> None:
         self.tmp = tmp
-        self.objects = lay_the_table(tmp / "sim")
+        self.objects = lay_the_table(tmp / "sim", SEED)
         self.sim = start_sim(DOMAIN_ID, tmp / "sim", tmp / "sim.log", seed=SEED)
         self.backend = FakeBackend()
         self.loop = LoopThread()
