@@ -5,12 +5,19 @@ from __future__ import annotations
 import asyncio
 import logging
 import os
+import time
 from collections.abc import Callable
+from typing import TYPE_CHECKING
 
 from robot_bridge.config import BridgeConfig
 from robot_bridge.ros2.runtime import Ros2Runtime, require_rclpy
 
+if TYPE_CHECKING:
+    from robot_bridge.sim.physics import SimWorld
+
 log = logging.getLogger(__name__)
+
+STALL_S = 10.0  # no physics step for this long: the physics thread has died (or hangs)
 
 
 async def run_sim(config: BridgeConfig, domain_id: int | None, stop: asyncio.Event,
@@ -44,7 +51,7 @@ async def run_sim(config: BridgeConfig, domain_id: int | None, stop: asyncio.Eve
         log.info("simulated PR2 ready as ROS 2 node /%s on domain %d", NODE_NAME, runtime.domain_id)
         if on_ready is not None:
             on_ready(runtime.domain_id)
-        await stop.wait()
+        await until_stopped_or_stalled(world, stop)
     finally:
         if sim_node is not None:
             await asyncio.to_thread(sim_node.stop)
@@ -53,3 +60,18 @@ async def run_sim(config: BridgeConfig, domain_id: int | None, stop: asyncio.Eve
         if renderer is not None:
             await asyncio.to_thread(renderer.close)
         log.info("simulated PR2 stopped")
+
+
+async def until_stopped_or_stalled(world: SimWorld, stop: asyncio.Event, stall_s: float = STALL_S) -> None:
+    """Wait for ``stop``; raise RuntimeError if the physics stops stepping, so the process exits and a
+    supervisor (serve, systemd) sees a dead robot instead of one that publishes a frozen state."""
+    steps, since = world.steps, time.monotonic()
+    while not stop.is_set():
+        try:
+            await asyncio.wait_for(stop.wait(), 1.0)
+        except TimeoutError:
+            pass
+        if world.steps != steps:
+            steps, since = world.steps, time.monotonic()
+        elif time.monotonic() - since > stall_s:
+            raise RuntimeError(f"the physics thread made no step in {stall_s:.0f} s (see its log above): stopping the sim")

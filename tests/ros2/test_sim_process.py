@@ -356,3 +356,25 @@ def test_sim_says_what_to_add_or_install() -> None:
     missing = subprocess.run([sys.executable, "-c", no_rclpy], capture_output=True, text=True, timeout=60)
     assert missing.returncode == 1
     assert "ROS 2 support is not installed: pip install 'crowdgrasp[ros2]'" in missing.stderr
+
+
+def test_a_sim_whose_physics_stops_stepping_stops_itself() -> None:
+    import asyncio
+
+    from robot_bridge.sim.physics import SimWorld
+    from robot_bridge.sim_ros2.process import until_stopped_or_stalled
+
+    world = SimWorld([], seed=1)  # the robot and table alone; its thread never started stands for a dead one
+    try:
+        with pytest.raises(RuntimeError, match="made no step in 2 s"):
+            asyncio.run(until_stopped_or_stalled(world, asyncio.Event(), stall_s=1.5))
+        world.start()
+
+        async def stopped_later() -> None:
+            stop = asyncio.Event()
+            asyncio.get_running_loop().call_later(2.5, stop.set)
+            await until_stopped_or_stalled(world, stop, stall_s=1.5)  # a stepping world is left alone
+
+        asyncio.run(stopped_later())
+    finally:
+        world.stop()
