@@ -24,41 +24,44 @@ from tests.ros2.conftest import PlainNode
 from tests.ros2.generic_harness import GenericBridge, wait_until
 
 pytestmark = [pytest.mark.timeout(120), pytest.mark.slow]
-UPSTREAM_SECRET = "upstream-secret!"
+PROXY_SECRET = "proxy-secret-0123"
 
 
 class Mode:
     """One bridge to test the relay on: its port and how to tell its controller is in."""
 
-    def __init__(self, name: str, port: int, server: Any) -> None:
+    def __init__(self, name: str, port: int, server: Any, keys: dict[str, str] | None = None) -> None:
         self.name, self.port, self.server = name, port, server
+        self.keys = keys or {}  # the robot id and secret its MACs are made with, when not the default ones
         self.url = f"ws://127.0.0.1:{port}"
 
 
 @pytest.fixture(scope="module")
-def sim_and_proxy(tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[Mode, Mode]]:
-    """A simulated robot (sim mode), and a proxy bridge (upstream mode) in front of a second one
-    (whose controller is the proxy's link)."""
+def sim(tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[LoopThread, Bridge]]:
+    """A simulated robot: sim mode, and later the robot behind the proxy."""
     loop = LoopThread()
-
-    def sim_config(robot_id: str, secret: str, spool: str) -> BridgeConfig:
-        return BridgeConfig(robot_id=robot_id, secret=secret, port=0, seed=5, spool_dir=tmp_path_factory.mktemp(spool))
-
-    sim = Bridge(sim_config(ROBOT_ID, SECRET, "relay-sim"))
-    upstream = Bridge(sim_config("upstream-pr2", UPSTREAM_SECRET, "relay-upstream"))
-    sim_port = loop.run(sim.start(), timeout=90)
-    upstream_port = loop.run(upstream.start(), timeout=90)
-    proxy = Bridge(BridgeConfig(robot_id=ROBOT_ID, secret=SECRET, port=0, kind="ros", upstream_url=f"ws://127.0.0.1:{upstream_port}",
-                                upstream_secret=UPSTREAM_SECRET, upstream_robot_id="upstream-pr2",
-                                spool_dir=tmp_path_factory.mktemp("relay-proxy")))
-    proxy_port = loop.run(proxy.start(), timeout=30)
-    assert wait_for(lambda: proxy.proxy.link.connected.is_set(), timeout=10)
+    bridge = Bridge(BridgeConfig(robot_id=ROBOT_ID, secret=SECRET, port=0, seed=5, spool_dir=tmp_path_factory.mktemp("relay-sim")))
+    loop.run(bridge.start(), timeout=90)
     try:
-        yield Mode("sim", sim_port, sim.server), Mode("upstream", proxy_port, proxy.server)
+        yield loop, bridge
     finally:
-        for bridge in (proxy, upstream, sim):
-            loop.run(bridge.stop(), timeout=30)
+        loop.run(bridge.stop(), timeout=30)
         loop.close()
+
+
+@pytest.fixture(scope="module")
+def proxy(sim: tuple[LoopThread, Bridge], tmp_path_factory: pytest.TempPathFactory) -> Iterator[Mode]:
+    """A proxy bridge (upstream mode) in front of the sim; its link then holds the sim's control."""
+    loop, upstream = sim
+    bridge = Bridge(BridgeConfig(robot_id="proxied-pr2", secret=PROXY_SECRET, port=0, kind="ros",
+                                 upstream_url=f"ws://127.0.0.1:{upstream.port}", upstream_secret=SECRET, upstream_robot_id=ROBOT_ID,
+                                 spool_dir=tmp_path_factory.mktemp("relay-proxy")))
+    port = loop.run(bridge.start(), timeout=30)
+    assert wait_for(lambda: bridge.proxy.link.connected.is_set(), timeout=10)
+    try:
+        yield Mode("upstream", port, bridge.server, {"secret": PROXY_SECRET, "robot_id": "proxied-pr2"})
+    finally:
+        loop.run(bridge.stop(), timeout=30)
 
 
 @pytest.fixture(scope="module")
@@ -72,7 +75,7 @@ def _check_relay(mode: Mode) -> None:
     """The controller provides /relay/echo (std_srvs/Trigger) and /relay/adder (a type with no wheel) and
     talks on /relay/chatter; the calls are answered at once, a watcher hears the topic."""
     assert wait_for(lambda: mode.server.controller is None, timeout=10)
-    controller = roslibpy_client(mode.port, grant("control"), lambda: mode.server.controller is not None)
+    controller = roslibpy_client(mode.port, grant("control", **mode.keys), lambda: mode.server.controller is not None)
     try:
         echo = roslibpy.Service(controller, "/relay/echo", "std_srvs/Trigger")
         echo.advertise(lambda request, response: response.update({"success": True, "message": "pong"}) or True)
@@ -88,7 +91,7 @@ def _check_relay(mode: Mode) -> None:
         assert time.monotonic() - started < 2.0, f"{mode.name}: relayed calls took {time.monotonic() - started:.1f} s"
 
         with connect(mode.url, open_timeout=5) as ws:
-            ws.send(json.dumps(grant("watch")))
+            ws.send(json.dumps(grant("watch", **mode.keys)))
             ws.send(json.dumps({"op": "subscribe", "id": "s1", "topic": "/relay/chatter", "type": "std_msgs/String"}))
             ws.send(json.dumps({"op": "call_service", "id": "c1", "service": "/relay/echo", "args": {}}))
             refused = recv_until(ws, lambda m: m.get("id") == "c1", timeout=3)
@@ -115,12 +118,14 @@ def _check_relay(mode: Mode) -> None:
         controller.close()
 
 
-def test_relay_in_sim_mode(sim_and_proxy: tuple[Mode, Mode]) -> None:
-    _check_relay(sim_and_proxy[0])
+def test_relay_in_sim_mode(sim: tuple[LoopThread, Bridge]) -> None:
+    bridge = sim[1]
+    assert bridge.port is not None
+    _check_relay(Mode("sim", bridge.port, bridge.server))
 
 
-def test_relay_in_upstream_mode(sim_and_proxy: tuple[Mode, Mode]) -> None:
-    _check_relay(sim_and_proxy[1])
+def test_relay_in_upstream_mode(proxy: Mode) -> None:
+    _check_relay(proxy)
 
 
 def test_relay_in_ros2_mode(ros2_bridge: GenericBridge, rclpy_node: PlainNode) -> None:
