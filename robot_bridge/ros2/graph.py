@@ -173,11 +173,12 @@ class Ros2Graph:
             if known is not None and known.type != type_name:
                 client.status("error", f"{op}: {topic} is of type {known.type}, not {wanted}", id)
                 return None
+            if known is None and not await self._fits_graph(client, op, topic, type_name, id):
+                return None
             return type_name, cls
         if known is not None:
             return known.type, known.cls
-        pairs = await self.runtime.run(self.runtime.node.get_topic_names_and_types)
-        types = next((t for name, t in pairs if name == topic), None)
+        types = await self._graph_types(topic)
         if not types:
             client.status("error", f"{op}: topic {topic} does not exist and no type was given", id)
             return None
@@ -186,6 +187,20 @@ class Ros2Graph:
         except UnknownType as exc:
             client.status("error", f"{op}: {topic}: {exc}", id)
             return None
+
+    async def _graph_types(self, topic: str) -> list[str]:
+        """The types the graph's publishers and subscribers give ``topic`` (empty when nobody uses it)."""
+        pairs = await self.runtime.run(self.runtime.node.get_topic_names_and_types)
+        return next((list(types) for name, types in pairs if name == topic), [])
+
+    async def _fits_graph(self, client: ClientConnection, op: str, topic: str, type_name: str, id: Any) -> bool:
+        """False, after telling the client, when the graph already uses ``topic`` with another type (DDS
+        would never match the two, and the client would wait for messages that never come)."""
+        types = await self._graph_types(topic)
+        if types and type_name not in types:
+            client.status("error", f"{op}: {topic} is of type {', '.join(types)} on the ROS 2 graph, not {type_name}", id)
+            return False
+        return True
 
     async def _subscribe(self, client: ClientConnection, message: dict[str, Any]) -> None:
         topic, id = message["topic"], message.get("id")
@@ -356,13 +371,20 @@ class Ros2Graph:
         if topic not in client.advertised_topics and len(client.advertised_topics) >= MAX_TOPICS_PER_CLIENT:
             client.status("error", f"advertise: at most {MAX_TOPICS_PER_CLIENT} topics per client", id)
             return
+        if entry is None and not await self._fits_graph(client, "advertise", topic, resolved, id):
+            return
         async with self._entities:
             entry = self._topics.get(topic) or _DdsTopic(topic, resolved, cls)
             self._topics[topic] = entry
             if entry.publisher is None:
                 qos = publisher_qos(bool(message.get("latch")), _queue_size(message.get("queue_size")))
                 node = self.runtime.node
-                entry.publisher = await self.runtime.run(lambda: node.create_publisher(cls, topic, qos))
+                try:
+                    entry.publisher = await self.runtime.run(lambda: node.create_publisher(cls, topic, qos))
+                except Exception as exc:  # noqa: BLE001 - e.g. an invalid topic name; the client is told
+                    self._forget_if_unused(entry)
+                    client.status("error", f"advertise: {topic}: {exc}", id)
+                    return
                 log.info("advertised %s (%s) on DDS with %s", topic, resolved, describe(qos))
             entry.publishers.add(client)
             client.advertised_topics[topic] = resolved
@@ -421,7 +443,11 @@ class Ros2Graph:
         timeout = message.get("timeout")
         timeout = float(timeout) if isinstance(timeout, (int, float)) and not isinstance(timeout, bool) and timeout > 0 \
             else DEFAULT_CALL_TIMEOUT_S
-        result, values = await self._call_dds(client, resolved, message.get("type"), message.get("args"), timeout, id)
+        try:
+            result, values = await self._call_dds(client, resolved, message.get("type"), message.get("args"), timeout, id)
+        except Exception as exc:  # noqa: BLE001 - e.g. an invalid service name: the caller gets its answer
+            log.warning("call_service %s failed: %s", resolved, exc)
+            result, values = False, f"{name}: {exc}"
         client.send(_response(name, id, result, values))
 
     async def _answer_rosapi(self, client: ClientConnection, name: str, resolved: str, message: dict[str, Any]) -> None:

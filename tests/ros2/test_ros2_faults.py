@@ -196,3 +196,24 @@ def test_subscribed_before_the_robot_is_up(bridge: GenericBridge, make_rclpy_nod
         assert latched[0] == {"data": "description"}
     finally:
         client.close()
+
+
+def test_a_type_other_than_the_graphs_and_invalid_names(bridge: GenericBridge, rclpy_node: PlainNode) -> None:
+    from std_msgs.msg import String
+
+    rclpy_node.node.create_publisher(String, "/typed", 10)
+    wait_until(lambda: bridge.runtime.node.count_publishers("/typed") > 0, 10, "the String publisher discovered")
+    with connect(bridge.url) as ws:
+        auth_raw(ws)
+        ws.send(json.dumps({"op": "subscribe", "id": "s", "topic": "/typed", "type": "sensor_msgs/JointState"}))
+        assert "is of type std_msgs/msg/String on the ROS 2 graph" in recv_until(ws, lambda m: m.get("id") == "s")["msg"]
+        ws.send(json.dumps({"op": "advertise", "id": "a", "topic": "/typed", "type": "std_msgs/Int32"}))
+        assert "is of type std_msgs/msg/String on the ROS 2 graph" in recv_until(ws, lambda m: m.get("id") == "a")["msg"]
+        ws.send(json.dumps({"op": "advertise", "id": "bad", "topic": "/bad name", "type": "std_msgs/String"}))
+        reply = recv_until(ws, lambda m: m.get("id") == "bad")
+        assert reply["level"] == "error" and "/bad name" in reply["msg"]
+        ws.send(json.dumps({"op": "call_service", "id": "c", "service": "/bad name", "type": "std_srvs/Trigger"}))
+        assert recv_until(ws, lambda m: m.get("id") == "c" and m["op"] == "service_response")["result"] is False
+        ws.send(json.dumps({"op": "subscribe", "id": "ok", "topic": "/typed"}))  # the graph's type, none given
+        ws.send(json.dumps({"op": "call_service", "id": "alive", "service": "/rosapi/topic_type", "args": ["/typed"]}))
+        assert recv_until(ws, lambda m: m.get("id") == "alive")["values"] == {"type": "std_msgs/msg/String"}
