@@ -141,7 +141,7 @@ class Ros2GraspSource:
         if self.robot.age() > ROBOT_STALE_S:
             return None
         sample = self.robot.latest
-        poses = self.robot.poses(self.base_frame, sample)
+        poses = self.robot.poses(self.base_frame, sample, [self.tool_frame.format(side=side) for side in self.arms])
         if sample is None or poses is None:
             return None
         out = {}
@@ -225,7 +225,8 @@ class Ros2GraspSource:
     async def _to_capture(self, msg: Any) -> Capture | None:
         frame = str(msg.header.frame_id).lstrip("/")
         stamp = stamp_of(msg.header) or time.time()
-        poses = self.robot.poses(self.base_frame, self.robot.sample_near(stamp))
+        palms = [self.palm_frame.format(side=side) for side in self.arms]
+        poses = self.robot.poses(self.base_frame, self.robot.sample_near(stamp), [frame, *palms])
         if poses is None or frame not in poses:
             log.warning("cannot place the cloud's frame %r in %s: %s", frame, self.base_frame,
                         "no robot description or joint states yet" if poses is None else "not a link of the robot description")
@@ -237,7 +238,7 @@ class Ros2GraspSource:
             return None
         camera_position, camera_orientation = poses[frame]
         points = await asyncio.to_thread(transform_points, points, camera_position, camera_orientation)
-        links = {name: poses[name] for name in (self.palm_frame.format(side=s) for s in self.arms) if name in poses}
+        links = {name: poses[name] for name in palms if name in poses}
         return Capture(points, colours, frame, camera_position, camera_orientation, links, stamp)
 
     def set_highlight(self, section: int | None) -> None:

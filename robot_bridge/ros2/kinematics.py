@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import math
 import xml.etree.ElementTree as ElementTree
-from collections.abc import Mapping
+from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
 
 import numpy as np
@@ -183,15 +183,16 @@ class UrdfKinematics:
             out[joint.child] = out[joint.parent] @ self.joint_transform(joint, positions)
         return out
 
-    def link_poses(self, positions: Mapping[str, float], frame: str | None = None) -> dict[str, Pose]:
-        """Every link's pose in ``frame`` (default: the root) as (position, xyzw quaternion)."""
+    def link_poses(self, positions: Mapping[str, float], frame: str | None = None,
+                   links: Iterable[str] | None = None) -> dict[str, Pose]:
+        """Each link's pose (all, or those of ``links`` that exist) in ``frame`` (default: the root)
+        as (position, xyzw quaternion)."""
         transforms = self.link_transforms(positions)
-        if frame is not None and frame != self.root:
-            if frame not in transforms:
-                raise UrdfError(f"unknown frame '{frame}'")
-            inverse = np.linalg.inv(transforms[frame])
-            transforms = {link: inverse @ transform for link, transform in transforms.items()}
-        return {link: matrix_pose(transform) for link, transform in transforms.items()}
+        if frame is not None and frame not in transforms:
+            raise UrdfError(f"unknown frame '{frame}'")
+        inverse = np.linalg.inv(transforms[frame]) if frame is not None and frame != self.root else np.eye(4)
+        wanted = transforms if links is None else [link for link in links if link in transforms]
+        return {link: matrix_pose(inverse @ transforms[link]) for link in wanted}
 
     def joint_poses(self, positions: Mapping[str, float], moving: bool) -> list[tuple[str, str, Pose]]:
         """(parent, child, child-in-parent pose) per joint: the moving ones (for /tf) or the fixed ones (/tf_static)."""

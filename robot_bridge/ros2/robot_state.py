@@ -12,7 +12,7 @@ import collections
 import logging
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 from typing import Any
 
@@ -157,13 +157,14 @@ class RobotState:
             return self.latest
         return min(history, key=lambda sample: abs(sample.stamp - stamp))
 
-    def poses(self, frame: str, sample: JointSample | None = None) -> dict[str, Pose] | None:
-        """Every link's pose in ``frame`` at ``sample`` (default: the latest), or None before both inputs arrived."""
+    def poses(self, frame: str, sample: JointSample | None = None, links: Iterable[str] | None = None) -> dict[str, Pose] | None:
+        """The links' poses (default: all) in ``frame`` at ``sample`` (default: the latest), or None before
+        both inputs arrived."""
         kinematics, sample = self.kinematics, sample or self.latest
         if kinematics is None or sample is None:
             return None
         try:
-            return kinematics.link_poses(sample.positions, frame)
+            return kinematics.link_poses(sample.positions, frame, links)
         except UrdfError:
             log.warning("frame %s is not in the robot description", frame)
             return None
