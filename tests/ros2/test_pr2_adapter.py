@@ -1,8 +1,8 @@
 """The PR2 adapter against the real ``crowdgrasp sim --ros2`` process over DDS, driven by rosbridge clients.
 
-The bridge side here is the adapter on a LocalGraph behind the real protocol server (the PR2 profile
-that ``bridge --ros2`` attaches), so what is checked is what a browser sees: tf in its format, an
-arm moved and a gripper closed through roslibpy, and the sim killed and restarted mid-session.
+The bridge is ``Bridge(kind="ros2")``, what ``bridge --ros2`` runs, with the PR2 profile attached; what is
+checked is what a browser sees: tf in its format, an arm moved and a gripper closed through roslibpy,
+a malformed goal refused, and the sim killed and restarted mid-session.
 """
 
 from __future__ import annotations
@@ -19,11 +19,9 @@ import roslibpy
 from bridge_helpers import ROBOT_ID, SECRET, LoopThread, grant, recv_until, roslibpy_client
 from websockets.sync.client import connect
 
+from robot_bridge.app import Bridge
 from robot_bridge.config import BridgeConfig
-from robot_bridge.graph import LocalGraph
-from robot_bridge.ros2.pr2 import Pr2OnRos2, attach_pr2
-from robot_bridge.ros2.runtime import Ros2Runtime
-from robot_bridge.server import RosbridgeServer
+from robot_bridge.ros2.pr2 import Pr2OnRos2
 from tests.ros2.conftest import DOMAIN_ID
 from tests.ros2.pr2_harness import kill_sim, start_sim, stop_sim, top_down_goal, wait_until
 
@@ -35,23 +33,13 @@ class Harness:
         self.tmp = tmp
         self.sim = start_sim(DOMAIN_ID, tmp / "sim", tmp / "sim.log")
         self.loop = LoopThread()
-        self.config = BridgeConfig(robot_id=ROBOT_ID, secret=SECRET, port=0, spool_dir=tmp / "spool")
-        self.runtime = Ros2Runtime("crowdgrasp_bridge_test", domain_id=DOMAIN_ID)
-        self.graph = LocalGraph()
-        self.server = RosbridgeServer(self.graph, ROBOT_ID, SECRET)
-
-        def notify(level: str, message: str) -> None:
-            for client in list(self.server.clients):
-                client.status(level, message)
-
-        async def start() -> tuple[Pr2OnRos2, int]:
-            import asyncio
-
-            self.runtime.start(asyncio.get_running_loop())
-            pr2 = await attach_pr2(self.runtime, self.graph, self.config, notify)
-            return pr2, await self.server.start("127.0.0.1", 0)
-
-        self.pr2, self.port = self.loop.run(start())
+        config = BridgeConfig(robot_id=ROBOT_ID, secret=SECRET, port=0, kind="ros2", domain_id=DOMAIN_ID,
+                              spool_dir=tmp / "spool")
+        self.bridge = Bridge(config)
+        self.port = self.loop.run(self.bridge.start(), timeout=60)
+        assert self.bridge.server is not None
+        self.server = self.bridge.server
+        self.pr2: Pr2OnRos2 = self.bridge.ros2_robot
         self.url = f"ws://127.0.0.1:{self.port}"
 
     def tool_position(self, side: str) -> np.ndarray | None:
@@ -64,14 +52,9 @@ class Harness:
         return float("nan") if observation is None else observation.gap
 
     def close(self) -> None:
-        async def stop() -> None:
-            await self.server.close()
-            await self.pr2.stop()
-
         try:
-            self.loop.run(stop())
+            self.loop.run(self.bridge.stop(), timeout=30)
         finally:
-            self.runtime.stop()
             self.loop.close()
             stop_sim(self.sim)
 
