@@ -32,6 +32,7 @@ from backend.core.blobstore import BlobStore
 from backend.core.celery_app import QUEUE_BUILDS
 from backend.core.config import Settings, get_settings
 from backend.core.db import pool_limits, sessionmaker_for
+from backend.core.login_cache import LoginCache
 from backend.core.replies import ReplyListener, redis_url_of
 from backend.services.sessions import SessionReaper
 
@@ -117,6 +118,7 @@ def create_app(settings: Settings | None = None, *, run_reaper: bool = True) -> 
     settings.data_dir.mkdir(parents=True, exist_ok=True)
     make_session = sessionmaker_for(settings.sqlalchemy_url, pool_limits(settings))
     replies = ReplyListener(redis_url_of(settings.celery_broker_url, settings.celery_result_backend))
+    login_cache = LoginCache(settings.login_cache_seconds, settings.sqlalchemy_url)
 
     @asynccontextmanager
     async def lifespan(_: FastAPI) -> AsyncIterator[None]:
@@ -124,6 +126,7 @@ def create_app(settings: Settings | None = None, *, run_reaper: bool = True) -> 
         # admitted request never waits for one (see backend/api/capacity.py).
         anyio.to_thread.current_default_thread_limiter().total_tokens = settings.request_threads
         await replies.start()
+        login_cache.start()
         reaper = SessionReaper(make_session, settings) if run_reaper else None
         if reaper:
             reaper.start()
@@ -136,6 +139,7 @@ def create_app(settings: Settings | None = None, *, run_reaper: bool = True) -> 
             if reaper:
                 reaper.stop()
             await replies.stop()
+            login_cache.stop()
 
     app = FastAPI(title="CrowdGrasp", version="0.1.0", description=DESCRIPTION, lifespan=lifespan,
                   openapi_url=f"{settings.api_prefix}/openapi.json", docs_url="/docs", redoc_url=None)
@@ -143,6 +147,7 @@ def create_app(settings: Settings | None = None, *, run_reaper: bool = True) -> 
     app.state.sessionmaker = make_session
     app.state.blobs = BlobStore(settings.blob_root)
     app.state.replies = replies
+    app.state.login_cache = login_cache
     app.state.admission = Admission(settings.admitted_requests, settings.web_admission_wait_seconds)
     app.state.recognitions_in_flight = 0
     install_error_handlers(app)

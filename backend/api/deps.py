@@ -15,6 +15,7 @@ from sqlalchemy.orm import Session, joinedload
 from backend.core.blobstore import BlobStore
 from backend.core.config import Settings
 from backend.core.db import utcnow
+from backend.core.login_cache import LoginCache
 from backend.core.security import token_digest
 from backend.models import AuthToken, Robot, Role, User
 
@@ -50,8 +51,11 @@ async def get_db(request: Request) -> AsyncIterator[Session]:
     try:
         yield session
     finally:
-        with anyio.CancelScope(shield=True):  # a client that went away still gives the connection back
-            await anyio.to_thread.run_sync(_end_session, session, limiter=_TEARDOWN_THREADS)
+        if not session.in_transaction():  # no query was made: no connection to give back, no I/O
+            session.close()
+        else:
+            with anyio.CancelScope(shield=True):  # a client that went away still gives the connection back
+                await anyio.to_thread.run_sync(_end_session, session, limiter=_TEARDOWN_THREADS)
 
 
 async def release_request_capacity(request: Request, db: Session) -> None:
@@ -81,14 +85,28 @@ async def bearer_or_cookie(request: Request, settings: SettingsDep) -> str | Non
     return request.cookies.get(settings.session_cookie_name)
 
 
-def _login_token(db: Session, token: str | None) -> AuthToken | None:
-    if not token:
-        return None
+def _login_token(db: Session, digest: str) -> AuthToken | None:
     # the user comes in the same query: every authenticated request reads it
-    row = db.scalar(select(AuthToken).options(joinedload(AuthToken.user))
-                    .where(AuthToken.token_hash == token_digest(token)))
+    row = db.scalar(select(AuthToken).options(joinedload(AuthToken.user)).where(AuthToken.token_hash == digest))
     if row is None or row.revoked or row.expires_at <= utcnow():
         return None
+    return row
+
+
+async def _resolve_login(request: Request, db: Session, token: str | None) -> AuthToken | None:
+    """The caller's login: from this process's login cache (no query, no thread), else from the database
+    on a worker thread, then kept in the cache."""
+    if not token:
+        return None
+    digest = token_digest(token)
+    cache: LoginCache = request.app.state.login_cache
+    cached = cache.get(digest, utcnow())
+    if cached is not None:
+        return cached.attach(db)
+    generation = cache.generation
+    row = await anyio.to_thread.run_sync(_login_token, db, digest)
+    if row is not None:
+        cache.put(digest, row, generation)
     return row
 
 
@@ -99,8 +117,9 @@ def not_logged_in() -> HTTPException:
     return HTTPException(status.HTTP_401_UNAUTHORIZED, NOT_LOGGED_IN, headers={"WWW-Authenticate": "Bearer"})
 
 
-def get_current_token(db: SessionDep, token: Annotated[str | None, Depends(bearer_or_cookie)]) -> AuthToken:
-    row = _login_token(db, token)
+async def get_current_token(request: Request, db: SessionDep,
+                            token: Annotated[str | None, Depends(bearer_or_cookie)]) -> AuthToken:
+    row = await _resolve_login(request, db, token)
     if row is None:
         raise not_logged_in()
     if not row.user.is_active:
@@ -108,12 +127,13 @@ def get_current_token(db: SessionDep, token: Annotated[str | None, Depends(beare
     return row
 
 
-def get_current_user(token: Annotated[AuthToken, Depends(get_current_token)]) -> User:
+async def get_current_user(token: Annotated[AuthToken, Depends(get_current_token)]) -> User:
     return token.user
 
 
-def get_optional_user(db: SessionDep, token: Annotated[str | None, Depends(bearer_or_cookie)]) -> User | None:
-    row = _login_token(db, token)
+async def get_optional_user(request: Request, db: SessionDep,
+                            token: Annotated[str | None, Depends(bearer_or_cookie)]) -> User | None:
+    row = await _resolve_login(request, db, token)
     return row.user if row is not None and row.user.is_active else None
 
 
@@ -122,13 +142,13 @@ CurrentUser = Annotated[User, Depends(get_current_user)]
 OptionalUser = Annotated[User | None, Depends(get_optional_user)]
 
 
-def require_researcher(user: CurrentUser) -> User:
+async def require_researcher(user: CurrentUser) -> User:
     if user.role not in (Role.researcher, Role.admin):
         raise HTTPException(status.HTTP_403_FORBIDDEN, "this needs a researcher or admin account")
     return user
 
 
-def require_admin(user: CurrentUser) -> User:
+async def require_admin(user: CurrentUser) -> User:
     if user.role != Role.admin:
         raise HTTPException(status.HTTP_403_FORBIDDEN, "this needs an admin account")
     return user

@@ -30,6 +30,10 @@ class Settings(BaseSettings):
     session_cookie_name: str = Field("crowdgrasp_session", description="Name of the HttpOnly login cookie.")
     cookie_secure: bool = Field(False, description="Mark the cookie Secure (set true behind HTTPS).")
     auth_token_ttl_minutes: int = Field(60 * 24 * 7, description="Lifetime of a login (cookie and bearer token).")
+    login_cache_seconds: float = Field(
+        30.0, ge=0, description="How long an API process keeps a checked login in memory, so that a request costs "
+                                "no login query (0: never). Any change to an account or a login clears every "
+                                "process's cache at once (backend/core/login_cache.py).")
 
     login_max_failures_per_account: int = Field(5, description="Failed logins per account within the window before 429.")
     login_max_attempts_per_ip: int = Field(30, description="Login attempts per client address within the window before 429.")

@@ -98,3 +98,7 @@ def session_scope(url: str) -> Iterator[Session]:
 
 def utcnow() -> datetime:
     return datetime.now(UTC)
+
+
+# on every session of the process: commits that change logins clear the API's login caches
+from backend.core import login_changes  # noqa: E402, F401

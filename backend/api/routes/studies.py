@@ -7,7 +7,7 @@ from typing import Annotated
 
 from fastapi import APIRouter, HTTPException, Query, Response, status
 from sqlalchemy import func, select
-from sqlalchemy.orm import Session
+from sqlalchemy.orm import Session, selectinload
 
 from backend.api import access
 from backend.api.deps import (
@@ -78,7 +78,8 @@ def list_studies(user: CurrentUser, db: SessionDep, settings: SettingsDep, inclu
     """Studies. Participants see those not yet ended (anonymous participants: only those allowing them).
     Researchers see the studies they own or are members of (admins: all), past ones too with
     `include_past=true`."""
-    query = select(Study).order_by(Study.start_date, Study.id)
+    # the conditions of every study in one more query, not one per study
+    query = select(Study).options(selectinload(Study.conditions)).order_by(Study.start_date, Study.id)
     if not (is_staff(user) and include_past):
         query = query.where(Study.end_date > utcnow())
     if user.is_anonymous:

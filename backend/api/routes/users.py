@@ -15,7 +15,7 @@ router = APIRouter(prefix="/users", tags=["users"])
 
 
 @router.get("/me", response_model=UserOut)
-def read_me(user: CurrentUser) -> User:
+async def read_me(user: CurrentUser) -> User:
     """The logged-in account."""
     return user
 
