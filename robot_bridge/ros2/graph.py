@@ -253,12 +253,20 @@ class Ros2Graph:
         if qos.durability == DurabilityPolicy.TRANSIENT_LOCAL:
             entry.latched_frames = collections.deque(maxlen=qos.depth)
 
+        from rclpy.event_handler import SubscriptionEventCallbacks
+
         def on_message(msg: Any) -> None:
             self._on_message(entry, msg)
 
+        def on_incompatible(info: Any) -> None:
+            # replaces rclpy's default warning: the QoS watch matches the subscription again
+            log.info("a publisher of %s offers QoS incompatible with %s; matching again within %.0f s",
+                     entry.name, describe(qos), QOS_RECHECK_S)
+
         # its own callback group: one topic's callbacks in order, different topics side by side
+        events = SubscriptionEventCallbacks(incompatible_qos=on_incompatible)
         entry.subscription = await self.runtime.run(lambda: node.create_subscription(
-            entry.cls, entry.name, on_message, qos, callback_group=MutuallyExclusiveCallbackGroup()))
+            entry.cls, entry.name, on_message, qos, callback_group=MutuallyExclusiveCallbackGroup(), event_callbacks=events))
         entry.qos = qos
         log.info("subscribed to %s (%s) on DDS with %s, %d publisher(s)", entry.name, entry.type, describe(qos), len(publishers))
 

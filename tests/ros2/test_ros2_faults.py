@@ -3,6 +3,7 @@ two bridges on one domain, a node that goes away and comes back."""
 
 from __future__ import annotations
 
+import contextlib
 import json
 import time
 from collections.abc import Iterator
@@ -89,7 +90,11 @@ def test_a_1khz_publisher_leaves_the_bridge_responsive(bridge: GenericBridge, ma
     ticks: list[dict[str, Any]] = []
     controller = bridge.control_client()
     watcher = bridge.watch_client()
+    stack = contextlib.ExitStack()
     try:
+        stalled = stack.enter_context(connect(bridge.url, close_timeout=0.5))  # subscribes, then never reads
+        auth_raw(stalled, "watch")
+        stalled.send(json.dumps({"op": "subscribe", "id": "stalled", "topic": "/fast", "type": "std_msgs/String"}))
         roslibpy.Topic(controller, "/fast", "std_msgs/String", throttle_rate=100).subscribe(throttled.append)
         roslibpy.Topic(watcher, "/fast", "std_msgs/String").subscribe(unthrottled.append)
         roslibpy.Topic(watcher, "/slow", "std_msgs/String").subscribe(ticks.append)
@@ -109,7 +114,10 @@ def test_a_1khz_publisher_leaves_the_bridge_responsive(bridge: GenericBridge, ma
         # the roslibpy client shares this process with the publisher: on a busy machine it reads a few hundred a second
         assert (len(unthrottled) - start_unthrottled) / elapsed >= 100, "the unthrottled subscriber got too little"
         assert max(latencies) < 1.0 and sorted(latencies)[len(latencies) // 2] < 0.2, f"rosapi latency {max(latencies):.2f} s"
+        queued = [len(sub.pending) for client in bridge.server.clients for sub in client.subscriptions.values()]
+        assert max(queued) <= 4, f"a subscription's queue grew past its bound: {queued}"  # drop-oldest, default 4
     finally:
+        stack.close()
         controller.close()
         watcher.close()
 
