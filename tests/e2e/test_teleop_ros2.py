@@ -1,8 +1,8 @@
 """Issue 12's "Done when": a participant in a real browser drives the simulated PR2 over real DDS.
 
-``crowdgrasp serve --ros2`` runs the web process, the simulated PR2 as a ROS 2 process of its own
-(``crowdgrasp sim --ros2``) and ``crowdgrasp bridge --ros2`` as one node of that graph, on this run's
-own domain with discovery on loopback. The participant picks, labels and places an object with the
+The web process, the simulated PR2 as a ROS 2 process of its own (``crowdgrasp sim --ros2``) and
+``crowdgrasp bridge --ros2`` as one node of that graph run as three processes, on this run's own
+domain with discovery on loopback (what ``crowdgrasp serve --ros2`` starts, with seeds). The participant picks, labels and places an object with the
 teleop page; the grasp record reaches the backend with its cloud.
 """
 
@@ -22,9 +22,8 @@ import pytest
 from playwright.sync_api import Page, expect
 
 from tests.conftest import stop_process
-from tests.e2e.conftest import ROOT, free_port, screenshot
+from tests.e2e.conftest import ADMIN_EMAIL, ADMIN_PASSWORD, ROOT, free_port, screenshot
 from tests.e2e.participant import join_and_begin, pick_label_place, sign_up, wait_for_frames, wait_until
-from tests.ros2.sim_table import lay_the_table
 
 pytestmark = [pytest.mark.slow, pytest.mark.timeout(240)]
 
@@ -44,33 +43,67 @@ class Ros2Platform:
         return httpx.Client(base_url=f"{self.url}/api/v1", timeout=10, headers={"Authorization": f"Bearer {token}"})
 
 
+def _listening(port: int) -> bool:
+    try:
+        with socket.create_connection(("127.0.0.1", port), timeout=0.5):
+            return True
+    except OSError:
+        return False
+
+
 @pytest.fixture(scope="module")
 def ros2_platform(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Ros2Platform]:
+    """The web process (``serve --no-bridge``), ``sim --ros2`` and ``bridge --ros2`` as three processes on one domain.
+
+    ``serve --ros2`` starts the same two children, but without a seed: the sim and bridge here get
+    test_teleop.py's seed 5, so the participant meets its table and its highlighted section.
+    """
     data_dir = tmp_path_factory.mktemp("serve-ros2")
     port, bridge_port = free_port(), free_port()
-    lay_the_table(data_dir / "sim-ros2", seed=5)  # serve's sim restores it: the layout test_teleop.py's sim has
     env = {**os.environ, "ROS_AUTOMATIC_DISCOVERY_RANGE": "LOCALHOST", "ROS_DOMAIN_ID": str(DOMAIN_ID),
            "CROWDGRASP_SESSION_REAPER_INTERVAL_SECONDS": "0.5"}
-    with (data_dir / "serve.log").open("wb") as log:
-        server = subprocess.Popen(
-            [sys.executable, "-m", "crowdgrasp.cli", "serve", "--ros2", "--domain-id", str(DOMAIN_ID), "--port", str(port),
-             "--bridge-port", str(bridge_port), "--data-dir", str(data_dir), "--no-worker"],
-            stdout=log, stderr=subprocess.STDOUT, cwd=ROOT, env=env)
-        url = f"http://127.0.0.1:{port}"
+    exe = [sys.executable, "-m", "crowdgrasp.cli"]
+    url = f"http://127.0.0.1:{port}"
+    children: list[subprocess.Popen[bytes]] = []
+    with (data_dir / "processes.log").open("wb") as log:
+        def start(*args: str, extra_env: dict[str, str] | None = None) -> subprocess.Popen[bytes]:
+            child = subprocess.Popen([*exe, *args], stdout=log, stderr=subprocess.STDOUT, cwd=ROOT, env={**env, **(extra_env or {})})
+            children.append(child)
+            return child
+
+        def alive() -> None:
+            if any(child.poll() is not None for child in children):
+                raise RuntimeError(f"a platform process exited: {(data_dir / 'processes.log').read_text()[-3000:]}")
+
         try:
-            def up() -> bool:
-                if server.poll() is not None:
-                    raise RuntimeError(f"crowdgrasp serve --ros2 exited: {(data_dir / 'serve.log').read_text()[-3000:]}")
+            start("serve", "--port", str(port), "--data-dir", str(data_dir), "--bridge-port", str(bridge_port), "--no-bridge",
+                  "--no-worker")
+            start("sim", "--ros2", "--domain-id", str(DOMAIN_ID), "--seed", "5", "--spool-dir", str(data_dir / "sim-ros2"))
+
+            def healthy() -> bool:
+                alive()
                 try:
-                    with socket.create_connection(("127.0.0.1", bridge_port), timeout=0.5):
-                        return httpx.get(f"{url}/api/v1/health", timeout=1).status_code == 200
-                except (httpx.HTTPError, OSError):
+                    return httpx.get(f"{url}/api/v1/health", timeout=1).status_code == 200
+                except httpx.HTTPError:
                     return False
 
-            wait_until(up, 90, "the web process and bridge --ros2 to listen", every=0.3)
+            wait_until(healthy, 60, "crowdgrasp serve to answer", every=0.3)
+            # an admin issues the robot's credentials, as tests/e2e/conftest.py's robot platform does
+            subprocess.run([*exe, "users", "create", "--email", ADMIN_EMAIL, "--password", ADMIN_PASSWORD, "--role", "admin",
+                            "--data-dir", str(data_dir)], check=True, cwd=ROOT, env=env, capture_output=True)
+            with httpx.Client(base_url=f"{url}/api/v1", timeout=10) as admin:
+                admin.post("/auth/login", json={"email": ADMIN_EMAIL, "password": ADMIN_PASSWORD}).raise_for_status()
+                robot = next(r for r in admin.get("/robots").raise_for_status().json() if r["kind"] == "sim")
+                credentials = admin.post(f"/robots/{robot['id']}/credentials").raise_for_status().json()
+            start("bridge", "--robot-id", str(robot["id"]), "--ros2", "--domain-id", str(DOMAIN_ID), "--seed", "5",
+                  "--host", "127.0.0.1", "--port", str(bridge_port), "--backend-url", url,
+                  "--spool-dir", str(data_dir / "bridge-spool"),
+                  extra_env={"CROWDGRASP_ROBOT_TOKEN": credentials["token"], "CROWDGRASP_ROBOT_SECRET": credentials["secret"]})
+            wait_until(lambda: alive() or _listening(bridge_port), 60, "bridge --ros2 to listen", every=0.3)
             yield Ros2Platform(url, data_dir)
         finally:
-            stop_process(server, timeout=30)
+            for child in reversed(children):
+                stop_process(child, timeout=30)
 
 
 def test_a_participant_picks_labels_and_places_over_dds(ros2_platform: Ros2Platform, gl_page: Page) -> None:
