@@ -146,8 +146,8 @@ class Ros2Graph:
             if not isinstance(topic, str) or not topic:
                 client.status("error", f"{op}: 'topic' must be a non-empty string", message.get("id"))
                 return
-            message = {**message, "topic": normalise_name(topic)}
-            if message["topic"] in self.local.topics and message["topic"] not in self._topics:
+            # names stay as the client wrote them: its publish frames must carry the same name back
+            if topic in self.local.topics and topic not in self._topics:
                 await self.local.handle(client, message)
                 return
             await getattr(self, "_" + op)(client, message)
@@ -191,7 +191,8 @@ class Ros2Graph:
     async def _graph_types(self, topic: str) -> list[str]:
         """The types the graph's publishers and subscribers give ``topic`` (empty when nobody uses it)."""
         pairs = await self.runtime.run(self.runtime.node.get_topic_names_and_types)
-        return next((list(types) for name, types in pairs if name == topic), [])
+        resolved = normalise_name(topic)  # rclpy resolves a relative name against the root namespace
+        return next((list(types) for name, types in pairs if name == resolved), [])
 
     async def _fits_graph(self, client: ClientConnection, op: str, topic: str, type_name: str, id: Any) -> bool:
         """False, after telling the client, when the graph already uses ``topic`` with another type (DDS

@@ -260,3 +260,14 @@ def test_bridge_local_topics_stay_local(bridge: GenericBridge, ros: roslibpy.Ros
     wait_until(lambda: got, 5, "the local grasp event")
     assert got == [{"data": "captured"}]
     assert rclpy_node.node.count_publishers(LOCAL_TOPIC) == 0
+
+
+def test_a_relative_topic_name(bridge: GenericBridge, ros: roslibpy.Ros, rclpy_node: PlainNode) -> None:
+    """``chatter`` resolves to ``/chatter`` on the graph, and the client's frames keep the name it used."""
+    from std_msgs.msg import String
+
+    got: list[dict[str, Any]] = []
+    roslibpy.Topic(ros, "relative_chatter", "std_msgs/String").subscribe(got.append)
+    publisher = rclpy_node.node.create_publisher(String, "/relative_chatter", 10)
+    _publish_until(publisher, String(data="relative"), lambda: got, "a relative subscription's messages")
+    assert got[0] == {"data": "relative"}
