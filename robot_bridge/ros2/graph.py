@@ -91,6 +91,7 @@ class Ros2Graph:
         self._entities = asyncio.Lock()  # creation and destruction of rclpy entities, in order
         self._callback_group: Any = None
         self._qos_watch: asyncio.Task[None] | None = None
+        self._calls: set[asyncio.Task[None]] = set()  # service calls to the graph under way
 
     async def close(self) -> None:
         """Destroy every entity; the runtime itself is stopped by its owner."""
@@ -101,6 +102,9 @@ class Ros2Graph:
             except asyncio.CancelledError:
                 pass
             self._qos_watch = None
+        for task in list(self._calls):
+            task.cancel()
+        await asyncio.gather(*self._calls, return_exceptions=True)
         if not self.runtime.started:
             return
         node = self.runtime.node
@@ -452,6 +456,15 @@ class Ros2Graph:
         timeout = message.get("timeout")
         timeout = float(timeout) if isinstance(timeout, (int, float)) and not isinstance(timeout, bool) and timeout > 0 \
             else DEFAULT_CALL_TIMEOUT_S
+        # the call runs beside the client's later ops: a slow server must not hold up its publishes
+        task = asyncio.get_running_loop().create_task(self._answer_dds_call(client, name, resolved, message, timeout),
+                                                      name=f"call {resolved}")
+        self._calls.add(task)
+        task.add_done_callback(self._calls.discard)
+
+    async def _answer_dds_call(self, client: ClientConnection, name: str, resolved: str, message: dict[str, Any],
+                               timeout: float) -> None:
+        id = message.get("id")
         try:
             result, values = await self._call_dds(client, resolved, message.get("type"), message.get("args"), timeout, id)
         except Exception as exc:  # noqa: BLE001 - e.g. an invalid service name: the caller gets its answer

@@ -271,3 +271,35 @@ def test_a_relative_topic_name(bridge: GenericBridge, ros: roslibpy.Ros, rclpy_n
     publisher = rclpy_node.node.create_publisher(String, "/relative_chatter", 10)
     _publish_until(publisher, String(data="relative"), lambda: got, "a relative subscription's messages")
     assert got[0] == {"data": "relative"}
+
+
+def test_a_slow_service_does_not_hold_up_the_callers_publishes(bridge: GenericBridge, ros: roslibpy.Ros,
+                                                                make_rclpy_node: Any) -> None:
+    from std_msgs.msg import String
+    from std_srvs.srv import Trigger
+
+    server = make_rclpy_node("slow_server")
+
+    def slow(request: Any, response: Any) -> Any:
+        time.sleep(1.5)
+        response.success = True
+        return response
+
+    server.node.create_service(Trigger, "/slow/trigger", slow)
+    listener = make_rclpy_node("slow_listener")
+    heard: list[float] = []
+    listener.node.create_subscription(String, "/slow/chatter", lambda m: heard.append(time.monotonic()), 10)
+    wait_until(lambda: "/slow/trigger" in dict(bridge.runtime.node.get_service_names_and_types()), 10, "the slow service")
+    talker = roslibpy.Topic(ros, "/slow/chatter", "std_msgs/String")
+    talker.advertise()
+    _publish_until(talker, roslibpy.Message({"data": "warm up"}), lambda: heard, "the talker's first message")
+    answered: list[float] = []
+    roslibpy.Service(ros, "/slow/trigger", "std_srvs/Trigger").call(
+        roslibpy.ServiceRequest({}), callback=lambda result: answered.append(time.monotonic()))
+    time.sleep(0.2)
+    sent = time.monotonic()
+    count = len(heard)
+    talker.publish(roslibpy.Message({"data": "while the call is under way"}))
+    wait_until(lambda: len(heard) > count, 5, "the publish made while the call was under way")
+    wait_until(lambda: answered, 10, "the slow service's answer")
+    assert heard[count] < answered[0] and heard[count] - sent < 1.0
