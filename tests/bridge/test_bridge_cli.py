@@ -24,7 +24,12 @@ pytestmark = pytest.mark.timeout(120)
 def test_cli_rejects_conflicting_options() -> None:
     runner = CliRunner()
     result = runner.invoke(bridge, ["--robot-id", "1", "--sim", "--upstream", "ws://x:1", "--secret", "s"])
-    assert result.exit_code != 0 and "either --sim or --upstream" in result.output
+    assert result.exit_code != 0 and "give one of --sim, --upstream and --ros2" in result.output
+    for pair in (["--sim", "--ros2"], ["--upstream", "ws://x:1", "--ros2"]):
+        result = runner.invoke(bridge, ["--robot-id", "1", *pair, "--secret", "s"])
+        assert result.exit_code != 0 and "give one of --sim, --upstream and --ros2" in result.output, pair
+    result = runner.invoke(bridge, ["--robot-id", "1", "--sim", "--domain-id", "3", "--secret", "s"])
+    assert result.exit_code != 0 and "--domain-id goes with --ros2" in result.output
     result = runner.invoke(bridge, ["--robot-id", "1", "--upstream", "http://x", "--secret", "s"])
     assert result.exit_code != 0 and "ws://" in result.output
     result = runner.invoke(bridge, ["--robot-id", "1", "--secret", "s", "--topic", "nonsense=/x"])
