@@ -19,6 +19,7 @@ from backend.api.deps import (
     get_or_404,
     is_staff,
 )
+from backend.api.responses import list_response, model_response
 from backend.core.config import Settings
 from backend.core.db import utcnow
 from backend.models import Appointment, Condition, Robot, RobotSession, Slot, Study, StudyMember, User
@@ -74,7 +75,7 @@ def _check_dates(study: Study) -> None:
 
 
 @router.get("/studies", response_model=list[StudyOut])
-def list_studies(user: CurrentUser, db: SessionDep, settings: SettingsDep, include_past: bool = False) -> list[StudyOut]:
+def list_studies(user: CurrentUser, db: SessionDep, settings: SettingsDep, include_past: bool = False) -> Response:
     """Studies. Participants see those not yet ended (anonymous participants: only those allowing them).
     Researchers see the studies they own or are members of (admins: all), past ones too with
     `include_past=true`."""
@@ -86,7 +87,7 @@ def list_studies(user: CurrentUser, db: SessionDep, settings: SettingsDep, inclu
         query = query.where(Study.anonymous_allowed.is_(True))
     if is_staff(user):
         query = query.where(access.visible_study_clause(Study.id, user, include_unowned=False))
-    return [study_out(s, settings, user, can_edit=is_staff(user)) for s in db.scalars(query)]
+    return list_response(StudyOut, [study_out(s, settings, user, can_edit=is_staff(user)) for s in db.scalars(query)])
 
 
 @router.post("/studies", response_model=StudyOut, status_code=status.HTTP_201_CREATED)
@@ -100,11 +101,11 @@ def create_study(body: StudyIn, user: ResearcherUser, db: SessionDep, settings: 
 
 
 @router.get("/studies/{study_id}", response_model=StudyOut)
-def read_study(study_id: ItemId, user: CurrentUser, db: SessionDep, settings: SettingsDep) -> StudyOut:
+def read_study(study_id: ItemId, user: CurrentUser, db: SessionDep, settings: SettingsDep) -> Response:
     """One study with its conditions and what each achievement scores. Participants read any study;
     researchers their own and those they are members of (403 for another's)."""
     study = _readable_study(db, user, study_id)
-    return study_out(study, settings, user, can_edit=is_staff(user))
+    return model_response(study_out(study, settings, user, can_edit=is_staff(user)))
 
 
 @router.patch("/studies/{study_id}", response_model=StudyOut)
