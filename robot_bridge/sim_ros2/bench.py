@@ -21,16 +21,21 @@ from typing import Any
 import numpy as np
 
 from robot_bridge.bench import ARM_JOINTS, HEAD_CAMERA, Latency, children, cpu_seconds
+from robot_bridge.ros2.domain import DomainClaim, claim_domain
 
 log = logging.getLogger(__name__)
 
 READY = re.compile(r"simulated PR2 ready as ROS 2 node")
 
 
-def bench_domain_id() -> int:
-    """``$CROWDGRASP_BENCH_ROS_DOMAIN_ID``, else 101..200 from the pid: apart from the tests' 1..100 and from 0."""
+def bench_domain() -> tuple[int, DomainClaim | None]:
+    """``$CROWDGRASP_BENCH_ROS_DOMAIN_ID`` (unclaimed: chosen by hand), else a domain claimed as the tests
+    claim theirs (robot_bridge.ros2.domain), so a benchmark never shares one with a test run."""
     value = os.environ.get("CROWDGRASP_BENCH_ROS_DOMAIN_ID", "")
-    return int(value) if value.isdigit() else 101 + os.getpid() % 100
+    if value.isdigit():
+        return int(value), None
+    claim = claim_domain()
+    return claim.domain_id, claim
 
 
 class SimRos2Process:
@@ -222,7 +227,15 @@ class DdsFigures:
 
 def measure(seconds: float, samples: int, spool: Path) -> DdsFigures:
     """Two sim processes in turn (320x240, then 640x480 cameras), as the in-process section runs two bridges."""
-    domain_id = bench_domain_id()
+    domain_id, claim = bench_domain()
+    try:
+        return _measure_on(domain_id, seconds, samples, spool)
+    finally:
+        if claim is not None:
+            claim.release()
+
+
+def _measure_on(domain_id: int, seconds: float, samples: int, spool: Path) -> DdsFigures:
     log.info("ROS 2 sim process on domain %d: joint states, latency, 320x240 stream", domain_id)
     probe = Probe(domain_id)
     try:

@@ -16,10 +16,15 @@ from typing import Any
 
 import pytest
 
+from robot_bridge.ros2.domain import claim_domain
+
 os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
-# 1..100, from the pid: two runs at once on this machine (two engineers) get different domains
-# unless their pids collide modulo 100; never the default 0 of whatever else runs here.
-os.environ["ROS_DOMAIN_ID"] = os.environ.get("CROWDGRASP_TEST_ROS_DOMAIN_ID") or str(1 + os.getpid() % 100)
+# a domain claimed for this run (an exclusive lock held until pytest exits): two runs at once on this
+# machine (two engineers, or a run beside `make bench`) never share one; never the default 0.
+# CROWDGRASP_TEST_ROS_DOMAIN_ID names one by hand instead (unclaimed: the person chose it).
+_CHOSEN = os.environ.get("CROWDGRASP_TEST_ROS_DOMAIN_ID")
+DOMAIN_CLAIM = None if _CHOSEN else claim_domain()
+os.environ["ROS_DOMAIN_ID"] = _CHOSEN or str(DOMAIN_CLAIM.domain_id if DOMAIN_CLAIM else 0)
 os.environ.setdefault("RMW_IMPLEMENTATION", "rmw_fastrtps_cpp")
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "bridge"))  # bridge_helpers
 
