@@ -23,7 +23,7 @@ from robot_bridge.config import Ros2TopicTypes, TopicNames
 from robot_bridge.pcd import unpack_rgb
 from robot_bridge.perception import transform_points
 from robot_bridge.recorder import ArmObservation, Capture
-from robot_bridge.ros2.robot_state import RobotState, command_qos, quiet_events, sensor_qos, stamp_of
+from robot_bridge.ros2.robot_state import RobotState, command_qos, latched_qos, quiet_events, sensor_qos, stamp_of
 from robot_bridge.ros2.runtime import Ros2Runtime
 from robot_bridge.ros2.types import message_class
 
@@ -39,6 +39,9 @@ CLOSED_ON_SOMETHING_M = 0.003  # commanded gap this far below the actual one: th
 CLOUD_LINGER_S = 5.0  # the cloud subscription outlives the last closed gripper by this (placement comes 1 s after opening)
 WARMER_PERIOD_S = 0.25  # a cloud stamped this much before the capture moment still counts (clock granularity)
 _POINT_FIELD_FLOAT32 = 7
+# the highlighted table section (1..6, 0: none) goes to the robot on DDS as the sim in the bridge takes it:
+# transient-local, so a robot that (re)starts after the label draws the section still to be filled
+HIGHLIGHT_TYPE = "std_msgs/msg/Int32"
 
 
 class PointCloudError(ValueError):
@@ -92,13 +95,17 @@ class Ros2GraspSource:
         self._warm_until = 0.0  # time.monotonic() until which the cloud subscription is kept
         self._wake_warmer = asyncio.Event()
         self._warmer: asyncio.Task[None] | None = None
+        self._highlight: Any = None  # the Int32 publisher of the highlighted section
 
     async def start(self) -> None:
         node, t = self.runtime.node, self.topics
         pressure_type = message_class(self.types.pressure)
         command_type = message_class(self.types.gripper_command)
 
+        highlight_type = message_class(HIGHLIGHT_TYPE)
+
         def subscribe() -> None:
+            self._highlight = node.create_publisher(highlight_type, t.highlighted_section, latched_qos())
             for side in self.arms:
                 self._subscriptions.append(node.create_subscription(
                     pressure_type, t.side(t.pressure, side), lambda msg, side=side: self._on_pressure(side, msg), sensor_qos()))
@@ -242,5 +249,12 @@ class Ros2GraspSource:
         return Capture(points, colours, frame, camera_position, camera_orientation, links, stamp)
 
     def set_highlight(self, section: int | None) -> None:
-        """The highlight is the bridge's own topic; a robot's table (the sim's too, over DDS) shows nothing."""
-        return None
+        """Tell the robot on DDS which table section to mark (0: none); the sim process draws it green.
+
+        Called on the event loop; an rclpy publish only queues the sample for DDS, it does not wait."""
+        if self._highlight is None:
+            log.warning("no highlight publisher yet (the grasp source has not started): section %s not sent", section)
+            return
+        message = message_class(HIGHLIGHT_TYPE)()
+        message.data = int(section or 0)
+        self._highlight.publish(message)

@@ -18,7 +18,7 @@ from geometry_msgs.msg import PoseStamped
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import CompressedImage, JointState, PointCloud2
-from std_msgs.msg import Int16MultiArray, String
+from std_msgs.msg import Int16MultiArray, Int32, String
 from std_srvs.srv import Trigger
 from trajectory_msgs.msg import JointTrajectory
 
@@ -27,6 +27,7 @@ from robot_bridge.messages import read_pose_stamped
 from robot_bridge.sim.cameras import CAMERAS
 from robot_bridge.sim.physics import SIDES, SimWorld
 from robot_bridge.sim.robot import PRESSURE_HZ, SimBody
+from robot_bridge.sim.scene import table_sections
 from robot_bridge.sim.state import Snapshot
 from robot_bridge.sim_ros2 import messages
 from robot_bridge.sim_ros2.streams import FeedStream
@@ -67,6 +68,8 @@ class SimNode:
                                      lambda msg, side=side: self._gripper_command(side, msg), RELIABLE)
         node.create_subscription(JointTrajectory, topics.head_command, self._head_command, LATEST_GOAL)
         node.create_service(Trigger, topics.reset_service, self._reset_table)
+        # the bridge's recorder marks where a labelled object goes; transient-local: a restarted sim draws it again
+        node.create_subscription(Int32, topics.highlighted_section, self._highlight, LATCHED)
         self.streams = [self._camera_stream(camera, topic) for camera, topic in self._camera_topics().items()]
         self.streams.append(FeedStream("points", node.create_publisher(PointCloud2, topics.head_points, SENSOR),
                                        KINECT_CLOUD_HZ, self._render_cloud))
@@ -188,6 +191,14 @@ class SimNode:
             self.body.head_command(list(msg.joint_names), list(msg.points[-1].positions))
         except ValueError as exc:
             log.warning("head command rejected: %s", exc)
+
+    def _highlight(self, msg: Int32) -> None:
+        section = int(msg.data)
+        if not 0 <= section <= len(table_sections()):
+            log.warning("highlighted section %d is not one of the table's 1..%d (0: none): ignored", section,
+                        len(table_sections()))
+            return
+        self.world.set_highlighted_section(section or None)
 
     def _reset_table(self, request: Trigger.Request, response: Trigger.Response) -> Trigger.Response:
         response.success = True

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import json
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
@@ -24,7 +24,7 @@ from robot_bridge.app import Bridge
 from robot_bridge.config import BridgeConfig
 from robot_bridge.pcd import read_pcd
 from robot_bridge.sim.scene import TABLE_TOP_Z
-from tests.ros2.conftest import DOMAIN_ID
+from tests.ros2.conftest import DOMAIN_ID, PlainNode
 from tests.ros2.pr2_harness import kill_sim, start_sim, stop_sim, top_down_goal, wait_until
 from tests.ros2.sim_table import lay_the_table
 
@@ -125,7 +125,20 @@ def grasp_fruit(platform: Platform, ros: roslibpy.Ros, events: list[dict[str, An
     return arm, (x, y, height)
 
 
-def test_a_pickup_through_roslibpy_reaches_the_backend_with_its_cloud(platform: Platform, ros: roslibpy.Ros) -> None:
+def highlight_listener(make_rclpy_node: Callable[..., PlainNode]) -> list[int]:
+    """What the bridge tells the robot on DDS of the highlighted section (std_msgs/Int32, transient-local)."""
+    from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+    from std_msgs.msg import Int32
+
+    heard: list[int] = []
+    latched = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL)
+    make_rclpy_node().node.create_subscription(Int32, "/crowdgrasp/highlighted_section",
+                                               lambda msg: heard.append(int(msg.data)), latched)
+    return heard
+
+
+def test_a_pickup_through_roslibpy_reaches_the_backend_with_its_cloud(platform: Platform, ros: roslibpy.Ros,
+                                                                     make_rclpy_node: Callable[..., PlainNode]) -> None:
     events: list[dict[str, Any]] = []
     roslibpy.Topic(ros, "/crowdgrasp/grasp_events", "std_msgs/String").subscribe(lambda m: events.append(json.loads(m["data"])))
     time.sleep(0.3)
@@ -138,6 +151,9 @@ def test_a_pickup_through_roslibpy_reaches_the_backend_with_its_cloud(platform: 
     label = roslibpy.Service(ros, "/crowdgrasp/label_grasp", "crowdgrasp/LabelGrasp").call(
         roslibpy.ServiceRequest({"label": "round fruit"}), timeout=10)
     assert label["grasp_id"] == captured["grasp_id"] and 1 <= label["highlighted_section"] <= 6
+    # the section goes to the robot on DDS (the sim draws it); a node joining after the label still hears it
+    highlighted = highlight_listener(make_rclpy_node)
+    wait_until(lambda: highlighted == [label["highlighted_section"]], 10, f"the highlight on DDS: {highlighted}")
     wait_until(lambda: platform.backend.by_key.get(captured["grasp_id"]) is not None, 15, "the record at the backend")
     record = platform.backend.records[platform.backend.by_key[captured["grasp_id"]]]
     metadata = record["metadata"]
@@ -154,6 +170,7 @@ def test_a_pickup_through_roslibpy_reaches_the_backend_with_its_cloud(platform: 
     arm.move(x, y, TABLE_Z + height * 0.5 + 0.02)  # put it back where it lay
     arm.grip(0.09)  # let go: the placement is detected from a second cloud, and the record is complete
     wait_until(lambda: any(e["type"] == "placed" for e in events), 20, f"the placement: {events}")
+    wait_until(lambda: highlighted[-1:] == [0], 10, f"the highlight cleared on DDS once placed: {highlighted}")
     wait_until(lambda: platform.bridge.uploader is not None and platform.bridge.uploader.pending() == [], 15,
                "the placement update posted")
 

@@ -22,8 +22,9 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from robot_bridge.bench import children, cpu_seconds
+from robot_bridge.ros2.grasp_source import decode_point_cloud2
 from robot_bridge.ros2.kinematics import UrdfKinematics
-from robot_bridge.sim.scene import TABLE_TOP_Z
+from robot_bridge.sim.scene import TABLE_TOP_Z, table_sections
 from tests.conftest import stop_process
 from tests.ros2.conftest import DOMAIN_ID, PlainNode
 
@@ -326,6 +327,61 @@ def test_the_kinect_cloud_parses_into_a_table_of_points(probe: PlainNode, joint_
     heights = in_footprint[:, 2]
     on_table = np.abs(heights - TABLE_TOP_Z) < 0.01
     assert on_table.mean() > 0.3, f"{on_table.mean():.0%} of the points lie on the table top"
+
+
+def table_greenness(probe: PlainNode, joint_states: Inbox, kinematics: UrdfKinematics) -> dict[int, float]:
+    """Per table section, the share of the Kinect cloud's table-top points coloured green (the highlight)."""
+    from rclpy.qos import QoSProfile, ReliabilityPolicy
+    from sensor_msgs.msg import PointCloud2
+
+    inbox = Inbox()
+    start = time.monotonic()
+    subscription = probe.node.create_subscription(PointCloud2, "/head_mount_kinect/depth_registered/points", inbox,
+                                                  QoSProfile(depth=1, reliability=ReliabilityPolicy.BEST_EFFORT))
+    try:
+        # the second cloud after subscribing: rendered after the highlight command reached the physics
+        wait_until(lambda: len(inbox.since(start)) >= 2, 20, "two Kinect clouds")
+    finally:
+        probe.node.destroy_subscription(subscription)
+    points, colours = decode_point_cloud2(inbox.latest)
+    camera_position, camera_orientation = kinematics.link_poses(positions(joint_states.latest))[KINECT_FRAME]
+    in_footprint = Rotation.from_quat(camera_orientation).apply(points) + camera_position
+    on_top = np.abs(in_footprint[:, 2] - TABLE_TOP_Z) < 0.005
+    rgb = colours.astype(int)
+    green = (rgb[:, 1] > rgb[:, 0] + 50) & (rgb[:, 1] > rgb[:, 2] + 40)
+    shares = {}
+    for section in table_sections():
+        (x0, x1), (y0, y1) = section.x_range, section.y_range
+        inside = on_top & (in_footprint[:, 0] > x0 + 0.02) & (in_footprint[:, 0] < x1 - 0.02) \
+            & (in_footprint[:, 1] > y0 + 0.02) & (in_footprint[:, 1] < y1 - 0.02)
+        if inside.sum() > 200:  # a section mostly hidden by objects or out of view says nothing
+            shares[section.number] = float(green[inside].mean())
+    return shares
+
+
+def test_a_highlighted_section_from_dds_is_drawn_green_and_cleared(probe: PlainNode, joint_states: Inbox,
+                                                                   kinematics: UrdfKinematics) -> None:
+    """The bridge's recorder publishes std_msgs/Int32 (transient-local); the sim marks that section as in-process."""
+    from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+    from std_msgs.msg import Int32
+
+    latched = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL)
+    publisher = probe.node.create_publisher(Int32, "/crowdgrasp/highlighted_section", latched)
+    try:
+        publisher_matched(publisher)
+        before = table_greenness(probe, joint_states, kinematics)
+        assert before and max(before.values()) < 0.2, f"a section is green before any highlight: {before}"
+        seen = sorted(before)
+        wanted = seen[len(seen) // 2]
+        publisher.publish(Int32(data=wanted))
+        lit = table_greenness(probe, joint_states, kinematics)
+        assert lit[wanted] > 0.8, f"section {wanted} is not green: {lit}"
+        assert all(share < 0.2 for number, share in lit.items() if number != wanted), lit
+        publisher.publish(Int32(data=0))  # placed: no section is marked
+        cleared = table_greenness(probe, joint_states, kinematics)
+        assert max(cleared.values()) < 0.2, f"the highlight stayed: {cleared}"
+    finally:
+        probe.node.destroy_publisher(publisher)
 
 
 def test_reset_table_answers(probe: PlainNode) -> None:
