@@ -479,7 +479,20 @@ def _index_for(rows: list[ObjectModelRow], blobs: BlobStore) -> ModelIndex:
             model.model_id = str(r.id)
             models.append(model)
         _index_cache[key] = build_index(models)
-    return _index_cache[key]
+    index: ModelIndex = _index_cache[key]
+    # executed grasps' outcomes live on the rows (record_grasp_outcome): rank by them, not the build's
+    from worker.perception.grasps import with_statistics
+
+    statistics = {str(r.id): r.grasps or [] for r in rows}
+    for indexed in index.models:
+        indexed.model.grasps = with_statistics(indexed.model.grasps, statistics.get(str(indexed.model.model_id), []))
+    return index
+
+
+def active_index(db: Session, blobs: BlobStore, study_id: int | None = None) -> tuple[list[ObjectModelRow], ModelIndex]:
+    """The active models of a scope and their recognition index (grasps ranked by recorded outcomes)."""
+    rows = _active_models(db, study_id)
+    return rows, _index_for(rows, blobs)
 
 
 @app.task(bind=True, name="worker.tasks.recognize", acks_late=True, autoretry_for=TRANSIENT, max_retries=2)

@@ -93,3 +93,18 @@ class Grasp:
 def rank_grasps(grasps: list[Grasp]) -> list[Grasp]:
     """Best success rate first; among equal rates, the more often tried first."""
     return sorted(grasps, key=lambda g: (-g.success_rate, -g.attempts))
+
+
+def with_statistics(grasps: list[Grasp], statistics: list[dict]) -> list[Grasp]:
+    """``grasps`` with the attempts and successes that ``statistics`` (dicts with ``grasp_id``, as a
+    model row keeps them, executed outcomes included) record for the same grasp ids."""
+    by_id = {str(d["grasp_id"]): d for d in statistics if d.get("grasp_id") is not None}
+    out = []
+    for grasp in grasps:
+        recorded = by_id.get(str(grasp.grasp_id)) if grasp.grasp_id is not None else None
+        if recorded is None:
+            out.append(grasp)
+            continue
+        attempts = int(recorded.get("attempts") or 0)
+        out.append(replace(grasp, attempts=attempts, successes=min(int(recorded.get("successes") or 0), attempts)))
+    return out

@@ -1,0 +1,598 @@
+"""Recognise, then grasp: does the crowd's grasp database make the simulated PR2 pick objects up?
+
+``crowdgrasp grasp-eval`` runs the whole loop in one process, in a throw-away data folder:
+
+1. **The crowd's records.** A scripted participant picks each object a few times through the robot's
+   own commands (top-down pose goals and gripper commands, as the teleop page sends them), from
+   random rest poses; after each lift the head Kinect view is captured and the held object segmented
+   exactly as the bridge's grasp recorder does, and the successful picks become grasp records in the
+   database through the dataset import.
+2. **The models.** The worker's build (Algorithm 1) turns those records into object models.
+3. **The trials.** Each trial lays one object in a new pose (one of its rest poses, yaw anywhere,
+   anywhere in the spawn area of the table), captures the head Kinect cloud with the arms tucked,
+   segments the tabletop, recognises the segment, and executes the best-ranked *reachable* grasp the
+   recognition returns in the query frame. A trial succeeds when the object is lifted 10 cm and still
+   held 2 s later. Every executed grasp's outcome goes back to its model's grasp statistics
+   (``backend.services.object_models.record_grasp_outcome``), so a grasp that failed ranks lower next time.
+   Two baselines run on the very same placements: a top-down grasp at the segment's centroid, and the
+   model's best grasp as its record holds it (the pose in the record's own frame, no model transform).
+
+The physics runs without real time (as fast as the CPU steps it); what costs is the 640x480 Kinect
+render (pybullet TinyRenderer, ~140 ms a frame) and the registrations.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+import tempfile
+import threading
+import time
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pybullet as p
+from scipy.spatial.transform import Rotation
+
+from robot_bridge.config import BridgeConfig, default_objects_dir
+from robot_bridge.pcd import write_pcd
+from robot_bridge.perception import gripper_filter_boxes, segment_nearest_object
+from robot_bridge.recorder import Capture, GraspRecorder
+from robot_bridge.sim.objects import read_convex_parts, resting_orientations
+from robot_bridge.sim.physics import SPAWN_AREA, TUCKED, SimWorld
+from robot_bridge.sim.pr2_urdf import GRIPPER_MAX_GAP
+from robot_bridge.sim.render import Renderer
+from robot_bridge.sim.robot import SimBody
+from robot_bridge.sim.scene import TABLE_CENTRE, TABLE_TOP_Z
+
+log = logging.getLogger(__name__)
+
+BASE_LINK_Z = 0.051  # base_link above base_footprint (the sim's world frame)
+TABLE_Z_IN_BASE = TABLE_TOP_Z - BASE_LINK_Z
+LIFT_SUCCESS_M = 0.10  # the issue's success: lifted 10 cm ...
+HOLD_S = 2.0  # ... and still held 2 s later
+LIFT_TO_M = 0.15  # how far the gripper rises after closing (clear of the 10 cm bar)
+PREGRASP_BACKOFF_M = 0.10  # approach from this far back along the tool's x axis (its approach axis)
+FINGER_CLEARANCE_M = 0.012  # a tool frame this close above the table puts the finger tips into it
+GRIP_EFFORT = 50.0
+HOVER_M = 0.30  # first waypoint: this high above the table, over the pre-grasp
+ARM_TIMEOUT_S = 8.0  # simulated seconds a pose goal may take before the arm counts as stuck
+# graspable by the PR2's 9 cm parallel gripper in every rest pose (the clamps, hammer and tools lie too
+# flat or too wide for a top-down pinch; the crowd would not manage them either)
+DEFAULT_OBJECTS = ("plastic_apple", "plastic_orange", "plastic_lemon", "plastic_peach", "plastic_plum", "soap",
+                   "glue_1", "correction_fluid", "blue_cup", "large_marker", "repellent", "shampoo")
+
+
+def top_down(yaw: float) -> np.ndarray:
+    """The tool frame's orientation pointing straight down (x axis to -z), fingers across ``yaw`` + 90°."""
+    return np.asarray(p.getQuaternionFromEuler([0.0, math.pi / 2, yaw]))
+
+
+def pose_from(position: np.ndarray, quaternion_xyzw: np.ndarray) -> np.ndarray:
+    pose = np.eye(4)
+    pose[:3, :3] = Rotation.from_quat(quaternion_xyzw).as_matrix()
+    pose[:3, 3] = position
+    return pose
+
+
+@dataclass(frozen=True)
+class Placement:
+    """Where a trial lays its object: a rest pose (index into ``resting_orientations``), yaw, x, y."""
+
+    rest: int
+    yaw: float
+    x: float
+    y: float
+
+
+@dataclass
+class Outcome:
+    success: bool
+    reason: str
+    lifted_m: float = 0.0
+
+
+class SimRig:
+    """One object on the simulated PR2's table, driven through the robot's own command path.
+
+    Pose goals go through ``SimBody.goal_in_world`` and ``solve_and_move`` (what a browser's
+    PoseStamped on ``/{side}_arm_pose_goal`` runs), the gripper through ``SimWorld.set_gripper`` (what a
+    Pr2GripperCommand runs). The physics thread steps without real time; waits are in simulated time.
+    """
+
+    def __init__(self, object_dir: Path, seed: int) -> None:
+        self.name = object_dir.name
+        self.config = BridgeConfig(robot_id="grasp-eval", secret="unused-in-process", realtime=False)
+        self.world = SimWorld([object_dir], seed=seed, realtime=False)
+        self.renderer = Renderer(self.world.spec)
+        self.statuses: list[dict[str, Any]] = []
+        self.body = SimBody(self.config, self.world, self.renderer, self.statuses.append)
+        self.object_body = self.world.scene.objects[0]
+        self.extent = self.world.objects[0].mass.extent
+        self.mesh_vertices = np.concatenate(read_convex_parts(object_dir / "collision.obj"))
+        self.world.start()
+
+    def close(self) -> None:
+        self.world.stop()
+        self.body.close()
+        self.renderer.close()
+
+    # -- time and state -----------------------------------------------------------------------
+    def wait(self, seconds: float) -> None:
+        """Let ``seconds`` of simulated time pass."""
+        until = self.world.sim_time + seconds
+        while self.world.sim_time < until:
+            time.sleep(0.002)
+
+    def on_physics(self, function: Callable[[], None]) -> None:
+        """Run ``function`` on the physics thread and wait until it has run."""
+        done = threading.Event()
+
+        def command() -> None:
+            try:
+                function()
+            finally:
+                done.set()
+        self.world.submit(command)
+        while not done.wait(0.01):
+            time.sleep(0.001)
+
+    def object_pose(self) -> tuple[np.ndarray, np.ndarray]:
+        position, orientation = self.world.latest.object_poses[0]
+        return np.asarray(position), np.asarray(orientation)
+
+    def place(self, placement: Placement) -> None:
+        """Lay the object in ``placement`` (dropped a few mm onto the table), arms tucked, gripper open."""
+        euler = resting_orientations(self.extent)[placement.rest % len(resting_orientations(self.extent))]
+        orientation = p.getQuaternionFromEuler((euler[0], euler[1], placement.yaw))
+        client, body = self.world.client, self.object_body
+
+        def lay() -> None:
+            p.resetBasePositionAndOrientation(body, [placement.x, placement.y, TABLE_TOP_Z + 0.3], orientation,
+                                              physicsClientId=client)
+            low = p.getAABB(body, physicsClientId=client)[0][2]
+            p.resetBasePositionAndOrientation(body, [placement.x, placement.y, TABLE_TOP_Z + 0.3 - (low - TABLE_TOP_Z) + 0.003],
+                                              orientation, physicsClientId=client)
+            p.resetBaseVelocity(body, [0, 0, 0], [0, 0, 0], physicsClientId=client)
+            p.changeDynamics(body, -1, activationState=p.ACTIVATION_STATE_WAKE_UP, physicsClientId=client)
+        for side in ("l", "r"):
+            self.world.set_gripper(side, GRIPPER_MAX_GAP, GRIP_EFFORT)
+            self.world.set_arm_goal(side, np.array(TUCKED[side]))
+        self.wait(2.0)  # arms home first, so nothing knocks the object as it lands
+        self.on_physics(lay)
+        self.wait(1.0)
+
+    def footprint_yaw(self) -> float:
+        """The yaw across the object's narrowest horizontal dimension (where fingers close on it)."""
+        position, orientation = self.object_pose()
+        world = self.mesh_vertices @ Rotation.from_quat(orientation).as_matrix().T + position
+        xy = world[:, :2] - world[:, :2].mean(axis=0)
+        _, vectors = np.linalg.eigh(xy.T @ xy)
+        long_axis = vectors[:, 1]
+        # the tool's fingers close along its y axis; yaw puts that axis across the long one
+        return float(math.atan2(long_axis[1], long_axis[0]))
+
+    # -- commands -------------------------------------------------------------------------------
+    def reachable(self, side: str, pose: np.ndarray) -> bool:
+        """Whether the arm's IK reaches ``pose`` (tool frame, base_link) from where it is now."""
+        world, _status = self.body.goal_in_world(side, "base_link", pose[:3, 3], Rotation.from_matrix(pose[:3, :3]).as_quat())
+        snapshot = self.world.latest
+        current = {j: snapshot.joint_positions[j] for j in self.world.movable}
+        return self.body.kinematics.solve(side, np.asarray(world[0]), np.asarray(world[1]), current) is not None
+
+    def move(self, side: str, pose: np.ndarray) -> bool:
+        """A pose goal for ``side``'s tool frame in base_link; True once the arm has got there."""
+        world, status = self.body.goal_in_world(side, "base_link", pose[:3, 3], Rotation.from_matrix(pose[:3, :3]).as_quat())
+        if not self.body.solve_and_move(side, world, status):
+            return False
+        self.wait(0.05)
+        deadline = self.world.sim_time + ARM_TIMEOUT_S
+        while self.world.arms[side].goal is not None and self.world.sim_time < deadline:
+            time.sleep(0.002)
+        self.wait(0.3)  # the servos settle on the last command
+        return self.world.arms[side].goal is None
+
+    def grip(self, side: str, gap: float) -> None:
+        self.world.set_gripper(side, gap, GRIP_EFFORT)
+        self.wait(0.8)
+
+    def holding(self, side: str) -> bool:
+        observation = (self.body.observe() or {})[side]
+        return GraspRecorder.holding(observation)
+
+    def tool_pose(self, side: str) -> np.ndarray:
+        observation = (self.body.observe() or {})[side]
+        return pose_from(observation.tool_position, observation.tool_orientation)
+
+    def capture(self) -> Capture:
+        return self.body.kinect_view_sync(in_base=True)
+
+    # -- one grasp, start to finish ---------------------------------------------------------------
+    def execute(self, side: str, grasp: np.ndarray) -> Outcome:
+        """Open, approach from 10 cm back along the tool's approach axis, close, lift 15 cm, hold 2 s."""
+        start_z = float(self.object_pose()[0][2])
+        pregrasp = grasp.copy()
+        pregrasp[:3, 3] -= PREGRASP_BACKOFF_M * grasp[:3, 0]
+        above = pregrasp.copy()  # from the tucked pose the joint-space path could sweep under the table
+        above[2, 3] = max(above[2, 3], TABLE_Z_IN_BASE + HOVER_M)
+        self.grip(side, GRIPPER_MAX_GAP)
+        if not self.move(side, above) or not self.move(side, pregrasp):
+            return Outcome(False, "pre-grasp not reached")
+        if not self.move(side, grasp):
+            return Outcome(False, "grasp pose not reached (blocked)")
+        self.grip(side, 0.0)
+        lifted = grasp.copy()
+        lifted[2, 3] += LIFT_TO_M
+        self.move(side, lifted)
+        self.wait(HOLD_S)
+        rise = float(self.object_pose()[0][2]) - start_z
+        if rise >= LIFT_SUCCESS_M and self.holding(side):
+            return Outcome(True, "lifted and held", rise)
+        return Outcome(False, "dropped" if rise < LIFT_SUCCESS_M and self.holding(side) is False else "not lifted", rise)
+
+
+def side_for(y: float) -> str:
+    return "l" if y > 0 else "r"
+
+
+# --- the crowd: a scripted participant's picks become grasp records -----------------------------------
+
+def participant_grasp(rig: SimRig) -> tuple[str, np.ndarray]:
+    """What a participant does on the teleop page: the gripper straight down over the object's middle,
+    fingers across its narrow side, closed half-way down it (the sim's truth stands in for their eyes)."""
+    low, high = p.getAABB(rig.object_body, physicsClientId=rig.world.client)
+    x, y, height = (low[0] + high[0]) / 2, (low[1] + high[1]) / 2, high[2] - TABLE_TOP_Z
+    depth = max(0.015, min(height * 0.5, height - 0.035))  # finger pads 3.5 cm below the top at least
+    return side_for(y), pose_from(np.array([x, y, TABLE_Z_IN_BASE + depth]), top_down(rig.footprint_yaw()))
+
+
+def capture_held(rig: SimRig, side: str) -> tuple[np.ndarray, np.ndarray] | None:
+    """The held object's cloud, as the bridge's grasp recorder segments it: the whole head view, the
+    robot's gripper and forearm boxed out, the cluster nearest the tool frame."""
+    observation = (rig.body.observe() or {})[side]
+    capture = rig.capture()
+    robot_boxes, keep_boxes = gripper_filter_boxes(side, observation.gap)
+    segmentation = segment_nearest_object(capture.points, capture.colours, observation.tool_position,
+                                          np.random.default_rng(0), robot_boxes, keep_boxes, capture.link_poses)
+    if segmentation is None:
+        return None
+    return segmentation.points, segmentation.colours
+
+
+@dataclass
+class CrowdRecord:
+    label: str
+    cloud_pcd: bytes
+    gripper_pose: dict[str, Any]  # {"frame", "position", "orientation"} in base_link, as the recorder writes it
+
+
+def crowd_picks(rig: SimRig, picks: int, rng: np.random.Generator) -> tuple[list[CrowdRecord], int]:
+    """``picks`` attempts from random rest poses; the records of those lifted and held, and the attempts."""
+    records = []
+    for _ in range(picks):
+        rig.place(random_placement(rng))
+        side, grasp = participant_grasp(rig)
+        start_z = float(rig.object_pose()[0][2])
+        pregrasp = grasp.copy()
+        pregrasp[2, 3] += PREGRASP_BACKOFF_M
+        above = pregrasp.copy()
+        above[2, 3] = max(above[2, 3], TABLE_Z_IN_BASE + HOVER_M)
+        rig.grip(side, GRIPPER_MAX_GAP)
+        if not (rig.move(side, above) and rig.move(side, pregrasp) and rig.move(side, grasp)):
+            continue
+        rig.grip(side, 0.0)
+        lifted = grasp.copy()
+        lifted[2, 3] += LIFT_TO_M
+        rig.move(side, lifted)
+        if float(rig.object_pose()[0][2]) - start_z < LIFT_SUCCESS_M / 2 or not rig.holding(side):
+            continue
+        held = capture_held(rig, side)
+        rig.wait(0.5)  # the recorder's success: still held half a second after the capture
+        if held is None or not rig.holding(side):
+            continue
+        tool = rig.tool_pose(side)
+        position, orientation = tool[:3, 3], Rotation.from_matrix(tool[:3, :3]).as_quat()
+        records.append(CrowdRecord(rig.name, write_pcd(*held), {
+            "frame": "base_link", "position": [float(v) for v in position], "orientation": [float(v) for v in orientation]}))
+    return records, picks
+
+
+def random_placement(rng: np.random.Generator) -> Placement:
+    """A rest pose, a yaw anywhere, a position anywhere in the table's spawn area."""
+    return Placement(int(rng.integers(3)), float(rng.uniform(-math.pi, math.pi)),
+                     float(rng.uniform(*SPAWN_AREA[0])), float(rng.uniform(*SPAWN_AREA[1])))
+
+
+def write_dataset(records: list[CrowdRecord], directory: Path) -> None:
+    """The records as a dataset folder ``crowdgrasp dataset import`` reads (clouds in base_link, +z up)."""
+    import csv
+
+    directory.mkdir(parents=True, exist_ok=True)
+    with (directory / "manifest.csv").open("w", newline="") as handle:
+        writer = csv.DictWriter(handle, fieldnames=["cloud", "label", "grasp_pose", "up"])
+        writer.writeheader()
+        for number, record in enumerate(records):
+            name = f"{record.label}-{number:03d}.pcd"
+            (directory / name).write_bytes(record.cloud_pcd)
+            writer.writerow({"cloud": name, "label": record.label, "grasp_pose": json.dumps(record.gripper_pose),
+                             "up": "0 0 1"})
+
+
+# --- the database: import the crowd's records, build the models -----------------------------------------
+
+def store_and_build(records: list[CrowdRecord], settings: Any, dataset_dir: Path) -> dict[str, Any]:
+    """Import the records into the database (as ``crowdgrasp dataset import`` does) and run the worker's
+    model build over them (as ``crowdgrasp models build`` does); returns the build's result."""
+    from backend.core.blobstore import BlobStore
+    from backend.core.db import session_scope, utcnow
+    from backend.core.migrate import upgrade
+    from backend.models import Job, JobKind, JobStatus
+    from backend.services.datasets import import_folder
+    from worker.tasks import JobProgress, run_build
+
+    settings.data_dir.mkdir(parents=True, exist_ok=True)
+    upgrade(settings.sqlalchemy_url)
+    write_dataset(records, dataset_dir)
+    with session_scope(settings.sqlalchemy_url) as db:
+        report = import_folder(db, BlobStore(settings.blob_root), dataset_dir, settings)
+        if report.problems:
+            raise RuntimeError(f"the crowd's records did not import: {'; '.join(report.problems[:5])}")
+        params: dict[str, Any] = {"study_id": None, "mode": "full"}
+        job = Job(kind=JobKind.model_build, params=params, status=JobStatus.running, started_at=utcnow())
+        db.add(job)
+        db.flush()
+        job_id = job.id
+    result: dict[str, Any] = run_build(job_id, params, settings, JobProgress(None, job_id, settings.sqlalchemy_url))
+    if result.get("status") != "succeeded":
+        raise RuntimeError(f"the model build failed: {result.get('error')}")
+    return result
+
+
+@dataclass
+class Recognised:
+    label: str
+    model_id: int | None
+    grasps: list[dict[str, Any]]  # ranked, in the query frame (base_link)
+    seconds: float
+
+
+def recognise(settings: Any, points: np.ndarray, colours: np.ndarray) -> Recognised:
+    """Recognise a segment against the active models, as the recognition service does (open set on)."""
+    from backend.core.blobstore import BlobStore
+    from backend.core.db import session_scope
+    from worker.perception.cloud import Cloud
+    from worker.perception.recognition import recognize
+    from worker.tasks import active_index
+
+    t0 = time.perf_counter()
+    with session_scope(settings.sqlalchemy_url) as db:
+        _rows, index = active_index(db, BlobStore(settings.blob_root))
+    result = recognize(Cloud(points.astype(np.float64), colours.astype(np.float64) / 255.0), index)
+    model_id = int(result.model_id) if result.model_id not in (None, "") else None
+    return Recognised(result.label, model_id, [g.to_dict() for g in result.grasps], time.perf_counter() - t0)
+
+
+def record_outcome(settings: Any, model_id: int, grasp_id: str, success: bool) -> None:
+    from backend.core.db import session_scope
+    from backend.services.object_models import record_grasp_outcome
+
+    with session_scope(settings.sqlalchemy_url) as db:
+        record_grasp_outcome(db, model_id, grasp_id, success)
+
+
+def record_pose(settings: Any, grasp_id: str) -> np.ndarray | None:
+    """The gripper pose a grasp record holds, in its own base_link (the raw-record baseline's grasp)."""
+    from backend.core.db import session_scope
+    from backend.models import Grasp
+    from worker.tasks import pose_of
+
+    if not grasp_id.isdigit():
+        return None
+    with session_scope(settings.sqlalchemy_url) as db:
+        row = db.get(Grasp, int(grasp_id))
+        return pose_of(row) if row is not None else None
+
+
+# --- the trials -------------------------------------------------------------------------------------------
+
+METHODS = ("recognised", "centroid_top_down", "raw_record")
+
+
+def clear_of_table(pose: np.ndarray) -> bool:
+    """The fingers stay above the table at the grasp and on the approach to it."""
+    pregrasp_z = pose[2, 3] - PREGRASP_BACKOFF_M * pose[2, 0]
+    return min(pose[2, 3], pregrasp_z) >= TABLE_Z_IN_BASE + FINGER_CLEARANCE_M
+
+
+def best_reachable(rig: SimRig, grasps: list[np.ndarray], limit: int = 12) -> tuple[int, str, np.ndarray] | None:
+    """The first of ``grasps`` (best first) the fingers can reach without the table in the way, and
+    whose pre-grasp and grasp poses the arm on that side can reach: (its index, the side, the pose)."""
+    for number, pose in enumerate(grasps[:limit]):
+        if not clear_of_table(pose):
+            continue
+        side = side_for(float(pose[1, 3]))
+        pregrasp = pose.copy()
+        pregrasp[:3, 3] -= PREGRASP_BACKOFF_M * pose[:3, 0]
+        if rig.reachable(side, pregrasp) and rig.reachable(side, pose):
+            return number, side, pose
+    return None
+
+
+def centroid_grasp(centroid: np.ndarray) -> np.ndarray:
+    """The baseline: straight down at the segment's centroid, fingers across the robot's y axis (yaw 0)."""
+    z = max(float(centroid[2]), TABLE_Z_IN_BASE + FINGER_CLEARANCE_M + 0.005)
+    return pose_from(np.array([centroid[0], centroid[1], z]), top_down(0.0))
+
+
+@dataclass
+class TrialResult:
+    label: str
+    placement: Placement
+    recognised_as: str
+    outcomes: dict[str, Outcome] = field(default_factory=dict)
+
+
+def run_trial(rig: SimRig, settings: Any, placement: Placement, feedback: bool = True) -> TrialResult:
+    """One placement: capture, segment, recognise; then each method's grasp from the same placement."""
+    rig.place(placement)
+    capture = rig.capture()
+    near = np.array([TABLE_CENTRE[0], TABLE_CENTRE[1], TABLE_Z_IN_BASE])
+    segmentation = segment_nearest_object(capture.points, capture.colours, near, np.random.default_rng(0),
+                                          max_distance=1.0)
+    result = TrialResult(rig.name, placement, "no segment")
+    if segmentation is None:
+        for method in METHODS:
+            result.outcomes[method] = Outcome(False, "no object segmented on the table")
+        return result
+    recognised = recognise(settings, segmentation.points, segmentation.colours)
+    result.recognised_as = recognised.label
+    poses = [np.asarray(g["pose"]) for g in recognised.grasps]
+    candidates: dict[str, tuple[int, str, np.ndarray] | None] = {"recognised": best_reachable(rig, poses)}
+    candidates["centroid_top_down"] = best_reachable(rig, [centroid_grasp(segmentation.centroid)])
+    raw = record_pose(settings, str(recognised.grasps[0]["grasp_id"])) if recognised.grasps else None
+    candidates["raw_record"] = best_reachable(rig, [raw]) if raw is not None else None
+    touched = False  # the object lies as placed until a method has tried it
+    for method in METHODS:
+        chosen = candidates[method]
+        if chosen is None:
+            why = "no grasp returned" if method != "centroid_top_down" and not recognised.grasps else "no reachable grasp"
+            result.outcomes[method] = Outcome(False, why if recognised.model_id is not None or method == "centroid_top_down"
+                                              else f"recognised as {recognised.label}")
+            continue
+        number, side, pose = chosen
+        if touched:
+            rig.place(placement)  # every method starts from the same placement
+        outcome = rig.execute(side, pose)
+        touched = True
+        result.outcomes[method] = outcome
+        if method == "recognised" and feedback and recognised.model_id is not None:
+            record_outcome(settings, recognised.model_id, str(recognised.grasps[number]["grasp_id"]), outcome.success)
+    return result
+
+
+@dataclass(frozen=True)
+class GraspEvalConfig:
+    objects: int = 6
+    trials: int = 5  # placements per object; every method tries each
+    seed: int = 0
+    crowd_picks: int = 6  # the scripted participant's attempts per object
+    objects_dir: Path | None = None
+    feedback: bool = True
+
+
+def choose_objects(config: GraspEvalConfig, objects_dir: Path) -> list[Path]:
+    """The first ``objects`` of DEFAULT_OBJECTS that the objects folder has (a fixed, documented set)."""
+    available = [objects_dir / name for name in DEFAULT_OBJECTS if (objects_dir / name / "collision.obj").is_file()]
+    if not available:
+        raise FileNotFoundError(f"{objects_dir}: none of the evaluation's objects ({', '.join(DEFAULT_OBJECTS)})")
+    if config.objects > len(available):
+        raise ValueError(f"--objects {config.objects}: only {len(available)} of the evaluation's objects are in {objects_dir}")
+    return available[:config.objects]
+
+
+@contextmanager
+def rig_for(object_dir: Path, seed: int) -> Iterator[SimRig]:
+    rig = SimRig(object_dir, seed)
+    try:
+        yield rig
+    finally:
+        rig.close()
+
+
+def rate(successes: int, trials: int) -> float | None:
+    return successes / trials if trials else None
+
+
+def evaluate_grasping(config: GraspEvalConfig, data_dir: Path | None = None) -> dict[str, Any]:
+    """The whole evaluation; returns the report (the ``--json`` document)."""
+    from backend.core.config import Settings
+
+    t0 = time.perf_counter()
+    objects_dir = config.objects_dir or default_objects_dir()
+    chosen = choose_objects(config, objects_dir)
+    rng = np.random.default_rng(config.seed)
+    with tempfile.TemporaryDirectory(prefix="crowdgrasp-grasp-eval-") as scratch:
+        root = data_dir or Path(scratch)
+        settings = Settings(data_dir=root / "data")
+        records: list[CrowdRecord] = []
+        crowd: dict[str, dict[str, int]] = {}
+        for number, object_dir in enumerate(chosen):
+            with rig_for(object_dir, config.seed + number) as rig:
+                picked, attempts = crowd_picks(rig, config.crowd_picks, rng)
+            records.extend(picked)
+            crowd[object_dir.name] = {"attempts": attempts, "records": len(picked)}
+            log.info("crowd: %s picked %d of %d times", object_dir.name, len(picked), attempts)
+        crowd_seconds = time.perf_counter() - t0
+        if not records:
+            raise RuntimeError("the scripted crowd picked none of the objects: no grasp records to build models from")
+        build = store_and_build(records, settings, root / "crowd-dataset")
+        trials: list[TrialResult] = []
+        for number, object_dir in enumerate(chosen):
+            if not crowd[object_dir.name]["records"]:
+                continue  # no records, no model: the target is over the objects the crowd managed to pick
+            with rig_for(object_dir, config.seed + 100 + number) as rig:
+                for _ in range(config.trials):
+                    trial = run_trial(rig, settings, random_placement(rng), config.feedback)
+                    log.info("trial %s (as %s): %s", trial.label, trial.recognised_as,
+                             {m: o.reason for m, o in trial.outcomes.items()})
+                    trials.append(trial)
+    return report(trials, crowd, build, config, seconds=time.perf_counter() - t0, crowd_seconds=crowd_seconds)
+
+
+def report(trials: list[TrialResult], crowd: dict[str, dict[str, int]], build: dict[str, Any], config: GraspEvalConfig,
+           seconds: float, crowd_seconds: float) -> dict[str, Any]:
+    """The contract's keys (success_rate, per_object, baselines, trials) and what explains them."""
+    def successes(method: str, label: str | None = None) -> int:
+        return sum(t.outcomes[method].success for t in trials if label is None or t.label == label)
+
+    labels = sorted({t.label for t in trials})
+    per_object = {}
+    for label in labels:
+        count = sum(t.label == label for t in trials)
+        per_object[label] = {"trials": count, "successes": successes("recognised", label),
+                             "recognised": sum(t.label == label and t.recognised_as == label for t in trials),
+                             "baselines": {m: successes(m, label) for m in METHODS[1:]}}
+    failures: dict[str, dict[str, int]] = {}
+    for trial in trials:
+        for method, outcome in trial.outcomes.items():
+            if not outcome.success:
+                reasons = failures.setdefault(method, {})
+                reasons[outcome.reason] = reasons.get(outcome.reason, 0) + 1
+    return {
+        "success_rate": rate(successes("recognised"), len(trials)),
+        "per_object": per_object,
+        "baselines": {m: rate(successes(m), len(trials)) for m in METHODS[1:]},
+        "trials": len(trials),
+        "recognition_accuracy": rate(sum(t.recognised_as == t.label for t in trials), len(trials)),
+        "crowd": crowd,
+        "objects_not_picked_by_crowd": sorted(label for label, c in crowd.items() if not c["records"]),
+        "models": build.get("models"),
+        "failures": failures,
+        "settings": {"objects": config.objects, "trials_per_object": config.trials, "seed": config.seed,
+                     "crowd_picks": config.crowd_picks, "feedback": config.feedback},
+        "seconds": round(seconds, 1),
+        "crowd_seconds": round(crowd_seconds, 1),
+    }
+
+
+def format_table(result: dict[str, Any]) -> list[str]:
+    """The success table: per object, then overall, with both baselines beside."""
+    lines = [f"{'object':<20} {'trials':>6} {'recognised':>10} {'grasped':>8} {'centroid':>9} {'raw record':>10}"]
+    for label, row in result["per_object"].items():
+        lines.append(f"{label:<20} {row['trials']:>6} {row['recognised']:>10} {row['successes']:>8} "
+                     f"{row['baselines']['centroid_top_down']:>9} {row['baselines']['raw_record']:>10}")
+
+    def pct(value: float | None) -> str:
+        return "-" if value is None else f"{100 * value:.0f}%"
+
+    lines.append(f"{'overall':<20} {result['trials']:>6} {pct(result['recognition_accuracy']):>10} "
+                 f"{pct(result['success_rate']):>8} {pct(result['baselines']['centroid_top_down']):>9} "
+                 f"{pct(result['baselines']['raw_record']):>10}")
+    if result["objects_not_picked_by_crowd"]:
+        lines.append(f"not picked by the crowd (no model, not in the rate): {', '.join(result['objects_not_picked_by_crowd'])}")
+    return lines
