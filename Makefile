@@ -72,6 +72,7 @@ bench: install services
 	$(PY) -m backend.bench
 	$(PY) -m worker.bench
 	$(PY) -m worker.bench_build
+	$(PY) -m worker.grasp_eval
 	$(PY) -m robot_bridge.bench
 	$(PY) -m backend.bench_load --plot docs/img/load-latency.png
 

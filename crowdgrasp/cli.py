@@ -45,6 +45,7 @@ class LazyGroup(click.Group):
         "models": "worker.platform_cli:models",
         "recognize": "worker.platform_cli:recognize",
         "evaluate": "worker.cli:evaluate",
+        "grasp-eval": "worker.grasp_eval:grasp_eval_command",
         "bridge": "robot_bridge.cli:bridge",
         "sim": "robot_bridge.sim_ros2.cli:sim",
     },

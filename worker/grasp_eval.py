@@ -35,6 +35,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import click
 import numpy as np
 import pybullet as p
 from scipy.spatial.transform import Rotation
@@ -596,3 +597,41 @@ def format_table(result: dict[str, Any]) -> list[str]:
     if result["objects_not_picked_by_crowd"]:
         lines.append(f"not picked by the crowd (no model, not in the rate): {', '.join(result['objects_not_picked_by_crowd'])}")
     return lines
+
+
+@click.command("grasp-eval")
+@click.option("--objects", type=click.IntRange(1, len(DEFAULT_OBJECTS)), default=GraspEvalConfig.objects, show_default=True,
+              help="How many objects (the first of a fixed list of objects the PR2's gripper fits).")
+@click.option("--trials", type=click.IntRange(1), default=GraspEvalConfig.trials, show_default=True,
+              help="Placements per object; the recognised grasp and both baselines each try every one.")
+@click.option("--seed", type=int, default=GraspEvalConfig.seed, show_default=True, help="Seeds the placements.")
+@click.option("--crowd-picks", type=click.IntRange(1), default=GraspEvalConfig.crowd_picks, show_default=True,
+              help="The scripted participant's picks per object (their records build the models).")
+@click.option("--no-feedback", is_flag=True, help="Do not feed executed grasps' outcomes back into the ranking.")
+@click.option("--json", "json_out", type=click.Path(dir_okay=False, path_type=Path), default=None,
+              help="Write the report here as JSON.")
+@click.option("--keep", "keep_dir", type=click.Path(file_okay=False, path_type=Path), default=None,
+              help="Keep the evaluation's database, blobs and crowd dataset in this folder (default: a temporary one).")
+def grasp_eval_command(objects: int, trials: int, seed: int, crowd_picks: int, no_feedback: bool, json_out: Path | None,
+                       keep_dir: Path | None) -> None:
+    """Recognise, then grasp: the simulated PR2 picks objects up with the crowd's grasps (and two baselines)."""
+    config = GraspEvalConfig(objects=objects, trials=trials, seed=seed, crowd_picks=crowd_picks, feedback=not no_feedback)
+    try:
+        result = evaluate_grasping(config, keep_dir.resolve() if keep_dir else None)
+    except (FileNotFoundError, ValueError, RuntimeError) as exc:
+        raise click.ClickException(str(exc)) from exc
+    for line in format_table(result):
+        click.echo(line)
+    click.echo(f"({result['trials']} trials, {result['seconds']:.0f} s)", err=True)
+    if json_out is not None:
+        json_out.write_text(json.dumps(result, indent=2))
+
+
+def main() -> None:
+    """``python -m worker.grasp_eval`` (the ``make bench`` entry): the default run, its table printed."""
+    logging.basicConfig(level=logging.WARNING, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    grasp_eval_command.main(standalone_mode=True)
+
+
+if __name__ == "__main__":
+    main()
