@@ -68,6 +68,44 @@ def dataset_subset(source: Path, out: Path, objects: int, views: int) -> int:
     return len(kept)
 
 
+def compact_build(source: Path, objects: int, views: int, classifier: object = None,
+                  free_classifier: object = None, name: str = "") -> dict:
+    """One in-process build of ``views`` views of each of the first ``objects`` objects (the records the
+    platform bench imports), judged against the renderer's ground truth: models per object, models per
+    rest pose its views cover, accepted merges that are wrong, and the candidate rows kept for review."""
+    from .datasets import read_manifest
+    from .perception.builder import ViewItem, build_models
+    from .perception.io import read_cloud
+    from .perception.preprocess import DEFAULT_VOXEL, prepare
+    from .render import MergeJudge, models_per_rest_pose, truth_from_manifest
+
+    entries = read_manifest(source)
+    labels = sorted({e.label for e in entries})[:objects]
+    chosen, count = [], {}
+    for e in entries:
+        if e.label in labels and count.get(e.label, 0) < views:
+            count[e.label] = count.get(e.label, 0) + 1
+            chosen.append(e)
+    truth = truth_from_manifest([(e.row["cloud"], e.row) for e in chosen])
+    if not truth:
+        raise ValueError(f"{source}: the manifest has no rest_pose column (render it with crowdgrasp dataset render)")
+    items = [ViewItem(read_cloud(e.path), e.label, view_id=e.row["cloud"], up=e.up) for e in chosen]
+    report = build_models(items, classifier, keep_decisions=True, free_classifier=free_classifier)  # type: ignore[arg-type]
+    clouds = {i.view_id: prepare(i.cloud, DEFAULT_VOXEL).cloud for i in items}
+    judged = MergeJudge(truth, clouds, DEFAULT_VOXEL).judge(report.decisions)
+    per_pose = models_per_rest_pose(report.models, truth, {lab: [i.view_id for i in items if i.label == lab]
+                                                           for lab in labels})
+    from .merge_tasks import review_selection
+    kept = review_selection(report.decisions)
+    return {"name": name, "objects": len(labels), "views": len(items), "models": len(report.models),
+            "models_per_object": len(report.models) / max(len(labels), 1),
+            "models_per_rest_pose": float(sum(per_pose.values()) / max(len(per_pose), 1)),
+            "models_per_rest_pose_max": max(per_pose.values(), default=0.0),
+            "rest_poses": sum(len({truth[i.view_id].rest_pose for i in items if i.label == lab}) for lab in labels),
+            "merges": judged["accepted"], "wrong_merges": judged["wrong"], "wrong_merge_rate": judged["wrong_merge_rate"],
+            "pair_tests": report.pairs_tested, "candidates_kept": len(kept), "seconds": report.seconds}
+
+
 def _new_job(url: str) -> int:
     with session_scope(url) as db:
         job = Job(kind=JobKind.model_build, params={"study_id": None, "mode": "full"})

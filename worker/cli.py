@@ -19,6 +19,17 @@ def _load_items(directory: str) -> tuple[list, list]:
     return [(str(e.path.relative_to(Path(directory))), e.label, c, e.up) for e, c in data], bad
 
 
+def _load_truth(directory: str, items: list) -> dict | None:
+    """The renderer's ground truth per view (true pose, rest pose) when the manifest has it for every
+    readable view (``crowdgrasp dataset render`` writes it), else None."""
+    from .datasets import read_manifest
+    from .render import truth_from_manifest
+
+    rows = {str(e.path.relative_to(Path(directory))): e.row for e in read_manifest(directory)}
+    truth = truth_from_manifest([(item[0], rows[item[0]]) for item in items if item[0] in rows])
+    return truth if truth and len(truth) == len(items) else None
+
+
 def format_confusion(labels: list[str], predicted: list[str], matrix: list[list[int]]) -> str:
     """The confusion matrix as a text table (rows: actual, columns: predicted)."""
     short = [p[:6] for p in predicted]
@@ -64,13 +75,16 @@ def evaluate(directory: str, iterations: int, train_fraction: float, seed: int, 
     if not items:
         raise click.ClickException(f"{directory}: no readable clouds")
     res = run(items, EvalConfig(iterations=iterations, train_fraction=train_fraction, seed=seed,
-                                baseline=baseline, alpha=alpha), clf)
+                                baseline=baseline, alpha=alpha), clf, truth=_load_truth(directory, items))
     res["unreadable"] = [{"view": p, "reason": r} for p, r in bad]
     t = res["timing"]
     click.echo(f"accuracy {100 * res['accuracy_mean']:.1f}% ± {100 * res['accuracy_std']:.1f}% over "
                f"{iterations} iterations ({res['objects']} objects, {res['views']} views, {res['method']})")
     click.echo(f"models per object {res['models_per_object']:.2f}; build {t['build_s']:.1f} s; "
                f"recognition p50 {t['recognize_ms_p50']:.0f} ms, p95 {t['recognize_ms_p95']:.0f} ms")
+    if "models_per_rest_pose" in res:
+        click.echo(f"models per rest pose {res['models_per_rest_pose']:.2f}; wrong merges "
+                   f"{100 * res['wrong_merge_rate']:.1f}% of {res['merges_judged']} (renderer's ground truth)")
     c = res["confusion"]
     click.echo(format_confusion(c["labels"], c["predicted"], c["matrix"]))
     if json_out:

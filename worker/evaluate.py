@@ -84,8 +84,14 @@ def validated(items: list[Item]) -> tuple[list[tuple[str, str, Cloud, np.ndarray
 
 
 def evaluate(items: list[Item], config: EvalConfig | None = None,
-             classifier: MergeClassifier | None = None, progress: bool = True) -> dict:
-    """Run the protocol on ``items`` = ``[(view_id, label, cloud), ...]``; returns the result document."""
+             classifier: MergeClassifier | None = None, progress: bool = True,
+             truth: dict | None = None) -> dict:
+    """Run the protocol on ``items`` = ``[(view_id, label, cloud), ...]``; returns the result document.
+
+    With ``truth`` (``{view_id: worker.render.ViewTruth}`` for every item, as a rendered dataset's
+    manifest gives) the document adds ``models_per_rest_pose`` (models over the rest poses each
+    object's training views cover, mean over objects and iterations) and ``wrong_merge_rate`` (the
+    share of the merges made that the renderer's ground truth calls wrong, over all iterations)."""
     cfg = config or EvalConfig()
     rng = np.random.default_rng(cfg.seed)
     clean, skipped = validated(items)
@@ -93,6 +99,7 @@ def evaluate(items: list[Item], config: EvalConfig | None = None,
     pos = {lab: i for i, lab in enumerate(labels_all + [UNKNOWN])}
     confusion = np.zeros((len(labels_all), len(labels_all) + 1), dtype=int)
     iterations, build_s, latencies, models_per_object, queries = [], [], [], [], []
+    judged: list[dict] = []
     bar_total = cfg.iterations
     outer = tqdm(range(cfg.iterations), desc="evaluate", unit="iter", disable=not progress, total=bar_total)
     for it in outer:
@@ -103,7 +110,9 @@ def evaluate(items: list[Item], config: EvalConfig | None = None,
         with tqdm(desc=f"build {it + 1}/{cfg.iterations}", unit="pair", leave=False, disable=not progress) as bar:
             report = build_models([ViewItem(clean[i][2], clean[i][1], (), clean[i][0], up=clean[i][3]) for i in train], classifier,
                                   BuildConfig(voxel=cfg.voxel, seed=cfg.seed + it, merge=not cfg.baseline),
-                                  progress=lambda done: bar.update(done - bar.n))
+                                  progress=lambda done: bar.update(done - bar.n), keep_decisions=truth is not None)
+        if truth is not None:
+            judged.append(_judge_build(report, [clean[i] for i in train], truth, cfg.voxel))
         index = build_index(report.models, cfg.voxel)
         build_s.append(time.perf_counter() - t0)
         per_obj = {lab: sum(m.label == lab for m in report.models) for lab in labels_all}
@@ -138,7 +147,14 @@ def evaluate(items: list[Item], config: EvalConfig | None = None,
     keep_unknown = bool(confusion[:, -1].any())
     cols = labels_all + ([UNKNOWN] if keep_unknown else [])
     matrix = confusion if keep_unknown else confusion[:, :-1]
+    compact = {}
+    if judged:
+        merges = sum(j["accepted"] for j in judged)
+        compact = {"models_per_rest_pose": float(np.mean([j["models_per_rest_pose"] for j in judged])),
+                   "wrong_merge_rate": sum(j["wrong"] for j in judged) / merges if merges else 0.0,
+                   "merges_judged": merges}
     return {
+        **compact,
         "method": "baseline" if cfg.baseline else "graph",
         "accuracy_mean": float(accs.mean()), "accuracy_std": float(accs.std()),
         "iterations": iterations,
@@ -150,6 +166,20 @@ def evaluate(items: list[Item], config: EvalConfig | None = None,
         "queries": queries,
         "views": len(clean), "objects": len(labels_all), "skipped": skipped,
     }
+
+
+def _judge_build(report: object, train: list[tuple], truth: dict, voxel: float) -> dict:
+    """One build's models per rest pose and its merges judged by the renderer's ground truth."""
+    from .perception.preprocess import prepare
+    from .render import MergeJudge, models_per_rest_pose
+
+    clouds = {vid: prepare(c, voxel).cloud for vid, _, c, _ in train}  # the points the build registered
+    judged = MergeJudge(truth, clouds, voxel).judge(report.decisions)  # type: ignore[attr-defined]
+    views: dict[str, list[str]] = {}
+    for vid, lab, _, _ in train:
+        views.setdefault(lab, []).append(vid)
+    per_label = models_per_rest_pose(report.models, truth, views)  # type: ignore[attr-defined]
+    return {**judged, "models_per_rest_pose": float(np.mean(list(per_label.values()))) if per_label else 0.0}
 
 
 #: The score bar the recogniser used before the descriptor bar, reported for comparison.

@@ -5,6 +5,16 @@ The backend enqueues ``worker.merge_tasks.train_merge_classifier`` by name (``PO
 to decide merges with. Trained classifiers are JSON files (``MergeClassifier.to_dict``) in the blob
 store, one ``merge_classifiers`` row each; at most one is active.
 
+**Candidate merges without unbounded growth.** A build tests every pair of a label's views, so a
+30 × 10 build tests ≈ 2100 pairs, nearly all of them clear rejections no verdict would change.
+:func:`review_selection` keeps, of a build's pair tests, what a researcher can judge with profit:
+every merge the build made (what the models are made of; a wrong one is the costly error), the
+uncertain ones (P(success) within :data:`UNCERTAIN_BAND` of the threshold, where a verdict moves
+the tree) and a seeded :data:`SAMPLE_FRACTION` of the rest (so the clear decisions are still
+audited). :func:`prune_candidates` then bounds what stays unjudged: per label at most
+:data:`MAX_UNJUDGED_PER_LABEL` candidates, the least certain and newest kept. Judged candidates
+are never pruned (they are training data).
+
 Self-contained (it shares no helpers with ``worker.tasks``), so the two task modules can change
 independently; the job-row handling follows the same rules: running → succeeded in one transaction
 with the results, a transient fault retries the task, any other failure is recorded on the job.
@@ -12,18 +22,21 @@ with the results, a transient fault retries the task, any other failure is recor
 
 from __future__ import annotations
 
+import hashlib
 import json
 import logging
+import math
 from typing import Any
 
 from celery import Task
+from sqlalchemy import delete, select
 from sqlalchemy.orm import Session
 
 from backend.core.blobstore import BlobStore
 from backend.core.celery_app import get_celery
 from backend.core.config import Settings, get_settings
 from backend.core.db import session_scope, utcnow
-from backend.models import JobStatus, MergeClassifierRow
+from backend.models import JobStatus, MergeCandidate, MergeClassifierRow
 from backend.services import merges
 from backend.services.errors import ServiceError
 from worker.jobs import TRANSIENT, JobProgress, job_row, jsonable, run_job
@@ -33,6 +46,65 @@ log = logging.getLogger(__name__)
 app = get_celery()
 
 DEFAULT_MAX_FPR = 0.03
+#: A decision is uncertain when its P(success) lies this close to its threshold (the tree's leaves
+#: there mix good and bad merges; a verdict on them is what retraining learns from).
+UNCERTAIN_BAND = 0.2
+#: The share of the other (clear) decisions kept as an audit sample.
+SAMPLE_FRACTION = 0.05
+#: The most unjudged candidates a label keeps across builds; older, more certain ones go first.
+MAX_UNJUDGED_PER_LABEL = 60
+
+
+def _uncertainty(p_success: float | None, threshold: float | None) -> float:
+    """Distance of a decision's P(success) from its threshold (inf when either is unknown)."""
+    if p_success is None or threshold is None or not math.isfinite(p_success) or not math.isfinite(threshold):
+        return math.inf
+    return abs(p_success - threshold)
+
+
+def _sampled(decision: dict, fraction: float, seed: int) -> bool:
+    """A draw that depends only on the pair (its views) and ``seed``: rebuilding the same views keeps
+    the same sample, so repeated builds do not sample new rows each time."""
+    views = sorted(str(v.get("view_id")) for side in ("base_views", "target_views") for v in decision.get(side) or [])
+    digest = hashlib.sha256(f"{seed}:{'|'.join(views)}".encode()).digest()
+    return int.from_bytes(digest[:8], "big") / 2 ** 64 < fraction
+
+
+def review_selection(decisions: list[dict], band: float = UNCERTAIN_BAND, sample_fraction: float = SAMPLE_FRACTION,
+                     seed: int = 0) -> list[dict]:
+    """The pair decisions of a build worth a researcher's verdict, in build order: the merges made
+    (``merged``, every accepted one when the key is absent), the uncertain ones (within ``band`` of
+    the threshold) and a seeded ``sample_fraction`` of the rest."""
+    kept = []
+    for d in decisions:
+        merged = bool(d.get("merged", d.get("accepted", False)))
+        uncertain = _uncertainty(d.get("p_success"), d.get("accept_threshold")) <= band
+        if merged or uncertain or _sampled(d, sample_fraction, seed):
+            kept.append(d)
+    return kept
+
+
+def prune_candidates(db: Session, labels: set[str] | None = None,
+                     max_unjudged: int = MAX_UNJUDGED_PER_LABEL) -> int:
+    """Delete unjudged candidates beyond ``max_unjudged`` per label (of ``labels``; None: all), keeping
+    the accepted ones first, then the least certain, then the newest. Judged ones are never deleted.
+    Returns how many rows were deleted (the caller commits)."""
+    query = select(MergeCandidate.id, MergeCandidate.label, MergeCandidate.accepted, MergeCandidate.p_success,
+                   MergeCandidate.accept_threshold).where(MergeCandidate.verdict.is_(None))
+    if labels is not None:
+        query = query.where(MergeCandidate.label.in_(sorted(labels)))
+    by_label: dict[str, list[tuple[bool, float, int]]] = {}
+    for cid, label, accepted, p, threshold in db.execute(query):
+        by_label.setdefault(label, []).append((not accepted, _uncertainty(p, threshold), -cid))
+    doomed = []
+    for rows in by_label.values():
+        rows.sort()
+        doomed += [-neg_id for _, _, neg_id in rows[max_unjudged:]]
+    for start in range(0, len(doomed), 500):  # bounded IN lists
+        db.execute(delete(MergeCandidate).where(MergeCandidate.id.in_(doomed[start:start + 500])))
+    if doomed:
+        log.info("pruned %d unjudged merge candidates (at most %d per label kept)", len(doomed), max_unjudged)
+    return len(doomed)
 
 
 def load_active_classifier(db: Session, blobs: BlobStore) -> tuple[MergeClassifier, int | None]:

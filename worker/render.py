@@ -17,6 +17,14 @@ Imperfections modelled:
 
 The clouds are written in the camera's optical frame (metres), like a Kinect's, with the object's
 pose in that frame recorded so pair labels can be checked against the truth.
+
+Each view's ground truth is written beside it in ``manifest.csv``: ``object_pose`` (the true pose,
+object frame → the cloud's frame), ``camera_pose`` (the cloud's frame → the robot base frame, +z
+up) and ``rest_pose``, the rest pose the object settled in: an id per object, shared by the views
+whose up direction *seen from the object* (``rest_up``, also written) lies within
+:data:`REST_POSE_DEGREES` of the first view of that rest pose. An object that settled the same way
+up but turned about the vertical keeps its rest pose; one that rolled onto another face gets a new
+id. (A round object that rolls settles in a continuum of orientations: its views get many rest poses.)
 """
 
 from __future__ import annotations
@@ -43,6 +51,35 @@ NEAR, FAR = 0.3, 4.0
 TABLE_TOP_Z = 0.55
 TABLE_CENTRE_X = 0.98
 KINECT_BASE_XYZ = np.array([-0.146137, -0.0175, 1.464078])  # rgb_link in base_footprint, torso 0
+
+
+#: Two settled poses are one rest pose when their up directions in the object frame are this close
+#: (the rule :func:`worker.training.rest_poses` groups views by; settling noise stays well under it).
+REST_POSE_DEGREES = 8.0
+
+
+def rest_up(object_pose: np.ndarray, camera_pose: np.ndarray) -> np.ndarray:
+    """The up direction (world +z) in the object's frame, from its pose in the camera frame and the
+    camera's pose in the world: what distinguishes one rest pose from another."""
+    object_world = np.asarray(camera_pose) @ np.asarray(object_pose)
+    up = object_world[:3, :3].T @ np.array([0.0, 0.0, 1.0])
+    return up / np.linalg.norm(up)
+
+
+def rest_pose_ids(ups: list[np.ndarray], degrees: float = REST_POSE_DEGREES) -> list[int]:
+    """A rest-pose id (0, 1, ...) per up direction: each new direction farther than ``degrees`` from
+    every earlier rest pose's first direction starts a new rest pose (greedy, in order)."""
+    bound = float(np.cos(np.radians(degrees)))
+    firsts: list[np.ndarray] = []
+    ids = []
+    for up in ups:
+        u = np.asarray(up, dtype=np.float64)
+        match = next((k for k, f in enumerate(firsts) if float(np.dot(f, u)) > bound), None)
+        if match is None:
+            firsts.append(u)
+            match = len(firsts) - 1
+        ids.append(match)
+    return ids
 
 
 def list_objects(objects_dir: Path = OBJECTS_DIR) -> list[str]:
@@ -215,8 +252,9 @@ def render_dataset(out_dir: str | Path, objects: list[str] | None = None, views:
                    objects_dir: Path = OBJECTS_DIR, progress: bool = True) -> Path:
     """Render ``views`` segmented views of each object into ``out_dir`` (dataset folder format).
 
-    Writes ``manifest.csv`` with ``cloud,label,object,object_pose,camera_pose`` (poses as 16
-    row-major numbers) and ``clouds/<object>_<k>.pcd`` (binary, ``x y z rgb``).
+    Writes ``manifest.csv`` with ``cloud,label,object,object_pose,camera_pose,rest_pose,rest_up``
+    (poses as 16 row-major numbers, ``rest_pose`` an id per object, ``rest_up`` three numbers; see
+    the module's docstring) and ``clouds/<object>_<k>.pcd`` (binary, ``x y z rgb``).
     """
     from tqdm import tqdm
 
@@ -230,6 +268,7 @@ def render_dataset(out_dir: str | Path, objects: list[str] | None = None, views:
         for name in names:
             k = 0
             tries = 0
+            ups: list[np.ndarray] = []
             while k < views and tries < views * 3:
                 tries += 1
                 rv = scene.render_view(name, rng)
@@ -237,17 +276,113 @@ def render_dataset(out_dir: str | Path, objects: list[str] | None = None, views:
                     continue
                 rel = f"clouds/{name}_{k:02d}.pcd"
                 write_pcd(out / rel, rv.cloud)
+                ups.append(rest_up(rv.object_pose, rv.camera_pose))
                 rows.append({"cloud": rel, "label": name, "object": name,
                              "object_pose": " ".join(f"{x:.6g}" for x in rv.object_pose.ravel()),
-                             "camera_pose": " ".join(f"{x:.6g}" for x in rv.camera_pose.ravel())})
+                             "camera_pose": " ".join(f"{x:.6g}" for x in rv.camera_pose.ravel()),
+                             "rest_up": " ".join(f"{x:.6g}" for x in ups[-1])})
                 k += 1
                 bar.update(1)
             if k < views:
                 log.warning("%s: only %d of %d views rendered", name, k, views)
+            for row, rest in zip(rows[len(rows) - len(ups):], rest_pose_ids(ups)):
+                row["rest_pose"] = str(rest)
         bar.close()
     with open(out / "manifest.csv", "w", newline="") as f:
-        w = csv.DictWriter(f, fieldnames=["cloud", "label", "object", "object_pose", "camera_pose"])
+        w = csv.DictWriter(f, fieldnames=["cloud", "label", "object", "object_pose", "camera_pose", "rest_pose",
+                                           "rest_up"])
         w.writeheader()
         w.writerows(rows)
     log.info("rendered %d views of %d objects into %s", len(rows), len(names), out)
+    return out
+
+
+# --- the renderer's ground truth, applied to a build -----------------------------------------------
+
+#: A merge is right when the target's points, placed by the merge, lie on the object's true surface
+#: in the base's frame: mean distance <= 1 v and 90th percentile <= 2.5 v (the rule that labels the
+#: merge classifier's training pairs, :mod:`worker.training`; symmetric objects aligned up to their
+#: symmetry count as right, as a person judging the merge would see them).
+SURFACE_MEAN_FACTOR = 1.0
+SURFACE_P90_FACTOR = 2.5
+
+
+@dataclass(frozen=True)
+class ViewTruth:
+    """What the renderer knows of one view: its true pose (object frame -> cloud frame) and rest pose."""
+
+    object_pose: np.ndarray
+    rest_pose: str
+
+
+class MergeJudge:
+    """Judges a build's accepted merges against the renderer's ground truth.
+
+    ``truth`` maps view ids to :class:`ViewTruth`; ``clouds`` maps view ids to the views' clouds as
+    the build prepared them (downsampled to ``voxel``: the points the registration moved).
+    """
+
+    def __init__(self, truth: dict[str, ViewTruth], clouds: dict[str, Cloud], voxel: float,
+                 objects_dir: Path = OBJECTS_DIR) -> None:
+        self.truth, self.clouds, self.voxel, self.objects_dir = truth, clouds, voxel, Path(objects_dir)
+        self._surfaces: dict[str, np.ndarray] = {}
+
+    def _surface(self, label: str) -> np.ndarray:
+        if label not in self._surfaces:
+            from .training import surface_samples  # training imports this module
+
+            self._surfaces[label] = surface_samples(label, objects_dir=self.objects_dir)
+        return self._surfaces[label]
+
+    def surface_distances(self, decision: dict) -> np.ndarray:
+        """Distances from the target node's points, moved by the decision's registration, to the true
+        surface placed in the base node's frame by its first view's true pose."""
+        from scipy.spatial import cKDTree
+
+        label = decision["label"]
+        root = decision["base_views"][0]
+        to_base = np.asarray(root["transform"]) @ self.truth[root["view_id"]].object_pose
+        surface = self._surface(label) @ to_base[:3, :3].T + to_base[:3, 3]
+        moved = [self.clouds[v["view_id"]].transformed(np.asarray(decision["transformation"]) @ np.asarray(v["transform"])).points
+                 for v in decision["target_views"]]
+        d, _ = cKDTree(surface).query(np.vstack(moved))
+        return d
+
+    def is_wrong(self, decision: dict) -> bool:
+        """True when the merge puts the target off the object's true surface (see the module's rule)."""
+        d = self.surface_distances(decision)
+        return not (float(d.mean()) <= SURFACE_MEAN_FACTOR * self.voxel
+                    and float(np.percentile(d, 90)) <= SURFACE_P90_FACTOR * self.voxel)
+
+    def judge(self, decisions: list[dict]) -> dict:
+        """``{"accepted", "wrong", "wrong_merge_rate", "wrong_pairs"}`` over the accepted decisions that
+        were made into merges (``decision["merged"]``; every accepted one when that key is absent)."""
+        merged = [d for d in decisions if d.get("merged", d["accepted"])]
+        wrong = [d for d in merged if self.is_wrong(d)]
+        return {"accepted": len(merged), "wrong": len(wrong),
+                "wrong_merge_rate": len(wrong) / len(merged) if merged else 0.0,
+                "wrong_pairs": [(d["base"], d["target"]) for d in wrong]}
+
+
+def models_per_rest_pose(models: list, truth: dict[str, ViewTruth], train_views: dict[str, list[str]]) -> dict[str, float]:
+    """Per label, the models built over the rest poses its training views cover (1.0 is the ideal:
+    one model per rest pose). ``models`` are :class:`~worker.perception.builder.ObjectModel`s,
+    ``train_views[label]`` the view ids the build had."""
+    out = {}
+    for label, views in train_views.items():
+        poses = {truth[v].rest_pose for v in views if v in truth}
+        if poses:
+            out[label] = sum(m.label == label for m in models) / len(poses)
+    return out
+
+
+def truth_from_manifest(rows: list[tuple[str, dict]]) -> dict[str, ViewTruth]:
+    """``{view_id: ViewTruth}`` from ``(view_id, manifest row)`` pairs; empty unless every row has an
+    ``object_pose`` and a ``rest_pose`` (the keys that need the truth appear only then)."""
+    out = {}
+    for vid, row in rows:
+        pose, rest = (row.get("object_pose") or "").split(), (row.get("rest_pose") or "").strip()
+        if len(pose) != 16 or not rest:
+            return {}
+        out[vid] = ViewTruth(np.array([float(x) for x in pose]).reshape(4, 4), rest)
     return out

@@ -18,7 +18,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from celery import Task
-from sqlalchemy import select
+from sqlalchemy import func, select
 from sqlalchemy.orm import Session
 
 from backend.core.blobstore import BlobStore
@@ -26,10 +26,11 @@ from backend.core.celery_app import QUEUE_BUILDS, QUEUE_REGISTRATION, get_celery
 from backend.core.config import Settings, get_settings
 from backend.core.db import session_scope, utcnow
 from backend.core.replies import send_reply
-from backend.models import CanonicalObject, Grasp, Job, JobStatus, ObjectModelRow
+from backend.models import CanonicalObject, Grasp, Job, JobStatus, MergeCandidate, ObjectModelRow
 from backend.services.datasets import grasp_up
 from backend.services.merges import record_candidates
 from worker.jobs import PROGRESS_EVERY_S, TRANSIENT, JobProgress, fail_job, job_row, jsonable, run_job
+from worker.merge_tasks import prune_candidates, review_selection
 
 if TYPE_CHECKING:  # Open3D loads only where a task needs it
     from worker.perception.recognition import ModelIndex
@@ -294,11 +295,17 @@ def finish_build(job_id: int, params: dict[str, Any], settings: Settings, result
                 db.add(row)
                 db.flush()
                 ids.append(row.id)
-        # every pair test becomes a candidate merge researchers can judge, stored with the models
-        candidates = sum(record_candidates(db, job_id, study_id, r.get("decisions", []), r.get("classifier_id"))
-                         for r in built)
+        # the pair tests worth a verdict (merges made, uncertain ones, a sample) become candidate merges
+        # researchers can judge, stored with the models; each label's unjudged backlog stays bounded
+        recorded = sum(record_candidates(db, job_id, study_id, review_selection(r.get("decisions", [])),
+                                         r.get("classifier_id"))
+                       for r in built)
+        db.flush()
+        pruned = prune_candidates(db, {r["label"] for r in built})
+        candidates = recorded if not pruned else int(db.scalar(
+            select(func.count()).select_from(MergeCandidate).where(MergeCandidate.job_id == job_id)) or 0)
         result = jsonable({"models": len(ids), "model_ids": ids, "objects": len(built_labels),
-                           "merge_candidates": candidates,
+                           "merge_candidates": candidates, "merge_candidates_pruned": pruned,
                            "new_views": sum(r["new_views"] for r in built),
                            "pairs_tested": sum(r["pairs_tested"] for r in built),
                            "merges": sum(r["merges"] for r in built),

@@ -69,8 +69,10 @@ def test_build_models_then_recognise_held_out_views(worker_api: Api, tmp_path: P
     assert sum(len(m["views"]) for m in models) == report.imported
     ply = read_cloud(api.get(f"/models/{models[0]['id']}/cloud.ply", w.researcher).content)
     assert len(ply) == models[0]["points"] and ply.colors is not None
-    # every pair test the build made is a candidate merge to judge, with what rebuilds it
-    assert job["result"]["merge_candidates"] == job["result"]["pairs_tested"] > 0
+    # the pair tests worth a verdict (merges made, uncertain ones, a sample) are candidate merges to
+    # judge, with what rebuilds them
+    assert 0 < job["result"]["merge_candidates"] <= job["result"]["pairs_tested"]
+    assert job["result"]["merge_candidates"] >= job["result"]["merges"]
     candidates = api.get(f"/merges?job_id={job['id']}&limit=200", w.researcher).json()
     assert candidates["total"] == job["result"]["merge_candidates"]
     merge = candidates["items"][0]

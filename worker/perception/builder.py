@@ -92,6 +92,8 @@ class PairDecision:
     p_success: float
     accepted: bool
     accept_threshold: float = 0.5
+    #: the decision's record in the build's ``decisions`` (when they are kept), marked when merged
+    record: dict | None = None
 
 
 @dataclass
@@ -248,14 +250,16 @@ def graph_merge(nodes: list[_Node], deciders: Deciders, cfg: BuildConfig,
         # view -> node transforms, and the registration of the target node onto the base node
         if decisions is not None:
             base, target = live[d.base], live[d.target]
-            decisions.append({"base": base.views[0].view_id, "target": target.views[0].view_id,
-                              "base_views": [_view_record(v) for v in base.views],
-                              "target_views": [_view_record(v) for v in target.views],
-                              "transformation": np.asarray(d.registration.transformation).tolist(),
-                              "registration": d.registration.method,
-                              "metrics": d.metrics.to_dict(), "p_success": d.p_success, "accepted": d.accepted,
-                              "accept_threshold": d.accept_threshold,
-                              "fitness": d.registration.fitness, "descriptor_gap": _descriptor_gap(base, target)})
+            d.record = {"base": base.views[0].view_id, "target": target.views[0].view_id,
+                        "base_views": [_view_record(v) for v in base.views],
+                        "target_views": [_view_record(v) for v in target.views],
+                        "transformation": np.asarray(d.registration.transformation).tolist(),
+                        "registration": d.registration.method,
+                        "metrics": d.metrics.to_dict(), "p_success": d.p_success, "accepted": d.accepted,
+                        "accept_threshold": d.accept_threshold,
+                        "fitness": d.registration.fitness, "descriptor_gap": _descriptor_gap(base, target),
+                        "merged": False}
+            decisions.append(d.record)
 
     def consider(a: int, b: int) -> None:
         """Test the pair (a, b) and keep it as an edge if the classifier accepts the merge."""
@@ -281,6 +285,8 @@ def graph_merge(nodes: list[_Node], deciders: Deciders, cfg: BuildConfig,
         else:
             edges.sort(key=lambda d: (d.p_success, -d.metrics.d_err))
             e = edges.pop()
+        if e.record is not None:  # an accepted edge can be dropped unmerged when a neighbour merges first
+            e.record["merged"] = True
         merged = _merge(live[e.base], live[e.target], e.registration, cfg.voxel)
         del live[e.base], live[e.target]
         edges = [d for d in edges if d.base not in (e.base, e.target) and d.target not in (e.base, e.target)]
