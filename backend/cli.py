@@ -128,13 +128,17 @@ def seed(settings: Settings, sim_bridge_url: str) -> tuple[str, str | None, int,
               help="Run the simulated PR2 as a ROS 2 process of its own and the bridge over DDS (crowdgrasp[ros2]).")
 @click.option("--domain-id", type=click.IntRange(0, 232), default=None,
               help="ROS 2 domain id of the sim and the bridge with --ros2 [$ROS_DOMAIN_ID, else 0].")
+@click.option("--seed", "sim_seed", type=int, default=None,
+              help="Random seed of the simulated PR2: its table layout and the bridge's highlighted sections.")
 def serve(host: str, port: int, data_dir: Path | None, bridge_port: int, no_bridge: bool, no_worker: bool,
-          web_workers: int | None, use_ros2: bool, domain_id: int | None) -> None:
+          web_workers: int | None, use_ros2: bool, domain_id: int | None, sim_seed: int | None) -> None:
     """Run the whole platform on the embedded default: API + frontend, a Celery worker, the simulated PR2.
 
     SIGTERM or SIGINT stops every child (worker, simulated robot) before this command exits."""
     if use_ros2 and no_bridge:
         raise click.UsageError("--ros2 runs the simulated PR2 and its bridge: it cannot go with --no-bridge")
+    if sim_seed is not None and no_bridge:
+        raise click.UsageError("--seed seeds the simulated PR2, which --no-bridge does not start")
     if use_ros2:
         _require_ros2()
     settings = _settings(data_dir)
@@ -154,18 +158,20 @@ def serve(host: str, port: int, data_dir: Path | None, bridge_port: int, no_brid
         # (the Celery pool processes) and a terminal's Ctrl-C reaches only this process
         if not no_worker:
             children.append(subprocess.Popen([*exe, "worker", "--concurrency", "1"], env=env, start_new_session=True))
+        # one seed for the table (sim) and the highlighted sections (the bridge's recorder)
+        seeded = ["--seed", str(sim_seed)] if sim_seed is not None else []
         robot_mode = ["--sim"]
         if use_ros2:  # the sim as a robot on DDS, the bridge as one node of that graph, on one domain
             domain = str(domain_id if domain_id is not None else os.environ.get("ROS_DOMAIN_ID", "0"))
             env = {**env, "ROS_DOMAIN_ID": domain, "ROS_AUTOMATIC_DISCOVERY_RANGE":
                    os.environ.get("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")}  # discovery on loopback
             children.append(subprocess.Popen(
-                [*exe, "sim", "--ros2", "--domain-id", domain, "--spool-dir", str(settings.data_dir / "sim-ros2")],
+                [*exe, "sim", "--ros2", "--domain-id", domain, *seeded, "--spool-dir", str(settings.data_dir / "sim-ros2")],
                 env=env, start_new_session=True))
             robot_mode = ["--ros2", "--domain-id", domain]
         if not no_bridge:
             children.append(subprocess.Popen(
-                [*exe, "bridge", "--robot-id", str(robot_id), *robot_mode, "--host", host, "--port", str(bridge_port),
+                [*exe, "bridge", "--robot-id", str(robot_id), *robot_mode, *seeded, "--host", host, "--port", str(bridge_port),
                  "--backend-url", f"http://{host}:{port}", "--spool-dir", str(settings.data_dir / "bridge-spool")],
                 env={**env, "CROWDGRASP_ROBOT_TOKEN": token, "CROWDGRASP_ROBOT_SECRET": secret}, start_new_session=True))
         _run_web(settings, host, port, bridge_url, email, password, robot_id, no_bridge, web_workers)

@@ -23,6 +23,7 @@ from robot_bridge.config import Ros2TopicTypes, TopicNames
 from robot_bridge.pcd import unpack_rgb
 from robot_bridge.perception import transform_points
 from robot_bridge.recorder import ArmObservation, Capture
+from robot_bridge.ros2.qos import describe, subscription_qos
 from robot_bridge.ros2.robot_state import RobotState, command_qos, latched_qos, quiet_events, sensor_qos, stamp_of
 from robot_bridge.ros2.runtime import Ros2Runtime
 from robot_bridge.ros2.types import message_class
@@ -71,6 +72,14 @@ def decode_point_cloud2(msg: Any) -> tuple[np.ndarray, np.ndarray]:
     colours = unpack_rgb(column(rgb.name)) if rgb is not None else np.full((count, 3), 128, np.uint8)
     finite = np.all(np.isfinite(points), axis=1)
     return points[finite].astype(np.float64), colours[finite]
+
+
+def cloud_qos(publishers: list[Any]) -> Any:
+    """Reliable when every Kinect publisher offers it, else best-effort (a driver's usual offer).
+
+    A cloud is megabytes in hundreds of fragments: best-effort loses the whole sample with any one
+    fragment, which a loaded machine's full socket buffers do every time; reliable resends them."""
+    return subscription_qos(publishers, depth=1) if publishers else sensor_qos(1)
 
 
 class Ros2GraspSource:
@@ -216,9 +225,13 @@ class Ros2GraspSource:
         while True:
             wanted = bool(self._waiters) or time.monotonic() < self._warm_until
             if wanted and subscription is None:
-                subscription = await self.runtime.run(lambda: node.create_subscription(
-                    cloud_type, topic, self._on_cloud, sensor_qos(1), event_callbacks=quiet_events()))
-                log.info("subscribed to %s for grasp captures", topic)
+                def subscribe() -> tuple[Any, Any]:
+                    qos = cloud_qos(node.get_publishers_info_by_topic(topic))
+                    return node.create_subscription(cloud_type, topic, self._on_cloud, qos,
+                                                    event_callbacks=quiet_events()), qos
+
+                subscription, qos = await self.runtime.run(subscribe)
+                log.info("subscribed to %s for grasp captures (%s)", topic, describe(qos))
             elif not wanted and subscription is not None:
                 done, subscription = subscription, None
                 await self.runtime.run(functools.partial(node.destroy_subscription, done))

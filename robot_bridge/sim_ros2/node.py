@@ -42,6 +42,11 @@ LATCHED = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1, reliability=Relia
                      durability=DurabilityPolicy.TRANSIENT_LOCAL)
 SENSOR = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1, reliability=ReliabilityPolicy.BEST_EFFORT,
                     durability=DurabilityPolicy.VOLATILE)
+# the Kinect cloud is megabytes in hundreds of fragments: best-effort drops the whole sample with one lost
+# fragment (a loaded machine's socket buffers overflow), so it is reliable; depth 1 keeps only the latest
+# (a best-effort subscriber matches it too)
+CLOUD = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1, reliability=ReliabilityPolicy.RELIABLE,
+                   durability=DurabilityPolicy.VOLATILE)
 # goals stream as fast as a marker is dragged: a queue of one keeps the latest and drops the rest
 LATEST_GOAL = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1, reliability=ReliabilityPolicy.RELIABLE,
                          durability=DurabilityPolicy.VOLATILE)
@@ -71,7 +76,7 @@ class SimNode:
         # the bridge's recorder marks where a labelled object goes; transient-local: a restarted sim draws it again
         node.create_subscription(Int32, topics.highlighted_section, self._highlight, LATCHED)
         self.streams = [self._camera_stream(camera, topic) for camera, topic in self._camera_topics().items()]
-        self.streams.append(FeedStream("points", node.create_publisher(PointCloud2, topics.head_points, SENSOR),
+        self.streams.append(FeedStream("points", node.create_publisher(PointCloud2, topics.head_points, CLOUD),
                                        KINECT_CLOUD_HZ, self._render_cloud))
         self._mailbox: Snapshot | None = None
         self._mail = threading.Condition()
