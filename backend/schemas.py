@@ -575,6 +575,13 @@ class GraspStats(BaseModel):
     best_index: int | None = Field(description="Index in `grasps` of the best success rate (ties: more attempts).")
 
 
+class GraspOutcomeIn(BaseModel):
+    """An executed grasp's outcome, fed back into the model's grasp statistics (the ranking learns)."""
+
+    grasp_id: str = Field(min_length=1, max_length=100, description="The grasp's `grasp_id` in the model (a recognition returns it).")
+    success: bool = Field(description="Whether the object was lifted and held.")
+
+
 class ModelOut(ORMModel):
     id: int
     job_id: int | None

@@ -436,6 +436,7 @@ class TrialResult:
     placement: Placement
     recognised_as: str
     outcomes: dict[str, Outcome] = field(default_factory=dict)
+    fed_back: bool = False  # the recognised grasp's outcome went into its model's statistics
 
 
 def run_trial(rig: SimRig, settings: Any, placement: Placement, feedback: bool = True) -> TrialResult:
@@ -473,6 +474,7 @@ def run_trial(rig: SimRig, settings: Any, placement: Placement, feedback: bool =
         result.outcomes[method] = outcome
         if method == "recognised" and feedback and recognised.model_id is not None:
             record_outcome(settings, recognised.model_id, str(recognised.grasps[number]["grasp_id"]), outcome.success)
+            result.fed_back = True
     return result
 
 
@@ -573,6 +575,7 @@ def report(trials: list[TrialResult], crowd: dict[str, dict[str, int]], build: d
         "crowd": crowd,
         "objects_not_picked_by_crowd": sorted(label for label, c in crowd.items() if not c["records"]),
         "models": build.get("models"),
+        "outcomes_fed_back": sum(t.fed_back for t in trials),
         "failures": failures,
         "settings": {"objects": config.objects, "trials_per_object": config.trials, "seed": config.seed,
                      "crowd_picks": config.crowd_picks, "feedback": config.feedback},

@@ -31,10 +31,10 @@ from backend.core.blobstore import BlobCorrupt, BlobStore
 from backend.core.celery_app import QUEUE_BUILDS, QUEUE_RECOGNITION, get_celery
 from backend.core.config import Settings
 from backend.models import Job, JobKind, ObjectModelRow, User
-from backend.schemas import EvaluationIn, GraspStats, JobOut, ModelBuildIn, ModelOut, RecognitionOut
+from backend.schemas import EvaluationIn, GraspOutcomeIn, GraspStats, JobOut, ModelBuildIn, ModelOut, RecognitionOut
 from backend.services.errors import ServiceError
 from backend.services.grasps import validate_cloud
-from backend.services.object_models import grasp_stats
+from backend.services.object_models import grasp_stats, record_grasp_outcome
 
 router = APIRouter(tags=["perception"])
 
@@ -106,6 +106,17 @@ def read_model(model_id: ItemId, user: ResearcherUser, db: SessionDep) -> ModelO
     """One object model with its source views, its grasps in the model frame (attempts, successes,
     success rate each) and `grasp_stats` (totals and the best grasp's index)."""
     return _model_out(_visible_model(db, user, model_id))
+
+
+@router.post("/models/{model_id}/grasp-outcomes", response_model=ModelOut)
+def add_grasp_outcome(model_id: ItemId, body: GraspOutcomeIn, user: ResearcherUser, db: SessionDep) -> ModelOut:
+    """Record one executed attempt of a model's grasp (and whether it held): its attempts and successes
+    grow, and recognitions rank the model's grasps by them from then on. 404 names a grasp the model lacks."""
+    row = _visible_model(db, user, model_id)
+    record_grasp_outcome(db, model_id, body.grasp_id, body.success)
+    db.commit()
+    db.refresh(row)
+    return _model_out(row)
 
 
 @router.get("/models/{model_id}/cloud.ply", response_class=Response,

@@ -1,0 +1,132 @@
+"""Recognise, then grasp (``crowdgrasp grasp-eval``): executed grasps' outcomes feed the ranking, and a
+short run of the whole loop on the simulated PR2 (scripted crowd, import, build, trials, baselines)."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+from click.testing import CliRunner
+
+from backend.core.config import Settings
+from backend.core.db import session_scope
+from backend.core.migrate import upgrade
+from backend.models import ObjectModelRow
+from backend.services.errors import ServiceError
+from backend.services.object_models import record_grasp_outcome
+from worker.perception.grasps import Grasp, rank_grasps, with_statistics
+
+
+def _model_row(settings: Settings) -> int:
+    upgrade(settings.sqlalchemy_url)
+    grasps = [Grasp(np.eye(4), 1, 1, grasp_id=view, source_view=view).to_dict() for view in ("7", "8")]
+    with session_scope(settings.sqlalchemy_url) as db:
+        row = ObjectModelRow(label="soap", blob_sha256="0" * 64, points=10, views=[], grasps=grasps, active=True)
+        db.add(row)
+        db.flush()
+        return row.id
+
+
+def test_a_failed_grasp_ranks_below_one_that_held(tmp_path: Path) -> None:
+    settings = Settings(data_dir=tmp_path)
+    model_id = _model_row(settings)
+    with session_scope(settings.sqlalchemy_url) as db:
+        updated = record_grasp_outcome(db, model_id, "7", success=False)
+        record_grasp_outcome(db, model_id, "8", success=True)
+    assert (updated["attempts"], updated["successes"]) == (2, 1)
+    with session_scope(settings.sqlalchemy_url) as db:
+        stored = db.get(ObjectModelRow, model_id)
+        assert stored is not None
+        statistics = stored.grasps
+    assert [(g["grasp_id"], g["attempts"], g["successes"]) for g in statistics] == [("7", 2, 1), ("8", 2, 2)]
+    built = [Grasp(np.eye(4), 1, 1, grasp_id="7"), Grasp(np.eye(4), 1, 1, grasp_id="8"), Grasp(np.eye(4), 1, 1)]
+    ranked = rank_grasps(with_statistics(built, statistics))
+    # "8" held twice in two; "7" failed once; a grasp without a recorded outcome keeps its build figures
+    assert [g.grasp_id for g in ranked] == ["8", None, "7"]
+
+
+def test_an_outcome_for_a_grasp_the_model_lacks_is_refused_by_name(tmp_path: Path) -> None:
+    settings = Settings(data_dir=tmp_path)
+    model_id = _model_row(settings)
+    with session_scope(settings.sqlalchemy_url) as db:
+        with pytest.raises(ServiceError, match=r"model \d+ has no grasp '99' \(its grasps: 7, 8\)") as missing_grasp:
+            record_grasp_outcome(db, model_id, "99", success=True)
+        with pytest.raises(ServiceError, match="model 12345 not found") as missing_model:
+            record_grasp_outcome(db, 12345, "7", success=True)
+    assert missing_grasp.value.status_code == missing_model.value.status_code == 404
+
+
+def test_grasps_that_would_put_the_fingers_into_the_table_are_not_candidates() -> None:
+    from worker.grasp_eval import TABLE_Z_IN_BASE, centroid_grasp, clear_of_table
+
+    above = centroid_grasp(np.array([0.55, 0.0, TABLE_Z_IN_BASE + 0.04]))
+    assert np.allclose(above[:3, 0], [0, 0, -1], atol=1e-9)  # the tool's approach axis points down
+    assert clear_of_table(above)
+    too_low = above.copy()
+    too_low[2, 3] = TABLE_Z_IN_BASE + 0.002
+    assert not clear_of_table(too_low)
+    from_below = above.copy()
+    from_below[:3, :3] = np.diag([-1.0, 1.0, -1.0]) @ above[:3, :3]  # approach axis up: its pre-grasp is under the table
+    from_below[2, 3] = TABLE_Z_IN_BASE + 0.05
+    assert not clear_of_table(from_below)
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(600)
+def test_a_short_grasp_eval_lifts_the_recognised_object_and_learns(tmp_path: Path) -> None:
+    """One object, three crowd picks, two placements: the whole loop through the CLI."""
+    out = tmp_path / "grasp-eval.json"
+    result = CliRunner().invoke(
+        __import__("worker.grasp_eval", fromlist=["grasp_eval_command"]).grasp_eval_command,
+        ["--objects", "1", "--trials", "2", "--crowd-picks", "3", "--seed", "0", "--json", str(out), "--keep", str(tmp_path / "run")])
+    assert result.exit_code == 0, result.output
+    report = json.loads(out.read_text())
+    assert set(report) >= {"success_rate", "per_object", "baselines", "trials"}
+    assert report["trials"] == 2
+    assert report["crowd"]["plastic_apple"]["records"] >= 1
+    assert report["per_object"]["plastic_apple"]["trials"] == 2
+    assert set(report["baselines"]) == {"centroid_top_down", "raw_record"}
+    assert report["success_rate"] >= 0.5
+    assert report["success_rate"] >= report["baselines"]["raw_record"]
+    assert "overall" in result.output
+    # every executed recognised grasp went back into its model's statistics
+    settings = Settings(data_dir=tmp_path / "run" / "data")
+    with session_scope(settings.sqlalchemy_url) as db:
+        rows = db.query(ObjectModelRow).filter(ObjectModelRow.active.is_(True)).all()
+        attempts = sum(int(g["attempts"]) for row in rows for g in row.grasps)
+        records = sum(len(row.grasps) for row in rows)
+    assert report["outcomes_fed_back"] >= 1
+    assert attempts == records + report["outcomes_fed_back"]
+
+
+def test_the_api_records_an_outcome_and_the_model_shows_it(tmp_path: Path) -> None:
+    """``POST /api/v1/models/{id}/grasp-outcomes``: what a robot's operator (or grasp-eval) reports."""
+    from fastapi.testclient import TestClient
+
+    from backend.main import create_app
+    from backend.models import Role
+    from backend.services import accounts
+
+    settings = Settings(data_dir=tmp_path, frontend_dist=tmp_path / "no-frontend")
+    model_id = _model_row(settings)
+    app = create_app(settings, run_reaper=False)
+    with TestClient(app) as client:
+        with app.state.sessionmaker() as db:
+            accounts.create_user(db, "researcher@example.org", "staff-password", Role.researcher)
+            db.commit()
+        login = client.post("/api/v1/auth/login", json={"email": "researcher@example.org", "password": "staff-password"})
+        client.cookies.clear()
+        headers = {"Authorization": f"Bearer {login.json()['access_token']}"}
+        response = client.post(f"/api/v1/models/{model_id}/grasp-outcomes", headers=headers,
+                               json={"grasp_id": "8", "success": False})
+        assert response.status_code == 200, response.text
+        model = response.json()
+        assert [(g["grasp_id"], g["attempts"], g["successes"]) for g in model["grasps"]] == [("7", 1, 1), ("8", 2, 1)]
+        assert model["grasp_stats"]["best_index"] == 0
+        missing = client.post(f"/api/v1/models/{model_id}/grasp-outcomes", headers=headers,
+                              json={"grasp_id": "99", "success": True})
+        assert missing.status_code == 404 and "has no grasp '99'" in missing.text
+        anonymous = client.post(f"/api/v1/models/{model_id}/grasp-outcomes", json={"grasp_id": "7", "success": True})
+        assert anonymous.status_code == 401
