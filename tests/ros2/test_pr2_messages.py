@@ -44,3 +44,20 @@ def test_clouds_that_do_not_fit_say_why() -> None:
     short.width = 10
     with pytest.raises(PointCloudError, match="not 10 points"):
         decode_point_cloud2(short)
+
+
+def test_the_capture_cloud_is_subscribed_reliable_only_when_every_publisher_offers_it() -> None:
+    from types import SimpleNamespace
+
+    from rclpy.qos import QoSProfile, ReliabilityPolicy
+
+    from robot_bridge.ros2.grasp_source import cloud_qos
+
+    def publisher(reliability: ReliabilityPolicy) -> SimpleNamespace:  # as get_publishers_info_by_topic lists them
+        return SimpleNamespace(qos_profile=QoSProfile(depth=1, reliability=reliability))
+
+    reliable, best_effort = publisher(ReliabilityPolicy.RELIABLE), publisher(ReliabilityPolicy.BEST_EFFORT)
+    assert cloud_qos([reliable]).reliability == ReliabilityPolicy.RELIABLE  # the sim: lost fragments are resent
+    assert cloud_qos([reliable, best_effort]).reliability == ReliabilityPolicy.BEST_EFFORT  # a usual Kinect driver
+    assert cloud_qos([]).reliability == ReliabilityPolicy.BEST_EFFORT  # nobody yet: whatever comes will match
+    assert cloud_qos([reliable]).depth == 1
