@@ -1013,6 +1013,27 @@ export interface paths {
         patch?: never;
         trace?: never;
     };
+    "/api/v1/models/{model_id}/grasp-outcomes": {
+        parameters: {
+            query?: never;
+            header?: never;
+            path?: never;
+            cookie?: never;
+        };
+        get?: never;
+        put?: never;
+        /**
+         * Add Grasp Outcome
+         * @description Record one executed attempt of a model's grasp (and whether it held): its attempts and successes
+         *     grow, and recognitions rank the model's grasps by them from then on. 404 names a grasp the model lacks.
+         */
+        post: operations["add_grasp_outcome_api_v1_models__model_id__grasp_outcomes_post"];
+        delete?: never;
+        options?: never;
+        head?: never;
+        patch?: never;
+        trace?: never;
+    };
     "/api/v1/models/{model_id}/cloud.ply": {
         parameters: {
             query?: never;
@@ -1652,6 +1673,22 @@ export interface components {
             placement_hit: boolean | null;
             /** Bonus Points */
             bonus_points: number;
+        };
+        /**
+         * GraspOutcomeIn
+         * @description An executed grasp's outcome, fed back into the model's grasp statistics (the ranking learns).
+         */
+        GraspOutcomeIn: {
+            /**
+             * Grasp Id
+             * @description The grasp's `grasp_id` in the model (a recognition returns it).
+             */
+            grasp_id: string;
+            /**
+             * Success
+             * @description Whether the object was lifted and held.
+             */
+            success: boolean;
         };
         /** GraspPage */
         GraspPage: {
@@ -4937,6 +4974,41 @@ export interface operations {
             cookie?: never;
         };
         requestBody?: never;
+        responses: {
+            /** @description Successful Response */
+            200: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["ModelOut"];
+                };
+            };
+            /** @description Validation Error */
+            422: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["HTTPValidationError"];
+                };
+            };
+        };
+    };
+    add_grasp_outcome_api_v1_models__model_id__grasp_outcomes_post: {
+        parameters: {
+            query?: never;
+            header?: never;
+            path: {
+                model_id: number;
+            };
+            cookie?: never;
+        };
+        requestBody: {
+            content: {
+                "application/json": components["schemas"]["GraspOutcomeIn"];
+            };
+        };
         responses: {
             /** @description Successful Response */
             200: {
