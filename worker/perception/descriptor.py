@@ -100,3 +100,45 @@ def descriptor_distance(a: Descriptor, b: Descriptor) -> float:
     return (WEIGHTS["chroma"] * _hellinger(a.chroma, b.chroma) + WEIGHTS["hue_sat"] * _hellinger(a.hue_sat, b.hue_sat)
             + WEIGHTS["bright"] * _hellinger(a.bright, b.bright) + WEIGHTS["d2"] * _hellinger(a.d2, b.d2)
             + WEIGHTS["size"] * float(size))
+
+
+class DescriptorTable:
+    """Many descriptors stacked for one-pass distances (the recognition index's first stage).
+
+    :func:`descriptor_distance` against every row at once: a Hellinger distance is
+    ``sqrt(1 − √a·√b)``, so with the rows' square-rooted histograms stacked in matrices each
+    histogram term is one matrix–vector product, and the whole table costs a few products
+    instead of a Python call per descriptor (tens of thousands of models stay in milliseconds).
+    ``groups[i]`` says which entry (a model) row ``i`` belongs to; rows of a group are contiguous.
+    """
+
+    def __init__(self, groups: list[list[Descriptor]]) -> None:
+        rows = [d for g in groups for d in g]
+        self.size = len(groups)
+        #: first row of each group, for the per-group minimum (np.minimum.reduceat)
+        self.starts = np.cumsum([0] + [len(g) for g in groups[:-1]]).astype(np.intp) if groups else np.zeros(0, np.intp)
+        self.empty = np.array([len(g) == 0 for g in groups], dtype=bool)
+        self.roots = {part: (np.sqrt(np.array([getattr(d, part) for d in rows], dtype=np.float64)) if rows
+                             else np.zeros((0, 1)))
+                      for part in ("chroma", "hue_sat", "bright", "d2")}
+        self.log_diameter = np.log(np.maximum(np.array([d.diameter for d in rows], dtype=np.float64), 1e-4))
+
+    def row_distances(self, query: Descriptor) -> np.ndarray:
+        """:func:`descriptor_distance` from ``query`` to every row."""
+        total = WEIGHTS["size"] * np.abs(self.log_diameter - np.log(max(query.diameter, 1e-4)))
+        for part, roots in self.roots.items():
+            if WEIGHTS[part] == 0 or roots.shape[0] == 0:
+                continue
+            overlap = roots @ np.sqrt(np.asarray(getattr(query, part), dtype=np.float64))
+            total = total + WEIGHTS[part] * np.sqrt(np.maximum(0.0, 1.0 - overlap))
+        return total
+
+    def distances(self, query: Descriptor) -> np.ndarray:
+        """Per group, the smallest distance from ``query`` to its rows (inf for a group without rows)."""
+        out = np.full(self.size, np.inf)
+        if self.log_diameter.size == 0:
+            return out
+        rows = self.row_distances(query)
+        nonempty = ~self.empty
+        out[nonempty] = np.minimum.reduceat(rows, self.starts[nonempty])
+        return out

@@ -43,7 +43,7 @@ from scipy.spatial import cKDTree
 
 from .builder import ObjectModel
 from .cloud import Cloud, validate
-from .descriptor import Descriptor, describe, descriptor_distance
+from .descriptor import Descriptor, DescriptorTable, describe
 from .grasps import Grasp, rank_grasps
 from .metrics import DELTA_FACTOR
 from .preprocess import DEFAULT_VOXEL, Prepared, adaptive_voxel, prepare, remove_outliers, voxel_downsample
@@ -77,10 +77,21 @@ class IndexedModel:
 
 @dataclass
 class ModelIndex:
-    """Models prepared for recognition (downsampled, features, k-d trees, descriptors)."""
+    """Models prepared for recognition (downsampled, features, k-d trees, descriptors).
+
+    The descriptors of all models' source views are stacked in one :class:`DescriptorTable`,
+    so ranking the models for a query is a few matrix–vector products whatever their number;
+    only the shortlist is registered, so a query's cost grows far less than linearly with the models.
+    """
 
     models: list[IndexedModel]
     voxel: float
+    table: DescriptorTable = field(init=False, repr=False)
+    by_id: dict[str, IndexedModel] = field(init=False, repr=False)
+
+    def __post_init__(self) -> None:
+        self.table = DescriptorTable([m.descriptors for m in self.models])
+        self.by_id = {m.model.model_id: m for m in self.models}
 
     @property
     def labels(self) -> list[str]:
@@ -144,11 +155,14 @@ def s_err(d_err: float, c_err: float, voxel: float, alpha: float = 0.5) -> float
 
 def shortlist(query: Descriptor, index: ModelIndex, k: int, margin: float = float("inf")) -> list[tuple[float, IndexedModel]]:
     """Models by descriptor distance: those within ``margin`` of the nearest, at most ``k`` (all if ``k`` ≤ 0)."""
-    ranked = sorted(((min(descriptor_distance(query, d) for d in m.descriptors), m) for m in index.models),
-                    key=lambda t: t[0])
-    if ranked:
-        ranked = [t for t in ranked if t[0] <= ranked[0][0] + margin]
-    return ranked if k <= 0 else ranked[:k]
+    dist = index.table.distances(query)
+    if dist.size == 0:
+        return []
+    within = np.flatnonzero(dist <= dist.min() + margin)
+    if 0 < k < within.size:  # the k nearest of them, without sorting every model
+        within = within[np.argpartition(dist[within], k - 1)[:k]]
+    order = within[np.argsort(dist[within], kind="stable")]
+    return [(float(dist[i]), index.models[i]) for i in order]
 
 
 def score_candidate(query: Prepared, im: IndexedModel, alpha: float, seed: int = 0,
@@ -220,7 +234,7 @@ def recognize(cloud: Cloud, index: ModelIndex, *, alpha: float = 0.5, shortlist_
     best = cands[0]
     best_score = 1.0 - best.s_err
     label = best.label if best_score >= min_score else UNKNOWN
-    model = next(m.model for m in index.models if m.model.model_id == best.model_id)
+    model = index.by_id[best.model_id].model
     to_query = np.linalg.inv(best.transformation)
     grasps = rank_grasps([g.transformed(to_query) for g in model.grasps]) if label != UNKNOWN else []
     return Recognition(label, best.model_id if label != UNKNOWN else None, float(best_score), cands, grasps,
