@@ -71,6 +71,7 @@ test-fast: install services
 bench: install services
 	$(PY) -m backend.bench
 	$(PY) -m worker.bench
+	$(PY) -m worker.bench_index
 	$(PY) -m worker.bench_build
 	$(PY) -m worker.grasp_eval
 	$(PY) -m robot_bridge.bench
