@@ -45,7 +45,7 @@ from robot_bridge.pcd import write_pcd
 from robot_bridge.perception import gripper_filter_boxes, segment_nearest_object
 from robot_bridge.recorder import Capture, GraspRecorder
 from robot_bridge.sim.objects import read_convex_parts, resting_orientations
-from robot_bridge.sim.physics import SPAWN_AREA, TUCKED, SimWorld
+from robot_bridge.sim.physics import SPAWN_AREA, TUCKED, ArmMotion, SimWorld
 from robot_bridge.sim.pr2_urdf import GRIPPER_MAX_GAP
 from robot_bridge.sim.render import Renderer
 from robot_bridge.sim.robot import SimBody
@@ -161,12 +161,21 @@ class SimRig:
                                               orientation, physicsClientId=client)
             p.resetBaseVelocity(body, [0, 0, 0], [0, 0, 0], physicsClientId=client)
             p.changeDynamics(body, -1, activationState=p.ACTIVATION_STATE_WAKE_UP, physicsClientId=client)
-        for side in ("l", "r"):
-            self.world.set_gripper(side, GRIPPER_MAX_GAP, GRIP_EFFORT)
-            self.world.set_arm_goal(side, np.array(TUCKED[side]))
-        self.wait(2.0)  # arms home first, so nothing knocks the object as it lands
-        self.on_physics(lay)
-        self.wait(1.0)
+        world = self.world
+
+        def reset() -> None:
+            """As a researcher resets the scene between trials: arms tucked, grippers open, object laid."""
+            for side in ("l", "r"):
+                for joint, value in zip(world.arm_joints[side], TUCKED[side]):
+                    p.resetJointState(world.scene.robot, joint, value, physicsClientId=client)
+                for joint in world.finger_joints[side]:
+                    p.resetJointState(world.scene.robot, joint, GRIPPER_MAX_GAP / 2, physicsClientId=client)
+                world.arms[side] = ArmMotion(command=np.array(TUCKED[side], dtype=float))
+                world.gripper_target[side] = GRIPPER_MAX_GAP
+                world.gripper_effort[side] = GRIP_EFFORT
+            lay()
+        self.on_physics(reset)
+        self.wait(1.0)  # the object settles
 
     def footprint_yaw(self) -> float:
         """The yaw across the object's narrowest horizontal dimension (where fingers close on it)."""
@@ -410,6 +419,23 @@ def clear_of_table(pose: np.ndarray) -> bool:
     return min(pose[2, 3], pregrasp_z) >= TABLE_Z_IN_BASE + FINGER_CLEARANCE_M
 
 
+def approach_tilt(pose: np.ndarray) -> float:
+    """Radians between the tool's approach axis (its x) and straight down."""
+    return float(np.arccos(np.clip(-pose[2, 0], -1.0, 1.0)))
+
+
+def execution_order(grasps: list[dict[str, Any]]) -> list[int]:
+    """Indices of a recognition's grasps in the order to try them: best success rate first, then more
+    attempts (the ranking the statistics give); among grasps the statistics cannot tell apart, the
+    approach nearest vertical first (a grasp taken from above needs the least of the registration)."""
+    def key(index: int) -> tuple[float, int, float]:
+        grasp = grasps[index]
+        attempts = int(grasp.get("attempts") or 0)
+        rate = int(grasp.get("successes") or 0) / attempts if attempts else 0.0
+        return (-rate, -attempts, approach_tilt(np.asarray(grasp["pose"])))
+    return sorted(range(len(grasps)), key=key)
+
+
 def best_reachable(rig: SimRig, grasps: list[np.ndarray], limit: int = 12) -> tuple[int, str, np.ndarray] | None:
     """The first of ``grasps`` (best first) the fingers can reach without the table in the way, and
     whose pre-grasp and grasp poses the arm on that side can reach: (its index, the side, the pose)."""
@@ -453,10 +479,12 @@ def run_trial(rig: SimRig, settings: Any, placement: Placement, feedback: bool =
         return result
     recognised = recognise(settings, segmentation.points, segmentation.colours)
     result.recognised_as = recognised.label
-    poses = [np.asarray(g["pose"]) for g in recognised.grasps]
-    candidates: dict[str, tuple[int, str, np.ndarray] | None] = {"recognised": best_reachable(rig, poses)}
+    order = execution_order(recognised.grasps)
+    ordered = [recognised.grasps[i] for i in order]
+    candidates: dict[str, tuple[int, str, np.ndarray] | None] = {
+        "recognised": best_reachable(rig, [np.asarray(g["pose"]) for g in ordered])}
     candidates["centroid_top_down"] = best_reachable(rig, [centroid_grasp(segmentation.centroid)])
-    raw = record_pose(settings, str(recognised.grasps[0]["grasp_id"])) if recognised.grasps else None
+    raw = record_pose(settings, str(ordered[0]["grasp_id"])) if ordered else None
     candidates["raw_record"] = best_reachable(rig, [raw]) if raw is not None else None
     touched = False  # the object lies as placed until a method has tried it
     for method in METHODS:
@@ -473,7 +501,7 @@ def run_trial(rig: SimRig, settings: Any, placement: Placement, feedback: bool =
         touched = True
         result.outcomes[method] = outcome
         if method == "recognised" and feedback and recognised.model_id is not None:
-            record_outcome(settings, recognised.model_id, str(recognised.grasps[number]["grasp_id"]), outcome.success)
+            record_outcome(settings, recognised.model_id, str(ordered[number]["grasp_id"]), outcome.success)
             result.fed_back = True
     return result
 
