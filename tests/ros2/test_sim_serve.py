@@ -50,7 +50,7 @@ def test_serve_ros2_runs_sim_and_bridge_on_one_domain_and_stops_both(tmp_path: P
     data = tmp_path / "data"
     with log.open("wb") as sink:
         server = subprocess.Popen(
-            [sys.executable, "-m", "crowdgrasp.cli", "serve", "--ros2", "--domain-id", str(DOMAIN_ID), "--no-worker",
+            [sys.executable, "-m", "crowdgrasp.cli", "serve", "--ros2", "--domain-id", str(DOMAIN_ID), "--seed", "7", "--no-worker",
              "--port", str(port), "--bridge-port", str(bridge_port), "--data-dir", str(data)],
             stdout=sink, stderr=subprocess.STDOUT, cwd=ROOT, env=dict(os.environ))
     children: list[psutil.Process] = []
@@ -58,8 +58,9 @@ def test_serve_ros2_runs_sim_and_bridge_on_one_domain_and_stops_both(tmp_path: P
         _wait_web(server, f"http://127.0.0.1:{port}", log)
         children = psutil.Process(server.pid).children(recursive=True)
         commands = [_command(child) for child in children]
-        assert any(f" sim --ros2 --domain-id {DOMAIN_ID}" in c for c in commands), commands
-        assert any(" bridge " in c and f"--ros2 --domain-id {DOMAIN_ID}" in c for c in commands), commands
+        # one seed for both: the sim lays its table from it, the bridge's recorder picks sections from it
+        assert any(f" sim --ros2 --domain-id {DOMAIN_ID} --seed 7 " in c for c in commands), commands
+        assert any(" bridge " in c and f"--ros2 --domain-id {DOMAIN_ID} --seed 7 " in c for c in commands), commands
         assert not any(" bridge " in c and "--sim" in c for c in commands), commands
         states: list[JointState] = []
         rclpy_node.node.create_subscription(JointState, "/joint_states", states.append, 10)
@@ -82,3 +83,37 @@ def test_serve_ros2_runs_sim_and_bridge_on_one_domain_and_stops_both(tmp_path: P
                 child.kill()
             except psutil.NoSuchProcess:
                 pass
+
+
+def test_serve_seed_needs_a_simulated_robot() -> None:
+    from click.testing import CliRunner
+
+    from backend.cli import serve
+
+    result = CliRunner().invoke(serve, ["--seed", "3", "--no-bridge"])
+    assert result.exit_code == 2 and "--seed seeds the simulated PR2, which --no-bridge does not start" in result.output
+
+
+def test_serve_passes_its_seed_to_the_in_process_sim(tmp_path: Path) -> None:
+    """Without --ros2 the seed goes to ``bridge --sim``: its table and its highlighted sections."""
+    port, bridge_port = free_port(), free_port()
+    log = tmp_path / "serve.log"
+    with log.open("wb") as sink:
+        server = subprocess.Popen(
+            [sys.executable, "-m", "crowdgrasp.cli", "serve", "--seed", "9", "--no-worker", "--port", str(port),
+             "--bridge-port", str(bridge_port), "--data-dir", str(tmp_path / "data")],
+            stdout=sink, stderr=subprocess.STDOUT, cwd=ROOT, env=dict(os.environ))
+    children: list[psutil.Process] = []
+    try:
+        _wait_web(server, f"http://127.0.0.1:{port}", log)
+        children = psutil.Process(server.pid).children(recursive=True)
+        commands = [_command(child) for child in children]
+        assert any(" bridge " in c and " --sim --seed 9 " in c for c in commands), commands
+    finally:
+        server.send_signal(signal.SIGTERM)
+        try:
+            server.wait(timeout=40)
+        except subprocess.TimeoutExpired:
+            server.kill()
+            server.wait()
+        psutil.wait_procs(children, timeout=10)

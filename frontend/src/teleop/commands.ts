@@ -35,10 +35,14 @@ export class RobotCommands {
   lastGoalLatencyMs: number | null = null;
   readonly recentLatenciesMs: number[] = [];
 
+  /** False while the robot is not answering: commands are dropped, not queued (a stale goal must not fire later). */
+  enabled = true;
+
   constructor(private readonly link: RobotLink) {}
 
   /** Queue a goal; the first of a burst goes out at once, the last is always sent. */
   goal(arm: Arm, position: Vector3, orientation: Quaternion, causedAt = performance.now()): void {
+    if (!this.enabled) return;
     const goal = { position: position.clone(), orientation: orientation.clone().normalize() };
     this.goals[arm] = goal;
     const wait = this.lastSent[arm] + GOAL_INTERVAL_MS - performance.now();
@@ -58,6 +62,7 @@ export class RobotCommands {
   }
 
   private send(arm: Arm, goal: Pending, causedAt: number, firstOfBurst: boolean): void {
+    if (!this.enabled) return;
     this.lastSent[arm] = performance.now();
     const { position: p, orientation: q } = goal;
     const sent = this.link.publish(`/${arm}_arm_pose_goal`, "geometry_msgs/PoseStamped", {
@@ -72,11 +77,13 @@ export class RobotCommands {
   }
 
   gripper(arm: Arm, gap: number): void {
+    if (!this.enabled) return;
     this.link.publish(`/${arm}_gripper_controller/command`, "pr2_controllers_msgs/Pr2GripperCommand",
       { position: gap, max_effort: 50 });
   }
 
   head(pan: number, tilt: number): void {
+    if (!this.enabled) return;
     this.link.publish("/head_traj_controller/command", "trajectory_msgs/JointTrajectory", {
       header: { frame_id: "", stamp: { secs: 0, nsecs: 0 } },
       joint_names: ["head_pan_joint", "head_tilt_joint"],

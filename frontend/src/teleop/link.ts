@@ -34,6 +34,16 @@ interface Subscription {
 const BACKOFF_START_MS = 500;
 const BACKOFF_MAX_MS = 8000;
 
+/** What the bridge says of the robot behind it: gone from its graph (a ROS 2 robot's process died), or back. */
+export type RobotNews = { answering: false; message: string } | { answering: true };
+
+/** A `status` op about the robot itself rather than this link (the ROS 2 bridge's "not on the ROS 2 graph"). */
+export function classifyRobotStatus(message: string): RobotNews | null {
+  if (/is back on the ROS 2 graph/i.test(message)) return { answering: true };
+  if (/not on the ROS 2 graph|robot is not answering/i.test(message)) return { answering: false, message };
+  return null;
+}
+
 /** What a `status` op from the bridge means for the participant. */
 function classifyStatus(message: string): LinkState | null {
   if (/session ended|session has ended|revoked/i.test(message)) return { kind: "ended", message };
@@ -60,6 +70,7 @@ export class RobotLink {
   constructor(
     private readonly grant: (attempt: number) => Promise<SessionStart>,
     private readonly onState: (state: LinkState) => void,
+    private readonly onRobot: (news: RobotNews) => void = () => undefined,
   ) {}
 
   start(): void {
@@ -161,6 +172,8 @@ export class RobotLink {
       const text = String((status as { msg?: string }).msg ?? "");
       const state = classifyStatus(text);
       if (state) this.finalState = state;
+      const news = classifyRobotStatus(text);
+      if (news && ros === this.ros) this.onRobot(news);
     });
     ros.on("close", () => {
       if (ros !== this.ros) return;

@@ -10,7 +10,7 @@ import { CAMERAS, pixelDirection, pixelToPlane, type CameraId, type CameraSpec }
 import { ARM_NAMES, GRIPPER_CLOSED, GRIPPER_OPEN, POINTING_DOWN, RobotCommands, type Arm } from "./commands";
 import { bindKeys, SHORTCUTS } from "./keys";
 import { LabelPrompt } from "./label";
-import { GrantRefused, RobotLink, type LinkState } from "./link";
+import { GrantRefused, RobotLink, type LinkState, type RobotNews } from "./link";
 import { ControlScene } from "./scene";
 import { ScoreBoard } from "./score";
 import { SECTION_NAMES, TABLE } from "./table";
@@ -87,9 +87,12 @@ export async function teleopPage(app: HTMLElement, sessionId: number): Promise<(
   const linkPill = h("span", { class: "pill", "data-testid": "link-status" }, "Connecting…");
   const robotInfo = h("span", { class: "muted small", "data-testid": "robot-url" });
   const banner = h("div", { class: "banner", "data-testid": "link-banner", hidden: "", role: "alert" });
+  // the link can be up while the robot behind the bridge is not (a ROS 2 robot's process died)
+  const robotBanner = h("div", { class: "banner", "data-testid": "robot-banner", hidden: "", role: "alert" });
+  let robotAnswering = true;
   const endButton = button("End session", "end-session", () => void endSession(), "danger");
 
-  const link = new RobotLink(grant, (state) => showLinkState(state));
+  const link = new RobotLink(grant, (state) => showLinkState(state), (news) => showRobotNews(news));
   const commands = new RobotCommands(link);
 
   const toolPose = (a: Arm): Matrix4 | null => tf.lookup(`${a}_gripper_tool_frame`) ?? scene.linkPose(`${a}_gripper_tool_frame`);
@@ -159,7 +162,7 @@ export async function teleopPage(app: HTMLElement, sessionId: number): Promise<(
       timer.root, board.score,
       h("div", { class: "link-info" }, linkPill, robotInfo),
       endButton),
-    banner, timer.warning, board.feedback,
+    banner, robotBanner, timer.warning, board.feedback,
     h("div", { class: "teleop-main" }, view.root, controlPanel),
     board.steps,
     label.root));
@@ -200,6 +203,7 @@ export async function teleopPage(app: HTMLElement, sessionId: number): Promise<(
   }
 
   function clickImage(mode: ClickMode, spec: CameraSpec, u: number, v: number, w: number, hgt: number): void {
+    if (!robotAnswering) return board.say("The robot is not answering yet; wait for it to come back.", "bad");
     const pose = cameraPose(spec);
     if (!pose) return board.say("The robot's position is not known yet; try again in a moment.", "bad");
     if (mode === "look") {
@@ -346,6 +350,30 @@ export async function teleopPage(app: HTMLElement, sessionId: number): Promise<(
     }
   }
 
+  /** The bridge says the robot left its graph, or came back: tell the participant and switch the controls. */
+  function showRobotNews(news: RobotNews): void {
+    if (disposed || finishing || news.answering === robotAnswering) return;
+    robotAnswering = news.answering;
+    commands.enabled = news.answering;
+    // every button that moves the robot: the control panel's and the head pad (camera choice still works)
+    for (const control of [...controlPanel.querySelectorAll("button"), ...view.root.querySelectorAll(".head-pad button")]) {
+      (control as HTMLButtonElement).disabled = !news.answering;
+    }
+    controlPanel.toggleAttribute("data-robot-lost", !news.answering);
+    app.querySelector("[data-testid=session]")?.setAttribute("data-robot", news.answering ? "answering" : "lost");
+    robotBanner.hidden = news.answering;
+    if (news.answering) {
+      robotBanner.replaceChildren();
+      board.say("The robot is back. Carry on where you left off.", "good");
+      return;
+    }
+    view.showNoPicture("No picture: the robot is not answering.");
+    robotBanner.replaceChildren(h("strong", {}, "The robot is not answering. "),
+      "Its controls are off until it is back; this page will carry on by itself. Your session time keeps running "
+      + "and nothing you did is lost.");
+    void api.log(sessionId, "string", "robot", `not answering: ${news.message}`).catch(() => undefined);
+  }
+
   let finishing = false;
   function finish(message: string): void {
     if (finishing || disposed) return;
@@ -395,6 +423,8 @@ export async function teleopPage(app: HTMLElement, sessionId: number): Promise<(
   link.subscribe("/crowdgrasp/goal_status", "std_msgs/String", (m: { data: string }) => {
     try {
       const status = JSON.parse(m.data) as { arm?: string; state: string };
+      if (status.state === "robot_lost") showRobotNews({ answering: false, message: "robot_lost" });
+      if (status.state === "robot_back") showRobotNews({ answering: true });
       if (status.state === "unreachable") {
         const a: Arm = status.arm?.startsWith("r") ? "r" : "l";
         commands.goals[a] = null;  // the marker returns to where the gripper really is
