@@ -68,6 +68,7 @@ class Pr2Adapter:
         self._publishers: dict[str, Any] = {}
         self._subscriptions: list[Any] = []
         self._tasks: list[asyncio.Task[None]] = []
+        self._status_subscribers = 0
 
     # -- set-up -------------------------------------------------------------------------------
     async def start(self) -> None:
@@ -101,7 +102,7 @@ class Pr2Adapter:
             g.add_topic(t.side(t.pressure, side), "pr2_msgs/PressureState", robot_publishes=True)
             g.add_topic(t.side(t.gripper_state, side), "pr2_controllers_msgs/JointControllerState", robot_publishes=True)
         g.add_topic(t.head_command, "trajectory_msgs/JointTrajectory", on_publish=lambda msg, client: self._head_command(msg))
-        g.add_topic(t.goal_status, "std_msgs/String", robot_publishes=True)
+        g.add_topic(t.goal_status, "std_msgs/String", robot_publishes=True, on_subscribers=self._goal_status_subscribers)
         g.add_service(t.robot_description_service, "crowdgrasp/GetRobotDescription", self._robot_description,
                       control_only=False)
 
@@ -200,6 +201,13 @@ class Pr2Adapter:
             self.notify("error", f"the robot is not on the ROS 2 graph (no {self.topics.joint_states} for "
                                    f"{self.lost_after_s:.1f} s); waiting for it to return")
         self.graph.publish(self.topics.goal_status, {"data": json.dumps({"state": "robot_back" if alive else "robot_lost"})})
+
+    def _goal_status_subscribers(self, count: int) -> None:
+        """A browser that subscribes while the robot is away is told at once: ``robot_lost`` is an event,
+        not latched (a latched goal status would replay an old 'unreachable' to every newcomer)."""
+        joined, self._status_subscribers = count > self._status_subscribers, count
+        if joined and not self.connected:
+            self.graph.publish(self.topics.goal_status, {"data": json.dumps({"state": "robot_lost"})})
 
     async def _robot_description(self, args: dict[str, Any], client: ClientConnection) -> dict[str, Any]:
         if self.robot.urdf is None:

@@ -163,6 +163,12 @@ def test_the_sim_killed_mid_session_then_back(harness: Harness) -> None:
                             "msg": {"position": 0.0, "max_effort": 20.0}}))
         refused = recv_until(ws, lambda m: m.get("op") == "status" and m.get("id") == "grip-1", timeout=5)
         assert "was not sent" in refused["msg"]
+        with connect(harness.url, open_timeout=5) as newcomer:  # a page opened while the robot is away
+            newcomer.send(json.dumps(grant("watch")))
+            newcomer.send(json.dumps({"op": "subscribe", "topic": "/crowdgrasp/goal_status", "type": "std_msgs/String"}))
+            told = recv_until(newcomer, lambda m: m.get("op") == "publish" and m["topic"] == "/crowdgrasp/goal_status",
+                              timeout=5)
+            assert json.loads(told["msg"]["data"])["state"] == "robot_lost"
 
         harness.pr2.robot.urdf = None  # so that the restarted robot's description is seen to arrive again
         harness.sim = start_sim(DOMAIN_ID, harness.tmp / "sim", harness.tmp / "sim.log")
