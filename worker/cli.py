@@ -50,8 +50,11 @@ def format_confusion(labels: list[str], predicted: list[str], matrix: list[list[
 @click.option("--classifier", type=click.Path(exists=True, dir_okay=False),
               help="Merge classifier JSON for every pair (default: the shipped upright and free trees).")
 @click.option("--alpha", default=0.5, show_default=True, help="Weight of distance error against colour error in s_err.")
+@click.option("--open-set", "open_set", is_flag=True,
+              help="Also model half of the objects (a seeded draw) and query the others too: how often strangers "
+                   "are answered \"unknown\" and known objects still recognised.")
 def evaluate(directory: str, iterations: int, train_fraction: float, seed: int, json_out: str | None,
-             baseline: bool, classifier: str | None, alpha: float) -> None:
+             baseline: bool, classifier: str | None, alpha: float, open_set: bool = False) -> None:
     """Run the paper's protocol on the dataset folder DIRECTORY.
 
     Per object, a random TRAIN_FRACTION of the views builds the models (Algorithm 1), the rest is
@@ -87,6 +90,20 @@ def evaluate(directory: str, iterations: int, train_fraction: float, seed: int, 
                    f"{100 * res['wrong_merge_rate']:.1f}% of {res['merges_judged']} (renderer's ground truth)")
     c = res["confusion"]
     click.echo(format_confusion(c["labels"], c["predicted"], c["matrix"]))
+    if open_set:
+        from .evaluate import evaluate_open_set
+
+        try:
+            o = evaluate_open_set(items, EvalConfig(iterations=iterations, train_fraction=train_fraction, seed=seed,
+                                                    alpha=alpha), clf)
+        except ValueError as exc:
+            raise click.ClickException(f"--open-set: {exc}") from exc
+        res["open_set"] = o["open_set"]
+        res["open_set_detail"] = {k: v for k, v in o.items() if k != "queries"}
+        d = o["deployed"]
+        click.echo(f"open set (half of the {o['objects']} objects modelled, {o['iterations']} draws): known queries "
+                   f"recognised {100 * d['known_recognised']:.1f}% of {d['known_queries']}, strangers answered "
+                   f"unknown {100 * d['strangers_unknown']:.1f}% of {d['stranger_queries']}")
     if json_out:
         Path(json_out).write_text(json.dumps(res, indent=1))
         click.echo(f"wrote {json_out}", err=True)

@@ -26,9 +26,12 @@ from .perception.recognition import (
     DEFAULT_MIN_SCORE,
     DEFAULT_RANSAC_ITERATIONS,
     DEFAULT_SHORTLIST,
+    DEFAULT_STRANGER_BAR,
+    DEFAULT_STRANGER_WEIGHT,
     UNKNOWN,
     build_index,
     recognize,
+    stranger_evidence,
 )
 
 log = logging.getLogger(__name__)
@@ -49,6 +52,8 @@ class EvalConfig:
     voxel: float = 0.004
     ransac_iterations: int = DEFAULT_RANSAC_ITERATIONS
     max_queries: int | None = None  # per iteration, a random subset of the test views (for slow baselines)
+    stranger_weight: float = DEFAULT_STRANGER_WEIGHT
+    stranger_bar: float | None = DEFAULT_STRANGER_BAR  # None: the open set by the descriptor bar alone
 
 
 def split(labels: list[str], fraction: float, rng: np.random.Generator) -> tuple[list[int], list[int]]:
@@ -125,7 +130,8 @@ def evaluate(items: list[Item], config: EvalConfig | None = None,
                           margin=float("inf") if cfg.baseline else cfg.margin,
                           min_score=cfg.min_score, max_distance=None if cfg.baseline else cfg.max_distance,
                           seed=cfg.seed, validated=True,
-                          ransac_iterations=cfg.ransac_iterations)
+                          ransac_iterations=cfg.ransac_iterations,
+                          stranger_bar=cfg.stranger_bar, stranger_weight=cfg.stranger_weight)
             latencies.append(r.seconds * 1000)
             queries.append({"iteration": it, "view": vid, "label": lab, "predicted": r.label,
                             "best_label": r.meta.get("best_label"), "score": r.score, "ms": r.seconds * 1000,
@@ -186,6 +192,37 @@ def _judge_build(report: object, train: list[tuple], truth: dict, voxel: float) 
 SCORE_BAR = 0.25
 
 
+def is_stranger(query: dict, weight: float, stranger_bar: float | None) -> bool:
+    """The post-registration open-set rule of :func:`recognize` applied to a recorded query."""
+    if stranger_bar is None:
+        return False
+    return stranger_evidence(query["winner_distance"], query["view_spread"], query["score"], weight) > stranger_bar
+
+
+def calibrate_stranger_rule(queries: list[dict], max_known_lost: float = 0.01,
+                            weights: tuple[float, ...] = (0.0, 1.0, 2.0, 3.0, 4.0, 6.0, 8.0)) -> dict:
+    """The weight and bar of :func:`stranger_evidence` that answer the most strangers "unknown"
+    while costing at most ``max_known_lost`` of the correctly recognised known queries.
+
+    ``queries`` are :func:`evaluate_open_set`'s (run without the rule); use the tuning objects'
+    only. For each weight the bar is the smallest that keeps the loss within bounds.
+    """
+    known = [q for q in queries if q["known"] and q["best_label"] == q["label"]]
+    strangers = [q for q in queries if not q["known"]]
+    if not known or not strangers:
+        raise ValueError("calibration needs correctly recognised known queries and strangers")
+    best: dict = {}
+    for w in weights:
+        ev = np.sort([stranger_evidence(q["winner_distance"], q["view_spread"], q["score"], w) for q in known])
+        allowed = int(np.floor(max_known_lost * len(ev)))  # known queries the bar may lose
+        bar = float(ev[len(ev) - 1 - allowed])
+        caught = float(np.mean([is_stranger(q, w, bar) for q in strangers]))
+        if not best or caught > best["strangers_unknown"]:
+            best = {"stranger_weight": w, "stranger_bar": bar, "strangers_unknown": caught,
+                    "known_lost": float(np.mean([is_stranger(q, w, bar) for q in known]))}
+    return best
+
+
 def evaluate_open_set(items: list[Item], config: EvalConfig | None = None,
                       classifier: MergeClassifier | None = None, known_fraction: float = 0.5,
                       strangers_per_object: int = 6, progress: bool = True) -> dict:
@@ -224,7 +261,8 @@ def evaluate_open_set(items: list[Item], config: EvalConfig | None = None,
                           min_score=0.0, max_distance=None, seed=cfg.seed, validated=True,
                           ransac_iterations=cfg.ransac_iterations)
             queries.append({"iteration": it, "label": lab, "known": lab in known, "best_label": r.label,
-                            "score": r.score, "distance": min(cand.shortlist_distance for cand in r.candidates)})
+                            "score": r.score, "distance": min(cand.shortlist_distance for cand in r.candidates),
+                            "winner_distance": r.meta["descriptor_distance"], "view_spread": r.meta["view_spread"]})
 
     def rates(unknown: Callable[[dict], bool]) -> dict:
         k = [q for q in queries if q["known"]]
@@ -235,7 +273,15 @@ def evaluate_open_set(items: list[Item], config: EvalConfig | None = None,
                 "known_queries": len(k), "stranger_queries": len(s)}
 
     bar = cfg.max_distance if cfg.max_distance is not None else float("inf")
+
+    def deployed(q: dict) -> bool:  # what recognize() answers "unknown" with its defaults
+        return q["distance"] > bar or is_stranger(q, cfg.stranger_weight, cfg.stranger_bar)
+
+    combined = rates(deployed)
     return {"objects": len(labels), "known_fraction": known_fraction, "iterations": cfg.iterations,
+            "open_set": {"known_correct": combined["known_recognised"], "strangers_unknown": combined["strangers_unknown"]},
+            "deployed": {"max_distance": cfg.max_distance, "stranger_weight": cfg.stranger_weight,
+                         "stranger_bar": cfg.stranger_bar, **combined},
             "descriptor_bar": {"max_distance": cfg.max_distance, **rates(lambda q: q["distance"] > bar)},
             "score_bar": {"min_score": SCORE_BAR, **rates(lambda q: q["score"] < SCORE_BAR)},
             "no_bar": rates(lambda q: False), "queries": queries}

@@ -65,6 +65,15 @@ DEFAULT_MARGIN = 0.02
 #: leaves at most this many model points (``norm(d_err)`` then uses ``v_m``); descriptors stay at ``v``.
 MAX_REGISTRATION_POINTS = 1500
 DEFAULT_RANSAC_ITERATIONS = 10000  # 97.0% vs 96.5% at 20 000 on the tuning objects, half the time
+#: The open-set rule after registration (:func:`stranger_evidence`): "unknown" above the bar.
+#: Weight and bar calibrated on the tuning objects only (worker.datasets.TUNING_OBJECTS; see
+#: docs/perception.md, "Open set on real data").
+DEFAULT_STRANGER_WEIGHT = 4.0
+DEFAULT_STRANGER_BAR = 0.0
+#: A label's view spread when the index has no label with two views (about the rendered sets' median).
+DEFAULT_SPREAD = 0.1
+#: Spreads are floored here: two near-identical views must not make every new view a stranger.
+MIN_SPREAD = 0.02
 
 
 @dataclass
@@ -88,14 +97,56 @@ class ModelIndex:
     voxel: float
     table: DescriptorTable = field(init=False, repr=False)
     by_id: dict[str, IndexedModel] = field(init=False, repr=False)
+    #: per label, how far its own source views lie from each other (see :func:`view_spread`)
+    spread: dict[str, float] = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
         self.table = DescriptorTable([m.descriptors for m in self.models])
         self.by_id = {m.model.model_id: m for m in self.models}
+        by_label: dict[str, list[Descriptor]] = {}
+        for m in self.models:
+            by_label.setdefault(m.model.label, []).extend(m.descriptors)
+        own = {label: view_spread(ds) for label, ds in by_label.items()}
+        measured = [v for v in own.values() if v is not None]
+        # a label with one view has no spread of its own: the index's typical one stands in
+        typical = float(np.median(measured)) if measured else DEFAULT_SPREAD
+        self.spread = {label: typical if v is None else max(v, MIN_SPREAD) for label, v in own.items()}
 
     @property
     def labels(self) -> list[str]:
         return sorted({m.model.label for m in self.models})
+
+
+def view_spread(descriptors: list[Descriptor]) -> float | None:
+    """The median, over an object's source views, of the descriptor distance to its nearest other view.
+
+    How far a new view of the object may be expected to lie from its nearest known one, measured
+    on the database itself: in the same sensor's noise, lighting and segmentation as the queries,
+    which is why the open-set rule divides by it rather than using one fixed distance
+    (real views spread twice as far as rendered ones). None for fewer than two views.
+    """
+    if len(descriptors) < 2:
+        return None
+    table = DescriptorTable([[d] for d in descriptors])
+    nearest = []
+    for i, d in enumerate(descriptors):
+        dist = table.row_distances(d)
+        dist[i] = np.inf
+        nearest.append(float(dist.min()))
+    return float(np.median(nearest))
+
+
+def stranger_evidence(distance: float, spread: float, score: float, weight: float = DEFAULT_STRANGER_WEIGHT) -> float:
+    """How much a recognised query looks like an object outside the database (higher: more).
+
+    ``log(distance / spread) − weight · score``: the descriptor distance to the winning object's
+    nearest source view in units of that object's own view-to-view spread, against how well the
+    query registered onto the winner (``score = 1 − s_err``, eq. 8). Two independent witnesses:
+    a stranger that resembles a known object in colour and shape distribution (the descriptor) still
+    fits its surface and colours worse after registration, and a known view far from its
+    siblings (a face seen once) still registers well.
+    """
+    return float(np.log(max(distance, 1e-6) / spread) - weight * score)
 
 
 def build_index(models: list[ObjectModel], voxel: float | None = None) -> ModelIndex:
@@ -188,11 +239,16 @@ def recognize(cloud: Cloud, index: ModelIndex, *, alpha: float = 0.5, shortlist_
               min_score: float = DEFAULT_MIN_SCORE, max_distance: float | None = DEFAULT_MAX_DISTANCE,
               viewpoint: np.ndarray | None = None, seed: int = 0,
               method: str = "ransac", validated: bool = False,
-              ransac_iterations: int = DEFAULT_RANSAC_ITERATIONS, fallback: int = 2) -> Recognition:
+              ransac_iterations: int = DEFAULT_RANSAC_ITERATIONS, fallback: int = 2,
+              stranger_bar: float | None = DEFAULT_STRANGER_BAR,
+              stranger_weight: float = DEFAULT_STRANGER_WEIGHT) -> Recognition:
     """Recognise one segmented cloud.
 
     ``shortlist_size`` ≤ 0 with ``margin=inf`` registers against every model (brute force).
-    ``max_distance=None`` turns the descriptor bar off (closed set: always the best model).
+    ``max_distance=None`` turns the open set off (closed set: always the best model); otherwise a
+    query is "unknown" when its descriptor is farther than ``max_distance`` from every model
+    (before any registration), or when the winner's :func:`stranger_evidence` is over
+    ``stranger_bar`` (None: that rule off). ``meta`` carries the evidence either way.
     When the best score is below ``RETRY_BELOW_SCORE`` (or ``min_score``), the nearest model is
     registered again with another RANSAC seed and ``fallback`` more models are tried.
     """
@@ -234,11 +290,21 @@ def recognize(cloud: Cloud, index: ModelIndex, *, alpha: float = 0.5, shortlist_
     best = cands[0]
     best_score = 1.0 - best.s_err
     label = best.label if best_score >= min_score else UNKNOWN
+    distance = min(c.shortlist_distance for c in cands if c.label == best.label)
+    spread = index.spread.get(best.label, DEFAULT_SPREAD)
+    evidence = stranger_evidence(distance, spread, best_score, stranger_weight)
+    meta: dict = {"best_label": best.label, "descriptor_distance": distance, "view_spread": spread,
+                  "stranger_evidence": evidence}
+    if max_distance is not None and stranger_bar is not None and evidence > stranger_bar and label != UNKNOWN:
+        label = UNKNOWN
+        meta["reason"] = (f"unlike {best.label}: descriptor distance {distance:.3f} is {distance / spread:.1f}× its "
+                          f"views' spread and the registration scores {best_score:.2f} (evidence {evidence:.2f} "
+                          f"over {stranger_bar:g})")
     model = index.by_id[best.model_id].model
     to_query = np.linalg.inv(best.transformation)
     grasps = rank_grasps([g.transformed(to_query) for g in model.grasps]) if label != UNKNOWN else []
     return Recognition(label, best.model_id if label != UNKNOWN else None, float(best_score), cands, grasps,
-                       to_query, time.perf_counter() - t0, {"best_label": best.label})
+                       to_query, time.perf_counter() - t0, meta)
 
 
 def recognize_scene(scene: Cloud, index: ModelIndex, *, viewpoint: np.ndarray | None = None,
