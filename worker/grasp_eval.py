@@ -65,8 +65,9 @@ HOVER_M = 0.30  # first waypoint: this high above the table, over the pre-grasp
 ARM_TIMEOUT_S = 8.0  # simulated seconds a pose goal may take before the arm counts as stuck
 # graspable by the PR2's 9 cm parallel gripper in every rest pose (the clamps, hammer and tools lie too
 # flat or too wide for a top-down pinch; the crowd would not manage them either)
-DEFAULT_OBJECTS = ("plastic_apple", "plastic_orange", "plastic_lemon", "plastic_peach", "plastic_plum", "soap",
-                   "glue_1", "correction_fluid", "blue_cup", "large_marker", "repellent", "shampoo")
+# (a mix first: boxy, round, elongated; ``--objects N`` takes the first N)
+DEFAULT_OBJECTS = ("soap", "plastic_apple", "glue_1", "plastic_plum", "correction_fluid", "large_marker",
+                   "plastic_orange", "blue_cup", "plastic_lemon", "plastic_peach", "repellent", "shampoo")
 
 
 def top_down(yaw: float) -> np.ndarray:
@@ -367,15 +368,28 @@ def store_and_build(records: list[CrowdRecord], settings: Any, dataset_dir: Path
 class Recognised:
     label: str
     model_id: int | None
-    grasps: list[dict[str, Any]]  # ranked, in the query frame (base_link)
+    #: per model registered as this label, best registration first: its grasps in the query frame
+    #: (base_link), ranked, each with the ``model_id`` whose statistics it belongs to
+    grasp_groups: list[list[dict[str, Any]]]
     seconds: float
+
+    @property
+    def grasps(self) -> list[dict[str, Any]]:
+        return [g for group in self.grasp_groups for g in group]
 
 
 def recognise(settings: Any, points: np.ndarray, colours: np.ndarray) -> Recognised:
-    """Recognise a segment against the active models, as the recognition service does (open set on)."""
+    """Recognise a segment against the active models, as the recognition service does (open set on).
+
+    The winning model's grasps come first (what the service returns); an object seen in several rest
+    poses has a model per pose, and the other models of the same label that the recognition registered
+    follow, each carried into the query frame by its own registration, so that when none of the
+    winner's grasps is reachable the crowd's other grasps of the object are tried before giving up.
+    """
     from backend.core.blobstore import BlobStore
     from backend.core.db import session_scope
     from worker.perception.cloud import Cloud
+    from worker.perception.grasps import rank_grasps
     from worker.perception.recognition import recognize
     from worker.tasks import active_index
 
@@ -384,7 +398,45 @@ def recognise(settings: Any, points: np.ndarray, colours: np.ndarray) -> Recogni
         _rows, index = active_index(db, BlobStore(settings.blob_root))
     result = recognize(Cloud(points.astype(np.float64), colours.astype(np.float64) / 255.0), index)
     model_id = int(result.model_id) if result.model_id not in (None, "") else None
-    return Recognised(result.label, model_id, [g.to_dict() for g in result.grasps], time.perf_counter() - t0)
+    models = {m.model.model_id: m.model for m in index.models}
+    registered: list[tuple[str, np.ndarray]] = []  # (model id, model frame -> query frame), best first
+    if model_id is not None and result.transformation is not None:
+        registered.append((str(result.model_id), result.transformation))
+        registered += [(c.model_id, np.linalg.inv(c.transformation)) for c in sorted(result.candidates, key=lambda c: c.s_err)
+                       if c.label == result.label and c.model_id != result.model_id and c.model_id in models]
+    groups = []
+    for registered_id, to_query in registered:
+        model = models[registered_id]
+        upright = upright_transform(to_query, model.cloud.points.mean(axis=0))
+        groups.append([{**g.to_dict(), "model_id": int(registered_id)}
+                       for g in rank_grasps([g.transformed(upright) for g in model.grasps])])
+    return Recognised(result.label, model_id, groups, time.perf_counter() - t0)
+
+
+MAX_UPRIGHT_TILT = math.radians(30)
+
+
+def upright_transform(model_to_query: np.ndarray, model_centre: np.ndarray, max_tilt: float = MAX_UPRIGHT_TILT) -> np.ndarray:
+    """The registration with its tilt taken out, when it is small: a turn about +z through where it puts
+    the model's centre.
+
+    Grasp-record models are built upright, one rest pose each, and the query lies on the same table,
+    so a model matched in its own rest pose differs from the query by a yaw and a shift only; the
+    six-degree-of-freedom registration adds a few degrees of tilt on round objects (any tilt fits a
+    sphere), which would tip a top-down grasp off a small fruit. A large tilt means the model shows
+    another rest pose and the registration's rotation is kept as it is.
+    """
+    rotation = model_to_query[:3, :3]
+    up = rotation @ np.array([0.0, 0.0, 1.0])
+    if math.acos(float(np.clip(up[2], -1.0, 1.0))) > max_tilt:
+        return model_to_query
+    x_axis = rotation @ np.array([1.0, 0.0, 0.0])
+    yaw = math.atan2(x_axis[1], x_axis[0])  # the model's x axis, projected onto the table
+    out = np.eye(4)
+    out[:3, :3] = Rotation.from_euler("z", yaw).as_matrix()
+    centre = model_to_query[:3, :3] @ model_centre + model_to_query[:3, 3]
+    out[:3, 3] = centre - out[:3, :3] @ model_centre
+    return out
 
 
 def record_outcome(settings: Any, model_id: int, grasp_id: str, success: bool) -> None:
@@ -436,7 +488,7 @@ def execution_order(grasps: list[dict[str, Any]]) -> list[int]:
     return sorted(range(len(grasps)), key=key)
 
 
-def best_reachable(rig: SimRig, grasps: list[np.ndarray], limit: int = 12) -> tuple[int, str, np.ndarray] | None:
+def best_reachable(rig: SimRig, grasps: list[np.ndarray], limit: int = 24) -> tuple[int, str, np.ndarray] | None:
     """The first of ``grasps`` (best first) the fingers can reach without the table in the way, and
     whose pre-grasp and grasp poses the arm on that side can reach: (its index, the side, the pose)."""
     for number, pose in enumerate(grasps[:limit]):
@@ -479,8 +531,7 @@ def run_trial(rig: SimRig, settings: Any, placement: Placement, feedback: bool =
         return result
     recognised = recognise(settings, segmentation.points, segmentation.colours)
     result.recognised_as = recognised.label
-    order = execution_order(recognised.grasps)
-    ordered = [recognised.grasps[i] for i in order]
+    ordered = [group[i] for group in recognised.grasp_groups for i in execution_order(group)]
     candidates: dict[str, tuple[int, str, np.ndarray] | None] = {
         "recognised": best_reachable(rig, [np.asarray(g["pose"]) for g in ordered])}
     candidates["centroid_top_down"] = best_reachable(rig, [centroid_grasp(segmentation.centroid)])
@@ -501,7 +552,7 @@ def run_trial(rig: SimRig, settings: Any, placement: Placement, feedback: bool =
         touched = True
         result.outcomes[method] = outcome
         if method == "recognised" and feedback and recognised.model_id is not None:
-            record_outcome(settings, recognised.model_id, str(ordered[number]["grasp_id"]), outcome.success)
+            record_outcome(settings, int(ordered[number]["model_id"]), str(ordered[number]["grasp_id"]), outcome.success)
             result.fed_back = True
     return result
 

@@ -85,8 +85,8 @@ def test_a_short_grasp_eval_lifts_the_recognised_object_and_learns(tmp_path: Pat
     report = json.loads(out.read_text())
     assert set(report) >= {"success_rate", "per_object", "baselines", "trials"}
     assert report["trials"] == 2
-    assert report["crowd"]["plastic_apple"]["records"] >= 1
-    assert report["per_object"]["plastic_apple"]["trials"] == 2
+    assert report["crowd"]["soap"]["records"] >= 1
+    assert report["per_object"]["soap"]["trials"] == 2
     assert set(report["baselines"]) == {"centroid_top_down", "raw_record"}
     assert report["success_rate"] >= 0.5
     assert report["success_rate"] >= report["baselines"]["raw_record"]
@@ -130,3 +130,24 @@ def test_the_api_records_an_outcome_and_the_model_shows_it(tmp_path: Path) -> No
         assert missing.status_code == 404 and "has no grasp '99'" in missing.text
         anonymous = client.post(f"/api/v1/models/{model_id}/grasp-outcomes", json={"grasp_id": "7", "success": True})
         assert anonymous.status_code == 401
+
+
+def test_a_slightly_tilted_registration_is_stood_upright_about_the_model_centre() -> None:
+    import math
+
+    from scipy.spatial.transform import Rotation
+
+    from worker.grasp_eval import upright_transform
+
+    centre = np.array([0.01, -0.02, 0.03])
+    tilted = np.eye(4)
+    tilted[:3, :3] = Rotation.from_euler("zx", [0.7, math.radians(12)]).as_matrix()
+    tilted[:3, 3] = [0.6, 0.1, 0.5]
+    upright = upright_transform(tilted, centre)
+    assert np.allclose(upright[:3, :3] @ [0, 0, 1], [0, 0, 1])
+    assert math.isclose(math.atan2(upright[1, 0], upright[0, 0]), 0.7, abs_tol=0.02)
+    # the model's centre lands where the registration put it
+    assert np.allclose(upright[:3, :3] @ centre + upright[:3, 3], tilted[:3, :3] @ centre + tilted[:3, 3])
+    on_its_side = tilted.copy()
+    on_its_side[:3, :3] = Rotation.from_euler("x", math.radians(90)).as_matrix()
+    assert np.array_equal(upright_transform(on_its_side, centre), on_its_side)  # another rest pose: kept
