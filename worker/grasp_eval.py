@@ -492,6 +492,7 @@ def best_reachable(rig: SimRig, grasps: list[np.ndarray], limit: int = 24) -> tu
     """The first of ``grasps`` (best first) the fingers can reach without the table in the way, and
     whose pre-grasp and grasp poses the arm on that side can reach: (its index, the side, the pose)."""
     for number, pose in enumerate(grasps[:limit]):
+        pose = raised_clear_of_table(pose)
         if not clear_of_table(pose):
             continue
         side = side_for(float(pose[1, 3]))
@@ -500,6 +501,21 @@ def best_reachable(rig: SimRig, grasps: list[np.ndarray], limit: int = 24) -> tu
         if rig.reachable(side, pregrasp) and rig.reachable(side, pose):
             return number, side, pose
     return None
+
+
+def raised_clear_of_table(pose: np.ndarray, max_tilt: float = MAX_UPRIGHT_TILT) -> np.ndarray:
+    """A grasp from above whose fingers would touch the table, raised until they clear it.
+
+    The crowd closes the fingers on a flat object barely above the table (1.5 cm for the soap); the
+    registration's few millimetres of error can put that pose into the table, where the arm would
+    push instead of grasp. Raised, it pinches the same place a little higher. Grasps from the side
+    are left as they are (and refused by ``clear_of_table`` when too low).
+    """
+    if approach_tilt(pose) > max_tilt or pose[2, 3] >= TABLE_Z_IN_BASE + FINGER_CLEARANCE_M:
+        return pose
+    raised = pose.copy()
+    raised[2, 3] = TABLE_Z_IN_BASE + FINGER_CLEARANCE_M
+    return raised
 
 
 def centroid_grasp(centroid: np.ndarray) -> np.ndarray:

@@ -59,7 +59,7 @@ def test_an_outcome_for_a_grasp_the_model_lacks_is_refused_by_name(tmp_path: Pat
 
 
 def test_grasps_that_would_put_the_fingers_into_the_table_are_not_candidates() -> None:
-    from worker.grasp_eval import TABLE_Z_IN_BASE, centroid_grasp, clear_of_table
+    from worker.grasp_eval import TABLE_Z_IN_BASE, centroid_grasp, clear_of_table, raised_clear_of_table
 
     above = centroid_grasp(np.array([0.55, 0.0, TABLE_Z_IN_BASE + 0.04]))
     assert np.allclose(above[:3, 0], [0, 0, -1], atol=1e-9)  # the tool's approach axis points down
@@ -67,10 +67,13 @@ def test_grasps_that_would_put_the_fingers_into_the_table_are_not_candidates() -
     too_low = above.copy()
     too_low[2, 3] = TABLE_Z_IN_BASE + 0.002
     assert not clear_of_table(too_low)
+    raised = raised_clear_of_table(too_low)  # from above: raised until the fingers clear the table
+    assert clear_of_table(raised) and np.allclose(raised[:3, :3], too_low[:3, :3]) and np.allclose(raised[:2, 3], too_low[:2, 3])
     from_below = above.copy()
     from_below[:3, :3] = np.diag([-1.0, 1.0, -1.0]) @ above[:3, :3]  # approach axis up: its pre-grasp is under the table
     from_below[2, 3] = TABLE_Z_IN_BASE + 0.05
     assert not clear_of_table(from_below)
+    assert np.array_equal(raised_clear_of_table(from_below), from_below)  # not a grasp from above: left alone
 
 
 @pytest.mark.slow
