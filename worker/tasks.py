@@ -220,6 +220,7 @@ def build_label_models(work: LabelWork, settings: Settings, progress: Callable[[
     from worker.merge_tasks import load_active_classifier
     from worker.perception.builder import build_models as build
     from worker.perception.classifier import load_free_default
+    from worker.perception.grasps import with_statistics
     from worker.perception.store import model_from_bytes, model_to_bytes, model_to_dict
 
     blobs = BlobStore(settings.blob_root)
@@ -234,6 +235,8 @@ def build_label_models(work: LabelWork, settings: Settings, progress: Callable[[
                 continue
             model = model_from_bytes(blobs.get(row.blob_sha256))
             model.model_id = str(row.id)
+            # executed grasps' outcomes (on the row, not in the blob) carry over into the rebuilt models
+            model.grasps = with_statistics(model.grasps, row.grasps or [])
             existing.append(model)
         classifier, classifier_id = load_active_classifier(db, blobs)
     # the active (or shipped) classifier decides upright pairs, which every grasp record's are;
