@@ -81,7 +81,8 @@ def compact_build(source: Path, objects: int, views: int, classifier: object = N
 
     entries = read_manifest(source)
     labels = sorted({e.label for e in entries})[:objects]
-    chosen, count = [], {}
+    chosen: list = []
+    count: dict[str, int] = {}
     for e in entries:
         if e.label in labels and count.get(e.label, 0) < views:
             count[e.label] = count.get(e.label, 0) + 1
@@ -95,15 +96,18 @@ def compact_build(source: Path, objects: int, views: int, classifier: object = N
     judged = MergeJudge(truth, clouds, DEFAULT_VOXEL).judge(report.decisions)
     per_pose = models_per_rest_pose(report.models, truth, {lab: [i.view_id for i in items if i.label == lab]
                                                            for lab in labels})
-    from .merge_tasks import review_selection
+    from .merge_tasks import MAX_UNJUDGED_PER_LABEL, review_selection
     kept = review_selection(report.decisions)
+    # what stays in the database: the selection, then at most MAX_UNJUDGED_PER_LABEL per label
+    left = sum(min(sum(d["label"] == lab for d in kept), MAX_UNJUDGED_PER_LABEL) for lab in labels)
     return {"name": name, "objects": len(labels), "views": len(items), "models": len(report.models),
             "models_per_object": len(report.models) / max(len(labels), 1),
             "models_per_rest_pose": float(sum(per_pose.values()) / max(len(per_pose), 1)),
             "models_per_rest_pose_max": max(per_pose.values(), default=0.0),
             "rest_poses": sum(len({truth[i.view_id].rest_pose for i in items if i.label == lab}) for lab in labels),
             "merges": judged["accepted"], "wrong_merges": judged["wrong"], "wrong_merge_rate": judged["wrong_merge_rate"],
-            "pair_tests": report.pairs_tested, "candidates_kept": len(kept), "seconds": report.seconds}
+            "pair_tests": report.pairs_tested, "candidates_selected": len(kept), "candidate_rows": left,
+            "seconds": report.seconds}
 
 
 def _new_job(url: str) -> int:
@@ -175,11 +179,15 @@ def main(argv: list[str] | None = None) -> list[dict]:
     ap.add_argument("--concurrency", default="1,2", help="worker concurrencies to time, comma-separated")
     ap.add_argument("--broker", default="redis://127.0.0.1:6379/12")
     ap.add_argument("--limit", type=float, default=900, help="seconds a build may take")
+    ap.add_argument("--no-compact", dest="compact", action="store_false",
+                    help="skip the models-per-rest-pose and wrong-merge table (two more in-process builds)")
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
-    if not (args.data / "manifest.csv").exists():
+    manifest = args.data / "manifest.csv"
+    if not manifest.exists() or "rest_pose" not in manifest.read_text().split("\n", 1)[0]:
         from .render import list_objects, render_dataset
 
+        # a dataset rendered before the renderer wrote rest poses is rendered again (same seed)
         print(f"rendering {args.objects} objects × 20 views into {args.data} ...", flush=True)
         render_dataset(args.data, list_objects()[:args.objects], 20, seed=1)
     with tempfile.TemporaryDirectory(prefix="crowdgrasp-bench-build-") as tmp:
@@ -199,6 +207,7 @@ def main(argv: list[str] | None = None) -> list[dict]:
             report = datasets.import_folder(db, BlobStore(settings.blob_root), home / "dataset", settings)
         print(f"{report.imported} grasp records ({views} views of {args.objects} objects); broker: "
               f"{'Redis' if broker else 'embedded SQLite'}; {os.cpu_count()} CPUs", flush=True)
+        compact = compactness(args.data, args.objects, args.views) if args.compact else []
         runs = [in_process_build(settings)]
         print(f"in one process:   {runs[-1]['seconds']:6.1f} s  ({runs[-1]['models']} models, "
               f"{runs[-1]['merges']} merges, {runs[-1]['pairs_tested']} registrations)", flush=True)
@@ -208,7 +217,24 @@ def main(argv: list[str] | None = None) -> list[dict]:
             print(f"Celery, {concurrency} process{'es' if concurrency > 1 else '  '}: {r['seconds']:6.1f} s  "
                   f"({r['models']} models, {r['merges']} merges, {r['pairs_tested']} registrations; "
                   f"speed-up over one process {runs[0]['seconds'] / r['seconds']:.2f}×)", flush=True)
-    return runs
+    return compact + runs
+
+
+def compactness(data: Path, objects: int, views: int) -> list[dict]:
+    """The same views built in one process by the paper's seven-metric tree and by the shipped
+    (extended) tree, judged against the renderer's ground truth; prints one line each."""
+    from .perception.classifier import load_default, load_extended_default
+
+    print(f"compact, correct models ({objects} objects x {views} views, renderer's ground truth):", flush=True)
+    out = []
+    for name, classifier in (("seven-metric tree (paper)", load_default()), ("extended tree (shipped)", load_extended_default())):
+        r = compact_build(data, objects, views, classifier, name=name)
+        out.append(r)
+        print(f"  {name:27s} {r['models_per_object']:.2f} models/object, {r['models_per_rest_pose']:.2f} per rest pose "
+              f"(worst object {r['models_per_rest_pose_max']:.2f}; {r['rest_poses']} rest poses); "
+              f"{r['merges']} merges, {100 * r['wrong_merge_rate']:.1f}% wrong; candidate rows kept "
+              f"{r['candidate_rows']} of {r['pair_tests']} pair tests; {r['seconds']:.0f} s", flush=True)
+    return out
 
 
 if __name__ == "__main__":

@@ -163,10 +163,71 @@ def train_default(views: dict[str, list[tuple[Cloud, np.ndarray, np.ndarray | No
                                      "label_rule": "surface mean <= 1 v and p90 <= 2.5 v", "pairs": info})
 
 
+#: The extended tree's bound on the share of accepted in-build pair tests that are wrong (issue 13:
+#: at most 1% of accepted merges wrong), with a margin for objects it has not seen.
+EXTENDED_MAX_WRONG_SHARE = 0.005
+
+
+def build_pairs(directory: str | Path, objects: tuple[str, ...], views_per_build: int = 10, builds: int = 2,
+                voxel: float = DEFAULT_VOXEL) -> tuple[np.ndarray, np.ndarray, list[dict]]:
+    """The pair tests real builds make, labelled by the renderer's ground truth: ``builds`` upright
+    builds of ``views_per_build`` views of each object (disjoint views), every pair test (first pass
+    and re-tests after merges) with the extended features, judged by :class:`worker.render.MergeJudge`.
+
+    Unlike :func:`labelled_pairs`, the pairs are those Algorithm 1 meets: most join two rest poses
+    (always wrong upright), bases grow by merges, and which pairs are tested depends on the merges
+    before them."""
+    from .datasets import read_manifest
+    from .perception.builder import BuildConfig, ViewItem, build_models
+    from .perception.io import read_cloud
+    from .perception.metrics import EXTENDED_NAMES
+    from .render import MergeJudge, truth_from_manifest
+
+    by_label: dict[str, list] = {}
+    for e in read_manifest(directory):
+        if e.label in objects:
+            by_label.setdefault(e.label, []).append(e)
+    rows, ys, info = [], [], []
+    for k in range(builds):
+        chosen = [e for lab in sorted(by_label) for e in by_label[lab][k * views_per_build:(k + 1) * views_per_build]]
+        truth = truth_from_manifest([(e.row["cloud"], e.row) for e in chosen])
+        if not truth:
+            raise ValueError(f"{directory}: the manifest has no rest_pose column (render it again)")
+        items = [ViewItem(read_cloud(e.path), e.label, view_id=e.row["cloud"], up=e.up) for e in chosen]
+        report = build_models(items, keep_decisions=True, config=BuildConfig(voxel=voxel, seed=k, extended_features=True))
+        judge = MergeJudge(truth, {i.view_id: prepare(i.cloud, voxel).cloud for i in items}, voxel)
+        for d in report.decisions:
+            if d.get("registration") != "upright":
+                continue
+            rows.append([d["metrics"].get(name, float("nan")) for name in EXTENDED_NAMES])
+            ys.append(int(not judge.is_wrong(d)))
+            info.append({"base": d["label"], "build": k, "base_views": len(d["base_views"]),
+                         "target_views": len(d["target_views"]), "merged": d["merged"]})
+        log.info("build %d: %d pair tests, %d merges", k, len(report.decisions), report.merges)
+    return np.array(rows, dtype=np.float64), np.array(ys), info
+
+
+def train_extended(directory: str | Path, objects: tuple[str, ...] = CLASSIFIER_OBJECTS,
+                   max_wrong_share: float = EXTENDED_MAX_WRONG_SHARE, seed: int = 0) -> clf_mod.MergeClassifier:
+    """The extended upright tree (seven metrics and the extra inputs) from :func:`build_pairs`,
+    chosen by folds that leave one object out: the most successful merges accepted while at most
+    ``max_wrong_share`` of the accepted pairs are wrong."""
+    from .perception.metrics import EXTENDED_NAMES
+
+    x, y, info = build_pairs(directory, objects)
+    groups = np.array([pair["base"] for pair in info])
+    return clf_mod.train(x, y, seed=seed, groups=groups, features=EXTENDED_NAMES, max_wrong_share=max_wrong_share,
+                         thresholds=(0.5, 0.6, 0.7, 0.8, 0.9, 0.95, 0.99),
+                         provenance={"source": "pair tests of upright builds of rendered views (worker.training.build_pairs)",
+                                     "registration": "upright", "objects": sorted(objects), "render_seed": 100,
+                                     "views_per_build": 10, "builds": 2, "voxel": DEFAULT_VOXEL,
+                                     "label_rule": "surface mean <= 1 v and p90 <= 2.5 v (worker.render.MergeJudge)"})
+
+
 def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description="Train the shipped merge classifiers from rendered tuning objects.")
     ap.add_argument("--dataset", help="a rendered dataset folder holding the training objects (rendered if absent)")
-    ap.add_argument("--registration", choices=("upright", "free", "both"), default="upright",
+    ap.add_argument("--registration", choices=("upright", "free", "both", "extended"), default="upright",
                     help="which tree to train: upright -> merge_classifier.json, free -> merge_classifier_free.json "
                          "(the shipped free tree is the previous release's, from 60 pairs per object and folds over "
                          "pairs; retraining it this way scored worse on unseen objects, see docs/perception.md)")
@@ -183,6 +244,14 @@ def main(argv: list[str] | None = None) -> None:
         from .render import render_dataset
         ds = ds or "/tmp/crowdgrasp-classifier"
         render_dataset(ds, list(CLASSIFIER_OBJECTS), 20, seed=100)
+    if args.registration == "extended":  # -> merge_classifier_extended.json, what builds decide upright pairs by
+        model = train_extended(ds, seed=args.seed)
+        model.save(clf_mod.EXTENDED_PATH)
+        print(f"extended upright tree -> {clf_mod.EXTENDED_PATH}")
+        print(model.describe())
+        print(f"cv accuracy {model.cv['accuracy']:.3f}  fpr {model.cv['fpr']:.3f}  tpr {model.cv['tpr']:.3f}  "
+              f"wrong share of accepted {model.cv['wrong_share']:.4f}  n {model.cv['n']}")
+        return
     kinds = ("upright", "free") if args.registration == "both" else (args.registration,)
     for kind in kinds:
         # the upright tree learns from twenty objects; the free one from the tuning objects, as the shipped one

@@ -31,7 +31,7 @@ from .cloud import Cloud, concatenate, validate
 from .descriptor import Descriptor, describe, descriptor_distance
 from .errors import CloudError
 from .grasps import Grasp
-from .metrics import DELTA_FACTOR, MergeMetrics, merge_metrics
+from .metrics import DELTA_FACTOR, METRIC_NAMES, MergeMetrics, extra_features, merge_metrics
 from .preprocess import DEFAULT_VOXEL, Prepared, prepare, voxel_downsample
 from .registration import RANSAC_MAX_ITERATIONS, Registration, register, register_upright
 
@@ -111,6 +111,9 @@ class BuildConfig:
     #: Register nodes that both know their up direction by yaw and translation only (False: always
     #: in six degrees of freedom, as the paper).
     upright: bool = True
+    #: Compute the extra inputs (``metrics.extra``) for every pair test, whichever classifier decides
+    #: (they are computed anyway when the classifier uses them); decisions then record them.
+    extended_features: bool = False
 
 
 @dataclass
@@ -148,8 +151,12 @@ def _cap(cloud: Cloud, voxel: float) -> Cloud:
 
 def evaluate_pair(target: Prepared, base: Prepared, classifier: MergeClassifier | None, delta: float,
                   method: str = "ransac", seed: int = 0, max_iterations: int = RANSAC_MAX_ITERATIONS,
-                  ups: tuple[np.ndarray, np.ndarray] | None = None) -> tuple[Registration, MergeMetrics, float]:
+                  ups: tuple[np.ndarray, np.ndarray] | None = None,
+                  extended: bool = False) -> tuple[Registration, MergeMetrics, float]:
     """Register ``target`` onto ``base``, compute eqs. 1–7 and the classifier's P(success).
+
+    The extra inputs (``metrics.extra``, :data:`~worker.perception.metrics.EXTRA_NAMES`) are computed
+    when ``extended`` or when the classifier uses them.
 
     With ``ups`` (the up directions of target and base, each in its own frame) the registration is
     upright (yaw and translation only); otherwise ``method`` in six degrees of freedom.
@@ -165,10 +172,10 @@ def evaluate_pair(target: Prepared, base: Prepared, classifier: MergeClassifier 
     else:
         r = register(target, base, method=method, seed=seed, max_iterations=max_iterations)
     moved = target.cloud.transformed(r.transformation)
-    if len(target.cloud) <= len(base.cloud):
-        m = merge_metrics(moved, base.cloud, delta)
-    else:
-        m = merge_metrics(base.cloud, moved, delta)
+    smaller, larger = (moved, base.cloud) if len(target.cloud) <= len(base.cloud) else (base.cloud, moved)
+    m = merge_metrics(smaller, larger, delta)
+    if extended or (classifier is not None and classifier.features != METRIC_NAMES):
+        m = extra_features(m, base.cloud, moved, r.fitness, r.inlier_rmse, base.voxel)
     p = float(classifier.probability(m)[0]) if classifier is not None else float("nan")
     return r, m, p
 
@@ -207,7 +214,8 @@ def _test(nodes: dict[int, _Node], a: int, b: int, deciders: Deciders, cfg: Buil
     ups = _ups(nodes[target], nodes[base]) if cfg.upright else None
     classifier = deciders.upright if ups is not None else deciders.free
     r, m, p = evaluate_pair(nodes[target].prepared, nodes[base].prepared, classifier,
-                            cfg.delta_factor * cfg.voxel, cfg.method, cfg.seed, cfg.ransac_iterations, ups)
+                            cfg.delta_factor * cfg.voxel, cfg.method, cfg.seed, cfg.ransac_iterations, ups,
+                            cfg.extended_features)
     return PairDecision(base, target, r, m, p, p >= classifier.accept_threshold, classifier.accept_threshold)
 
 

@@ -30,7 +30,11 @@ import numpy as np
 from numpy.typing import ArrayLike
 
 from .errors import ModelError
-from .metrics import METRIC_NAMES, MergeMetrics
+from .metrics import EXTENDED_NAMES, METRIC_NAMES, MergeMetrics
+
+#: The feature sets a classifier file may use: the paper's seven metrics, or those and the extra
+#: inputs of :data:`worker.perception.metrics.EXTRA_NAMES`.
+FEATURE_SETS: tuple[tuple[str, ...], ...] = (METRIC_NAMES, EXTENDED_NAMES)
 
 log = logging.getLogger(__name__)
 
@@ -38,17 +42,18 @@ FORMAT = "crowdgrasp.merge_classifier"
 VERSION = 1
 DEFAULT_PATH = Path(__file__).resolve().parent.parent / "merge_classifier.json"
 FREE_PATH = Path(__file__).resolve().parent.parent / "merge_classifier_free.json"
+EXTENDED_PATH = Path(__file__).resolve().parent.parent / "merge_classifier_extended.json"
 #: Cross-validation by object leaves one object out at a time up to this many objects.
 MAX_LEAVE_ONE_OUT_GROUPS = 30
 #: Stand-ins for colour metrics of colourless clouds: the worst values possible.
 NAN_FILL = {"c_err": float(np.sqrt(3.0)), "c_avg": 3.0, "c_dev": 3.0}
 
 
-def fill_missing(x: np.ndarray) -> np.ndarray:
-    """Metric rows (N×7) with NaN colour metrics set to their worst values and other NaNs to 0."""
-    x = np.array(x, dtype=np.float64, copy=True).reshape(-1, len(METRIC_NAMES))
+def fill_missing(x: np.ndarray, features: tuple[str, ...] = METRIC_NAMES) -> np.ndarray:
+    """Rows (N × len(features)) with NaN colour metrics set to their worst values and other NaNs to 0."""
+    x = np.array(x, dtype=np.float64, copy=True).reshape(-1, len(features))
     for k, v in NAN_FILL.items():
-        col = METRIC_NAMES.index(k)
+        col = features.index(k)
         x[np.isnan(x[:, col]), col] = v
     return np.nan_to_num(x, nan=0.0, posinf=1e9)
 
@@ -73,7 +78,8 @@ class MergeClassifier:
     # ------------------------------------------------------------------ inference
     def probability(self, metrics: MergeMetrics | np.ndarray) -> np.ndarray:
         """P(successful merge) of each row (the leaf's share of successful training pairs)."""
-        x = fill_missing(metrics.as_vector() if isinstance(metrics, MergeMetrics) else metrics)
+        x = fill_missing(metrics.as_vector(self.features) if isinstance(metrics, MergeMetrics) else metrics,
+                         self.features)
         out = np.empty(len(x))
         for r, row in enumerate(x):
             node = 0
@@ -129,12 +135,14 @@ class MergeClassifier:
             raise ModelError(f"not a merge classifier file (format {d.get('format')!r})")
         if int(d.get("version", -1)) > VERSION:
             raise ModelError(f"merge classifier version {d.get('version')} is newer than supported {VERSION}")
-        if tuple(d["features"]) != METRIC_NAMES:
-            raise ModelError(f"merge classifier features {d['features']} differ from {list(METRIC_NAMES)}")
+        features = tuple(d["features"])
+        if features not in FEATURE_SETS:
+            raise ModelError(f"merge classifier features {d['features']} are neither the paper's seven "
+                             f"{list(METRIC_NAMES)} nor the extended set {list(EXTENDED_NAMES)}")
         t = d["tree"]
         return cls([int(v) for v in t["feature"]], [float(v) for v in t["threshold"]],
                    [int(v) for v in t["left"]], [int(v) for v in t["right"]],
-                   [float(v) for v in t["p_success"]], float(d["accept_threshold"]), METRIC_NAMES,
+                   [float(v) for v in t["p_success"]], float(d["accept_threshold"]), features,
                    d.get("cv", {}), d.get("params", {}), d.get("training_set", {}), d.get("provenance", {}),
                    int(d["version"]))
 
@@ -154,12 +162,18 @@ def load_default() -> MergeClassifier:
     return MergeClassifier.load(DEFAULT_PATH)
 
 
+def load_extended_default() -> MergeClassifier:
+    """The classifier builds use for upright registrations when none is active
+    (``worker/merge_classifier_extended.json``: the seven metrics and :data:`EXTRA_NAMES` inputs)."""
+    return MergeClassifier.load(EXTENDED_PATH)
+
+
 def load_free_default() -> MergeClassifier:
     """The classifier shipped for six-degree-of-freedom registrations (``worker/merge_classifier_free.json``)."""
     return MergeClassifier.load(FREE_PATH)
 
 
-def _from_sklearn(tree: Any, accept_threshold: float) -> MergeClassifier:  # a fitted sklearn tree
+def _from_sklearn(tree: Any, accept_threshold: float, features: tuple[str, ...] = METRIC_NAMES) -> MergeClassifier:
     t = tree.tree_
     values = t.value[:, 0, :]
     classes = list(tree.classes_)
@@ -169,7 +183,7 @@ def _from_sklearn(tree: Any, accept_threshold: float) -> MergeClassifier:  # a f
     share = values[:, pos] / np.maximum(values.sum(axis=1), 1e-12) if pos is not None else np.zeros(len(values))
     return MergeClassifier([int(f) if f >= 0 else -1 for f in t.feature], [float(v) for v in t.threshold],
                            [int(v) for v in t.children_left], [int(v) for v in t.children_right],
-                           [float(v) for v in share], accept_threshold)
+                           [float(v) for v in share], accept_threshold, features)
 
 
 def rates(y: np.ndarray, pred: np.ndarray) -> tuple[float, float, float]:
@@ -186,8 +200,15 @@ def train(x: np.ndarray, y: np.ndarray, *, max_fpr: float = 0.03, folds: int = 5
           depths: tuple[int, ...] = (2, 3, 4, 5, 6, 8), leaves: tuple[int, ...] = (2, 5, 10, 20),
           neg_weights: tuple[float, ...] = (1.0, 2.0, 4.0),
           thresholds: tuple[float, ...] = (0.5, 0.6, 0.7, 0.8, 0.9, 0.95),
-          provenance: dict | None = None, groups: np.ndarray | None = None) -> MergeClassifier:
-    """Train the merge classifier on metric rows ``x`` (N×7) and labels ``y`` (1 = successful merge).
+          provenance: dict | None = None, groups: np.ndarray | None = None,
+          features: tuple[str, ...] = METRIC_NAMES, max_wrong_share: float | None = None) -> MergeClassifier:
+    """Train the merge classifier on rows ``x`` (N × len(features): the paper's seven metrics, or
+    the extended set) and labels ``y`` (1 = successful merge).
+
+    With ``max_wrong_share`` the bound is instead on the share of *accepted* pairs that are wrong
+    (false discoveries: what corrupts models), and among the settings that hold it the one accepting
+    the most successful merges wins (what keeps models few). Pairs drawn from builds, where most tests
+    join different rest poses, need this: a false-positive rate of 1% there is many wrong merges.
 
     Model selection by stratified ``folds``-fold cross-validation: among the settings whose
     cross-validated false-positive rate is ≤ ``max_fpr`` the most accurate wins (ties: the
@@ -201,7 +222,9 @@ def train(x: np.ndarray, y: np.ndarray, *, max_fpr: float = 0.03, folds: int = 5
     from sklearn.model_selection import LeaveOneGroupOut, StratifiedGroupKFold, StratifiedKFold
     from sklearn.tree import DecisionTreeClassifier
 
-    x = fill_missing(x)
+    if features not in FEATURE_SETS:
+        raise ValueError(f"unknown feature set {list(features)}")
+    x = fill_missing(x, features)
     y = np.asarray(y, dtype=int)
     if len(np.unique(y)) < 2:
         raise ValueError("training a merge classifier needs both successful and failed merges")
@@ -226,25 +249,34 @@ def train(x: np.ndarray, y: np.ndarray, *, max_fpr: float = 0.03, folds: int = 5
                 for tr, te in splits:
                     clf = DecisionTreeClassifier(criterion="entropy", max_depth=depth, min_samples_leaf=leaf,
                                                  class_weight={0: w, 1: 1.0}, random_state=seed).fit(x[tr], y[tr])
-                    probs[te] = _from_sklearn(clf, 0.5).probability(x[te])
+                    probs[te] = _from_sklearn(clf, 0.5, features).probability(x[te])
                 for th in thresholds:
                     acc, fpr, tpr = rates(y, probs >= th)
-                    ok = fpr <= max_fpr
-                    key = (ok, acc if ok else -fpr, -depth, acc)
+                    if max_wrong_share is None:
+                        ok = fpr <= max_fpr
+                        key = (ok, acc if ok else -fpr, -depth, acc)
+                    else:
+                        taken = probs >= th
+                        wrong = float((y[taken] == 0).mean()) if taken.any() else 0.0
+                        ok = wrong <= max_wrong_share and bool(taken.any())
+                        key = (ok, tpr if ok else -wrong, -depth, acc)
                     if best is None or key > best[0]:
                         best = (key, dict(max_depth=depth, min_samples_leaf=leaf, neg_weight=w, threshold=th),
-                                dict(accuracy=acc, fpr=fpr, tpr=tpr, folds=k))
+                                dict(accuracy=acc, fpr=fpr, tpr=tpr, folds=k,
+                                     wrong_share=float((y[probs >= th] == 0).mean()) if (probs >= th).any() else 0.0))
     assert best is not None
     _, params, cv = best
     clf = DecisionTreeClassifier(criterion="entropy", max_depth=params["max_depth"],
                                  min_samples_leaf=params["min_samples_leaf"],
                                  class_weight={0: params["neg_weight"], 1: 1.0}, random_state=seed).fit(x, y)
-    model = _from_sklearn(clf, params["threshold"])
+    model = _from_sklearn(clf, params["threshold"], features)
     train_acc, train_fpr, train_tpr = rates(y, model.predict(x))
+    if max_wrong_share is not None:
+        cv["max_wrong_share"] = max_wrong_share
     model.cv = {**cv, "n": int(len(y)), "n_success": int(y.sum()), "max_fpr": max_fpr,
                 "train_accuracy": train_acc, "train_fpr": train_fpr}
     model.params = {**params, "criterion": "entropy"}
-    model.training_set = {"features": list(METRIC_NAMES), "x": x.tolist(), "y": y.tolist()}
+    model.training_set = {"features": list(features), "x": x.tolist(), "y": y.tolist()}
     if groups is not None:
         model.cv["grouped_by"] = "object"
         model.cv["groups"] = int(len(np.unique(groups)))
@@ -261,7 +293,11 @@ def retrain(base: MergeClassifier | None, x_new: ArrayLike, y_new: ArrayLike,
     """Retrain from researcher verdicts: the new pairs plus ``base``'s training set, if any.
 
     With ``groups_new`` (each new pair's object label) and a base training set that has groups,
-    the folds are split by object as the shipped tree's are; otherwise over pairs."""
+    the folds are split by object as the shipped tree's are; otherwise over pairs.
+
+    Verdicts carry the seven metrics only (what a candidate merge stores), so the retrained tree is a
+    seven-metric one; an extended ``base`` lends the first seven columns of its rows (the extended
+    set begins with the seven)."""
     x_new = np.asarray(x_new, dtype=np.float64).reshape(-1, len(METRIC_NAMES))
     y_new = np.asarray(y_new, dtype=int)
     groups = None if groups_new is None else [str(g) for g in groups_new]
@@ -271,6 +307,6 @@ def retrain(base: MergeClassifier | None, x_new: ArrayLike, y_new: ArrayLike,
         base_y = base.training_set["y"]
         base_groups = base.training_set.get("groups")
         groups = list(base_groups) + groups if groups is not None and base_groups and len(base_groups) == len(base_y) else None
-        x_new = np.vstack([np.asarray(base.training_set["x"]), x_new])
+        x_new = np.vstack([np.asarray(base.training_set["x"], dtype=np.float64)[:, :len(METRIC_NAMES)], x_new])
         y_new = np.concatenate([np.asarray(base_y, dtype=int), y_new])
     return train(x_new, y_new, groups=None if groups is None else np.asarray(groups), **kwargs)  # type: ignore[arg-type]

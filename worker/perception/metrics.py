@@ -19,6 +19,21 @@ size      (6)   ``||B| − |T||``
 spread    (7)   ``|max_{i≠j} |b_i − b_j| − max_{k≠l} |t_k − t_l||`` (exact cloud diameters)
 ========  ====  =================================================================================
 
+Beyond the paper, :func:`extra_features` gives four inputs the extended merge classifier may use
+(:data:`EXTRA_NAMES`), each a multiple of the voxel size ``v`` or a fraction, so they mean the same
+at any resolution:
+
+============  =====================================================================================
+feature       definition
+============  =====================================================================================
+fitness       the registration's own score: share of T's points with a point of B within 1.5 v
+rmse          the registration's inlier RMSE over ``v``
+noise         per-pair noise estimate: the larger of the two clouds' median distance of a point to
+              the plane of its 12 nearest neighbours, over ``v`` (Kinect noise grows with range)
+d_err_noise   ``d_err`` over the noise estimate (in metres): how far the merge's error is above the
+              sensor's own scatter, which a fixed ``d_err`` threshold cannot tell apart
+============  =====================================================================================
+
 The diameter in (7) is computed exactly without the O(n²) loop: the farthest pair of a point set
 is a pair of its convex-hull vertices, so only hull vertices are compared (with planar and
 collinear sets handled in their own dimension).
@@ -26,7 +41,7 @@ collinear sets handled in their own dimension).
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field, replace
 
 import numpy as np
 from scipy.spatial import ConvexHull, QhullError, cKDTree
@@ -34,6 +49,12 @@ from scipy.spatial import ConvexHull, QhullError, cKDTree
 from .cloud import Cloud
 
 METRIC_NAMES: tuple[str, ...] = ("overlap", "d_err", "c_err", "c_avg", "c_dev", "size", "spread")
+#: Inputs beyond the paper's seven (see the module's docstring); the extended classifier's features
+#: are ``METRIC_NAMES + EXTRA_NAMES``.
+EXTRA_NAMES: tuple[str, ...] = ("fitness", "rmse", "noise", "d_err_noise")
+EXTENDED_NAMES: tuple[str, ...] = METRIC_NAMES + EXTRA_NAMES
+#: Neighbours of the local plane in the noise estimate.
+NOISE_NEIGHBOURS = 12
 DELTA_FACTOR = 1.5
 
 
@@ -48,12 +69,18 @@ class MergeMetrics:
     c_dev: float
     size: float
     spread: float
+    #: the inputs beyond the paper's (:data:`EXTRA_NAMES`), where the caller computed them
+    extra: dict[str, float] = field(default_factory=dict, compare=False)
 
-    def as_vector(self) -> np.ndarray:
-        return np.array([getattr(self, k) for k in METRIC_NAMES], dtype=np.float64)
+    def as_vector(self, names: tuple[str, ...] = METRIC_NAMES) -> np.ndarray:
+        """The values of ``names`` (default the seven); a missing extra feature is NaN."""
+        return np.array([getattr(self, k) if k in METRIC_NAMES else self.extra.get(k, float("nan")) for k in names],
+                        dtype=np.float64)
 
     def to_dict(self) -> dict[str, float]:
-        return {k: float(v) for k, v in asdict(self).items()}
+        """The seven metrics, then any extra features."""
+        out = {k: float(v) for k, v in asdict(self).items() if k in METRIC_NAMES}
+        return out | {k: float(v) for k, v in self.extra.items()}
 
 
 def _pairwise_max(points: np.ndarray, chunk: int = 2048) -> float:
@@ -118,3 +145,25 @@ def merge_metrics(base: Cloud, registered_target: Cloud, delta: float) -> MergeM
     size = float(abs(len(b) - len(r)))
     spread = float(abs(diameter(b) - diameter(r)))
     return MergeMetrics(overlap, d_err, c_err, c_avg, c_dev, size, spread)
+
+
+def noise_estimate(points: np.ndarray, neighbours: int = NOISE_NEIGHBOURS) -> float:
+    """Median distance of a point to the least-squares plane of its ``neighbours`` nearest points
+    (metres): the sensor's scatter about the surface, since at 1–2 v spacing a smooth object is
+    locally flat."""
+    pts = np.asarray(points, dtype=np.float64)
+    if len(pts) <= neighbours:
+        return 0.0
+    _, idx = cKDTree(pts).query(pts, k=neighbours)
+    local = pts[idx] - pts[idx].mean(axis=1, keepdims=True)
+    # the smallest singular value over sqrt(k) is the RMS distance to the best-fitting plane
+    smallest = np.linalg.svd(local, compute_uv=False)[:, -1]
+    return float(np.median(smallest / np.sqrt(neighbours)))
+
+
+def extra_features(metrics: MergeMetrics, base: Cloud, registered_target: Cloud, fitness: float, inlier_rmse: float,
+                   voxel: float) -> MergeMetrics:
+    """``metrics`` with :data:`EXTRA_NAMES` filled in (see the module's docstring)."""
+    noise = max(noise_estimate(base.points), noise_estimate(registered_target.points))
+    return replace(metrics, extra={"fitness": float(fitness), "rmse": float(inlier_rmse) / voxel,
+                                   "noise": noise / voxel, "d_err_noise": metrics.d_err / max(noise, 1e-5)})
