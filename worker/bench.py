@@ -34,9 +34,10 @@ import numpy as np
 
 from crowdgrasp.shared_data import shared_dir
 
-from .datasets import EVAL10_OBJECTS, load_dataset
-from .evaluate import EvalConfig, evaluate, evaluate_open_set
+from .datasets import EVAL10_OBJECTS, TUNING_OBJECTS, load_dataset
+from .evaluate import EvalConfig, calibrate_stranger_rule, evaluate, evaluate_open_set
 from .perception.classifier import fill_missing, load_default, load_free_default, rates
+from .perception.recognition import DEFAULT_STRANGER_BAR, DEFAULT_STRANGER_WEIGHT
 from .render import list_objects, render_dataset
 
 log = logging.getLogger(__name__)
@@ -140,8 +141,10 @@ def summary_line(name: str, r: dict) -> str:
 
 
 def open_set_line(name: str, o: dict) -> str:
-    d, sc = o["descriptor_bar"], o["score_bar"]
-    return (f"{name:<28} descriptor bar {d['max_distance']}: known recognised {100 * d['known_recognised']:.1f}%, "
+    d, sc, dep = o["descriptor_bar"], o["score_bar"], o["deployed"]
+    return (f"{name:<28} deployed rule: known recognised {100 * dep['known_recognised']:.1f}%, strangers unknown "
+            f"{100 * dep['strangers_unknown']:.1f}%   (closed set {100 * o['no_bar']['known_recognised']:.1f}%)\n"
+            f"{'':<28} descriptor bar {d['max_distance']} alone: known recognised {100 * d['known_recognised']:.1f}%, "
             f"strangers unknown {100 * d['strangers_unknown']:.1f}%   (score bar {sc['min_score']}: "
             f"{100 * sc['known_recognised']:.1f}% / {100 * sc['strangers_unknown']:.1f}%; no bar: "
             f"{100 * o['no_bar']['known_recognised']:.1f}% / 0%)")
@@ -188,7 +191,10 @@ def markdown(res: dict) -> str:
                       "| queries (known / strangers) |",
                   "|---|---|---|---|---|"]
         for name, o in res["open_set"].items():
-            for key, bar in (("descriptor_bar", f"descriptor distance > {o['descriptor_bar']['max_distance']} (default)"),
+            dep = o["deployed"]
+            for key, bar in (("deployed", f"stranger evidence > {dep['stranger_bar']:.2f} (weight "
+                                          f"{dep['stranger_weight']:g}) or descriptor distance > {dep['max_distance']} (default)"),
+                             ("descriptor_bar", f"descriptor distance > {o['descriptor_bar']['max_distance']} alone"),
                              ("score_bar", f"score < {o['score_bar']['min_score']}"), ("no_bar", "none")):
                 r = o[key]
                 lines.append(f"| {names.get(name, name)} | {bar} | {100 * r['known_recognised']:.1f}% | "
@@ -258,6 +264,13 @@ def main(argv: list[str] | None = None) -> dict:
                   f"{100 * u['accuracy_mean']:.1f}% ± {100 * u['accuracy_std']:.1f}%")
         (out / "bench.json").write_text(json.dumps(res, indent=1, default=float))
     if "openset" not in skip:
+        # the rule's constants are calibrated on the tuning objects only: show what calibration picks there
+        print("\n== unknown objects (tuning objects, rule off): what calibration picks", flush=True)
+        tq = evaluate_open_set(_items(data, set(TUNING_OBJECTS)), EvalConfig(iterations=args.iterations, seed=args.seed,
+                                                                           stranger_bar=None), clf)["queries"]
+        res["open_set_calibration"] = {"objects": list(TUNING_OBJECTS), **calibrate_stranger_rule(tq, max_distance=None)}
+        print(f"{'':<28} calibrated on the tuning objects: {res['open_set_calibration']} (shipped: weight "
+              f"{DEFAULT_STRANGER_WEIGHT:g}, bar {DEFAULT_STRANGER_BAR:g})", flush=True)
         open_sets: list[tuple[str, Path, set[str] | None]] = [("sim10", data, set(EVAL10_OBJECTS))]
         if (REALDATA / "mosd_dev" / "manifest.csv").exists():
             open_sets.append(("mosd_dev", REALDATA / "mosd_dev", None))

@@ -200,26 +200,35 @@ def is_stranger(query: dict, weight: float, stranger_bar: float | None) -> bool:
 
 
 def calibrate_stranger_rule(queries: list[dict], max_known_lost: float = 0.01,
-                            weights: tuple[float, ...] = (0.0, 1.0, 2.0, 3.0, 4.0, 6.0, 8.0)) -> dict:
+                            weights: tuple[float, ...] = (0.0, 0.5, 1.0, 2.0, 3.0, 4.0, 6.0),
+                            max_distance: float | None = DEFAULT_MAX_DISTANCE) -> dict:
     """The weight and bar of :func:`stranger_evidence` that answer the most strangers "unknown"
-    while costing at most ``max_known_lost`` of the correctly recognised known queries.
+    while the whole rule (with the descriptor bar ``max_distance``) loses at most
+    ``max_known_lost`` of the correctly recognised known queries.
 
-    ``queries`` are :func:`evaluate_open_set`'s (run without the rule); use the tuning objects'
-    only. For each weight the bar is the smallest that keeps the loss within bounds.
+    ``queries`` are :func:`evaluate_open_set`'s (run with the rule off); use the tuning objects'
+    only. For each weight the bar is the lowest that keeps the loss within bounds; among weights
+    that catch as many strangers, the one that loses fewer known queries wins.
     """
     known = [q for q in queries if q["known"] and q["best_label"] == q["label"]]
     strangers = [q for q in queries if not q["known"]]
     if not known or not strangers:
         raise ValueError("calibration needs correctly recognised known queries and strangers")
+    far = max_distance if max_distance is not None else float("inf")
+    allowed = int(np.floor(max_known_lost * len(known)))  # known queries the whole rule may lose
+    near_known = [q for q in known if q["distance"] <= far]
+    allowed_here = allowed - (len(known) - len(near_known))
+    if allowed_here < 0 or not near_known:
+        raise ValueError(f"the descriptor bar {max_distance} alone loses more than {max_known_lost:.0%} of the known queries")
     best: dict = {}
     for w in weights:
-        ev = np.sort([stranger_evidence(q["winner_distance"], q["view_spread"], q["score"], w) for q in known])
-        allowed = int(np.floor(max_known_lost * len(ev)))  # known queries the bar may lose
-        bar = float(ev[len(ev) - 1 - allowed])
-        caught = float(np.mean([is_stranger(q, w, bar) for q in strangers]))
-        if not best or caught > best["strangers_unknown"]:
-            best = {"stranger_weight": w, "stranger_bar": bar, "strangers_unknown": caught,
-                    "known_lost": float(np.mean([is_stranger(q, w, bar) for q in known]))}
+        ev = np.sort([stranger_evidence(q["winner_distance"], q["view_spread"], q["score"], w) for q in near_known])
+        bar = float(ev[len(ev) - 1 - min(allowed_here, len(ev) - 1)])
+        caught = float(np.mean([q["distance"] > far or is_stranger(q, w, bar) for q in strangers]))
+        lost = float(np.mean([q["distance"] > far or is_stranger(q, w, bar) for q in known]))
+        if not best or (caught, -lost) > (best["strangers_unknown"], -best["known_lost"]):
+            best = {"stranger_weight": w, "stranger_bar": bar, "strangers_unknown": caught, "known_lost": lost,
+                    "known_queries": len(known), "stranger_queries": len(strangers)}
     return best
 
 

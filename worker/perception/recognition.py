@@ -22,7 +22,15 @@ random half splits; ``make bench`` prints the same on untuned objects and on rea
 tuning objects: the descriptor bar at 0.5 kept 98% of the known queries right and answered
 "unknown" to 77% of the strangers, while a score bar at 0.25 cost 4% of the known queries and
 caught only 15% of the strangers — at Kinect noise a wrong model registers almost as well as the
-right one. So the default bar is the descriptor distance, and ``min_score`` is off (0).
+right one. So the first bar is the descriptor distance, and ``min_score`` is off (0).
+
+A query that passes it and is registered is then answered "unknown" when its
+:func:`stranger_evidence` is over ``DEFAULT_STRANGER_BAR``: the descriptor distance to the winner
+divided by the winner's own view-to-view spread (measured on the database, so it adapts to real
+views, whose spread is larger than rendered ones'), against the registration score. Neither
+witness alone separates the look-alike boxes of real data; together, calibrated on the tuning
+objects only (at most 1% of their known queries lost), they do (docs/perception.md, "Open set on
+real data").
 
 Why the shortlist is narrow: on the tuning objects (rendered Kinect views at ~1.3 m, depth noise
 ≈ 3 mm), choosing by ``s_err`` among the ten descriptor-nearest models was right 92–93% of the
@@ -68,8 +76,8 @@ DEFAULT_RANSAC_ITERATIONS = 10000  # 97.0% vs 96.5% at 20 000 on the tuning obje
 #: The open-set rule after registration (:func:`stranger_evidence`): "unknown" above the bar.
 #: Weight and bar calibrated on the tuning objects only (worker.datasets.TUNING_OBJECTS; see
 #: docs/perception.md, "Open set on real data").
-DEFAULT_STRANGER_WEIGHT = 4.0
-DEFAULT_STRANGER_BAR = 0.0
+DEFAULT_STRANGER_WEIGHT = 1.0
+DEFAULT_STRANGER_BAR = 0.47
 #: A label's view spread when the index has no label with two views (about the rendered sets' median).
 DEFAULT_SPREAD = 0.1
 #: Spreads are floored here: two near-identical views must not make every new view a stranger.
