@@ -37,13 +37,15 @@ class FakeBackend:
                 return
 
             def _reply(self, status: int, body: dict[str, Any]) -> None:
+                # logged before the answer goes: a client that acts on the answer at once (a test reading
+                # ``requests``) must find it there, even when this thread is descheduled after the write
+                backend.requests.append((self.command, self.path, status))
                 data = json.dumps(body).encode()
                 self.send_response(status)
                 self.send_header("Content-Type", "application/json")
                 self.send_header("Content-Length", str(len(data)))
                 self.end_headers()
                 self.wfile.write(data)
-                backend.requests.append((self.command, self.path, status))
 
             def _body(self) -> bytes:
                 return self.rfile.read(int(self.headers.get("Content-Length", "0")))

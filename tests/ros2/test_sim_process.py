@@ -24,6 +24,7 @@ from scipy.spatial.transform import Rotation
 from robot_bridge.bench import children, cpu_seconds
 from robot_bridge.ros2.grasp_source import decode_point_cloud2
 from robot_bridge.ros2.kinematics import UrdfKinematics
+from robot_bridge.ros2.robot_state import quiet_events
 from robot_bridge.sim.scene import TABLE_TOP_Z, table_sections
 from tests.conftest import stop_process
 from tests.ros2.conftest import DOMAIN_ID, PlainNode
@@ -293,7 +294,8 @@ def test_camera_frames_come_only_while_subscribed_at_about_the_configured_fps(si
     assert sim.render_idle_within(30), "nothing is rendered while nobody watches"
     inbox = Inbox()
     subscription = probe.node.create_subscription(CompressedImage, HEAD_CAMERA, inbox,
-                                                  QoSProfile(depth=1, reliability=ReliabilityPolicy.BEST_EFFORT))
+                                                  QoSProfile(depth=1, reliability=ReliabilityPolicy.BEST_EFFORT),
+                                                  event_callbacks=quiet_events())  # destroyed while the probe spins
     wait_until(lambda: inbox.latest, 10, "the first frame")
     start = time.monotonic()
     time.sleep(2.0)
@@ -313,8 +315,10 @@ def test_the_kinect_cloud_parses_into_a_table_of_points(probe: PlainNode, joint_
     from sensor_msgs.msg import PointCloud2
 
     inbox = Inbox()
+    # reliable, as the sim offers it: a best-effort cloud is lost whole to one dropped fragment under load
     subscription = probe.node.create_subscription(PointCloud2, "/head_mount_kinect/depth_registered/points", inbox,
-                                                  QoSProfile(depth=1, reliability=ReliabilityPolicy.BEST_EFFORT))
+                                                  QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE),
+                                                  event_callbacks=quiet_events())  # destroyed while the probe spins
     cloud = wait_until(lambda: inbox.latest, 15, "the Kinect cloud")
     probe.node.destroy_subscription(subscription)
     assert cloud.header.frame_id == KINECT_FRAME
@@ -336,8 +340,10 @@ def table_greenness(probe: PlainNode, joint_states: Inbox, kinematics: UrdfKinem
 
     inbox = Inbox()
     start = time.monotonic()
+    # reliable, as the sim offers it: a best-effort cloud is lost whole to one dropped fragment under load
     subscription = probe.node.create_subscription(PointCloud2, "/head_mount_kinect/depth_registered/points", inbox,
-                                                  QoSProfile(depth=1, reliability=ReliabilityPolicy.BEST_EFFORT))
+                                                  QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE),
+                                                  event_callbacks=quiet_events())  # destroyed while the probe spins
     try:
         # the second cloud after subscribing: rendered after the highlight command reached the physics
         wait_until(lambda: len(inbox.since(start)) >= 2, 20, "two Kinect clouds")
@@ -362,11 +368,13 @@ def table_greenness(probe: PlainNode, joint_states: Inbox, kinematics: UrdfKinem
 def test_a_highlighted_section_from_dds_is_drawn_green_and_cleared(probe: PlainNode, joint_states: Inbox,
                                                                    kinematics: UrdfKinematics) -> None:
     """The bridge's recorder publishes std_msgs/Int32 (transient-local); the sim marks that section as in-process."""
+    from rclpy.event_handler import PublisherEventCallbacks
     from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
     from std_msgs.msg import Int32
 
     latched = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL)
-    publisher = probe.node.create_publisher(Int32, "/crowdgrasp/highlighted_section", latched)
+    publisher = probe.node.create_publisher(Int32, "/crowdgrasp/highlighted_section", latched,
+                                            event_callbacks=PublisherEventCallbacks(use_default_callbacks=False))
     try:
         publisher_matched(publisher)
         before = table_greenness(probe, joint_states, kinematics)
