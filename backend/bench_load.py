@@ -1,6 +1,6 @@
 """The load benchmark (``make bench``): hundreds of participants against a running platform, with Locust.
 
-    .venv/bin/python -m backend.bench_load [--db embedded|postgres|both] [--shape paced|closed|both]
+    .venv/bin/python -m backend.bench_load [--db embedded|postgres|both] [--shape paced|closed|recognise|all]
         [--clients 200] [--sweep 25,50,100,200] [--duration 30] [--web-workers 4]
         [--recognition-workers 2] [--plot docs/img/load-latency.png] [--json OUT]
 
@@ -37,6 +37,7 @@ from pathlib import Path
 from typing import Any
 
 import httpx
+import psutil
 
 from crowdgrasp.shared_data import shared_dir
 
@@ -49,6 +50,7 @@ REDIS_BENCH_URL = "redis://127.0.0.1:6379/14"
 READS = ("GET /studies", "GET /users/me", "GET /studies/{id}")
 RECOGNITION = "POST /recognitions"
 WATCHERS = 5
+CPU_PARTS = ("api", "workers", "database", "load")
 
 
 @dataclass
@@ -71,6 +73,7 @@ class RunResult:
     error_kinds: dict[str, int] = field(default_factory=dict)
     stream_events: int = 0
     load_1m: float = 0.0  # the machine's load average as the run ended (other work on it shows here)
+    cpu_cores: dict[str, float] = field(default_factory=dict)  # cores each part used over the window
 
 
 def _pct(values: list[float], q: float) -> float:
@@ -261,17 +264,64 @@ def _study_id(base: str, token: str) -> int:
     return int(next(s["id"] for s in items if s.get("on_the_fly_allowed", True)))
 
 
+def _part_of(process: psutil.Process, platform_pids: set[int], locust_pid: int) -> str | None:
+    """Which part of the benchmark a process is: api, workers, database, load (Locust), other."""
+    try:
+        name, cmdline = process.name(), " ".join(process.cmdline())
+        lineage = {process.pid, *(p.pid for p in process.parents())}
+    except (psutil.NoSuchProcess, psutil.AccessDenied, psutil.ZombieProcess):
+        return None
+    if locust_pid in lineage:
+        return "load"
+    if lineage & platform_pids:
+        return "workers" if ("celery" in cmdline or " worker" in cmdline) else "api"
+    if name.startswith(("postgres", "redis-server")):
+        return "database"
+    return "other"
+
+
+def _cpu_by_part(platform_pids: set[int], locust_pid: int) -> dict[str, float]:
+    totals: dict[str, float] = {}
+    for process in psutil.process_iter():
+        part = _part_of(process, platform_pids, locust_pid)
+        if part is None:
+            continue
+        try:
+            times = process.cpu_times()
+        except (psutil.NoSuchProcess, psutil.AccessDenied, psutil.ZombieProcess):
+            continue
+        totals[f"{part}:{process.pid}"] = times.user + times.system + times.children_user + times.children_system
+    return totals
+
+
+def _cores_used(before: dict[str, float], after: dict[str, float], seconds: float) -> dict[str, float]:
+    """Cores each part used between two snapshots (a process that ended meanwhile counts up to its end)."""
+    used: dict[str, float] = {}
+    for key in set(before) | set(after):
+        part = key.split(":")[0]
+        used[part] = used.get(part, 0.0) + max(0.0, after.get(key, before.get(key, 0.0)) - before.get(key, 0.0))
+    return {part: round(cpu / seconds, 2) for part, cpu in sorted(used.items())}
+
+
 def run_locust(platform: Platform, shape: str, clients: int, duration_s: int, work: Path,
                tokens: Path, watcher_tokens: Path, study_id: int) -> RunResult:
     out = work / f"locust-{platform.db}-{shape}-{clients}.json"
     env = {**os.environ, "BENCH_SHAPE": shape, "BENCH_TOKENS": str(tokens), "BENCH_WATCHER_TOKENS": str(watcher_tokens),
            "BENCH_STUDY_ID": str(study_id), "BENCH_CLOUDS": str(DATASET / "clouds"), "BENCH_OUT": str(out),
            "BENCH_WATCHERS": str(WATCHERS)}
-    users = clients + WATCHERS
-    subprocess.run([sys.executable, "-m", "locust", "-f", str(ROOT / "backend" / "bench_locustfile.py"), "--headless",
-                    "--host", platform.base, "-u", str(users), "-r", str(max(users, 50)), "-t", f"{duration_s}s",
-                    "--stop-timeout", "15", "--only-summary", "--loglevel", "WARNING"],
-                   env=env, check=False, stdout=subprocess.DEVNULL, stderr=(work / "locust.log").open("ab"), cwd=work)
+    users = clients + (0 if shape == "recognise" else WATCHERS)
+    classes = ["Recogniser"] if shape == "recognise" else ["Participant", "QueueWatcher"]
+    locust = subprocess.Popen([sys.executable, "-m", "locust", "-f", str(ROOT / "backend" / "bench_locustfile.py"),
+                               "--headless", "--host", platform.base, "-u", str(users), "-r", str(max(users, 50)),
+                               "-t", f"{duration_s}s", "--stop-timeout", "15", "--only-summary", "--loglevel", "WARNING",
+                               *classes],
+                              env=env, stdout=subprocess.DEVNULL, stderr=(work / "locust.log").open("ab"), cwd=work)
+    platform_pids = {child.pid for child in platform.children}
+    time.sleep(min(3.0, duration_s / 4))  # past the spawn: the snapshots bracket the measured window
+    cpu_before, t_before = _cpu_by_part(platform_pids, locust.pid), time.monotonic()
+    time.sleep(max(1.0, duration_s - 2 * min(3.0, duration_s / 4)))
+    cores = _cores_used(cpu_before, _cpu_by_part(platform_pids, locust.pid), time.monotonic() - t_before)
+    locust.wait()
     doc = json.loads(out.read_text())
     # the measured window: from every user started to the run's end (not the stop's wait for users)
     window = float(min(doc["window_s"], duration_s - doc["spawn_s"]))
@@ -288,7 +338,7 @@ def run_locust(platform: Platform, shape: str, clients: int, duration_s: int, wo
                      round(_pct(reads, 0.5), 1), round(_pct(reads, 0.99), 1), round(max(reads, default=0), 1),
                      len(recognitions), round(len(recognitions) / window, 2), round(_pct(recognitions, 0.5), 1),
                      round(_pct(recognitions, 0.99), 1), refused, sum(kinds.values()), kinds,
-                     int(doc.get("stream_events", 0)), os.getloadavg()[0])
+                     int(doc.get("stream_events", 0)), os.getloadavg()[0], cores)
 
 
 @contextmanager
@@ -323,6 +373,8 @@ def bench_database(db: str, args: argparse.Namespace, work: Path) -> dict[str, A
         log.info("%s: %d participants registered in %.1f s; one recognition: %s", db, len(tokens), register_s, single)
         plan = ([("paced", n) for n in args.sweep] if "paced" in args.shapes else [])
         plan += ([("closed", args.clients)] if "closed" in args.shapes else [])
+        # enough recognisers to keep every worker busy, within what the API processes wait on at once
+        plan += ([("recognise", 2 * platform.recognition_workers)] if "recognise" in args.shapes else [])
         for shape, clients in plan:
             result = run_locust(platform, shape, clients, args.duration, work, tokens_file, watchers_file, study_id)
             log.info("%s", _row(result))
@@ -336,13 +388,14 @@ def bench_database(db: str, args: argparse.Namespace, work: Path) -> dict[str, A
 
 
 HEADER = ("| db | shape | clients | reads/s | read p50 / p99 (ms) | recognitions/s | recognition p50 / p99 (ms) "
-          "| refused (503) | errors | load avg |\n|---|---|---|---|---|---|---|---|---|---|")
+          "| refused (503) | errors | load avg | cores: API / workers / db / Locust |\n"
+          "|---|---|---|---|---|---|---|---|---|---|---|")
 
 
 def _row(r: RunResult) -> str:
     return (f"| {r.db} | {r.shape} | {r.clients} | {r.reads_per_s:.0f} | {r.read_p50_ms:.0f} / {r.read_p99_ms:.0f} "
             f"| {r.recognitions_per_s:.1f} | {r.recognition_p50_ms:.0f} / {r.recognition_p99_ms:.0f} | {r.refused} "
-            f"| {r.errors} | {r.load_1m:.1f} |")
+            f"| {r.errors} | {r.load_1m:.1f} | {' / '.join(f'{r.cpu_cores.get(k, 0):.2f}' for k in CPU_PARTS)} |")
 
 
 def plot(report: list[dict[str, Any]], path: Path) -> None:
@@ -378,7 +431,8 @@ def plot(report: list[dict[str, Any]], path: Path) -> None:
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--db", choices=["embedded", "postgres", "both"], default="both")
-    parser.add_argument("--shape", choices=["paced", "closed", "both"], default="both")
+    parser.add_argument("--shape", choices=["paced", "closed", "recognise", "all"], default="all",
+                        help="paced and closed: participants browsing and recognising; recognise: recognitions only.")
     parser.add_argument("--clients", type=int, default=200, help="Participants of the closed-loop run.")
     parser.add_argument("--sweep", default="25,50,100,200", help="Participant counts of the paced runs.")
     parser.add_argument("--duration", type=int, default=30, help="Seconds each run is measured.")
@@ -392,8 +446,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--json", type=Path, default=None, help="Write every figure as JSON here.")
     parser.add_argument("--work-dir", type=Path, default=None, help="Keep data, logs and Locust output here.")
     args = parser.parse_args(argv)
-    args.sweep = [int(n) for n in args.sweep.split(",") if n] if args.shape != "closed" else []
-    args.shapes = {"paced", "closed"} if args.shape == "both" else {args.shape}
+    args.shapes = {"paced", "closed", "recognise"} if args.shape == "all" else {args.shape}
+    args.sweep = [int(n) for n in args.sweep.split(",") if n] if "paced" in args.shapes else []
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(message)s")
     logging.getLogger("httpx").setLevel(logging.WARNING)
     work = args.work_dir or Path(tempfile.mkdtemp(prefix="crowdgrasp-load-"))
@@ -411,6 +465,11 @@ def main(argv: list[str] | None = None) -> int:
               f"the worker ({single['request_ms_p50']:.0f} ms end to end), so at most "
               f"{1000 * doc['recognition_workers'] / single['worker_ms_p50']:.1f}/s; /health after the load "
               f"{doc['health_after_ms']} ms")
+        for r in doc["runs"]:
+            if r["shape"] == "recognise":
+                ideal = 1000 * doc["recognition_workers"] / single["worker_ms_p50"]
+                print(f"  recognitions only, {r['clients']} clients: {r['recognitions_per_s']:.1f}/s, "
+                      f"{100 * r['recognitions_per_s'] / ideal:.0f}% of workers / single time")
         for r in doc["runs"]:
             if r["error_kinds"]:
                 print(f"  {r['shape']} {r['clients']}: {r['error_kinds']}")

@@ -4,7 +4,8 @@ Participants, each logged in as its own registered account (tokens from ``BENCH_
 (``GET /studies``, ``GET /users/me``, ``GET /studies/{id}``) and, one request in ten, recognise a
 real Kinect view (``POST /recognitions``). A few queue watchers join the study's live queue and hold
 its server-sent event stream open. ``BENCH_SHAPE`` ``paced``: each participant one request a second;
-``closed``: the next request as soon as the last is answered. A paced participant's recognition
+``closed``: the next request as soon as the last is answered; ``recognise``: ``Recogniser`` users only,
+each recognising as soon as its last recognition is answered. A paced participant's recognition
 runs beside its browsing (it does not hold back the next request); a closed-loop one waits for it.
 
 Every request's outcome goes to ``BENCH_OUT`` (JSON) at the end, counted from the moment every user
@@ -131,6 +132,22 @@ class Participant(FastHttpUser):
             if response.status_code != 200:
                 # 503 + Retry-After is the in-flight limit refusing at once; recorded as "refused"
                 response.failure(f"{response.status_code} {response.text[:100] if response.text else ''}")
+
+
+class Recogniser(FastHttpUser):
+    """Only recognitions, each as soon as the last is answered: the recognition shape, which measures
+    what the recognition workers deliver against their own time per recognition."""
+
+    wait_time = constant(0)
+    network_timeout = 60.0
+    connection_timeout = 30.0
+
+    def on_start(self) -> None:
+        self.headers = {"Authorization": f"Bearer {TOKENS[next(_participants) % len(TOKENS)]}"}
+
+    @task
+    def recognise(self) -> None:
+        Participant._recognise(self)  # type: ignore[arg-type]  # the same request as a participant's
 
 
 class QueueWatcher(HttpUser):

@@ -157,7 +157,9 @@ def serve(host: str, port: int, data_dir: Path | None, bridge_port: int, no_brid
         # each child leads its own process group, so stopping it also stops what it started
         # (the Celery pool processes) and a terminal's Ctrl-C reaches only this process
         if not no_worker:
-            children.append(subprocess.Popen([*exe, "worker", "--concurrency", "1"], env=env, start_new_session=True))
+            # below the API's priority: on one machine a participant's page comes before a model build
+            children.append(subprocess.Popen([*exe, "worker", "--concurrency", "1", "--nice", str(settings.serve_worker_nice)],
+                                             env=env, start_new_session=True))
         # one seed for the table (sim) and the highlighted sections (the bridge's recorder)
         seeded = ["--seed", str(sim_seed)] if sim_seed is not None else []
         robot_mode = ["--sim"]
@@ -246,9 +248,14 @@ def _signal_group(child: subprocess.Popen[bytes], signum: int) -> None:
 @click.option("--concurrency", default=2, show_default=True, type=int)
 @click.option("--queues", default="builds,registration,recognition", show_default=True)
 @click.option("--loglevel", default="INFO", show_default=True)
-def worker(concurrency: int, queues: str, loglevel: str) -> None:
+@click.option("--nice", "niceness", type=click.IntRange(0, 19), default=0, show_default=True,
+              help="Lower this worker's CPU priority by this much (as nice(1)), e.g. beside the API on one machine.")
+def worker(concurrency: int, queues: str, loglevel: str, niceness: int) -> None:
     """Run a Celery worker on the configured broker (embedded SQLite transport by default)."""
     from backend.core.celery_app import get_celery
+
+    if niceness:
+        os.nice(niceness)  # before the pool forks: its processes inherit it
 
     get_celery().worker_main(["worker", f"--concurrency={concurrency}", f"--queues={queues}",
                               f"--loglevel={loglevel}", "--without-gossip", "--without-mingle"])

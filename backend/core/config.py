@@ -74,6 +74,9 @@ class Settings(BaseSettings):
     web_threads: int | None = Field(None, ge=1, description="Worker threads for sync routes per process; "
                                                             "default the admitted requests plus 8.")
     web_workers: int = Field(1, ge=1, description="Uvicorn worker processes of crowdgrasp serve.")
+    serve_worker_nice: int = Field(10, ge=0, le=19, description="CPU niceness of the Celery worker that crowdgrasp serve "
+                                                                "starts beside the API: on one machine, answering "
+                                                                "participants comes before builds and recognitions.")
     web_access_log: bool = Field(True, description="Log every request (uvicorn's access log).")
 
     points_per_grasp: int = Field(10, description="Score for each successful pickup.")

@@ -172,12 +172,14 @@ def test_health_answers_and_others_get_a_clear_503_when_places_or_connections_ru
             client.portal.call(_release, ticket)
         assert client.get("/api/v1/users/me", **me).status_code == 200
 
-        # the only connection held outside any request: the pool timeout is a clear 503 too
+        # the only connection held outside any request: the pool timeout is a clear 503 too (for a
+        # request that needs the database: /users/me of a login already checked needs none, it is cached)
         with engine.connect():
+            assert client.get("/api/v1/users/me", **me).status_code == 200
             t0 = time.perf_counter()
-            _assert_clear_503(client.get("/api/v1/users/me", **me))
+            _assert_clear_503(client.get("/api/v1/studies", **me))
             assert time.perf_counter() - t0 < 3
-        assert client.get("/api/v1/users/me", **me).status_code == 200
+        assert client.get("/api/v1/studies", **me).status_code == 200
 
 
 async def _release(ticket: Ticket) -> None:

@@ -87,7 +87,9 @@ def list_studies(user: CurrentUser, db: SessionDep, settings: SettingsDep, inclu
         query = query.where(Study.anonymous_allowed.is_(True))
     if is_staff(user):
         query = query.where(access.visible_study_clause(Study.id, user, include_unowned=False))
-    return list_response(StudyOut, [study_out(s, settings, user, can_edit=is_staff(user)) for s in db.scalars(query)])
+    response = list_response(StudyOut, [study_out(s, settings, user, can_edit=is_staff(user)) for s in db.scalars(query)])
+    db.close()  # the connection goes back on this thread: no trip to another one for the teardown
+    return response
 
 
 @router.post("/studies", response_model=StudyOut, status_code=status.HTTP_201_CREATED)
@@ -105,7 +107,9 @@ def read_study(study_id: ItemId, user: CurrentUser, db: SessionDep, settings: Se
     """One study with its conditions and what each achievement scores. Participants read any study;
     researchers their own and those they are members of (403 for another's)."""
     study = _readable_study(db, user, study_id)
-    return model_response(study_out(study, settings, user, can_edit=is_staff(user)))
+    response = model_response(study_out(study, settings, user, can_edit=is_staff(user)))
+    db.close()  # the connection goes back on this thread: no trip to another one for the teardown
+    return response
 
 
 @router.patch("/studies/{study_id}", response_model=StudyOut)
