@@ -396,14 +396,17 @@ def recognise(settings: Any, points: np.ndarray, colours: np.ndarray) -> Recogni
     t0 = time.perf_counter()
     with session_scope(settings.sqlalchemy_url) as db:
         _rows, index = active_index(db, BlobStore(settings.blob_root))
-    result = recognize(Cloud(points.astype(np.float64), colours.astype(np.float64) / 255.0), index)
+    query = Cloud(points.astype(np.float64), colours.astype(np.float64) / 255.0)
+    result = recognize(query, index)
     model_id = int(result.model_id) if result.model_id not in (None, "") else None
     models = {m.model.model_id: m.model for m in index.models}
     registered: list[tuple[str, np.ndarray]] = []  # (model id, model frame -> query frame), best first
     if model_id is not None and result.transformation is not None:
         registered.append((str(result.model_id), result.transformation))
-        registered += [(c.model_id, np.linalg.inv(c.transformation)) for c in sorted(result.candidates, key=lambda c: c.s_err)
-                       if c.label == result.label and c.model_id != result.model_id and c.model_id in models]
+        others = [c for c in result.candidates if c.label == result.label and c.model_id != result.model_id]
+        others += register_rest(query, index, result.label, {c.model_id for c in result.candidates})
+        registered += [(c.model_id, np.linalg.inv(c.transformation)) for c in sorted(others, key=lambda c: c.s_err)
+                       if c.model_id in models]
     groups = []
     for registered_id, to_query in registered:
         model = models[registered_id]
@@ -411,6 +414,28 @@ def recognise(settings: Any, points: np.ndarray, colours: np.ndarray) -> Recogni
         groups.append([{**g.to_dict(), "model_id": int(registered_id)}
                        for g in rank_grasps([g.transformed(upright) for g in model.grasps])])
     return Recognised(result.label, model_id, groups, time.perf_counter() - t0)
+
+
+def register_rest(query: Any, index: Any, label: str, already: set[str]) -> list[Any]:
+    """The query registered onto the recognised label's models that the recognition did not register.
+
+    An object seen in three rest poses has (about) a model per pose; the recognition registers the
+    shortlist, which may hold only the model of another pose, whose grasps then come from the side or
+    from below. Registering the label's other models (a handful) finds the one in the query's pose.
+    """
+    from worker.perception.preprocess import prepare
+    from worker.perception.recognition import score_candidate
+
+    prepared: dict[float, Any] = {}
+    out = []
+    for indexed in index.models:
+        if indexed.model.label != label or indexed.model.model_id in already:
+            continue
+        voxel = indexed.prepared.voxel
+        if voxel not in prepared:
+            prepared[voxel] = prepare(query, voxel)
+        out.append(score_candidate(prepared[voxel], indexed, 0.5))
+    return out
 
 
 MAX_UPRIGHT_TILT = math.radians(30)
