@@ -198,8 +198,10 @@ class Deciders:
 
     @classmethod
     def of(cls, classifier: MergeClassifier | None, free_classifier: MergeClassifier | None = None) -> Deciders:
-        """``classifier`` for upright pairs (default: the shipped upright tree) and ``free_classifier``
-        for free ones (default: ``classifier`` if one was given, else the shipped free tree)."""
+        """``classifier`` for upright pairs (default: the shipped upright tree on the paper's seven
+        metrics; :func:`~worker.perception.classifier.load_extended_default` is the strict extended
+        option) and ``free_classifier`` for free ones (default: ``classifier`` if one was given, else
+        the shipped free tree)."""
         from .classifier import load_default, load_free_default
         if classifier is None:
             return cls(load_default(), free_classifier or load_free_default())

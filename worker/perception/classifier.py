@@ -157,6 +157,33 @@ class MergeClassifier:
             raise ModelError(f"{path}: malformed merge classifier ({exc})") from exc
 
 
+def gated(tree: MergeClassifier, feature: str, bound: float, accept_threshold: float,
+          provenance: dict | None = None) -> MergeClassifier:
+    """``tree`` behind a gate on one extended input: a pair whose ``feature`` exceeds ``bound`` is
+    rejected (a leaf of P = 0), the others go down ``tree``, accepted at ``accept_threshold``. The
+    result is one tree over :data:`EXTENDED_NAMES` (a seven-metric ``tree``'s splits keep their
+    feature indices: the extended set begins with the seven)."""
+    if tree.features not in FEATURE_SETS or feature not in EXTENDED_NAMES:
+        raise ValueError(f"cannot gate a tree over {list(tree.features)} on {feature!r}")
+    shift = 1  # the gate is node 0, the tree's nodes follow
+    feat = [EXTENDED_NAMES.index(feature)] + [f if f < 0 else EXTENDED_NAMES.index(tree.features[f]) for f in tree.feature]
+    thr = [float(bound)] + list(tree.threshold)
+    left = [1] + [c + shift if c >= 0 else c for c in tree.left]
+    right = [len(tree.feature) + 1] + [c + shift if c >= 0 else c for c in tree.right]
+    p = [0.0] + list(tree.p_success)  # an inner node's share is never read
+    # the reject leaf
+    feat.append(-2)
+    thr.append(-2.0)
+    left.append(-1)
+    right.append(-1)
+    p.append(0.0)
+    return MergeClassifier(feat, thr, left, right, p, float(accept_threshold), EXTENDED_NAMES,
+                           params={"gate": {"feature": feature, "bound": float(bound)}, "base_params": tree.params},
+                           provenance={**(provenance or {}), "base_provenance": {k: v for k, v in tree.provenance.items()
+                                                                                  if k != "pairs"}},
+                           cv={}, training_set={})
+
+
 def load_default() -> MergeClassifier:
     """The classifier shipped for upright registrations (``worker/merge_classifier.json``)."""
     return MergeClassifier.load(DEFAULT_PATH)
