@@ -41,6 +41,7 @@ def _command(process: psutil.Process) -> str:
         return f"(exited) {process.name()}"
 
 
+@pytest.mark.slow
 def test_serve_ros2_runs_sim_and_bridge_on_one_domain_and_stops_both(tmp_path: Path,
                                                                     rclpy_node: PlainNode) -> None:
     from sensor_msgs.msg import JointState
@@ -94,6 +95,7 @@ def test_serve_seed_needs_a_simulated_robot() -> None:
     assert result.exit_code == 2 and "--seed seeds the simulated PR2, which --no-bridge does not start" in result.output
 
 
+@pytest.mark.slow
 def test_serve_passes_its_seed_to_the_in_process_sim(tmp_path: Path) -> None:
     """Without --ros2 the seed goes to ``bridge --sim``: its table and its highlighted sections."""
     port, bridge_port = free_port(), free_port()
@@ -105,9 +107,14 @@ def test_serve_passes_its_seed_to_the_in_process_sim(tmp_path: Path) -> None:
             stdout=sink, stderr=subprocess.STDOUT, cwd=ROOT, env=dict(os.environ))
     children: list[psutil.Process] = []
     try:
-        _wait_web(server, f"http://127.0.0.1:{port}", log)
-        children = psutil.Process(server.pid).children(recursive=True)
-        commands = [_command(child) for child in children]
+        # the bridge is started before the web process serves: its command line is all this test needs
+        deadline = time.monotonic() + 60
+        commands: list[str] = []
+        while not any(" bridge " in c for c in commands) and time.monotonic() < deadline:
+            assert server.poll() is None, f"crowdgrasp serve exited early: {log.read_text()[-3000:]}"
+            time.sleep(0.2)
+            children = psutil.Process(server.pid).children(recursive=True)
+            commands = [_command(child) for child in children]
         assert any(" bridge " in c and " --sim --seed 9 " in c for c in commands), commands
     finally:
         server.send_signal(signal.SIGTERM)
