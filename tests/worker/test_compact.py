@@ -126,3 +126,18 @@ def test_a_build_of_rendered_views_is_judged_and_marks_its_merges(rendered) -> N
     per_pose = models_per_rest_pose(report.models, truth, {"blue_cup": [i.view_id for i in items]})
     poses = len({truth[i.view_id].rest_pose for i in items})
     assert per_pose == {"blue_cup": len(report.models) / poses}
+
+
+@pytestmark_render
+def test_evaluate_reports_rest_pose_compactness_and_wrong_merges(rendered, tmp_path) -> None:
+    import json
+
+    from worker.cli import evaluate
+
+    out = tmp_path / "eval.json"
+    res = CliRunner().invoke(evaluate, [str(rendered), "--iterations", "1", "--json", str(out)])
+    assert res.exit_code == 0, res.output
+    doc = json.loads(out.read_text())
+    assert doc["models_per_rest_pose"] > 0 and 0.0 <= doc["wrong_merge_rate"] <= 1.0
+    assert doc["merges_judged"] == sum(it["merges"] for it in doc["iterations"])
+    assert "models per rest pose" in res.output
