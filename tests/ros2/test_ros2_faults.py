@@ -139,11 +139,12 @@ def test_two_bridges_on_one_domain(bridge: GenericBridge, rclpy_node: PlainNode)
             shared_b: list[dict[str, Any]] = []
             roslibpy.Topic(first_client, "/shared_graph", "std_msgs/String").subscribe(shared_a.append)
             roslibpy.Topic(second_client, "/shared_graph", "std_msgs/String").subscribe(shared_b.append)
-            deadline = time.monotonic() + 10
+            # a new participant's discovery takes ~3 s idle, and over 10 s at load 13 on 2 cores (seen)
+            deadline = time.monotonic() + 30
             while not (shared_a and shared_b) and time.monotonic() < deadline:
                 publisher.publish(String(data="to both"))
                 time.sleep(0.05)
-            assert shared_a and shared_b, "both bridges hear the graph"
+            assert shared_a and shared_b, f"both bridges hear the graph (first: {len(shared_a)}, second: {len(shared_b)})"
             time.sleep(0.2)
             bridge.publish_local("first bridge's event")
             other.publish_local("second bridge's event")
