@@ -35,6 +35,7 @@ from backend.core.db import pool_limits, sessionmaker_for
 from backend.core.login_cache import LoginCache
 from backend.core.replies import ReplyListener, redis_url_of
 from backend.services.sessions import SessionReaper
+from backend.services.study_views import make_study_views
 
 log = logging.getLogger(__name__)
 
@@ -119,6 +120,7 @@ def create_app(settings: Settings | None = None, *, run_reaper: bool = True) -> 
     make_session = sessionmaker_for(settings.sqlalchemy_url, pool_limits(settings))
     replies = ReplyListener(redis_url_of(settings.celery_broker_url, settings.celery_result_backend))
     login_cache = LoginCache(settings.login_cache_seconds, settings.sqlalchemy_url)
+    views = make_study_views(settings.study_view_cache_seconds, settings.sqlalchemy_url)
 
     @asynccontextmanager
     async def lifespan(_: FastAPI) -> AsyncIterator[None]:
@@ -127,6 +129,7 @@ def create_app(settings: Settings | None = None, *, run_reaper: bool = True) -> 
         anyio.to_thread.current_default_thread_limiter().total_tokens = settings.request_threads
         await replies.start()
         login_cache.start()
+        views.start()
         reaper = SessionReaper(make_session, settings) if run_reaper else None
         if reaper:
             reaper.start()
@@ -140,6 +143,7 @@ def create_app(settings: Settings | None = None, *, run_reaper: bool = True) -> 
                 reaper.stop()
             await replies.stop()
             login_cache.stop()
+            views.stop()
 
     app = FastAPI(title="CrowdGrasp", version="0.1.0", description=DESCRIPTION, lifespan=lifespan,
                   openapi_url=f"{settings.api_prefix}/openapi.json", docs_url="/docs", redoc_url=None)
@@ -148,6 +152,7 @@ def create_app(settings: Settings | None = None, *, run_reaper: bool = True) -> 
     app.state.blobs = BlobStore(settings.blob_root)
     app.state.replies = replies
     app.state.login_cache = login_cache
+    app.state.study_views = views
     app.state.admission = Admission(settings.admitted_requests, settings.web_admission_wait_seconds)
     app.state.recognitions_in_flight = 0
     install_error_handlers(app)

@@ -21,11 +21,11 @@ def _list_adapter(model: type[BaseModel]) -> TypeAdapter[list[Any]]:
     return TypeAdapter(list[model])  # type: ignore[valid-type]
 
 
-def model_response(item: BaseModel, status_code: int = 200) -> Response:
-    """One validated model as the response body."""
-    return Response(item.model_dump_json(), status_code=status_code, media_type="application/json")
+def list_json(model: type[BaseModel], items: list[Any]) -> bytes:
+    """A list of validated ``model`` instances as JSON."""
+    return _list_adapter(model).dump_json(items)
 
 
-def list_response(model: type[BaseModel], items: list[Any], status_code: int = 200) -> Response:
-    """A list of validated ``model`` instances as the response body."""
-    return Response(_list_adapter(model).dump_json(items), status_code=status_code, media_type="application/json")
+def json_response(body: bytes, status_code: int = 200) -> Response:
+    """JSON already serialised (``list_json``, ``model_dump_json``) as the response."""
+    return Response(body, status_code=status_code, media_type="application/json")

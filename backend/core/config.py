@@ -35,6 +35,11 @@ class Settings(BaseSettings):
                                 "no login query (0: never). Any change to an account or a login clears every "
                                 "process's cache at once (backend/core/login_cache.py).")
 
+    study_view_cache_seconds: float = Field(
+        2.0, ge=0, description="How long an API process keeps the study list and study pages that every "
+                               "participant sees (0: never). A change to a study or condition, from any process, "
+                               "clears them at once; this bounds only a study that has just ended staying listed.")
+
     login_max_failures_per_account: int = Field(5, description="Failed logins per account within the window before 429.")
     login_max_attempts_per_ip: int = Field(30, description="Login attempts per client address within the window before 429.")
     login_window_seconds: int = Field(300, description="The login rate-limit window.")

@@ -100,5 +100,5 @@ def utcnow() -> datetime:
     return datetime.now(UTC)
 
 
-# on every session of the process: commits that change logins clear the API's login caches
-from backend.core import login_changes  # noqa: E402, F401
+# on every session of the process: commits announce what they change to the API processes' caches
+from backend.core import change_feed  # noqa: E402, F401

@@ -84,7 +84,7 @@ def _eventually(check: object, timeout: float = 5.0) -> bool:
 
 def test_a_change_committed_by_another_process_clears_the_cache(api: Api) -> None:
     token, user_id = _login(api)
-    listener = api.app.state.login_cache._listener  # type: ignore[attr-defined]
+    listener = api.app.state.login_cache.listener  # type: ignore[attr-defined]
     if listener is not None:  # PostgreSQL: LISTEN is in place
         assert listener.listening.wait(10)
     assert api.get("/users/me", token).json()["display_name"] != "Renamed elsewhere"  # now in the cache

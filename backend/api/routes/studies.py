@@ -3,9 +3,10 @@
 from __future__ import annotations
 
 from datetime import datetime, timedelta
+from functools import partial
 from typing import Annotated
 
-from fastapi import APIRouter, HTTPException, Query, Response, status
+from fastapi import APIRouter, HTTPException, Query, Request, Response, status
 from sqlalchemy import func, select
 from sqlalchemy.orm import Session, selectinload
 
@@ -19,7 +20,7 @@ from backend.api.deps import (
     get_or_404,
     is_staff,
 )
-from backend.api.responses import list_response, model_response
+from backend.api.responses import list_json
 from backend.core.config import Settings
 from backend.core.db import utcnow
 from backend.models import Appointment, Condition, Robot, RobotSession, Slot, Study, StudyMember, User
@@ -38,7 +39,7 @@ from backend.schemas import (
     StudyOut,
     StudyUpdate,
 )
-from backend.services import scheduling
+from backend.services import scheduling, study_views
 from backend.services.errors import ServiceError
 
 router = APIRouter(tags=["studies"])
@@ -75,10 +76,17 @@ def _check_dates(study: Study) -> None:
 
 
 @router.get("/studies", response_model=list[StudyOut])
-def list_studies(user: CurrentUser, db: SessionDep, settings: SettingsDep, include_past: bool = False) -> Response:
+async def list_studies(request: Request, user: CurrentUser, db: SessionDep, settings: SettingsDep,
+                       include_past: bool = False) -> Response:
     """Studies. Participants see those not yet ended (anonymous participants: only those allowing them).
     Researchers see the studies they own or are members of (admins: all), past ones too with
     `include_past=true`."""
+    # every participant sees the same list: it is kept in memory (backend/services/study_views.py)
+    key = None if is_staff(user) else ("list", user.is_anonymous)
+    return await study_views.answer(request.app.state.study_views, key, partial(_study_list, db, user, settings, include_past))
+
+
+def _study_list(db: Session, user: User, settings: Settings, include_past: bool) -> bytes:
     # the conditions of every study in one more query, not one per study
     query = select(Study).options(selectinload(Study.conditions)).order_by(Study.start_date, Study.id)
     if not (is_staff(user) and include_past):
@@ -87,9 +95,9 @@ def list_studies(user: CurrentUser, db: SessionDep, settings: SettingsDep, inclu
         query = query.where(Study.anonymous_allowed.is_(True))
     if is_staff(user):
         query = query.where(access.visible_study_clause(Study.id, user, include_unowned=False))
-    response = list_response(StudyOut, [study_out(s, settings, user, can_edit=is_staff(user)) for s in db.scalars(query)])
+    body = list_json(StudyOut, [study_out(s, settings, user, can_edit=is_staff(user)) for s in db.scalars(query)])
     db.close()  # the connection goes back on this thread: no trip to another one for the teardown
-    return response
+    return body
 
 
 @router.post("/studies", response_model=StudyOut, status_code=status.HTTP_201_CREATED)
@@ -103,13 +111,19 @@ def create_study(body: StudyIn, user: ResearcherUser, db: SessionDep, settings: 
 
 
 @router.get("/studies/{study_id}", response_model=StudyOut)
-def read_study(study_id: ItemId, user: CurrentUser, db: SessionDep, settings: SettingsDep) -> Response:
+async def read_study(request: Request, study_id: ItemId, user: CurrentUser, db: SessionDep,
+                     settings: SettingsDep) -> Response:
     """One study with its conditions and what each achievement scores. Participants read any study;
     researchers their own and those they are members of (403 for another's)."""
+    key = None if is_staff(user) else ("study", study_id)
+    return await study_views.answer(request.app.state.study_views, key, partial(_study_page, db, user, settings, study_id))
+
+
+def _study_page(db: Session, user: User, settings: Settings, study_id: int) -> bytes:
     study = _readable_study(db, user, study_id)
-    response = model_response(study_out(study, settings, user, can_edit=is_staff(user)))
+    body = study_out(study, settings, user, can_edit=is_staff(user)).model_dump_json().encode()
     db.close()  # the connection goes back on this thread: no trip to another one for the teardown
-    return response
+    return body
 
 
 @router.patch("/studies/{study_id}", response_model=StudyOut)
