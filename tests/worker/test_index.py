@@ -77,7 +77,7 @@ def test_copies_keep_the_answer_and_the_shortlist_cheap(mosd_index, mosd_views):
     assert len(big.models) == 100 * len(mosd_index.models)
     assert len(big.labels) == 100 * len(mosd_index.labels)
     label, views = "pringles_can", mosd_views["pringles_can"]
-    answer = recognize(views[1], big, seed=0)
+    answer = recognize(views[1], big, seed=0, max_distance=None)  # closed set: this is about the index's cost
     # the copies are the same model under new labels: the answer is the object or one of its copies
     assert answer.label.split("#")[0] == label
     assert answer.model_id in big.by_id

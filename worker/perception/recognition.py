@@ -78,8 +78,8 @@ DEFAULT_RANSAC_ITERATIONS = 10000  # 97.0% vs 96.5% at 20 000 on the tuning obje
 #: docs/perception.md, "Open set on real data").
 DEFAULT_STRANGER_WEIGHT = 1.0
 DEFAULT_STRANGER_BAR = 0.47
-#: A label's view spread when the index has no label with two views (about the rendered sets' median).
-DEFAULT_SPREAD = 0.1
+#: A label's view spread when the index has no label with two views (the tuning objects' median).
+DEFAULT_SPREAD = 0.17
 #: Spreads are floored here: two near-identical views must not make every new view a stranger.
 MIN_SPREAD = 0.02
 
