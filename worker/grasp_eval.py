@@ -543,6 +543,31 @@ def raised_clear_of_table(pose: np.ndarray, max_tilt: float = MAX_UPRIGHT_TILT) 
     return raised
 
 
+PAD_HALF_WIDTH_M = 0.012  # the finger pads' half width across the closing direction (tool z)
+PAD_HALF_LENGTH_M = 0.02  # and along the approach (tool x), about the tool frame
+MAX_CENTRING_SHIFT_M = 0.02  # a larger correction means the points are not the grasped part
+
+
+def centred_on_segment(pose: np.ndarray, points: np.ndarray, min_points: int = 20) -> np.ndarray:
+    """The grasp shifted along its closing direction (tool y) to centre the fingers on the query's points
+    between them: the registration's centimetre is what drops an 8 cm apple from 9 cm open fingers.
+
+    Only the points the pads would sweep as they close count (within the pads' width and length of the
+    tool frame, inside the open gap); a shift over 2 cm, or too few points, leaves the grasp as it is.
+    """
+    local = (points - pose[:3, 3]) @ pose[:3, :3]
+    between = ((np.abs(local[:, 0]) <= PAD_HALF_LENGTH_M) & (np.abs(local[:, 2]) <= PAD_HALF_WIDTH_M)
+               & (np.abs(local[:, 1]) <= GRIPPER_MAX_GAP / 2))
+    if int(between.sum()) < min_points:
+        return pose
+    shift = float((local[between, 1].min() + local[between, 1].max()) / 2)
+    if abs(shift) > MAX_CENTRING_SHIFT_M:
+        return pose
+    centred = pose.copy()
+    centred[:3, 3] += shift * pose[:3, 1]
+    return centred
+
+
 def centroid_grasp(centroid: np.ndarray) -> np.ndarray:
     """The baseline: straight down at the segment's centroid, fingers across the robot's y axis (yaw 0)."""
     z = max(float(centroid[2]), TABLE_Z_IN_BASE + FINGER_CLEARANCE_M + 0.005)
@@ -574,7 +599,7 @@ def run_trial(rig: SimRig, settings: Any, placement: Placement, feedback: bool =
     result.recognised_as = recognised.label
     ordered = [group[i] for group in recognised.grasp_groups for i in execution_order(group)]
     candidates: dict[str, tuple[int, str, np.ndarray] | None] = {
-        "recognised": best_reachable(rig, [np.asarray(g["pose"]) for g in ordered])}
+        "recognised": best_reachable(rig, [centred_on_segment(np.asarray(g["pose"]), segmentation.points) for g in ordered])}
     candidates["centroid_top_down"] = best_reachable(rig, [centroid_grasp(segmentation.centroid)])
     raw = record_pose(settings, str(ordered[0]["grasp_id"])) if ordered else None
     candidates["raw_record"] = best_reachable(rig, [raw]) if raw is not None else None

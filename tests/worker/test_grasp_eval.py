@@ -154,3 +154,19 @@ def test_a_slightly_tilted_registration_is_stood_upright_about_the_model_centre(
     on_its_side = tilted.copy()
     on_its_side[:3, :3] = Rotation.from_euler("x", math.radians(90)).as_matrix()
     assert np.array_equal(upright_transform(on_its_side, centre), on_its_side)  # another rest pose: kept
+
+
+def test_a_grasp_a_centimetre_off_is_centred_between_the_fingers_on_the_query_points() -> None:
+    from worker.grasp_eval import TABLE_Z_IN_BASE, centred_on_segment, centroid_grasp
+
+    rng = np.random.default_rng(3)
+    # an 8 cm wide object's visible points around x = 0.55, y = 0.0 (its top, 4 cm above the table)
+    points = np.column_stack([rng.uniform(0.54, 0.56, 400), rng.uniform(-0.04, 0.04, 400),
+                              np.full(400, TABLE_Z_IN_BASE + 0.04)])
+    off = centroid_grasp(np.array([0.55, 0.01, TABLE_Z_IN_BASE + 0.04]))  # fingers close along y, 1 cm off
+    centred = centred_on_segment(off, points)
+    # one step centres on the points inside the open gap (the 4.5 cm each side clips the far edge)
+    assert abs(centred[1, 3]) < 0.003 and np.allclose(centred[[0, 2], 3], off[[0, 2], 3])
+    assert np.array_equal(centred_on_segment(off, points[:5]), off)  # too few points: left as it is
+    far = np.column_stack([points[:, 0], points[:, 1] + 0.06, points[:, 2]])  # the points are not the grasped part
+    assert np.array_equal(centred_on_segment(off, far), off)
