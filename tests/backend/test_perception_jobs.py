@@ -220,7 +220,8 @@ def test_grasp_records_that_know_up_are_built_upright(worker_api: Api, tmp_path:
                                                    json={"study_id": w.study["id"], "mode": "full"}).json()["id"])
     assert job["status"] == "succeeded", job
     candidates = api.get(f"/merges?job_id={job['id']}&limit=500", w.researcher).json()
-    assert candidates["total"] == job["result"]["pairs_tested"] > 0
+    # the pair tests kept for review (worker.merge_tasks.review_selection): at least the merges made
+    assert candidates["total"] == job["result"]["merge_candidates"] >= job["result"]["merges"] > 0
     assert {c["registration"] for c in candidates["items"]} == {"upright"}
     assert api.get(f"/merges?job_id={job['id']}&registration=free", w.researcher).json()["total"] == 0
     models = api.get(f"/models?study_id={w.study['id']}", w.researcher).json()
