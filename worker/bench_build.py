@@ -227,7 +227,7 @@ def compactness(data: Path, objects: int, views: int) -> list[dict]:
 
     print(f"compact, correct models ({objects} objects x {views} views, renderer's ground truth):", flush=True)
     out = []
-    for name, classifier in (("seven-metric tree (paper)", load_default()), ("extended tree (shipped)", load_extended_default())):
+    for name, classifier in (("seven-metric tree (paper)", load_default()), ("extended tree (strict option)", load_extended_default())):
         r = compact_build(data, objects, views, classifier, name=name)
         out.append(r)
         print(f"  {name:27s} {r['models_per_object']:.2f} models/object, {r['models_per_rest_pose']:.2f} per rest pose "

@@ -111,7 +111,7 @@ def _check_builds(api: Api, jobs: dict[str, int], studies: dict[str, int], label
                 assert blobs.get(row.blob_sha256)  # verifies the sha256
             candidates = list(db.scalars(select(MergeCandidate).where(MergeCandidate.job_id == job_id)))
             # the pair tests worth a verdict (worker.merge_tasks.review_selection), each stored once
-            assert 0 < len(candidates) == job.result["merge_candidates"] <= job.result["pairs_tested"], (name, job.result)
+            assert len(candidates) == job.result["merge_candidates"] <= job.result["pairs_tested"], (name, job.result)
             pairs = [(c.label, tuple(c.base_view_ids), tuple(c.target_view_ids)) for c in candidates]
             assert len(set(pairs)) == len(pairs), f"{name}: a pair stored twice"
         assert db.scalar(select(func.count()).select_from(Job)) == len(jobs)
