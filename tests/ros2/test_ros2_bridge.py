@@ -293,8 +293,18 @@ def test_a_slow_service_does_not_hold_up_the_callers_publishes(bridge: GenericBr
     talker = roslibpy.Topic(ros, "/slow/chatter", "std_msgs/String")
     talker.advertise()
     _publish_until(talker, roslibpy.Message({"data": "warm up"}), lambda: heard, "the talker's first message")
+    service = roslibpy.Service(ros, "/slow/trigger", "std_srvs/Trigger")
+    # one call through first: under load the server's answer can be lost while its response writer has
+    # not yet matched the bridge's new client (DDS discovery; seen at load 10), which is not what this tests
+    for attempt in range(3):
+        try:
+            service.call(roslibpy.ServiceRequest({}), timeout=20)
+            break
+        except Exception:  # noqa: BLE001 - roslibpy raises its own errors for a failed or timed-out call
+            if attempt == 2:
+                raise
     answered: list[float] = []
-    roslibpy.Service(ros, "/slow/trigger", "std_srvs/Trigger").call(
+    service.call(
         roslibpy.ServiceRequest({}), callback=lambda result: answered.append(time.monotonic()))
     time.sleep(0.2)
     sent = time.monotonic()
