@@ -98,7 +98,9 @@ def test_a_1khz_publisher_leaves_the_bridge_responsive(bridge: GenericBridge, ma
         roslibpy.Topic(controller, "/fast", "std_msgs/String", throttle_rate=100).subscribe(throttled.append)
         roslibpy.Topic(watcher, "/fast", "std_msgs/String").subscribe(unthrottled.append)
         roslibpy.Topic(watcher, "/slow", "std_msgs/String").subscribe(ticks.append)
-        wait_until(lambda: throttled and len(unthrottled) > 50 and ticks, 10, "frames of /fast and /slow")
+        # discovery of the flooding node and the bridge's re-matching take seconds on a loaded machine; the
+        # measurement below starts only once every subscriber hears its topic
+        wait_until(lambda: throttled and len(unthrottled) > 50 and ticks, 30, "frames of /fast and /slow")
         start_throttled, start_ticks, start_unthrottled = len(throttled), len(ticks), len(unthrottled)
         latencies = []
         started = time.monotonic()
