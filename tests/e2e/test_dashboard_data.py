@@ -336,13 +336,18 @@ def test_researcher_curates_builds_judges_evaluates_and_recognises(researcher: P
     assert data_server.api.get(f"/merges?study_id={study}&verdict=judged").json()["total"] == 0
     judged = 0
     for key in ("m", "r", "s"):
-        first = page.get_by_test_id("merge-label").text_content()
+        first = page.get_by_test_id("merge-label").text_content() or ""
         page.keyboard.press(key)
         expect(page.get_by_test_id("merge-last-verdict")).to_contain_text("saved" if key != "s" else "skipped")
         judged += key != "s"
-        if page.get_by_test_id("merge-none").count():
+        # a judged candidate gives way to the next one, or to "none left" (pruned builds keep few candidates);
+        # a skipped one may come round again when it is the only one left
+        none_left = page.get_by_test_id("merge-none")
+        next_one = page.get_by_test_id("merge-label") if key == "s" else \
+            page.get_by_test_id("merge-label").filter(has_not_text=first)
+        expect(none_left.or_(next_one)).to_be_visible()
+        if none_left.count():
             break
-        expect(page.get_by_test_id("merge-label")).not_to_have_text(first or "")
     verdicts = data_server.api.get(f"/merges?study_id={study}&verdict=judged").json()
     assert verdicts["total"] == judged >= 1
     page.get_by_test_id("field-max_fpr").fill("1")
