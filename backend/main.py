@@ -13,6 +13,7 @@ from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from backend.api.capacity import Admission, AdmissionLimit, RecognitionLimit
 from backend.api.errors import install_error_handlers
+from backend.api.readiness import HealthOut, ReadinessOut, check_readiness
 from backend.api.routes import (
     appointments,
     auth,
@@ -92,24 +93,38 @@ def api_router() -> APIRouter:
         router.include_router(module.router)
     router.include_router(objects.wanted_router)
 
-    @router.get("/health", tags=["meta"])
-    async def health(request: Request, workers: bool = False) -> dict[str, object]:
+    @router.get("/health", tags=["meta"], response_model=HealthOut | ReadinessOut,
+                responses={503: {"model": ReadinessOut, "description": "deep=true: a check failed (named in `failed`)"}})
+    async def health(request: Request, workers: bool = False, deep: bool = False,
+                     robots: bool = True) -> JSONResponse:
         """Liveness probe: answers at once whatever the load (it touches neither the database nor a
         thread, and is never held back by the admission limit). With `workers=true`, also asks a
-        Celery worker to answer within 5 s (`workers: "ok"` with who answered, or `"unreachable"`)."""
+        Celery worker to answer within 5 s (`workers: "ok"` with who answered, or `"unreachable"`).
+
+        Readiness probe with `deep=true`: checks the database (a query and its migration revision), the
+        broker (PING and queue lengths), with `workers=true` a worker, and unless `robots=false` every
+        robot's bridge (a TCP connection and a recent heartbeat), all at once, each within a few seconds.
+        200 with every check's outcome and latency, or 503 with the same body naming the checks that
+        failed and why. A load balancer wants `deep=true&robots=false`; monitoring wants it all."""
+        settings: Settings = request.app.state.settings
+        if deep:
+            report = await check_readiness(settings, workers=workers, robots=robots)
+            headers = {"Retry-After": "5"} if report.failed else None
+            return JSONResponse(report.model_dump(mode="json"), status_code=503 if report.failed else 200,
+                                headers=headers)
         if not workers:
-            return {"status": "ok"}
+            return JSONResponse({"status": "ok"})
         from backend.core.celery_app import get_celery
 
         def ping() -> object:
-            return get_celery(request.app.state.settings).send_task("worker.tasks.ping", queue=QUEUE_BUILDS).get(timeout=5)
+            return get_celery(settings).send_task("worker.tasks.ping", queue=QUEUE_BUILDS).get(timeout=5)
 
         try:
             answer = await anyio.to_thread.run_sync(ping, limiter=_HEALTH_THREADS)
         except Exception as exc:  # broker down, no worker, timeout: all mean "not reachable" here
             log.warning("worker health check failed: %s", exc)
-            return {"status": "ok", "workers": "unreachable"}
-        return {"status": "ok", "workers": "ok", "answered_by": answer}
+            return JSONResponse({"status": "ok", "workers": "unreachable"})
+        return JSONResponse({"status": "ok", "workers": "ok", "answered_by": answer})
 
     return router
 

@@ -1,0 +1,124 @@
+"""GET /health?deep=true: the database, the broker, the workers and every robot's bridge, checked at once.
+
+Against the real PostgreSQL (and SQLite) and Redis, and against ones that are not there (a port where
+nothing listens), whose checks must fail fast, name themselves and never show a password.
+"""
+
+from __future__ import annotations
+
+import socket
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+from fastapi.testclient import TestClient
+from sqlalchemy.engine import make_url
+
+from backend.core.celery_app import QUEUE_BUILDS, get_celery
+from backend.core.migrate import downgrade, upgrade
+from backend.main import create_app
+from tests.backend.conftest import Api, make_robot, make_settings, staff
+from tests.conftest import POSTGRES_URL, REDIS_URL
+
+
+@pytest.fixture
+def listening_port() -> Iterator[int]:
+    """A TCP port that accepts connections (the kernel completes them from the backlog), like a bridge."""
+    with socket.create_server(("127.0.0.1", 0)) as server:
+        server.listen(16)
+        yield server.getsockname()[1]
+
+
+def closed_port() -> int:
+    with socket.create_server(("127.0.0.1", 0)) as server:
+        return server.getsockname()[1]  # closed when the block ends: nothing listens there afterwards
+
+
+def deep(api: Api, query: str = "") -> tuple[int, dict, float]:
+    started = time.perf_counter()
+    response = api.get(f"/health?deep=true{query}")
+    return response.status_code, response.json(), time.perf_counter() - started
+
+
+def test_ready_when_database_broker_and_robots_answer(api: Api, listening_port: int) -> None:
+    api.settings.broker_url = REDIS_URL
+    admin = staff(api, "admin")
+    robot = api.post("/robots", admin, json={"name": "pr2-live", "kind": "sim",
+                                             "bridge_url": f"ws://127.0.0.1:{listening_port}"}).json()
+    assert api.post("/robot/heartbeat", robot["token"], json={"sim_rate_hz": 240.0, "spooled_records": 0,
+                                                              "connected_clients": 0}).status_code == 200
+    status, body, _ = deep(api)
+    assert status == 200, body
+    assert body["status"] == "ready" and body["failed"] == [] and body["detail"] == "ready"
+    assert body["database"]["ok"] and body["database"]["revision"] and body["database"]["latency_ms"] >= 0
+    assert body["broker"]["ok"] and set(body["broker"]["queues"]) == {"builds", "registration", "recognition"}
+    [live] = body["robots"]
+    assert live["robot_id"] == robot["id"] and live["ok"] and live["heartbeat_age_seconds"] < 30
+    assert body["workers"] is None
+    # the liveness probe is unchanged: it answers at once and touches nothing
+    assert api.get("/health").json() == {"status": "ok"}
+    # robots=false leaves them out (what a load balancer asks)
+    assert api.get("/health?deep=true&robots=false").json()["robots"] is None
+
+
+def test_each_failure_is_named_with_its_reason_and_fast(api: Api, listening_port: int) -> None:
+    api.settings.broker_url = f"redis://:broker-pw@127.0.0.1:{closed_port()}/0"
+    admin = staff(api, "admin")
+    down = make_robot(api, admin, "pr2-down")
+    api.patch(f"/robots/{down['id']}", admin, json={"bridge_url": f"ws://127.0.0.1:{closed_port()}"})
+    mute = api.post("/robots", admin, json={"name": "pr2-mute", "kind": "sim",
+                                            "bridge_url": f"ws://127.0.0.1:{listening_port}"}).json()
+    status, body, elapsed = deep(api)
+    assert status == 503, body
+    assert body["status"] == "not ready"
+    assert body["failed"] == ["broker", f"robot {down['id']} (pr2-down)", f"robot {mute['id']} (pr2-mute)"]
+    assert body["database"]["ok"]
+    assert not body["broker"]["ok"] and "broker" in body["broker"]["detail"]
+    robots = {r["name"]: r for r in body["robots"]}
+    assert "refused" in robots["pr2-down"]["detail"].lower() or "connect" in robots["pr2-down"]["detail"].lower()
+    assert "never sent a heartbeat" in robots["pr2-mute"]["detail"]
+    assert "broker-pw" not in str(body)
+    assert elapsed < 5, f"the probe took {elapsed:.1f} s"
+
+
+def test_workers_check_fails_within_its_timeout_when_none_consumes(tmp_path: Path) -> None:
+    """The embedded broker with nobody consuming: its queue length shows the waiting task, and the
+    workers check gives up after its few seconds."""
+    settings = make_settings(f"sqlite:///{tmp_path / 'db.sqlite'}", tmp_path)
+    upgrade(settings.sqlalchemy_url)
+    get_celery(settings).send_task("worker.tasks.ping", queue=QUEUE_BUILDS)  # creates the broker's tables
+    with TestClient(create_app(settings, run_reaper=False)) as client:
+        started = time.perf_counter()
+        response = client.get("/api/v1/health?deep=true&workers=true")
+        elapsed = time.perf_counter() - started
+    body = response.json()
+    assert response.status_code == 503 and body["failed"] == ["workers"], body
+    assert "no worker answered within" in body["workers"]["detail"] and elapsed < 6
+    assert body["broker"]["ok"] and body["broker"]["queues"]["builds"] >= 1
+    assert body["robots"] == []
+
+
+def test_unreachable_database_fails_fast_without_showing_its_password(tmp_path: Path) -> None:
+    url = make_url(POSTGRES_URL).set(password="db-secret-pw", port=closed_port()).render_as_string(hide_password=False)
+    settings = make_settings(url, tmp_path, broker_url=REDIS_URL, result_backend=REDIS_URL)
+    with TestClient(create_app(settings, run_reaper=False)) as client:
+        started = time.perf_counter()
+        response = client.get("/api/v1/health?deep=true")
+        elapsed = time.perf_counter() - started
+    body = response.json()
+    assert response.status_code == 503 and body["failed"] == ["database"], body
+    assert body["database"]["detail"] and body["broker"]["ok"] and body["robots"] == []
+    assert "db-secret-pw" not in response.text
+    assert elapsed < 4, f"the probe took {elapsed:.1f} s"
+
+
+def test_a_database_behind_the_code_is_not_ready(tmp_path: Path) -> None:
+    settings = make_settings(f"sqlite:///{tmp_path / 'old.sqlite'}", tmp_path, broker_url=REDIS_URL)
+    upgrade(settings.sqlalchemy_url)
+    downgrade(settings.sqlalchemy_url, "-1")
+    with TestClient(create_app(settings, run_reaper=False)) as client:
+        response = client.get("/api/v1/health?deep=true")
+    body = response.json()
+    assert response.status_code == 503 and body["failed"] == ["database"], body
+    assert "crowdgrasp db upgrade" in body["database"]["detail"]
