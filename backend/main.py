@@ -24,6 +24,7 @@ from backend.api.routes import (
     objects,
     perception,
     queue,
+    reports,
     robots,
     sessions,
     studies,
@@ -89,7 +90,7 @@ class _TooLarge(Exception):
 def api_router() -> APIRouter:
     router = APIRouter()
     for module in (auth, users, robots, studies, appointments, queue, sessions, grasps, objects, perception, merges, exports,
-                   curation):
+                   curation, reports):
         router.include_router(module.router)
     router.include_router(objects.wanted_router)
 

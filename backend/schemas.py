@@ -701,3 +701,87 @@ class MergeClassifierList(BaseModel):
     active_id: int | None = Field(description="The active trained classifier; null: the shipped one is in use.")
     default: MergeClassifierOut = Field(description="The shipped classifier (active when no trained one is).")
     items: list[MergeClassifierOut] = Field(description="The trained classifiers, newest first.")
+
+
+# --- study report -----------------------------------------------------------------------------
+
+class ReportSessions(BaseModel):
+    total: int
+    completed: int = Field(description="Ran their full time (ended at their end time), or had no time limit and "
+                                       "their participant ended them.")
+    ended_early: int = Field(description="Ended before their time by the participant or a researcher.")
+    running: int = Field(description="Live now, inside their time.")
+    hours: float = Field(description="Session hours, each from its start to its end (a running one: to now).")
+
+
+class ReportGrasps(BaseModel):
+    total: int = Field(description="The study's grasp records (imported ones included).")
+    in_sessions: int = Field(description="Of them, records made in the study's sessions.")
+    successes: int
+    per_hour: float | None = Field(description="Records made in sessions per session hour; null: no session time yet.")
+    success_rate: float | None = Field(description="Share of the records whose pickup succeeded; null: no records.")
+    placement_attempts: int = Field(description="Records whose placement was detected (hit or miss).")
+    placement_hits: int = Field(description="Of them, placed in the highlighted section.")
+    placement_hit_rate: float | None
+
+
+class ReportLabels(BaseModel):
+    labelled_records: int = Field(description="Records with a non-blank label.")
+    unlabelled_records: int
+    distinct_raw_labels: int = Field(description="Distinct label texts, exactly as typed (surrounding spaces aside).")
+    objects: int = Field(description="Canonical objects the study's records are mapped onto.")
+    records_on_objects: int = Field(description="Records mapped onto a canonical object.")
+    labelled_records_on_objects: int = Field(description="Of them, labelled ones: what both agreement figures are over.")
+    agreement_before: float | None = Field(
+        description="Before curation (raw text): over the labelled records mapped onto an object, the share whose "
+                    "text, exactly as typed, is the most common text among their object's records. Null: no "
+                    "labelled record is on an object yet.")
+    agreement_after: float | None = Field(
+        description="After curation (curated objects): over the same records, the share whose label as curation "
+                    "reads it (case, punctuation and plurals aside) is their object's most common one; the "
+                    "record-weighted mean of `objects[].agreement`.")
+
+
+class ReportObject(BaseModel):
+    object_id: int
+    name: str
+    records: int = Field(description="The study's records mapped onto the object.")
+    labelled_records: int
+    distinct_labels: int = Field(description="Distinct label texts among its records.")
+    top_label: str | None = Field(description="The text its records carry most.")
+    models: int = Field(description="The study's active models of the object.")
+    agreement_before: float | None = Field(description="Share of its labelled records carrying `top_label` exactly.")
+    agreement: float | None = Field(description="Share of its labelled records whose normalised label is the most "
+                                                "common one (as `GET /studies/{id}/objects/agreement`).")
+
+
+class ReportConfusion(BaseModel):
+    labels: list[str] = Field(description="The actual objects (rows).")
+    predicted: list[str] = Field(description="What they were recognised as (columns): the labels, and `unknown` "
+                                             "when a test view was answered so.")
+    matrix: list[list[int]]
+
+
+class ReportEvaluation(BaseModel):
+    job_id: int
+    finished_at: datetime | None
+    accuracy_mean: float
+    accuracy_std: float
+    iterations: int
+    models_per_object: float | None = Field(description="The evaluation's own models per object (its training builds).")
+    confusion: ReportConfusion
+
+
+class StudyReportOut(BaseModel):
+    study_id: int
+    study_name: str
+    generated_at: datetime
+    participants: int = Field(description="Distinct users with at least one session in the study.")
+    sessions: ReportSessions
+    grasps: ReportGrasps
+    labels: ReportLabels
+    objects: list[ReportObject] = Field(description="Per canonical object with records in the study, most records first.")
+    models: int = Field(description="The study's active models.")
+    models_per_object: float | None = Field(description="Active models per modelled object (per distinct model label); "
+                                                        "null: none built.")
+    evaluation: ReportEvaluation | None = Field(description="The study's latest succeeded evaluation; null: none yet.")

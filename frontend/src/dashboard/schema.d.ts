@@ -1439,6 +1439,37 @@ export interface paths {
         patch?: never;
         trace?: never;
     };
+    "/api/v1/studies/{study_id}/report": {
+        parameters: {
+            query?: never;
+            header?: never;
+            path?: never;
+            cookie?: never;
+        };
+        /**
+         * Read Study Report
+         * @description The study in figures: participants; sessions (completed, ended early, running) and their hours; grasp
+         *     records, records per session hour, the pickup success rate and placement hits; the labels and their
+         *     agreement before and after curation; per canonical object its records, models and agreement; models per
+         *     object; and the latest succeeded evaluation with its confusion matrix. A study with no data yet answers
+         *     zeros and nulls. Rates are fractions in [0, 1].
+         *
+         *     Label agreement is measured per canonical object, over the labelled records curation mapped onto one
+         *     (records on no object are in neither figure): `agreement_before` (raw text) is the share whose text,
+         *     exactly as typed, is the most common text among their object's records; `agreement_after` (curated
+         *     objects) the share whose label, case, punctuation and plurals aside, is their object's most common one.
+         *
+         *     The study's owner, members and admins; 404 unknown study, 403 someone else's study or a participant.
+         */
+        get: operations["read_study_report_api_v1_studies__study_id__report_get"];
+        put?: never;
+        post?: never;
+        delete?: never;
+        options?: never;
+        head?: never;
+        patch?: never;
+        trace?: never;
+    };
     "/api/v1/studies/{study_id}/wanted": {
         parameters: {
             query?: never;
@@ -1473,6 +1504,12 @@ export interface paths {
          * @description Liveness probe: answers at once whatever the load (it touches neither the database nor a
          *     thread, and is never held back by the admission limit). With `workers=true`, also asks a
          *     Celery worker to answer within 5 s (`workers: "ok"` with who answered, or `"unreachable"`).
+         *
+         *     Readiness probe with `deep=true`: checks the database (a query and its migration revision), the
+         *     broker (PING and queue lengths), with `workers=true` a worker, and unless `robots=false` every
+         *     robot's bridge (a TCP connection and a recent heartbeat), all at once, each within a few seconds.
+         *     200 with every check's outcome and latency, or 503 with the same body naming the checks that
+         *     failed and why. A load balancer wants `deep=true&robots=false`; monitoring wants it all.
          */
         get: operations["health_api_v1_health_get"];
         put?: never;
@@ -1568,6 +1605,45 @@ export interface components {
             email: string | null;
             status: components["schemas"]["AppointmentStatus"];
         };
+        /** BrokerCheckOut */
+        BrokerCheckOut: {
+            /** Ok */
+            ok: boolean;
+            /**
+             * Latency Ms
+             * @description How long the check took, in milliseconds.
+             */
+            latency_ms: number;
+            /**
+             * Detail
+             * @description What was found, or why the check failed.
+             * @default
+             */
+            detail: string;
+            /**
+             * Queues
+             * @description Messages waiting per Celery queue, when the broker tells.
+             */
+            queues?: {
+                [key: string]: number;
+            } | null;
+        };
+        /** CheckOut */
+        CheckOut: {
+            /** Ok */
+            ok: boolean;
+            /**
+             * Latency Ms
+             * @description How long the check took, in milliseconds.
+             */
+            latency_ms: number;
+            /**
+             * Detail
+             * @description What was found, or why the check failed.
+             * @default
+             */
+            detail: string;
+        };
         /** ConditionIn */
         ConditionIn: {
             /** Name */
@@ -1592,6 +1668,27 @@ export interface components {
             interface: string;
             /** Robot Id */
             robot_id: number;
+        };
+        /** DatabaseCheckOut */
+        DatabaseCheckOut: {
+            /** Ok */
+            ok: boolean;
+            /**
+             * Latency Ms
+             * @description How long the check took, in milliseconds.
+             */
+            latency_ms: number;
+            /**
+             * Detail
+             * @description What was found, or why the check failed.
+             * @default
+             */
+            detail: string;
+            /**
+             * Revision
+             * @description The database's migration revision.
+             */
+            revision?: string | null;
         };
         /** EvaluationIn */
         EvaluationIn: {
@@ -1765,6 +1862,29 @@ export interface components {
         HTTPValidationError: {
             /** Detail */
             detail?: components["schemas"]["ValidationError"][];
+        };
+        /**
+         * HealthOut
+         * @description The liveness answer (without deep=true).
+         */
+        HealthOut: {
+            /**
+             * Status
+             * @constant
+             */
+            status: "ok";
+            /**
+             * Workers
+             * @description Present with workers=true.
+             */
+            workers?: ("ok" | "unreachable") | null;
+            /**
+             * Answered By
+             * @description The worker that answered (host name, pid).
+             */
+            answered_by?: {
+                [key: string]: unknown;
+            } | null;
         };
         /**
          * HeartbeatIn
@@ -2418,6 +2538,38 @@ export interface components {
          * @enum {string}
          */
         QueueStatus: "waiting" | "ready" | "started" | "left" | "expired";
+        /**
+         * ReadinessOut
+         * @description Every check's outcome; `failed` names those that failed (empty when ready).
+         */
+        ReadinessOut: {
+            /**
+             * Status
+             * @enum {string}
+             */
+            status: "ready" | "not ready";
+            /**
+             * Detail
+             * @description 'ready', or which checks failed and why.
+             */
+            detail: string;
+            /**
+             * Checked At
+             * Format: date-time
+             */
+            checked_at: string;
+            database: components["schemas"]["DatabaseCheckOut"];
+            broker: components["schemas"]["BrokerCheckOut"];
+            /** @description Present with workers=true. */
+            workers?: components["schemas"]["CheckOut"] | null;
+            /**
+             * Robots
+             * @description Present unless robots=false.
+             */
+            robots?: components["schemas"]["RobotCheckOut"][] | null;
+            /** Failed */
+            failed: string[];
+        };
         /** RecognitionOut */
         RecognitionOut: {
             /**
@@ -2482,6 +2634,206 @@ export interface components {
              * @default
              */
             display_name: string;
+        };
+        /** ReportConfusion */
+        ReportConfusion: {
+            /**
+             * Labels
+             * @description The actual objects (rows).
+             */
+            labels: string[];
+            /**
+             * Predicted
+             * @description What they were recognised as (columns): the labels, and `unknown` when a test view was answered so.
+             */
+            predicted: string[];
+            /** Matrix */
+            matrix: number[][];
+        };
+        /** ReportEvaluation */
+        ReportEvaluation: {
+            /** Job Id */
+            job_id: number;
+            /** Finished At */
+            finished_at: string | null;
+            /** Accuracy Mean */
+            accuracy_mean: number;
+            /** Accuracy Std */
+            accuracy_std: number;
+            /** Iterations */
+            iterations: number;
+            /**
+             * Models Per Object
+             * @description The evaluation's own models per object (its training builds).
+             */
+            models_per_object: number | null;
+            confusion: components["schemas"]["ReportConfusion"];
+        };
+        /** ReportGrasps */
+        ReportGrasps: {
+            /**
+             * Total
+             * @description The study's grasp records (imported ones included).
+             */
+            total: number;
+            /**
+             * In Sessions
+             * @description Of them, records made in the study's sessions.
+             */
+            in_sessions: number;
+            /** Successes */
+            successes: number;
+            /**
+             * Per Hour
+             * @description Records made in sessions per session hour; null: no session time yet.
+             */
+            per_hour: number | null;
+            /**
+             * Success Rate
+             * @description Share of the records whose pickup succeeded; null: no records.
+             */
+            success_rate: number | null;
+            /**
+             * Placement Attempts
+             * @description Records whose placement was detected (hit or miss).
+             */
+            placement_attempts: number;
+            /**
+             * Placement Hits
+             * @description Of them, placed in the highlighted section.
+             */
+            placement_hits: number;
+            /** Placement Hit Rate */
+            placement_hit_rate: number | null;
+        };
+        /** ReportLabels */
+        ReportLabels: {
+            /**
+             * Labelled Records
+             * @description Records with a non-blank label.
+             */
+            labelled_records: number;
+            /** Unlabelled Records */
+            unlabelled_records: number;
+            /**
+             * Distinct Raw Labels
+             * @description Distinct label texts, exactly as typed (surrounding spaces aside).
+             */
+            distinct_raw_labels: number;
+            /**
+             * Objects
+             * @description Canonical objects the study's records are mapped onto.
+             */
+            objects: number;
+            /**
+             * Records On Objects
+             * @description Records mapped onto a canonical object.
+             */
+            records_on_objects: number;
+            /**
+             * Labelled Records On Objects
+             * @description Of them, labelled ones: what both agreement figures are over.
+             */
+            labelled_records_on_objects: number;
+            /**
+             * Agreement Before
+             * @description Before curation (raw text): over the labelled records mapped onto an object, the share whose text, exactly as typed, is the most common text among their object's records. Null: no labelled record is on an object yet.
+             */
+            agreement_before: number | null;
+            /**
+             * Agreement After
+             * @description After curation (curated objects): over the same records, the share whose label as curation reads it (case, punctuation and plurals aside) is their object's most common one; the record-weighted mean of `objects[].agreement`.
+             */
+            agreement_after: number | null;
+        };
+        /** ReportObject */
+        ReportObject: {
+            /** Object Id */
+            object_id: number;
+            /** Name */
+            name: string;
+            /**
+             * Records
+             * @description The study's records mapped onto the object.
+             */
+            records: number;
+            /** Labelled Records */
+            labelled_records: number;
+            /**
+             * Distinct Labels
+             * @description Distinct label texts among its records.
+             */
+            distinct_labels: number;
+            /**
+             * Top Label
+             * @description The text its records carry most.
+             */
+            top_label: string | null;
+            /**
+             * Models
+             * @description The study's active models of the object.
+             */
+            models: number;
+            /**
+             * Agreement Before
+             * @description Share of its labelled records carrying `top_label` exactly.
+             */
+            agreement_before: number | null;
+            /**
+             * Agreement
+             * @description Share of its labelled records whose normalised label is the most common one (as `GET /studies/{id}/objects/agreement`).
+             */
+            agreement: number | null;
+        };
+        /** ReportSessions */
+        ReportSessions: {
+            /** Total */
+            total: number;
+            /**
+             * Completed
+             * @description Ran their full time (ended at their end time), or had no time limit and their participant ended them.
+             */
+            completed: number;
+            /**
+             * Ended Early
+             * @description Ended before their time by the participant or a researcher.
+             */
+            ended_early: number;
+            /**
+             * Running
+             * @description Live now, inside their time.
+             */
+            running: number;
+            /**
+             * Hours
+             * @description Session hours, each from its start to its end (a running one: to now).
+             */
+            hours: number;
+        };
+        /** RobotCheckOut */
+        RobotCheckOut: {
+            /** Ok */
+            ok: boolean;
+            /**
+             * Latency Ms
+             * @description How long the check took, in milliseconds.
+             */
+            latency_ms: number;
+            /**
+             * Detail
+             * @description What was found, or why the check failed.
+             * @default
+             */
+            detail: string;
+            /** Robot Id */
+            robot_id: number;
+            /** Name */
+            name: string;
+            /**
+             * Heartbeat Age Seconds
+             * @description Seconds since the bridge's last heartbeat; null: never.
+             */
+            heartbeat_age_seconds: number | null;
         };
         /**
          * RobotCredentials
@@ -2939,6 +3291,43 @@ export interface components {
              * @default false
              */
             can_manage_members: boolean;
+        };
+        /** StudyReportOut */
+        StudyReportOut: {
+            /** Study Id */
+            study_id: number;
+            /** Study Name */
+            study_name: string;
+            /**
+             * Generated At
+             * Format: date-time
+             */
+            generated_at: string;
+            /**
+             * Participants
+             * @description Distinct users with at least one session in the study.
+             */
+            participants: number;
+            sessions: components["schemas"]["ReportSessions"];
+            grasps: components["schemas"]["ReportGrasps"];
+            labels: components["schemas"]["ReportLabels"];
+            /**
+             * Objects
+             * @description Per canonical object with records in the study, most records first.
+             */
+            objects: components["schemas"]["ReportObject"][];
+            /**
+             * Models
+             * @description The study's active models.
+             */
+            models: number;
+            /**
+             * Models Per Object
+             * @description Active models per modelled object (per distinct model label); null: none built.
+             */
+            models_per_object: number | null;
+            /** @description The study's latest succeeded evaluation; null: none yet. */
+            evaluation: components["schemas"]["ReportEvaluation"] | null;
         };
         /** StudyUpdate */
         StudyUpdate: {
@@ -5689,6 +6078,37 @@ export interface operations {
             };
         };
     };
+    read_study_report_api_v1_studies__study_id__report_get: {
+        parameters: {
+            query?: never;
+            header?: never;
+            path: {
+                study_id: number;
+            };
+            cookie?: never;
+        };
+        requestBody?: never;
+        responses: {
+            /** @description Successful Response */
+            200: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["StudyReportOut"];
+                };
+            };
+            /** @description Validation Error */
+            422: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["HTTPValidationError"];
+                };
+            };
+        };
+    };
     study_wanted_api_v1_studies__study_id__wanted_get: {
         parameters: {
             query?: never;
@@ -5724,6 +6144,8 @@ export interface operations {
         parameters: {
             query?: {
                 workers?: boolean;
+                deep?: boolean;
+                robots?: boolean;
             };
             header?: never;
             path?: never;
@@ -5737,9 +6159,7 @@ export interface operations {
                     [name: string]: unknown;
                 };
                 content: {
-                    "application/json": {
-                        [key: string]: unknown;
-                    };
+                    "application/json": components["schemas"]["HealthOut"] | components["schemas"]["ReadinessOut"];
                 };
             };
             /** @description Validation Error */
@@ -5749,6 +6169,15 @@ export interface operations {
                 };
                 content: {
                     "application/json": components["schemas"]["HTTPValidationError"];
+                };
+            };
+            /** @description deep=true: a check failed (named in `failed`) */
+            503: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["ReadinessOut"];
                 };
             };
         };
