@@ -154,3 +154,52 @@ export function agreementChart(host: HTMLElement, rows: { name: string; agreemen
     series: [{ type: "bar", data: rows.map((r) => Math.round(r.agreement * 100)), itemStyle: { color: "#36a36b" }, barMaxWidth: 22 }],
   });
 }
+
+/** Rates as horizontal bars in percent (a missing rate is drawn as no bar and said so in its tooltip). */
+export function ratesChart(host: HTMLElement, rows: { name: string; value: number | null }[]): Chart {
+  return makeChart(host, "rates-chart", Math.max(160, 50 + 30 * rows.length), {
+    animation: false,
+    grid: { left: 170, right: 50, top: 10, bottom: 30 },
+    tooltip: {
+      ...TOOLTIP_BASE,
+      trigger: "item",
+      formatter: (p: Params) => {
+        const row = rows[p.dataIndex ?? 0];
+        return `${escapeHtml(row.name)}: ${row.value === null ? "no data yet" : `${(row.value * 100).toFixed(1)}%`}`;
+      },
+    },
+    xAxis: { type: "value", min: 0, max: 100, name: "%" },
+    yAxis: { type: "category", inverse: true, data: rows.map((r) => r.name), axisLabel: { formatter: (v: string) => shorten(v, 26) } },
+    series: [{
+      type: "bar", barMaxWidth: 22, itemStyle: { color: "#3b6fd8" },
+      data: rows.map((r) => (r.value === null ? null : Math.round(r.value * 1000) / 10)),
+      label: { show: true, position: "right", formatter: (p: Params) => `${String(p.value ?? "")}%` },
+    }],
+  });
+}
+
+/** Per object, labellers' agreement before curation (raw text) and after (curated), side by side, and its models. */
+export function objectAgreementChart(host: HTMLElement,
+  rows: { name: string; before: number | null; after: number | null; models: number; records: number }[]): Chart {
+  const pctOf = (v: number | null): number | null => (v === null ? null : Math.round(v * 1000) / 10);
+  return makeChart(host, "object-agreement-chart", Math.max(180, 70 + 44 * rows.length), {
+    animation: false,
+    grid: { left: 140, right: 30, top: 34, bottom: 30 },
+    legend: { data: ["before curation (raw text)", "after curation"], top: 4 },
+    tooltip: {
+      ...TOOLTIP_BASE,
+      trigger: "item",
+      formatter: (p: Params) => {
+        const row = rows[p.dataIndex ?? 0];
+        return `${escapeHtml(row.name)}<br>${row.records} record${row.records === 1 ? "" : "s"}, ${row.models} model${row.models === 1 ? "" : "s"}`
+          + `<br>agreement before: ${escapeHtml(pctOf(row.before) ?? "–")}%<br>after: ${escapeHtml(pctOf(row.after) ?? "–")}%`;
+      },
+    },
+    xAxis: { type: "value", min: 0, max: 100, name: "agreement (%)" },
+    yAxis: { type: "category", inverse: true, data: rows.map((r) => r.name), axisLabel: { formatter: (v: string) => shorten(v) } },
+    series: [
+      { name: "before curation (raw text)", type: "bar", barMaxWidth: 16, itemStyle: { color: "#f0b429" }, data: rows.map((r) => pctOf(r.before)) },
+      { name: "after curation", type: "bar", barMaxWidth: 16, itemStyle: { color: "#36a36b" }, data: rows.map((r) => pctOf(r.after)) },
+    ],
+  });
+}

@@ -39,6 +39,8 @@ export const SECTIONS: Section[] = [
   { name: "models", title: "Models", blurb: "Build object models and look at them with their grasps.", load: () => import("./pages/models") },
   { name: "evaluations", title: "Evaluation", blurb: "Run the recognition protocol; accuracy per iteration and the confusion matrix.",
     load: () => import("./pages/evaluations") },
+  { name: "report", title: "Study report", blurb: "A study in figures: sessions, grasps per hour, success and placement rates, label agreement, models, accuracy.",
+    load: () => import("./pages/report") },
   { name: "recognize", title: "Recognition", blurb: "Upload a cloud or pick a record and see what it is recognised as.",
     load: () => import("./pages/recognize") },
   { name: "admin", title: "Exports & admin", blurb: "Download session logs, datasets and model clouds; users, roles and robots (admins).",

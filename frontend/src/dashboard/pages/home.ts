@@ -5,7 +5,7 @@ import { account } from "../../state";
 import { visibleSections } from "../index";
 
 const ORDER_NOTE: Record<string, string> = {
-  studies: "1", live: "2", grasps: "3", labels: "4", merges: "5", models: "6", evaluations: "7", recognize: "8", admin: "9",
+  studies: "1", live: "2", grasps: "3", labels: "4", merges: "5", models: "6", evaluations: "7", report: "8", recognize: "9", admin: "10",
 };
 
 export async function mount(root: HTMLElement): Promise<void> {

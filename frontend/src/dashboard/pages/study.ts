@@ -47,7 +47,8 @@ export async function mount(root: HTMLElement, args: string[]): Promise<() => vo
   const body = h("div", { "data-testid": `study-${tab}` });
   root.replaceChildren(h("section", { "data-testid": "page-study", "data-study-id": String(studyId) },
     h("p", { class: "small" }, h("a", { href: "#/dash/studies" }, "‹ All studies")), heading,
-    h("p", { class: "muted" }, study.description || "No description yet."), tabs, body));
+    h("p", { class: "muted" }, study.description || "No description yet.",
+      " ", h("a", { href: `#/dash/report/${studyId}`, "data-testid": "study-report-link" }, "Study report ›")), tabs, body));
 
   const reloadStudy = async () => {
     study = await call(client.GET("/api/v1/studies/{study_id}", { params: { path: { study_id: studyId } } }));
