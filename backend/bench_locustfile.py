@@ -3,7 +3,7 @@
 Participants, each logged in as its own registered account (tokens from ``BENCH_TOKENS``), browse
 (``GET /studies``, ``GET /users/me``, ``GET /studies/{id}``) and, one request in ten, recognise a
 real Kinect view (``POST /recognitions``). A few queue watchers join the study's live queue and hold
-its server-sent event stream open. ``BENCH_SHAPE`` ``paced``: each participant one request a second;
+its server-sent event stream open. ``BENCH_SHAPE`` ``paced``: each participant one request a second, at a phase of its own;
 ``closed``: the next request as soon as the last is answered; ``recognise``: ``Recogniser`` users only,
 each recognising as soon as its last recognition is answered. A paced participant's recognition
 runs beside its browsing (it does not hold back the next request); a closed-loop one waits for it.
@@ -16,15 +16,17 @@ from __future__ import annotations
 
 import itertools
 import json
+import math
 import os
 import random
 import time
 import uuid
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
 import gevent  # type: ignore[import-untyped]  # no stubs; locust runs on it
-from locust import FastHttpUser, HttpUser, constant, constant_throughput, events, task
+from locust import FastHttpUser, HttpUser, User, constant, events, task
 
 SHAPE = os.environ.get("BENCH_SHAPE", "paced")
 TOKENS: list[str] = json.loads(Path(os.environ["BENCH_TOKENS"]).read_text()) if "BENCH_TOKENS" in os.environ else []
@@ -89,10 +91,30 @@ def _dump(**_: Any) -> None:
                                          "stream_events": _stream_events[0]}))
 
 
+def independent_pacing(period_s: float) -> Callable[[User], float]:
+    """One request every ``period_s`` on a schedule of the user's own, from a random phase: people act
+    independently of each other. (Locust's ``constant_throughput`` keeps a user's phase only while each
+    request takes less than the period: after one stall, such as the cold start, every late user's wait
+    ends at the same moment and from then on they all ask in the same instant each second, a burst of
+    every client at once that no crowd makes.) A turn missed because the last answer came late is
+    skipped, not caught up on, so a slow server shows as fewer reads per second."""
+
+    def wait(user: User) -> float:
+        now = time.monotonic()
+        due = getattr(user, "_paced_next", None)
+        due = now + random.random() * period_s if due is None else due + period_s
+        if due < now:
+            due += math.ceil((now - due) / period_s) * period_s
+        user._paced_next = due  # type: ignore[attr-defined]
+        return due - now
+
+    return wait
+
+
 class Participant(FastHttpUser):
     """One registered participant browsing and, now and then, recognising an object."""
 
-    wait_time = constant_throughput(1) if SHAPE == "paced" else constant(0)
+    wait_time = independent_pacing(1.0) if SHAPE == "paced" else constant(0)
     network_timeout = 30.0
     connection_timeout = 30.0
 

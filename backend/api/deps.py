@@ -110,6 +110,20 @@ async def _resolve_login(request: Request, db: Session, token: str | None) -> Au
     return row
 
 
+def login_generation(request: Request) -> int:
+    """The login cache's generation, read before a login is issued (see ``remember_login``)."""
+    cache: LoginCache = request.app.state.login_cache
+    return cache.generation
+
+
+def remember_login(request: Request, token: str, row: AuthToken, generation: int) -> None:
+    """Keep a login just issued (committed) in this process's cache, unless the cache was cleared since
+    ``generation``: a participant's first requests then need no login query, and a crowd that logs in
+    at once does not miss the cache all together on its first reads."""
+    cache: LoginCache = request.app.state.login_cache
+    cache.put(token_digest(token), row, generation)
+
+
 NOT_LOGGED_IN = "not logged in: log in or send a valid bearer token"
 
 

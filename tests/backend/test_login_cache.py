@@ -52,6 +52,22 @@ def test_a_repeated_read_makes_no_login_query(api: Api) -> None:
     assert sent == []
 
 
+def test_a_login_just_issued_is_kept_from_its_first_read(api: Api) -> None:
+    """Register, log in and guest logins are cached when issued: a crowd arriving at once does not make a
+    login query each on its first reads."""
+    registered, _ = _login(api, "fresh@example.com")
+    logged_in = api.post("/auth/login", json={"email": "fresh@example.com", "password": "a-good-password"})
+    guest = api.post("/auth/guest")
+    assert logged_in.status_code == 200 and guest.status_code == 201
+    for token in (registered, logged_in.json()["access_token"], guest.json()["access_token"]):
+        with statements(api.settings.sqlalchemy_url) as sent:
+            me = api.get("/users/me", token)
+        assert me.status_code == 200, me.text
+        assert not [s for s in sent if "auth_tokens" in s], sent
+    assert api.post("/auth/logout", registered).status_code == 200  # and a logout still applies at once
+    assert api.get("/users/me", registered).status_code == 401
+
+
 def test_changes_through_the_api_apply_at_once(api: Api) -> None:
     token, user_id = _login(api)
     assert api.get("/users/me", token).json()["tutorial_done"] is False

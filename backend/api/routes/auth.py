@@ -9,7 +9,7 @@ from fastapi import APIRouter, HTTPException, Request, Response, status
 from fastapi.concurrency import run_in_threadpool
 
 from backend.api.capacity import admission_suspended
-from backend.api.deps import CurrentToken, SessionDep, SettingsDep
+from backend.api.deps import CurrentToken, SessionDep, SettingsDep, login_generation, remember_login
 from backend.core.config import Settings
 from backend.core.security import HashingBusy, hash_password_off_loop, verify_password_off_loop
 from backend.models import AuthToken, User
@@ -57,6 +57,7 @@ async def register(body: RegisterIn, request: Request, db: SessionDep, settings:
     password_hash = await _off_request(request, hash_password_off_loop(body.password))
 
     def store() -> LoginOut:
+        generation = login_generation(request)
         try:
             user = accounts.create_user(db, body.email, None, display_name=body.display_name,
                                         password_hash=password_hash)
@@ -64,6 +65,7 @@ async def register(body: RegisterIn, request: Request, db: SessionDep, settings:
             _raise(exc)
         token, row = accounts.issue_login_token(db, user, settings)
         db.commit()
+        remember_login(request, token, row, generation)
         _set_cookie(response, settings, token, row)
         return _login_out(token, row, user)
 
@@ -84,7 +86,9 @@ async def login(body: LoginIn, request: Request, db: SessionDep, settings: Setti
         password_ok = await _off_request(request, verify_password_off_loop(body.password, candidate.password_hash))
 
         def complete() -> LoginOut:
+            generation = login_generation(request)
             token, row = accounts.complete_login(db, candidate, password_ok, ip, settings)
+            remember_login(request, token, row, generation)
             _set_cookie(response, settings, token, row)
             return _login_out(token, row, row.user)
 
@@ -94,11 +98,13 @@ async def login(body: LoginIn, request: Request, db: SessionDep, settings: Setti
 
 
 @router.post("/guest", response_model=LoginOut, status_code=status.HTTP_201_CREATED)
-def guest(db: SessionDep, settings: SettingsDep, response: Response) -> LoginOut:
+def guest(request: Request, db: SessionDep, settings: SettingsDep, response: Response) -> LoginOut:
     """Start an anonymous participant account (for studies that allow anonymous participants)."""
+    generation = login_generation(request)
     user = accounts.create_guest(db)
     token, row = accounts.issue_login_token(db, user, settings)
     db.commit()
+    remember_login(request, token, row, generation)
     _set_cookie(response, settings, token, row)
     return _login_out(token, row, user)
 
