@@ -115,6 +115,28 @@ def seed(settings: Settings, sim_bridge_url: str) -> tuple[str, str | None, int,
     return SEED_EMAIL, password, robot_id, token, secret
 
 
+def seed_more_robots(settings: Settings, bridge_urls: list[str]) -> list[tuple[int, str, str]]:
+    """Simulated robots 2, 3, … beside the seeded one (``serve --robots R``): one robot row each, named
+    ``sim-pr2-2`` and on, with credentials re-issued on every start like the first one's.
+
+    Returns (robot id, robot token, robot secret) per URL, in order."""
+    robots: list[tuple[int, str, str]] = []
+    with session_scope(settings.sqlalchemy_url) as session:
+        for number, url in enumerate(bridge_urls, start=2):
+            name = f"{SIM_ROBOT_NAME}-{number}"
+            token, secret = new_token(), secrets.token_urlsafe(24)[:32]
+            robot = session.scalar(select(Robot).where(Robot.name == name))
+            if robot is None:
+                robot = Robot(name=name, kind=RobotKind.sim, bridge_url=url, secret=secret, token_hash=token_digest(token),
+                              description=f"Simulated PR2 number {number} started by crowdgrasp serve --robots")
+                session.add(robot)
+                session.flush()
+            else:
+                robot.secret, robot.token_hash, robot.bridge_url = secret, token_digest(token), url
+            robots.append((robot.id, token, secret))
+    return robots
+
+
 @click.command()
 @click.option("--host", default="127.0.0.1", show_default=True)
 @click.option("--port", default=8000, show_default=True, type=int)
@@ -130,11 +152,20 @@ def seed(settings: Settings, sim_bridge_url: str) -> tuple[str, str | None, int,
               help="ROS 2 domain id of the sim and the bridge with --ros2 [$ROS_DOMAIN_ID, else 0].")
 @click.option("--seed", "sim_seed", type=int, default=None,
               help="Random seed of the simulated PR2: its table layout and the bridge's highlighted sections.")
+@click.option("--robots", "robot_count", type=click.IntRange(1, 16), default=1, show_default=True,
+              help="Simulated robots, each with its own bridge on --bridge-port, --bridge-port + 1, …")
+@click.option("--demo-study", "demo_minutes", type=click.IntRange(0, 24 * 60), default=0, show_default=True,
+              help="Once up, run a simulated study of this many minutes (3 bot participants) in the background; 0: none.")
 def serve(host: str, port: int, data_dir: Path | None, bridge_port: int, no_bridge: bool, no_worker: bool,
-          web_workers: int | None, use_ros2: bool, domain_id: int | None, sim_seed: int | None) -> None:
+          web_workers: int | None, use_ros2: bool, domain_id: int | None, sim_seed: int | None,
+          robot_count: int = 1, demo_minutes: int = 0) -> None:
     """Run the whole platform on the embedded default: API + frontend, a Celery worker, the simulated PR2.
 
     SIGTERM or SIGINT stops every child (worker, simulated robot) before this command exits."""
+    if robot_count > 1 and (no_bridge or use_ros2):
+        raise click.UsageError("--robots starts that many simulated robots in-process: it cannot go with --no-bridge or --ros2")
+    if demo_minutes and no_bridge:
+        raise click.UsageError("--demo-study needs the simulated robot, which --no-bridge does not start")
     if use_ros2 and no_bridge:
         raise click.UsageError("--ros2 runs the simulated PR2 and its bridge: it cannot go with --no-bridge")
     if sim_seed is not None and no_bridge:
@@ -146,6 +177,7 @@ def serve(host: str, port: int, data_dir: Path | None, bridge_port: int, no_brid
     upgrade(settings.sqlalchemy_url)
     bridge_url = f"ws://{host}:{bridge_port}"
     email, password, robot_id, token, secret = seed(settings, bridge_url)
+    more_robots = seed_more_robots(settings, [f"ws://{host}:{bridge_port + i}" for i in range(1, robot_count)])
 
     children: list[subprocess.Popen[bytes]] = []
     env = {**os.environ, "CROWDGRASP_DATA_DIR": str(settings.data_dir.resolve())}
@@ -176,6 +208,19 @@ def serve(host: str, port: int, data_dir: Path | None, bridge_port: int, no_brid
                 [*exe, "bridge", "--robot-id", str(robot_id), *robot_mode, *seeded, "--host", host, "--port", str(bridge_port),
                  "--backend-url", f"http://{host}:{port}", "--spool-dir", str(settings.data_dir / "bridge-spool")],
                 env={**env, "CROWDGRASP_ROBOT_TOKEN": token, "CROWDGRASP_ROBOT_SECRET": secret}, start_new_session=True))
+        for number, (more_id, more_token, more_secret) in enumerate(more_robots, start=2):
+            more_seed = ["--seed", str(sim_seed + number - 1)] if sim_seed is not None else []
+            children.append(subprocess.Popen(
+                [*exe, "bridge", "--robot-id", str(more_id), "--sim", *more_seed, "--host", host,
+                 "--port", str(bridge_port + number - 1), "--backend-url", f"http://{host}:{port}",
+                 "--spool-dir", str(settings.data_dir / f"bridge-spool-{number}")],
+                env={**env, "CROWDGRASP_ROBOT_TOKEN": more_token, "CROWDGRASP_ROBOT_SECRET": more_secret},
+                start_new_session=True))
+        if demo_minutes:  # bots that book, queue and pick while a new user looks at the dashboard
+            children.append(subprocess.Popen(
+                [*exe, "study", "simulate", "--url", f"http://{host}:{port}", "--participants", "3",
+                 "--minutes", str(demo_minutes), "--robots", str(robot_count), "--no-progress"],
+                env=env, start_new_session=True))
         _run_web(settings, host, port, bridge_url, email, password, robot_id, no_bridge, web_workers)
     finally:
         _stop_children(children)

@@ -48,6 +48,8 @@ class LazyGroup(click.Group):
         "grasp-eval": "worker.grasp_eval:grasp_eval_command",
         "bridge": "robot_bridge.cli:bridge",
         "sim": "robot_bridge.sim_ros2.cli:sim",
+        "backup": "backend.backup_cli:backup",
+        "study": "crowdgrasp.study.cli:study",
     },
 )
 @click.option("-v", "--verbose", is_flag=True, help="Log debug messages.")

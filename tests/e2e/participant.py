@@ -12,6 +12,10 @@ from dataclasses import dataclass
 import numpy as np
 from playwright.sync_api import Page, expect
 
+from crowdgrasp.study.bot import SECTIONS, SHOULDER_Y, TABLE_TOP, round_fruits, wait_until
+
+__all__ = ["round_fruits", "wait_until"]  # the browser tests import them from here too
+
 
 def sign_up(page: Page, url: str, email: str, name: str = "") -> None:
     page.goto(f"{url}/#/register")
@@ -49,16 +53,6 @@ def join_and_begin(page: Page, study_link: int = 0, tutorial: bool = True) -> No
     expect(page.get_by_test_id("session")).to_be_visible()
 
 
-def wait_until(check: Callable[[], object], timeout: float, what: str, every: float = 0.2) -> object:
-    deadline = time.time() + timeout
-    while time.time() < deadline:
-        value = check()
-        if value is not None and value is not False:
-            return value
-        time.sleep(every)
-    raise AssertionError(f"timed out after {timeout} s waiting for {what}")
-
-
 def wait_for_frames(page: Page, at_least: int = 1, timeout: float = 20) -> None:
     page.wait_for_function(f"Number(document.querySelector('[data-testid=view-panel]')?.dataset.frames ?? 0) >= {at_least}",
                            timeout=timeout * 1000)
@@ -75,37 +69,6 @@ def camera_image(page: Page) -> np.ndarray:
     src = page.get_by_test_id("camera-image").get_attribute("src") or ""
     data = base64.b64decode(src.split(",", 1)[1])
     return np.asarray(Image.open(io.BytesIO(data)).convert("RGB"))
-
-
-def round_fruits(image: np.ndarray) -> list[tuple[float, float, float]]:
-    """Where a person would click, best first: the centres of compact, strongly coloured (red/orange/yellow)
-    round blobs on the table, as (u, v, area) in image pixels."""
-    from scipy import ndimage
-
-    rgb = image.astype(float) / 255
-    top, low = rgb.max(axis=2), rgb.min(axis=2)
-    saturation = (top - low) / np.maximum(top, 1e-6)
-    red, green, blue = rgb[..., 0], rgb[..., 1], rgb[..., 2]
-    warm = (saturation > 0.5) & (red > 0.45) & (blue < 0.45) & (red >= green)
-    labels, count = ndimage.label(warm)
-    height, width = warm.shape
-    # a fruit anywhere on the table covers well over 0.1% of the picture; a bottle's coloured cap does not
-    min_area = 0.001 * width * height
-    ranked: list[tuple[float, float, float, float]] = []
-    for index in range(1, count + 1):
-        vs, us = np.nonzero(labels == index)
-        area = len(us)
-        if area < min_area:
-            continue
-        extent_u, extent_v = us.max() - us.min() + 1, vs.max() - vs.min() + 1
-        if max(extent_u, extent_v) > 2.2 * min(extent_u, extent_v):
-            continue  # elongated: a banana or a marker is harder to grip
-        if area < 0.55 * extent_u * extent_v:
-            continue  # not a filled disc (a disc fills pi/4 of its box): a curved banana seen end-on, a label
-        u, v = float(us.mean()), float(vs.mean())
-        # prefer the one nearest the robot (lower in the picture) and near the middle
-        ranked.append((-v + 0.6 * abs(u - width / 2), u, v, float(area)))
-    return [(u, v, area) for _, u, v, area in sorted(ranked)]
 
 
 def find_round_fruit(image: np.ndarray) -> tuple[float, float, float]:
@@ -140,12 +103,7 @@ def drag_marker(page: Page, arm: str, handle: str, dx: float, dy: float, steps: 
     page.mouse.up()
 
 
-TABLE_TOP = 0.55
 ASSIST_Z = TABLE_TOP + 0.15  # where the assist puts the tool frame
-SHOULDER_Y = {"l": 0.188, "r": -0.188}
-# the six sections as robot_bridge/sim/scene.py lays them out: (x range, y range) in base_footprint
-SECTIONS = {row * 3 + col + 1: ((0.37 + row * 0.25, 0.62 + row * 0.25), (0.6 - (col + 1) * 0.4, 0.6 - col * 0.4))
-            for row in range(2) for col in range(3)}
 
 
 def settle(page: Page, arm: str, z: float | None = None, timeout: float = 15) -> np.ndarray:

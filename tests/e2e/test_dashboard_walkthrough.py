@@ -11,10 +11,6 @@ shows them); otherwise to test-artifacts/dashboard/.
 
 from __future__ import annotations
 
-import base64
-import io
-import json
-import math
 import os
 import re
 import socket
@@ -31,17 +27,13 @@ from typing import Any
 from zoneinfo import ZoneInfo
 
 import httpx
-import numpy as np
 import pytest
-import roslibpy
-from PIL import Image
 from playwright.sync_api import Page, expect
-from scipy.spatial.transform import Rotation
 
-from robot_bridge.tf import TfBuffer
+from crowdgrasp.study.bot import RobotParticipant
 from tests.conftest import stop_process
 from tests.e2e.conftest import ARTIFACTS, ROOT, free_port
-from tests.e2e.participant import round_fruits, wait_until
+from tests.e2e.participant import wait_until
 
 pytestmark = [pytest.mark.slow, pytest.mark.timeout(400)]
 
@@ -109,134 +101,6 @@ def served(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Platform]:
 
 
 # --- a participant over httpx + roslibpy ---------------------------------------------------------
-
-HEAD_CAMERA = "/head_mount_kinect/rgb/image_raw/compressed"
-HEAD_OPTICAL = "head_mount_kinect_rgb_optical_frame"
-KINECT_FOCAL_PER_WIDTH = 525 / 640
-TABLE_TOP = 0.55  # base_footprint, as the teleop page's table.ts has it
-POINTING_DOWN = (0.0, math.sin(math.pi / 4), 0.0, math.cos(math.pi / 4))  # x, y, z, w: about y by 90 degrees
-
-
-class RobotParticipant:
-    """Drives the robot over rosbridge the way a person does through the teleop page: find a round fruit in
-    the head camera's picture, bring the gripper above it, grip, lift, label it, put it down."""
-
-    def __init__(self, port: int, auth: dict[str, Any]) -> None:
-        self.ros = roslibpy.Ros(host="127.0.0.1", port=port)
-        self.ros.run(timeout=10)
-        self.ros.send_on_ready(roslibpy.Message({"op": "auth", **auth}))  # before any other op
-        self.tf = TfBuffer()
-        self.lock = threading.Lock()
-        self.frame: bytes | None = None
-        self.events: list[dict[str, Any]] = []
-        roslibpy.Topic(self.ros, "/tf_static", "tf2_msgs/TFMessage").subscribe(self._tf)
-        roslibpy.Topic(self.ros, "/tf", "tf2_msgs/TFMessage", throttle_rate=50).subscribe(self._tf)
-        roslibpy.Topic(self.ros, HEAD_CAMERA, "sensor_msgs/CompressedImage", queue_length=1).subscribe(
-            lambda m: setattr(self, "frame", base64.b64decode(m["data"])))
-        roslibpy.Topic(self.ros, "/crowdgrasp/grasp_events", "std_msgs/String").subscribe(
-            lambda m: self.events.append(json.loads(m["data"])))
-        self.goals = {s: roslibpy.Topic(self.ros, f"/{s}_arm_pose_goal", "geometry_msgs/PoseStamped") for s in "lr"}
-        self.grippers = {s: roslibpy.Topic(self.ros, f"/{s}_gripper_controller/command", "pr2_controllers_msgs/Pr2GripperCommand")
-                         for s in "lr"}
-
-    def _tf(self, message: dict[str, Any]) -> None:
-        with self.lock:
-            self.tf.add_message(message)
-
-    def pose(self, frame: str) -> tuple[np.ndarray, np.ndarray] | None:
-        with self.lock:
-            return self.tf.lookup("base_footprint", frame)
-
-    def close(self) -> None:
-        self.ros.close()
-
-    def fruit_on_table(self, avoid: list[np.ndarray]) -> np.ndarray:
-        """Where a round fruit lies (base_footprint): its pixel in the head camera picture, cast onto the table.
-        Fruits within 5 cm of a point in ``avoid`` (where earlier tries failed) are passed over, as a person
-        tries another fruit after one keeps slipping."""
-        wait_until(lambda: self.frame is not None and self.pose(HEAD_OPTICAL) is not None, 20, "a head camera picture and its pose")
-        image = np.asarray(Image.open(io.BytesIO(self.frame or b"")).convert("RGB"))
-        height, width = image.shape[:2]
-        position, quaternion = self.pose(HEAD_OPTICAL)  # type: ignore[misc]
-        f = KINECT_FOCAL_PER_WIDTH * width
-        candidates = []
-        for u, v, _ in round_fruits(image):
-            ray = Rotation.from_quat(quaternion).apply([(u - width / 2 + 0.5) / f, (v - height / 2 + 0.5) / f, 1.0])
-            candidates.append(position + ((TABLE_TOP + 0.03 - position[2]) / ray[2]) * ray)
-        fresh = [c for c in candidates if all(np.linalg.norm((c - a)[:2]) > 0.05 for a in avoid)]
-        assert candidates, "no round fruit on the table in the head camera picture"
-        return (fresh or candidates)[0]
-
-    def move(self, side: str, target: np.ndarray, timeout: float = 15) -> None:
-        x, y, z = (float(c) for c in target)
-        self.goals[side].publish(roslibpy.Message({"header": {"frame_id": "base_footprint"}, "pose": {
-            "position": {"x": x, "y": y, "z": z}, "orientation": dict(zip("xyzw", POINTING_DOWN))}}))
-
-        def there() -> bool:
-            now = self.pose(f"{side}_gripper_tool_frame")
-            return now is not None and float(np.linalg.norm(now[0] - target)) < 0.015
-
-        wait_until(there, timeout, f"the {side} gripper at {target.round(3)}", every=0.2)
-
-    def grip(self, side: str, gap: float) -> None:
-        self.grippers[side].publish(roslibpy.Message({"position": gap, "max_effort": 50.0}))
-
-    def pick_up(self, failed: list[np.ndarray]) -> dict[str, Any] | None:
-        """One try at a pickup: the 'captured' event, or None when it failed as it sometimes does for a
-        person too (the fruit slipped or rolled away, the fingers closed on nothing, the arm stopped short
-        against the table or the fruit), with the gripper open again and the fruit's place added to
-        ``failed``."""
-        fruit = self.fruit_on_table(failed)
-        side = "l" if fruit[1] > 0 else "r"
-        try:
-            captured = self._try_pick(side, fruit)
-        except AssertionError:  # a wait that timed out: the next try starts from the arm's own side again
-            self.grip(side, 0.09)
-            captured = None
-        if captured is None:
-            failed.append(fruit)
-        return captured
-
-    def _try_pick(self, side: str, fruit: np.ndarray) -> dict[str, Any] | None:
-        seen = len(self.events)
-        self.grip(side, 0.09)
-        # over the table on the arm's own side first: a joint-space move from the tucked pose straight to a
-        # point near the middle can sweep the hand under the table's edge
-        self.move(side, np.array([0.45, 0.25 if side == "l" else -0.25, TABLE_TOP + 0.2]))
-        self.move(side, fruit + [0, 0, 0.12])
-        self.move(side, np.array([fruit[0], fruit[1], TABLE_TOP + 0.035]))
-        self.grip(side, 0.0)
-        wait_until(lambda: any(e["type"] in ("grasped", "dropped") for e in self.events[seen:]), 10,
-                   "the robot to report a grasp")
-        self.move(side, fruit + [0, 0, 0.06])  # lift gently first
-        self.move(side, fruit + [0, 0, 0.15])
-        outcome: dict[str, Any] = wait_until(  # type: ignore[assignment]
-            lambda: next((e for e in self.events[seen:] if e["type"] in ("captured", "dropped")), None), 25, "the robot's capture")
-        if outcome["type"] == "dropped" or not outcome.get("success", True):
-            self.grip(side, 0.09)
-            return None
-        return outcome
-
-    def pick_and_label(self, label: str, tries: int = 4) -> dict[str, Any]:
-        """A pickup, labelled (the bridge then posts the grasp record), put down again; returns the 'captured' event."""
-        failed: list[np.ndarray] = []
-        for _ in range(tries):
-            captured = self.pick_up(failed)
-            if captured is not None:
-                break
-        else:
-            raise AssertionError(f"no pickup in {tries} tries: {self.events[-8:]}")
-        answer = roslibpy.Service(self.ros, "/crowdgrasp/label_grasp", "crowdgrasp/LabelGrasp").call(
-            roslibpy.ServiceRequest({"label": label, "grasp_id": captured.get("grasp_id")}), timeout=10)
-        assert answer["success"], answer
-        side = "l" if captured.get("arm") == "left" else "r"
-        held = self.pose(f"{side}_gripper_tool_frame")
-        assert held is not None
-        self.move(side, np.array([held[0][0], held[0][1], TABLE_TOP + 0.05]))
-        self.grip(side, 0.09)
-        self.move(side, np.array([held[0][0], held[0][1], TABLE_TOP + 0.15]))
-        return captured
-
 
 class ParticipantRun(threading.Thread):
     """Signs up, books the study's first slot, waits for it, begins and makes two pickups; stays connected
