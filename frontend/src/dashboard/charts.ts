@@ -173,7 +173,7 @@ export function ratesChart(host: HTMLElement, rows: { name: string; value: numbe
     series: [{
       type: "bar", barMaxWidth: 22, itemStyle: { color: "#3b6fd8" },
       data: rows.map((r) => (r.value === null ? null : Math.round(r.value * 1000) / 10)),
-      label: { show: true, position: "right", formatter: (p: Params) => `${String(p.value ?? "")}%` },
+      label: { show: true, position: "right", formatter: (p: Params) => (typeof p.value === "number" ? `${p.value.toFixed(1)}%` : "") },
     }],
   });
 }

@@ -55,7 +55,7 @@ function sessionsTable(r: Report): HTMLElement {
 
 function labelsFacts(r: Report): HTMLElement {
   const l = r.labels;
-  const { root, body } = table("report-labels-table", ["Labels", ""]);
+  const { root, body } = table("report-labels-table", ["Labels", "Value"]);
   const rows: [string, string][] = [
     ["labelled records", String(l.labelled_records)], ["unlabelled records", String(l.unlabelled_records)],
     ["distinct labels as typed", String(l.distinct_raw_labels)], ["canonical objects", String(l.objects)],
