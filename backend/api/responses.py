@@ -1,10 +1,11 @@
 """JSON responses that hot read routes build themselves.
 
-FastAPI validates what a route returns against its ``response_model`` and, for a sync route, does that
-on the thread pool: one more trip to a worker thread per request, and a second validation of a model
-the route has just built. A route that returns a ``Response`` skips both; it keeps its
-``response_model`` in the decorator, so the OpenAPI schema (and the typed client generated from it)
-stays the same. Use it only where the model is built and validated in the route already.
+FastAPI validates what a route returns against its ``response_model``: a second validation and
+serialisation of a model the route has just built (and, for a sync route, one more trip to a worker
+thread). A route that returns a ``Response`` skips that, and an answer serialised once can be kept and
+sent again as bytes (``backend.services.study_views``). The route keeps its ``response_model`` in the
+decorator, so the OpenAPI schema (and the typed client generated from it) stays the same. Use it only
+where the model is built and validated in the route already.
 """
 
 from __future__ import annotations

@@ -95,12 +95,15 @@ class FeedCache(Generic[K, V]):
                 self.clear()
                 return None
         entry = self._entries.get(key)
-        if entry is None:
-            return None
-        if time.monotonic() - entry[1] > self.ttl_s:
-            self._entries.pop(key, None)
+        if entry is None or time.monotonic() - entry[1] > self.ttl_s:
             return None
         return entry[0]
+
+    def stale(self, key: K) -> V | None:
+        """The value kept for ``key`` even past its time to live (never one a change cleared), for a
+        caller that may serve it while a fresh one is built."""
+        entry = self._entries.get(key)
+        return entry[0] if entry is not None else None
 
     def put(self, key: K, value: V, generation: int) -> None:
         """Keep ``value``, unless the cache was cleared since ``generation`` was read."""

@@ -20,7 +20,7 @@ from backend.api.deps import (
     get_or_404,
     is_staff,
 )
-from backend.api.responses import list_json
+from backend.api.responses import json_response, list_json
 from backend.core.config import Settings
 from backend.core.db import utcnow
 from backend.models import Appointment, Condition, Robot, RobotSession, Slot, Study, StudyMember, User
@@ -83,7 +83,8 @@ async def list_studies(request: Request, user: CurrentUser, db: SessionDep, sett
     `include_past=true`."""
     # every participant sees the same list: it is kept in memory (backend/services/study_views.py)
     key = None if is_staff(user) else ("list", user.is_anonymous)
-    return await study_views.answer(request.app.state.study_views, key, partial(_study_list, db, user, settings, include_past))
+    views: study_views.StudyViews = request.app.state.study_views
+    return json_response(await views.answer(key, partial(_study_list, db, user, settings, include_past)))
 
 
 def _study_list(db: Session, user: User, settings: Settings, include_past: bool) -> bytes:
@@ -116,7 +117,8 @@ async def read_study(request: Request, study_id: ItemId, user: CurrentUser, db: 
     """One study with its conditions and what each achievement scores. Participants read any study;
     researchers their own and those they are members of (403 for another's)."""
     key = None if is_staff(user) else ("study", study_id)
-    return await study_views.answer(request.app.state.study_views, key, partial(_study_page, db, user, settings, study_id))
+    views: study_views.StudyViews = request.app.state.study_views
+    return json_response(await views.answer(key, partial(_study_page, db, user, settings, study_id)))
 
 
 def _study_page(db: Session, user: User, settings: Settings, study_id: int) -> bytes:
