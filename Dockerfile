@@ -1,4 +1,4 @@
-# One image for the backend, the Celery workers and the simulated robot bridge.
+# One image for the API, the Celery workers, the robot bridges and the backups (docs/deploy.md).
 FROM node:20-bookworm-slim AS frontend
 WORKDIR /src/frontend
 COPY frontend/package.json frontend/package-lock.json ./
@@ -7,7 +7,8 @@ COPY frontend/ ./
 RUN npm run build
 
 FROM python:3.11-slim-bookworm
-RUN apt-get update && apt-get install -y --no-install-recommends libusb-1.0-0 libgomp1 \
+# postgresql-client: pg_dump, pg_restore and psql for `crowdgrasp backup` (Debian 12's 15, as the compose server)
+RUN apt-get update && apt-get install -y --no-install-recommends libusb-1.0-0 libgomp1 postgresql-client \
     && rm -rf /var/lib/apt/lists/*
 WORKDIR /app
 COPY pyproject.toml README.md alembic.ini ./
