@@ -53,8 +53,10 @@ services:
 	  echo "starting Redis"; redis-server --daemonize yes --bind 127.0.0.1 --port 6379 --save "" --appendonly no; }
 	@for i in $$(seq 1 30); do pg_isready -q -h 127.0.0.1 -p 5432 && break; sleep 1; done
 
+# DEMO_STUDY=N: once the platform is up, three bot participants run an N-minute simulated study on it
+DEMO_STUDY ?= 0
 demo: install frontend
-	$(VENV)/bin/crowdgrasp serve
+	$(VENV)/bin/crowdgrasp serve --demo-study $(DEMO_STUDY)
 
 # Static checks first: an undefined name or a type error fails the build before any test runs.
 lint: $(STAMP)

@@ -128,9 +128,10 @@ def format_report(report: dict[str, Any]) -> str:
         lines.append(f"  recognition accuracy  {100 * evaluation['accuracy_mean']:.1f}% ± {100 * evaluation['accuracy_std']:.1f}% "
                      f"({evaluation['iterations']} iterations)")
         names = evaluation["confusion"]["labels"]
+        columns = evaluation["confusion"].get("predicted") or names
         width = max([len(n) for n in names] + [6])
         lines.append("  confusion (rows: true, columns: recognised)")
-        lines.append("    " + " " * width + "".join(f"{n[:8]:>9}" for n in names))
+        lines.append("    " + " " * width + "".join(f"{n[:8]:>9}" for n in columns))
         for name, row in zip(names, evaluation["confusion"]["matrix"]):
             lines.append(f"    {name:<{width}}" + "".join(f"{v:>9}" for v in row))
     else:

@@ -29,7 +29,7 @@ PLAIN_NAMES: dict[str, str] = {
     "soap": "soap",
     "glue_1": "glue stick",
     "suger_1": "sugar box",
-    "black_marker": "marker",
+    "large_marker": "marker",
     "remote_controller_1": "remote",
     "correction_fluid": "correction fluid",
 }

@@ -340,8 +340,12 @@ def simulate(url: str, email: str, password: str, the_plan: SimulationPlan, prog
     ``simulation`` section (the plan, what each bot did, the loop's steps)."""
     progress = progress or Progress()
     stop = stop or threading.Event()
+    wait_for(lambda: _answers(f"{url}/api/v1/health"), 120, f"the platform at {url}")
     researcher = api_client(url, email, password)
     robots = sim_robots(researcher, the_plan.robots)
+    wanted = {r["id"] for r in robots}
+    wait_for(lambda: wanted <= {h["robot_id"] for h in researcher.get("/robots/health").json() if h["reachable"]},
+             120, f"the bridges of robots {sorted(wanted)}", every=2.0)
     study_id, slots = create_study(researcher, the_plan, robots)
     log.info("study %d: %d participants, %d-minute sessions, %d slots on %d robot(s)", study_id, the_plan.participants,
              the_plan.session_minutes, len(slots), len(robots))
@@ -355,6 +359,13 @@ def simulate(url: str, email: str, password: str, the_plan: SimulationPlan, prog
         "bots": [_tally_row(b.email, t) for b, t in zip(bots, tallies)],
     }
     return report
+
+
+def _answers(url: str) -> bool:
+    try:
+        return httpx.get(url, timeout=2).status_code == 200
+    except httpx.HTTPError:
+        return False
 
 
 def _tally_row(email: str, tally: Tally) -> dict[str, Any]:
