@@ -410,21 +410,27 @@ def _restore_postgres(dump: Path, url: str, manifest: dict[str, Any], force: boo
 
 
 def restore_backup(archive: Path, data_dir: Path, database_url: str | None = None, force: bool = False,
-                   progress: Progress = _quiet) -> dict[str, Any]:
+                   progress: Progress = _quiet, in_place: bool | None = None) -> dict[str, Any]:
     """Restore ``archive`` into ``data_dir`` (its SQLite database and blobs, or its blobs and the
     PostgreSQL database at ``database_url``); returns the manifest. Refuses a target that holds
-    anything unless ``force``; checks every blob and count before the target changes."""
+    anything unless ``force``; checks every blob and count before the target changes.
+
+    The checked files are renamed into place from a staging folder beside ``data_dir``; where that
+    cannot be (``in_place``, by default when ``data_dir`` is a mount point such as a container's
+    volume, or its parent is not writable) the staging folder is inside it and its entries move."""
     data_dir = data_dir.resolve()
     if data_dir.exists() and not data_dir.is_dir():
         raise BackupError(f"--data-dir: {data_dir} is not a folder")
+    if in_place is None:
+        in_place = data_dir.is_dir() and (os.path.ismount(data_dir) or not os.access(data_dir.parent, os.W_OK))
     try:
-        return _restore(archive, data_dir, database_url, force, progress)
+        return _restore(archive, data_dir, database_url, force, progress, in_place)
     except (tarfile.TarError, EOFError, zlib.error) as exc:
         raise BackupError(f"{archive}: the archive is damaged: {exc}") from exc
 
 
 def _restore(archive: Path, data_dir: Path, database_url: str | None, force: bool,
-             progress: Progress) -> dict[str, Any]:
+             progress: Progress, in_place: bool) -> dict[str, Any]:
     with tarfile.open(archive, "r:*") as tar:
         manifest = read_manifest(tar, archive)
         kind = manifest["database"]["kind"]
@@ -439,10 +445,11 @@ def _restore(archive: Path, data_dir: Path, database_url: str | None, force: boo
         if kind == "postgresql" and not force and (existing := _postgres_tables(str(database_url))):
             raise BackupError(f"--database-url: the database already has tables ({', '.join(existing[:5])}); "
                               "give --force to replace them, or restore into a new database")
-        data_dir.parent.mkdir(parents=True, exist_ok=True)
-        staging = Path(tempfile.mkdtemp(prefix=f".{data_dir.name}.restoring-", dir=data_dir.parent))
+        work = data_dir if in_place else data_dir.parent
+        work.mkdir(parents=True, exist_ok=True)
+        staging = Path(tempfile.mkdtemp(prefix=f".{data_dir.name}.restoring-", dir=work))
         try:
-            with tempfile.TemporaryDirectory(prefix=".crowdgrasp-restore-", dir=data_dir.parent) as scratch_name:
+            with tempfile.TemporaryDirectory(prefix=".crowdgrasp-restore-", dir=work) as scratch_name:
                 scratch = Path(scratch_name)
                 progress(f"unpacking and checking {manifest['blobs']['count']} blobs and the database")
                 db_file = _unpack(tar, manifest, staging, scratch, archive, progress)
@@ -452,7 +459,10 @@ def _restore(archive: Path, data_dir: Path, database_url: str | None, force: boo
                 else:
                     progress("restoring the PostgreSQL database (one transaction)")
                     _restore_postgres(db_file, str(database_url), manifest, force, scratch)
-            _swap_into_place(staging, data_dir)
+            if in_place:
+                _swap_entries(staging, data_dir)
+            else:
+                _swap_into_place(staging, data_dir)
         except BaseException:
             shutil.rmtree(staging, ignore_errors=True)
             raise
@@ -488,4 +498,27 @@ def _swap_into_place(staging: Path, data_dir: Path) -> None:
     except BaseException:
         os.rename(aside, data_dir)
         raise
+    shutil.rmtree(aside, ignore_errors=True)
+
+
+def _swap_entries(staging: Path, data_dir: Path) -> None:
+    """The same swap inside ``data_dir`` (a mount point cannot be renamed): its old entries move
+    aside, the staged ones in; if a move fails, everything moves back."""
+    aside = Path(tempfile.mkdtemp(prefix=".replaced-", dir=data_dir))
+    old = [entry for entry in data_dir.iterdir() if entry not in (staging, aside)]
+    for entry in old:
+        os.rename(entry, aside / entry.name)
+    moved: list[str] = []
+    try:
+        for entry in list(staging.iterdir()):
+            os.rename(entry, data_dir / entry.name)
+            moved.append(entry.name)
+    except BaseException:
+        for name in moved:
+            os.rename(data_dir / name, staging / name)
+        for entry in list(aside.iterdir()):
+            os.rename(entry, data_dir / entry.name)
+        aside.rmdir()
+        raise
+    staging.rmdir()
     shutil.rmtree(aside, ignore_errors=True)

@@ -230,3 +230,11 @@ def test_a_damaged_archive_is_refused_and_the_target_untouched(tmp_path: Path) -
         restore_backup(archive, target, database_url=POSTGRES_URL)
     restore_backup(archive, target)
     assert sorted(p.name for p in (target / "blobs").rglob("*") if p.is_file()) == sorted(kept)
+
+    # in place, as into a container's volume (a mount point cannot be renamed): entries swap inside it
+    (target / "stale.txt").write_text("from before")
+    with pytest.raises(BackupError, match="not empty"):
+        restore_backup(archive, target, in_place=True)
+    restore_backup(archive, target, force=True, in_place=True)
+    assert sorted(p.name for p in target.iterdir()) == ["blobs", "crowdgrasp.db"]
+    assert sorted(p.name for p in (target / "blobs").rglob("*") if p.is_file()) == sorted(kept)
