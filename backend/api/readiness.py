@@ -139,6 +139,10 @@ def _code_heads() -> frozenset[str]:
 
 
 def _database_rows(url: str) -> tuple[bool, str, Any]:
+    if url.startswith("sqlite"):
+        database = make_url(url).database
+        if database and database != ":memory:" and not Path(database).is_file():  # connecting would create it
+            return False, f"the SQLite database {Path(database).name} does not exist: run `crowdgrasp db upgrade`", None
     engine = _probe_engine(url)
     with engine.connect() as conn:
         if engine.dialect.name == "postgresql":

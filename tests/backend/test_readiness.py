@@ -122,3 +122,12 @@ def test_a_database_behind_the_code_is_not_ready(tmp_path: Path) -> None:
     body = response.json()
     assert response.status_code == 503 and body["failed"] == ["database"], body
     assert "crowdgrasp db upgrade" in body["database"]["detail"]
+
+
+def test_a_missing_sqlite_database_is_reported_not_created(tmp_path: Path) -> None:
+    missing = tmp_path / "nowhere.sqlite"
+    settings = make_settings(f"sqlite:///{missing}", tmp_path, broker_url=REDIS_URL)
+    with TestClient(create_app(settings, run_reaper=False)) as client:
+        response = client.get("/api/v1/health?deep=true")
+    assert response.status_code == 503 and response.json()["failed"] == ["database"], response.text
+    assert "does not exist" in response.json()["database"]["detail"] and not missing.exists()
