@@ -9,6 +9,7 @@ from __future__ import annotations
 import io
 import json
 import os
+import re
 import subprocess
 import sys
 import tarfile
@@ -20,6 +21,7 @@ from pathlib import Path
 import numpy as np
 import psycopg
 import pytest
+from click.testing import CliRunner
 from fastapi.testclient import TestClient
 from sqlalchemy import Engine, select
 from sqlalchemy.engine import make_url
@@ -30,6 +32,7 @@ from backend.core.db import Base, engine_for, make_engine
 from backend.core.migrate import upgrade
 from backend.main import create_app
 from backend.models import ObjectModelRow
+from crowdgrasp.cli import main
 from tests.backend.conftest import Api, live_slot, make_settings, make_world, register
 from tests.backend.test_grasps import metadata, small_cloud, upload
 from tests.conftest import POSTGRES_URL, REALDATA
@@ -206,6 +209,10 @@ def test_a_damaged_archive_is_refused_and_the_target_untouched(tmp_path: Path) -
     kept = [blobs.put(f"cloud {n}".encode()) for n in range(3)]
     archive, manifest = create_backup(settings, tmp_path / "good.tar.gz")
     assert sorted(manifest["blobs"]["files"]) == sorted(kept)
+    shown = CliRunner().invoke(main, ["backup", "show", str(archive)])
+    assert shown.exit_code == 0 and "database: sqlite at migration" in shown.output, shown.output
+    assert f"blobs: 3 ({manifest['blobs']['bytes']} bytes)" in shown.output
+    assert re.search(r"users\s+0\n", shown.output), shown.output
 
     # the same archive with one blob's bytes changed under its name
     damaged = tmp_path / "damaged.tar.gz"

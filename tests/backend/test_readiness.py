@@ -131,3 +131,12 @@ def test_a_missing_sqlite_database_is_reported_not_created(tmp_path: Path) -> No
         response = client.get("/api/v1/health?deep=true")
     assert response.status_code == 503 and response.json()["failed"] == ["database"], response.text
     assert "does not exist" in response.json()["database"]["detail"] and not missing.exists()
+
+
+def test_a_broker_that_accepts_but_never_answers_is_given_up_on(api: Api, listening_port: int) -> None:
+    """A hung server (the connection opens, PING gets no reply) costs the probe its timeout, no more."""
+    api.settings.broker_url = f"redis://127.0.0.1:{listening_port}/0"
+    status, body, elapsed = deep(api, "&robots=false")
+    assert status == 503 and body["failed"] == ["broker"], body
+    assert "timeout" in body["broker"]["detail"].lower() or "did not answer" in body["broker"]["detail"], body
+    assert elapsed < 4, f"the probe took {elapsed:.1f} s"
