@@ -182,7 +182,10 @@ def _measure(points: np.ndarray, colours: np.ndarray) -> TableObject:
     yaw = math.atan2(major[1], major[0])
     yaw = yaw - math.pi if yaw > math.pi / 2 else yaw + math.pi if yaw <= -math.pi / 2 else yaw
     along, across = xy @ major, xy @ vectors[:, 0]
-    return TableObject(centroid=points.mean(axis=0), top=float(np.percentile(points[:, 2], 98)),
+    # the middle of its extent, not the mean: the camera sees the near side, which pulls the mean towards it
+    centre = points.mean(axis=0)
+    centre[:2] += major * (along.max() + along.min()) / 2 + vectors[:, 0] * (across.max() + across.min()) / 2
+    return TableObject(centroid=centre, top=float(np.percentile(points[:, 2], 98)),
                        length=float(np.ptp(along)), width=float(np.ptp(across)), yaw=yaw,
                        colour=colours.astype(float).mean(axis=0), points=len(points))
 
@@ -197,6 +200,8 @@ class RobotParticipant:
         self.ros = roslibpy.Ros(host=host, port=port)
         self.ros.run(timeout=10)
         self.ros.send_on_ready(roslibpy.Message({"op": "auth", **auth}))  # before any other op
+        # the bridge's status ops (a refused goal, the session's end), which roslibpy has no handler for
+        self.ros.factory.on_ready(lambda proto: proto.register_message_handlers("status", self._status))
         self.tf = TfBuffer()
         self.lock = threading.Lock()
         self.frame: bytes | None = None
@@ -215,6 +220,9 @@ class RobotParticipant:
         self.goals = {s: roslibpy.Topic(self.ros, f"/{s}_arm_pose_goal", "geometry_msgs/PoseStamped") for s in "lr"}
         self.grippers = {s: roslibpy.Topic(self.ros, f"/{s}_gripper_controller/command", "pr2_controllers_msgs/Pr2GripperCommand")
                          for s in "lr"}
+
+    def _status(self, message: dict[str, Any]) -> None:
+        log.debug("robot status %s: %s", message.get("level"), message.get("msg"))
 
     def _tf(self, message: dict[str, Any]) -> None:
         with self.lock:
@@ -280,11 +288,16 @@ class RobotParticipant:
 
     # -- hands --------------------------------------------------------------------------------
     def move(self, side: str, target: np.ndarray, timeout: float = 15, yaw: float = 0.0) -> None:
+        """Send a pose goal and wait until the tool frame is within 1.5 cm of it; AssertionError when the
+        robot answers that no arm pose reaches it, or when it is not there in time."""
         x, y, z = (float(c) for c in target)
+        heard = len(self.statuses)
         self.goals[side].publish(roslibpy.Message({"header": {"frame_id": "base_footprint"}, "pose": {
             "position": {"x": x, "y": y, "z": z}, "orientation": dict(zip("xyzw", pointing_down(yaw)))}}))
 
         def there() -> bool:
+            if any(s.get("arm") == side and s.get("state") == "unreachable" for s in self.statuses[heard:]):
+                raise AssertionError(f"the {side} arm cannot reach {target.round(3)}")
             now = self.pose(f"{side}_gripper_tool_frame")
             return now is not None and float(np.linalg.norm(now[0] - target)) < 0.015
 
@@ -322,7 +335,8 @@ class RobotParticipant:
         self.move(side, above, yaw=yaw)
         self.move(side, np.array([at[0], at[1], grip_z]), yaw=yaw)
         self.grip(side, 0.0)
-        wait_until(lambda: any(e["type"] in ("grasped", "dropped") for e in self.events[seen:]), 10,
+        # the fingers close in about a second; no report soon after means they closed on nothing
+        wait_until(lambda: any(e["type"] in ("grasped", "dropped") for e in self.events[seen:]), 6,
                    "the robot to report a grasp")
         self.move(side, np.array([at[0], at[1], grip_z + 0.06]), yaw=yaw)  # lift gently first
         self.move(side, np.array([at[0], at[1], grip_z + 0.15]), yaw=yaw)
@@ -354,14 +368,21 @@ class RobotParticipant:
         when it does not come."""
         seen = len(self.events)
         (x0, x1), (y0, y1) = SECTIONS[section]
-        # a round fruit may roll a little when let go: well inside the section, on the arm's side of it
-        px = float(np.clip(0.45, x0 + 0.11, x1 - 0.11))
-        py = float(np.clip(SHOULDER_Y[side], y0 + 0.13, y1 - 0.13))
-        self.move(side, np.array([px, py, grip_z + 0.15]), timeout=20, yaw=yaw)
+        # a round fruit may roll a little when let go: well inside the section, on the arm's side of it;
+        # when the arm does not reach that far, as near its shoulder as the section's edge allows
+        for margin_x, margin_y in ((0.11, 0.13), (0.06, 0.06)):
+            px = float(np.clip(0.45, x0 + margin_x, x1 - margin_x))
+            py = float(np.clip(SHOULDER_Y[side], y0 + margin_y, y1 - margin_y))
+            try:
+                self.move(side, np.array([px, py, grip_z + 0.1]), timeout=20, yaw=yaw)
+                break
+            except AssertionError:
+                if margin_y == 0.06:
+                    raise
         self.move(side, np.array([px, py, grip_z + 0.012]), yaw=yaw)
         self.grip(side, OPEN_GAP)
         time.sleep(0.8)
-        self.move(side, np.array([px, py, grip_z + 0.15]), yaw=yaw)
+        self.move(side, np.array([px, py, grip_z + 0.1]), yaw=yaw)
         try:
             placed: dict[str, Any] = wait_until(
                 lambda: next((e for e in self.events[seen:] if e["type"] == "placed"), None), 15, "the robot's placement")

@@ -45,7 +45,8 @@ def simulate_command(participants: int, minutes: int, robots: int, url: str | No
     suggestions, models built, recognition evaluated, and the study report printed.
 
     Without --url it starts its own platform (crowdgrasp serve --robots R) and stops it at the end."""
-    logging.getLogger("httpx").setLevel(logging.WARNING)  # a line per request drowns the progress bar
+    for chatty in ("httpx", "twisted", "roslibpy"):  # a line per request or connection drowns the progress bar
+        logging.getLogger(chatty).setLevel(logging.WARNING)
     the_plan = plan(participants, minutes, robots, seed)
     stop = threading.Event()
     for signum in (signal.SIGINT, signal.SIGTERM):  # the bots end their sessions, then everything stops

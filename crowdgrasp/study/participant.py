@@ -35,8 +35,8 @@ class Tally:
     attempts: int = 0
     captured: int = 0
     labels: list[dict[str, str]] = field(default_factory=list)  # grasp_id, text, kind, meant
-    placements: int = 0
-    placement_hits: int = 0
+    placements: int = 0  # objects carried to the highlighted section and let go
+    placement_hits: int = 0  # of those, the ones the robot reported inside it before the bot moved on
     session_id: int | None = None
     route: str = ""  # "slot" or "queue"
     done: bool = False
@@ -183,6 +183,7 @@ class BotParticipant(threading.Thread):
                 log.info("bot %d: the label was refused: %s", self.number, answer)
         self.tally.labels.append({"grasp_id": str(grasp_id), "text": label.text, "kind": label.kind, "meant": label.meant})
         section = robot.highlighted or self.choices.randint(1, 6)
+        self.tally.placements += 1
         try:
             placed = robot.place_in_section(side, section, target.grip_height(), yaw=yaw)
         except AssertionError as exc:
@@ -190,5 +191,4 @@ class BotParticipant(threading.Thread):
             robot.grip(side, OPEN_GAP)
             placed = None
         if placed is not None:
-            self.tally.placements += 1
             self.tally.placement_hits += int(bool(placed.get("hit")))

@@ -71,7 +71,7 @@ def test_sessions_and_grasp_records_are_what_the_bots_did(simulated: tuple[dict[
     hits = sum(bool(g.placement_hit) for g in grasps)
     assert report["grasps"]["placement_hits"] == hits
     # a bot counts the hits whose 'placed' event it heard before moving on; the robot records every one
-    assert sum(bot["placement_hits"] for bot in bots) <= hits <= sum(bot["placements"] for bot in bots) + 1
+    assert sum(bot["placement_hits"] for bot in bots) <= hits <= sum(bot["placements"] for bot in bots)
     assert report["grasps"]["success_rate"] == pytest.approx(sum(g.success for g in grasps) / len(grasps))
     labelled = [g for g in grasps if g.raw_label]
     assert report["labels"]["labelled_records"] == len(labelled)
