@@ -124,6 +124,11 @@ def format_report(report: dict[str, Any]) -> str:
         lines.append("  objects               records  models  agreement")
         for o in report["objects"]:
             lines.append(f"    {o['name'][:20]:<20}{o['records']:>8}{o['models']:>8}  {_rate(o.get('agreement'))}")
+    bots = (report.get("simulation") or {}).get("bots")
+    if bots:
+        tries, picked = sum(b["attempts"] for b in bots), sum(b["captured"] for b in bots)
+        lines.append(f"  bots' pickup tries    {tries}, {picked} captured ({_rate(picked / tries if tries else None)}); "
+                     f"{sum(b['session_id'] is not None for b in bots)} of {len(bots)} got a session")
     evaluation = report.get("evaluation")
     if evaluation:
         lines.append(f"  recognition accuracy  {100 * evaluation['accuracy_mean']:.1f}% ± {100 * evaluation['accuracy_std']:.1f}% "
