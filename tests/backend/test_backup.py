@@ -245,3 +245,11 @@ def test_a_damaged_archive_is_refused_and_the_target_untouched(tmp_path: Path) -
     restore_backup(archive, target, force=True, in_place=True)
     assert sorted(p.name for p in target.iterdir()) == ["blobs", "crowdgrasp.db"]
     assert sorted(p.name for p in (target / "blobs").rglob("*") if p.is_file()) == sorted(kept)
+
+
+def test_a_postgresql_backup_without_pg_dump_says_what_to_install(tmp_path: Path,
+                                                                   monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setenv("PATH", str(tmp_path / "no-tools"))
+    with pytest.raises(BackupError, match="need pg_dump .*postgresql-client"):
+        create_backup(make_settings(POSTGRES_URL, tmp_path), tmp_path / "backup.tar.gz")
+    assert not (tmp_path / "backup.tar.gz").exists()
