@@ -125,12 +125,17 @@ class Pr2Adapter:
         self._subscriptions.append(node.create_subscription(status_type, t.goal_status, self._on_goal_status, command_qos()))
 
     async def _every(self, period: float, action: Callable[[], None]) -> None:
+        """``action()`` on a fixed schedule: the time it takes (forward kinematics of every joint, on a busy
+        loop) comes out of the wait, so 20 Hz stays 20 Hz; ticks missed while the loop was held are skipped."""
+        loop = asyncio.get_running_loop()
+        due = loop.time()
         while True:
             try:
                 action()
             except Exception:  # noqa: BLE001 - one bad reading must not end the stream
                 log.exception("PR2 adapter: %s failed", getattr(action, "__name__", action))
-            await asyncio.sleep(period)
+            due = max(due + period, loop.time())
+            await asyncio.sleep(due - loop.time())
 
     # -- robot -> browser -------------------------------------------------------------------------
     def _description_arrived(self, kinematics: UrdfKinematics) -> None:

@@ -78,8 +78,6 @@ def ros(harness: Harness) -> Iterator[roslibpy.Ros]:
     client.close()
 
 
-@pytest.mark.xfail(strict=False, reason="fails when run in one pytest process after other ROS 2 test modules "
-                                       "(passes alone); seen 2026-12-17 on a quiet machine, cause not found yet")
 def test_tf_and_tf_static_in_the_browsers_format(harness: Harness, ros: roslibpy.Ros) -> None:
     static: list[dict[str, Any]] = []
     moving: list[dict[str, Any]] = []

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import contextlib
 import json
+import sys
 import time
 from collections.abc import Iterator
 from typing import Any
@@ -76,8 +77,6 @@ def test_a_message_that_does_not_fit_names_the_field(bridge: GenericBridge, rclp
     assert [list(m.position) for m in heard] == [[1.0]]  # nothing of the misfits was published
 
 
-@pytest.mark.xfail(strict=False, reason="fails when run in one pytest process after other ROS 2 test modules "
-                                       "(passes alone); seen 2026-12-17 on a quiet machine, cause not found yet")
 def test_a_1khz_publisher_leaves_the_bridge_responsive(bridge: GenericBridge, make_rclpy_node: Any) -> None:
     from std_msgs.msg import String
 
@@ -124,6 +123,40 @@ def test_a_1khz_publisher_leaves_the_bridge_responsive(bridge: GenericBridge, ma
         stack.close()
         controller.close()
         watcher.close()
+
+
+def test_unsubscribes_during_a_flood_leave_the_bridge_hearing_dds(bridge: GenericBridge, make_rclpy_node: Any) -> None:
+    """Each unsubscribe destroys a DDS subscription (with its QoS event handler) while the executor spins; at
+    1 kHz it rebuilds its wait set a thousand times a second, so some destruction lands mid-build (rclpy 9.1
+    then raised out of spin() and the bridge heard nothing more from DDS)."""
+    from std_msgs.msg import String
+
+    node = make_rclpy_node("churn_flood")
+    fast = node.node.create_publisher(String, "/churn", 10)
+    sent = [0]
+
+    def publish() -> None:
+        sent[0] += 1
+        fast.publish(String(data=str(sent[0])))
+
+    node.node.create_timer(0.001, publish)
+    with connect(bridge.url) as ws:
+        auth_raw(ws, "watch")
+        ws.send(json.dumps({"op": "subscribe", "id": "first", "topic": "/churn", "type": "std_msgs/String"}))
+        recv_until(ws, lambda m: m.get("topic") == "/churn", timeout=30)  # the flood is discovered
+        switch_interval = sys.getswitchinterval()
+        sys.setswitchinterval(1e-5)  # threads switch often: a destruction lands inside the executor's wait-set build
+        try:
+            for round in range(60):
+                ws.send(json.dumps({"op": "unsubscribe", "topic": "/churn"}))
+                time.sleep(0.01)
+                ws.send(json.dumps({"op": "subscribe", "id": f"again-{round}", "topic": "/churn", "type": "std_msgs/String"}))
+                time.sleep(0.02)
+        finally:
+            sys.setswitchinterval(switch_interval)
+        assert bridge.runtime._spin_thread is not None and bridge.runtime._spin_thread.is_alive(), "the executor stopped"
+        after_churn = sent[0]
+        recv_until(ws, lambda m: m.get("topic") == "/churn" and int(m["msg"]["data"]) > after_churn, timeout=10)
 
 
 def test_two_bridges_on_one_domain(bridge: GenericBridge, rclpy_node: PlainNode) -> None:
