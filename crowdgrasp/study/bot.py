@@ -198,10 +198,12 @@ class RobotParticipant:
 
     def __init__(self, port: int, auth: dict[str, Any], host: str = "127.0.0.1") -> None:
         self.ros = roslibpy.Ros(host=host, port=port)
+        # the bridge's status ops (a refused goal, the session's end), which roslibpy has no handler for, on
+        # every connection (roslibpy reconnects by itself) and before the auth op, whose refusal is one
+        self.ros.factory.on("ready", self._handle_status_ops)
         self.ros.run(timeout=10)
+        self.ros.factory.on_ready(self._handle_status_ops)
         self.ros.send_on_ready(roslibpy.Message({"op": "auth", **auth}))  # before any other op
-        # the bridge's status ops (a refused goal, the session's end), which roslibpy has no handler for
-        self.ros.factory.on_ready(lambda proto: proto.register_message_handlers("status", self._status))
         self.tf = TfBuffer()
         self.lock = threading.Lock()
         self.frame: bytes | None = None
@@ -209,6 +211,7 @@ class RobotParticipant:
         self.events: list[dict[str, Any]] = []
         self.highlighted = 0
         self.statuses: list[dict[str, Any]] = []
+        self.revoked = ""  # why the bridge ended control, once it has
         roslibpy.Topic(self.ros, "/tf_static", "tf2_msgs/TFMessage").subscribe(self._tf)
         roslibpy.Topic(self.ros, "/tf", "tf2_msgs/TFMessage", throttle_rate=50).subscribe(self._tf)
         roslibpy.Topic(self.ros, GRASP_EVENTS, "std_msgs/String").subscribe(
@@ -221,8 +224,18 @@ class RobotParticipant:
         self.grippers = {s: roslibpy.Topic(self.ros, f"/{s}_gripper_controller/command", "pr2_controllers_msgs/Pr2GripperCommand")
                          for s in "lr"}
 
+    def _handle_status_ops(self, proto: Any) -> Any:
+        # roslibpy 2.1 reserves the op with a None handler ("TODO"), so register_message_handlers refuses it
+        proto._message_handlers["status"] = self._status
+        return proto
+
     def _status(self, message: dict[str, Any]) -> None:
-        log.debug("robot status %s: %s", message.get("level"), message.get("msg"))
+        text = str(message.get("msg", ""))
+        log.debug("robot status %s: %s", message.get("level"), text)
+        if message.get("level") == "error" and any(word in text for word in ("revoked", "auth", "busy")):
+            # the bridge closes the socket after these: no reconnecting without a new MAC
+            self.revoked = text
+            self.ros.factory.stopTrying()
 
     def _tf(self, message: dict[str, Any]) -> None:
         with self.lock:
@@ -234,7 +247,7 @@ class RobotParticipant:
 
     @property
     def connected(self) -> bool:
-        return bool(self.ros.is_connected)
+        return bool(self.ros.is_connected) and not self.revoked
 
     def close(self) -> None:
         self.ros.close()
@@ -296,6 +309,8 @@ class RobotParticipant:
             "position": {"x": x, "y": y, "z": z}, "orientation": dict(zip("xyzw", pointing_down(yaw)))}}))
 
         def there() -> bool:
+            if self.revoked:
+                raise AssertionError(f"control ended: {self.revoked}")
             if any(s.get("arm") == side and s.get("state") == "unreachable" for s in self.statuses[heard:]):
                 raise AssertionError(f"the {side} arm cannot reach {target.round(3)}")
             now = self.pose(f"{side}_gripper_tool_frame")

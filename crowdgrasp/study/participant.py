@@ -62,22 +62,32 @@ def _robot_address(url: str) -> tuple[str, int]:
 class BotParticipant(threading.Thread):
     """A participant in its own thread; ``stop`` asks it to end its session (or leave the queue) now."""
 
-    def __init__(self, api_url: str, study_id: int, number: int, seed: int, slot: dict[str, Any] | None,
-                 stop: threading.Event, run_tag: str) -> None:
+    def __init__(self, api_url: str, number: int, seed: int, stop: threading.Event, run_tag: str) -> None:
         super().__init__(daemon=True, name=f"bot-{number}")
-        self.api_url, self.study_id, self.number, self.slot, self.stop = api_url, study_id, number, slot, stop
+        self.api_url, self.number, self.stop = api_url, number, stop
         self.email = f"bot{number}-{run_tag}@bots.example.org"
         self.rng = np.random.default_rng(seed)
         self.choices = random.Random(seed)
         self.labeller = CrowdLabeller(seed)
-        self.tally = Tally(route="slot" if slot else "queue")
+        self.tally = Tally()
+        self.registered = threading.Event()
+        # set by the researcher's side before ``go``: the study, and the slot to book (None: queue)
+        self.study_id = 0
+        self.slot: dict[str, Any] | None = None
+        self.go = threading.Event()
 
     # -- the participant's day ---------------------------------------------------------------------
     def run(self) -> None:
         client = httpx.Client(base_url=f"{self.api_url}/api/v1", timeout=30)
         try:
+            # signing up first: a crowd of sign-ups (password hashing) must not eat into the first slot
             checked(client.post("/auth/register", json={"email": self.email, "password": PASSWORD,
                                                         "display_name": f"Bot {self.number}"}))
+            self.registered.set()
+            while not self.go.wait(0.5):
+                if self.stop.is_set():
+                    return
+            self.tally.route = "slot" if self.slot else "queue"
             start = self._book_and_begin(client) if self.slot else self._queue_and_begin(client)
             if start is None:
                 return
@@ -92,12 +102,18 @@ class BotParticipant(threading.Thread):
             log.warning("bot %d (%s): %s", self.number, self.email, exc)
             self.tally.error = f"{type(exc).__name__}: {exc}"
         finally:
+            self.registered.set()
             self.tally.done = True
             client.close()
 
     def _book_and_begin(self, client: httpx.Client) -> dict[str, Any] | None:
         assert self.slot is not None
-        appointment = checked(client.post(f"/slots/{self.slot['id']}/book")).json()
+        answer = client.post(f"/slots/{self.slot['id']}/book")
+        if answer.status_code == 409:  # too late for it (a slow start): queue instead, as a person would
+            log.info("bot %d: %s; joining the queue", self.number, answer.text[:200])
+            self.tally.route = "queue"
+            return self._queue_and_begin(client)
+        appointment = checked(answer).json()
         wait = (datetime.fromisoformat(self.slot["start"]) - datetime.now(UTC)).total_seconds()
         if self.stop.wait(max(0.0, wait) + 0.5):
             client.delete(f"/appointments/{appointment['id']}")

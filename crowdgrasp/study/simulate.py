@@ -277,22 +277,35 @@ class Progress:
     stage: Callable[[str], None] = lambda text: None
 
 
-def run_bots(url: str, study_id: int, slots: list[dict[str, Any]], the_plan: SimulationPlan, progress: Progress,
-             stop: threading.Event) -> list[BotParticipant]:
-    """Start every bot (the bookers take the earliest slots), wait until all are done or the time is up
-    (then ask the rest to end their sessions), and return them."""
-    choices = random.Random(the_plan.seed)
-    order = list(range(the_plan.participants))
-    choices.shuffle(order)
-    bookers = set(order[:the_plan.bookers])
+def sign_up_bots(url: str, the_plan: SimulationPlan, stop: threading.Event) -> list[BotParticipant]:
+    """Start every bot; they sign up and wait to be told their study (``assign_bots``)."""
     tag = secrets.token_hex(3)
-    bots = []
-    booked = iter(slots)
-    for number in range(the_plan.participants):
-        slot = next(booked) if number in bookers else None
-        bots.append(BotParticipant(url, study_id, number + 1, the_plan.seed * 1000 + number, slot, stop, tag))
+    bots = [BotParticipant(url, number + 1, the_plan.seed * 1000 + number, stop, tag)
+            for number in range(the_plan.participants)]
     for bot in bots:
         bot.start()
+    deadline = time.monotonic() + 60 + 3 * the_plan.participants
+    for bot in bots:
+        bot.registered.wait(max(0.0, deadline - time.monotonic()))
+    return bots
+
+
+def assign_bots(bots: list[BotParticipant], study_id: int, slots: list[dict[str, Any]], the_plan: SimulationPlan) -> None:
+    """Tell each bot its study; the bookers (a seeded choice) take the earliest slots, the others queue."""
+    choices = random.Random(the_plan.seed)
+    order = list(range(len(bots)))
+    choices.shuffle(order)
+    bookers = set(order[:the_plan.bookers])
+    booked = iter(slots)
+    for number, bot in enumerate(bots):
+        bot.study_id = study_id
+        bot.slot = next(booked, None) if number in bookers else None
+        bot.go.set()
+
+
+def run_bots(bots: list[BotParticipant], the_plan: SimulationPlan, progress: Progress,
+             stop: threading.Event) -> list[BotParticipant]:
+    """Wait until every bot is done or the time is up (then ask the rest to end their sessions)."""
     deadline = time.monotonic() + FIRST_SLOT_DELAY_S + 60 * the_plan.minutes
     while True:
         done = sum(b.tally.done for b in bots)
@@ -346,10 +359,13 @@ def simulate(url: str, email: str, password: str, the_plan: SimulationPlan, prog
     wanted = {r["id"] for r in robots}
     wait_for(lambda: wanted <= {h["robot_id"] for h in researcher.get("/robots/health").json() if h["reachable"]},
              120, f"the bridges of robots {sorted(wanted)}", every=2.0)
+    progress.stage(f"signing up {the_plan.participants} participants")
+    bots = sign_up_bots(url, the_plan, stop)
     study_id, slots = create_study(researcher, the_plan, robots)
     log.info("study %d: %d participants, %d-minute sessions, %d slots on %d robot(s)", study_id, the_plan.participants,
              the_plan.session_minutes, len(slots), len(robots))
-    bots = run_bots(url, study_id, slots, the_plan, progress, stop)
+    assign_bots(bots, study_id, slots, the_plan)
+    run_bots(bots, the_plan, progress, stop)
     tallies = [b.tally for b in bots]
     steps = close_the_loop(researcher, study_id, sum(t.captured for t in tallies), the_plan.seed, progress)
     progress.stage("fetching the study report")
