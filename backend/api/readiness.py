@@ -70,6 +70,10 @@ class BrokerCheckOut(CheckOut):
     queues: dict[str, int] | None = Field(None, description="Messages waiting per Celery queue, when the broker tells.")
 
 
+class WorkersCheckOut(CheckOut):
+    queues: dict[str, bool] | None = Field(None, description="Per Celery queue, whether a worker answered on it.")
+
+
 class DatabaseCheckOut(CheckOut):
     revision: str | None = Field(None, description="The database's migration revision.")
 
@@ -88,7 +92,7 @@ class ReadinessOut(BaseModel):
     checked_at: datetime
     database: DatabaseCheckOut
     broker: BrokerCheckOut
-    workers: CheckOut | None = Field(None, description="Present with workers=true.")
+    workers: WorkersCheckOut | None = Field(None, description="Present with workers=true.")
     robots: list[RobotCheckOut] | None = Field(None, description="Present unless robots=false.")
     failed: list[str]
 
@@ -222,16 +226,29 @@ async def _broker(url: str) -> tuple[bool, str, Any]:
 # --- workers ------------------------------------------------------------------------------------
 
 def _ping_workers(settings: Settings) -> tuple[bool, str, Any]:
+    """A ping on every queue at once (builds and recognitions may be served by different workers),
+    then each answer within what is left of the timeout."""
     from celery.exceptions import TimeoutError as NoAnswer
 
     from backend.core.celery_app import get_celery
 
-    try:
-        answer = get_celery(settings).send_task("worker.tasks.ping", queue=QUEUE_BUILDS).get(timeout=WORKERS_TIMEOUT_S)
-    except NoAnswer:
-        return False, (f"no worker answered within {WORKERS_TIMEOUT_S:g} s: is one running on the "
-                       f"'{QUEUE_BUILDS}' queue?"), None
-    return True, f"a worker answered: {answer}", None
+    celery = get_celery(settings)
+    # a ping nobody took in time is dropped by the worker that takes it later
+    sent = {queue: celery.send_task("worker.tasks.ping", queue=queue, expires=WORKERS_TIMEOUT_S + 2) for queue in QUEUES}
+    deadline = time.monotonic() + WORKERS_TIMEOUT_S
+    answered: dict[str, bool] = {}
+    for queue, result in sent.items():
+        try:
+            result.get(timeout=max(0.05, deadline - time.monotonic()))
+            answered[queue] = True
+        except NoAnswer:
+            answered[queue] = False
+            result.forget()
+    silent = [queue for queue, ok in answered.items() if not ok]
+    if silent:
+        return False, (f"no worker answered on {', '.join(silent)} within {WORKERS_TIMEOUT_S:g} s: is one "
+                       f"running with --queues {','.join(silent)}?"), answered
+    return True, f"a worker answered on every queue ({', '.join(QUEUES)})", answered
 
 
 # --- robots -------------------------------------------------------------------------------------
@@ -302,8 +319,9 @@ async def check_readiness(settings: Settings, *, workers: bool = False, robots: 
                                     revision=db.extra[0] if db.extra else None)
     broker_out = BrokerCheckOut(ok=broker.ok, latency_ms=broker.latency_ms, detail=scrub(broker.detail),
                                 queues=broker.extra)
-    workers_out = None if worker_check is None else CheckOut(
-        ok=worker_check.ok, latency_ms=worker_check.latency_ms, detail=scrub(worker_check.detail))
+    workers_out = None if worker_check is None else WorkersCheckOut(
+        ok=worker_check.ok, latency_ms=worker_check.latency_ms, detail=scrub(worker_check.detail),
+        queues=worker_check.extra)
     failures = [(name, check.detail) for name, check in (("database", database_out), ("broker", broker_out),
                                                           ("workers", workers_out)) if check is not None and not check.ok]
     failures += [(f"robot {r.robot_id} ({r.name})", r.detail) for r in robot_checks or [] if not r.ok]

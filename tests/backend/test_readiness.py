@@ -94,9 +94,20 @@ def test_workers_check_fails_within_its_timeout_when_none_consumes(tmp_path: Pat
         elapsed = time.perf_counter() - started
     body = response.json()
     assert response.status_code == 503 and body["failed"] == ["workers"], body
-    assert "no worker answered within" in body["workers"]["detail"] and elapsed < 6
+    assert "no worker answered on builds, registration, recognition within" in body["workers"]["detail"]
+    assert body["workers"]["queues"] == {"builds": False, "registration": False, "recognition": False}
+    assert elapsed < 6, f"the probe took {elapsed:.1f} s"
     assert body["broker"]["ok"] and body["broker"]["queues"]["builds"] >= 1
     assert body["robots"] == []
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("database_url", ["postgres"], indirect=True)  # one real worker is enough
+def test_a_worker_on_every_queue_makes_the_workers_check_pass(worker_api: Api) -> None:
+    status, body, _ = deep(worker_api, "&workers=true&robots=false")
+    assert status == 200, body
+    assert body["workers"]["ok"] and body["workers"]["queues"] == {"builds": True, "registration": True,
+                                                                    "recognition": True}
 
 
 def test_unreachable_database_fails_fast_without_showing_its_password(tmp_path: Path) -> None:

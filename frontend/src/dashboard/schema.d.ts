@@ -1628,22 +1628,6 @@ export interface components {
                 [key: string]: number;
             } | null;
         };
-        /** CheckOut */
-        CheckOut: {
-            /** Ok */
-            ok: boolean;
-            /**
-             * Latency Ms
-             * @description How long the check took, in milliseconds.
-             */
-            latency_ms: number;
-            /**
-             * Detail
-             * @description What was found, or why the check failed.
-             * @default
-             */
-            detail: string;
-        };
         /** ConditionIn */
         ConditionIn: {
             /** Name */
@@ -2561,7 +2545,7 @@ export interface components {
             database: components["schemas"]["DatabaseCheckOut"];
             broker: components["schemas"]["BrokerCheckOut"];
             /** @description Present with workers=true. */
-            workers?: components["schemas"]["CheckOut"] | null;
+            workers?: components["schemas"]["WorkersCheckOut"] | null;
             /**
              * Robots
              * @description Present unless robots=false.
@@ -3445,6 +3429,29 @@ export interface components {
             ends_at: string | null;
             /** @description Send as the rosbridge `auth` op; `level` is `watch`: the bridge refuses control. */
             auth: components["schemas"]["MacOut"];
+        };
+        /** WorkersCheckOut */
+        WorkersCheckOut: {
+            /** Ok */
+            ok: boolean;
+            /**
+             * Latency Ms
+             * @description How long the check took, in milliseconds.
+             */
+            latency_ms: number;
+            /**
+             * Detail
+             * @description What was found, or why the check failed.
+             * @default
+             */
+            detail: string;
+            /**
+             * Queues
+             * @description Per Celery queue, whether a worker answered on it.
+             */
+            queues?: {
+                [key: string]: boolean;
+            } | null;
         };
     };
     responses: never;
