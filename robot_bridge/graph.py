@@ -22,6 +22,7 @@ PublishHandler = Callable[[dict[str, Any], ClientConnection], None]
 ServiceHandler = Callable[[dict[str, Any], ClientConnection], Awaitable[dict[str, Any]]]
 SERVICE_CALL_TIMEOUT_S = 60.0
 MAX_TOPICS_PER_CLIENT = 256  # subscriptions, and separately advertisements: bounds a hostile client
+READ_ONLY_PREFIXES = ("/rosapi/",)  # the robot's services a watch-only session may call
 
 
 class ServiceFailure(Exception):
@@ -286,6 +287,25 @@ class LocalGraph:
                 return
         if entry.subscribers or entry.latch:
             self._fan_out(entry, json.dumps({"op": "publish", "topic": topic, "msg": msg}, separators=(",", ":")))
+
+    async def route_service_call(self, client: ClientConnection, message: dict[str, Any],
+                                 is_local: Callable[[str], bool]) -> tuple[str, str] | None:
+        """For a bridge in front of a robot's graph: ``(name as written, resolved name)`` of a ``call_service``
+        op that goes to the robot; None when it was dealt with here: no service named (an error), a service
+        ``is_local`` says is served by this graph (handled), or a watch-only session calling a robot
+        service other than a read-only one (refused)."""
+        name, id = message.get("service"), message.get("id")
+        if not isinstance(name, str) or not name:
+            client.status("error", "call_service: 'service' must be a non-empty string", id)
+            return None
+        resolved = normalise_name(name)
+        if is_local(resolved):
+            await self.handle(client, message)
+            return None
+        if not client.can_control and not resolved.startswith(READ_ONLY_PREFIXES):
+            client.send(_service_response(name, id, False, f"{name}: this session may only watch"))
+            return None
+        return name, resolved
 
     async def _op_call_service(self, client: ClientConnection, message: dict[str, Any]) -> None:
         name, id = message.get("service"), message.get("id")

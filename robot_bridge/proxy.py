@@ -34,7 +34,6 @@ from robot_bridge.tf import TfBuffer
 log = logging.getLogger(__name__)
 
 Listener = Callable[[str, dict[str, Any]], None]  # (raw publish frame, decoded message)
-READ_ONLY_PREFIXES = ("/rosapi/",)
 
 
 class UpstreamLink:
@@ -358,21 +357,14 @@ class UpstreamProxy:
         self.link.service_response(pending[1], pending[2], bool(message.get("result", True)), message.get("values", {}))
 
     async def _call_service(self, client: ClientConnection, message: dict[str, Any]) -> None:
-        name, id = message.get("service"), message.get("id")
-        if not isinstance(name, str) or not name:
-            client.status("error", "call_service: 'service' must be a non-empty string", id)
+        routed = await self.local.route_service_call(client, message, self._is_local_service)
+        if routed is None:
             return
-        resolved = normalise_name(name)
-        if self._is_local_service(resolved):
-            await self.local.handle(client, message)
-            return
-        if not client.can_control and not resolved.startswith(READ_ONLY_PREFIXES):
-            client.send(_response(name, id, False, f"{name}: this session may only watch"))
-            return
+        name, resolved = routed
         result, values = await self.link.call_service(resolved, message.get("args") or {}, float(message.get("timeout") or 10.0))
         if result and isinstance(values, dict) and resolved in ("/rosapi/topics", "/rosapi/services"):
             values = self._with_local(resolved, values)
-        client.send(_response(name, id, result, values))
+        client.send(_response(name, message.get("id"), result, values))
 
     def _with_local(self, service: str, values: dict[str, Any]) -> dict[str, Any]:
         """rosapi answers from the robot, plus the bridge's own topics and services."""

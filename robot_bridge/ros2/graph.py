@@ -36,7 +36,6 @@ from robot_bridge.ros2.types import UnknownType, message_class, ros2_name, servi
 
 log = logging.getLogger(__name__)
 
-READ_ONLY_PREFIXES = ("/rosapi/",)
 DEFAULT_CALL_TIMEOUT_S = 10.0
 SERVICE_DISCOVERY_S = 3.0  # how long a call waits for a just-started server to be discovered
 PROVIDER_TIMEOUT_S = 30.0  # a browser answering a ROS 2 node's call
@@ -439,19 +438,15 @@ class Ros2Graph:
 
     # -- services -------------------------------------------------------------------------
     async def _call_service(self, client: ClientConnection, message: dict[str, Any]) -> None:
-        name, id = message.get("service"), message.get("id")
-        if not isinstance(name, str) or not name:
-            client.status("error", "call_service: 'service' must be a non-empty string", id)
+        # the bridge's own services, or another client's (relayed), are served by the local graph; rosapi
+        # (read-only, so any session's) from the live ROS 2 graph
+        routed = await self.local.route_service_call(
+            client, message, lambda resolved: resolved in self.local.services and not self.rosapi.serves(resolved))
+        if routed is None:
             return
-        resolved = normalise_name(name)
+        name, resolved = routed
         if self.rosapi.serves(resolved):
             await self._answer_rosapi(client, name, resolved, message)
-            return
-        if resolved in self.local.services:
-            await self.local.handle(client, message)  # the bridge's own, or another client's (relay)
-            return
-        if not client.can_control and not resolved.startswith(READ_ONLY_PREFIXES):
-            client.send(_response(name, id, False, f"{name}: this session may only watch"))
             return
         timeout = message.get("timeout")
         timeout = float(timeout) if isinstance(timeout, (int, float)) and not isinstance(timeout, bool) and timeout > 0 \
