@@ -60,6 +60,8 @@ HOLD_S = 2.0  # ... and still held 2 s later
 LIFT_TO_M = 0.15  # how far the gripper rises after closing (clear of the 10 cm bar)
 PREGRASP_BACKOFF_M = 0.10  # approach from this far back along the tool's x axis (its approach axis)
 FINGER_CLEARANCE_M = 0.012  # a tool frame this close above the table puts the finger tips into it
+# what the teleop page sends with every gripper command; the robot closes with it too: at the gripper's
+# full 100 N a lying marker (2 cm round) squirts out from between the fingers (0 of 4 against 3 of 4)
 GRIP_EFFORT = 50.0
 HOVER_M = 0.30  # first waypoint: this high above the table, over the pre-grasp
 ARM_TIMEOUT_S = 8.0  # simulated seconds a pose goal may take before the arm counts as stuck
@@ -410,7 +412,8 @@ def recognise(settings: Any, points: np.ndarray, colours: np.ndarray) -> Recogni
     groups = []
     for registered_id, to_query in registered:
         model = models[registered_id]
-        upright = upright_transform(to_query, model.cloud.points.mean(axis=0))
+        upright = level_with_query(upright_transform(to_query, model.cloud.points.mean(axis=0)), model.cloud.points,
+                                   query.points)
         groups.append([{**g.to_dict(), "model_id": int(registered_id)}
                        for g in rank_grasps([g.transformed(upright) for g in model.grasps])])
     return Recognised(result.label, model_id, groups, time.perf_counter() - t0)
@@ -461,6 +464,32 @@ def upright_transform(model_to_query: np.ndarray, model_centre: np.ndarray, max_
     out[:3, :3] = Rotation.from_euler("z", yaw).as_matrix()
     centre = model_to_query[:3, :3] @ model_centre + model_to_query[:3, 3]
     out[:3, 3] = centre - out[:3, :3] @ model_centre
+    return out
+
+
+TOP_PERCENTILE = 97.0  # the top of a noisy view: a few points of Kinect noise stand above it
+MAX_LEVELLING_M = 0.03  # a larger difference means the model shows another face: left as registered
+
+
+def level_with_query(model_to_query: np.ndarray, model_points: np.ndarray, query_points: np.ndarray,
+                     max_tilt: float = math.radians(1.0)) -> np.ndarray:
+    """An upright registration raised or lowered so the model's top meets the query segment's top.
+
+    The head Kinect sees both from above: the top of the object is in the crowd's views and in the
+    query, whatever else is hidden. The registration's error is mostly vertical on small round or flat
+    objects (a centimetre on the plum and the soap), and a pinch a centimetre low on a fruit squeezes it
+    out upwards; the crowd's grasp keeps its depth below the top. Tilted registrations (another rest
+    pose) are left as they are.
+    """
+    up = model_to_query[:3, :3] @ np.array([0.0, 0.0, 1.0])
+    if math.acos(float(np.clip(up[2], -1.0, 1.0))) > max_tilt or len(model_points) < 10 or len(query_points) < 10:
+        return model_to_query
+    placed = model_points @ model_to_query[:3, :3].T + model_to_query[:3, 3]
+    shift = float(np.percentile(query_points[:, 2], TOP_PERCENTILE) - np.percentile(placed[:, 2], TOP_PERCENTILE))
+    if abs(shift) > MAX_LEVELLING_M:
+        return model_to_query
+    out = model_to_query.copy()
+    out[2, 3] += shift
     return out
 
 

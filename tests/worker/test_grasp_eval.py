@@ -170,3 +170,27 @@ def test_a_grasp_a_centimetre_off_is_centred_between_the_fingers_on_the_query_po
     assert np.array_equal(centred_on_segment(off, points[:5]), off)  # too few points: left as it is
     far = np.column_stack([points[:, 0], points[:, 1] + 0.06, points[:, 2]])  # the points are not the grasped part
     assert np.array_equal(centred_on_segment(off, far), off)
+
+
+def test_an_upright_registration_a_centimetre_low_is_levelled_on_the_query_top() -> None:
+    import math
+
+    from scipy.spatial.transform import Rotation
+
+    from worker.grasp_eval import level_with_query
+
+    rng = np.random.default_rng(5)
+    # a model's top face 5 cm above its frame's origin, and the query's top 4 cm above the table
+    model = np.column_stack([rng.uniform(-0.03, 0.03, 300), rng.uniform(-0.03, 0.03, 300), np.full(300, 0.05)])
+    low = np.eye(4)
+    low[:3, :3] = Rotation.from_euler("z", 0.4).as_matrix()
+    low[:3, 3] = [0.6, 0.1, 0.49 - 0.05]  # puts the model's top at 0.49: a centimetre under the query's
+    query = np.column_stack([rng.uniform(0.57, 0.63, 300), rng.uniform(0.07, 0.13, 300), np.full(300, 0.50)])
+    levelled = level_with_query(low, model, query)
+    assert math.isclose(levelled[2, 3], low[2, 3] + 0.01, abs_tol=1e-9)
+    assert np.array_equal(levelled[:3, :3], low[:3, :3]) and np.array_equal(levelled[:2, 3], low[:2, 3])
+    tipped = low.copy()
+    tipped[:3, :3] = Rotation.from_euler("x", math.radians(20)).as_matrix()
+    assert np.array_equal(level_with_query(tipped, model, query), tipped)  # not upright: as registered
+    query[:, 2] += 0.05
+    assert np.array_equal(level_with_query(low, model, query), low)  # 6 cm apart: another face, kept
