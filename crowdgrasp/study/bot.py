@@ -41,6 +41,7 @@ KINECT_FOCAL_PER_WIDTH = 525 / 640
 TABLE_TOP = 0.55  # base_footprint, as the teleop page's table.ts has it
 OPEN_GAP = 0.09  # the gripper's widest opening, m
 SHOULDER_Y = {"l": 0.188, "r": -0.188}
+ARM_REACH = 0.78  # m in the table's plane from the shoulder, tool pointing down (farther goals come back unreachable)
 # the six sections as robot_bridge/sim/scene.py lays them out: (x range, y range) in base_footprint
 SECTIONS = {row * 3 + col + 1: ((0.37 + row * 0.25, 0.62 + row * 0.25), (0.6 - (col + 1) * 0.4, 0.6 - col * 0.4))
             for row in range(2) for col in range(3)}
@@ -118,6 +119,11 @@ class TableObject:
     def graspable(self) -> bool:
         """Whether the open gripper fits across it from above and it stands high enough to be pinched."""
         return self.width < OPEN_GAP - 0.008 and 0.015 < self.height < 0.2 and self.length < 0.25
+
+    def within_reach(self) -> bool:
+        """Whether the arm on its side reaches above it pointing down (about 0.78 m from the shoulder)."""
+        shoulder_y = SHOULDER_Y["l" if self.centroid[1] > 0 else "r"]
+        return float(np.hypot(self.centroid[0], self.centroid[1] - shoulder_y)) < ARM_REACH
 
     def grip_height(self) -> float:
         """Where to close the fingers (tool frame z): half way up, and never so low the fingers hit the table."""
@@ -385,14 +391,14 @@ class RobotParticipant:
         (x0, x1), (y0, y1) = SECTIONS[section]
         # a round fruit may roll a little when let go: well inside the section, on the arm's side of it;
         # when the arm does not reach that far, as near its shoulder as the section's edge allows
-        for margin_x, margin_y in ((0.11, 0.13), (0.06, 0.06)):
+        for margin_x, margin_y in ((0.11, 0.13), (0.06, 0.06), (0.025, 0.025)):
             px = float(np.clip(0.45, x0 + margin_x, x1 - margin_x))
             py = float(np.clip(SHOULDER_Y[side], y0 + margin_y, y1 - margin_y))
             try:
                 self.move(side, np.array([px, py, grip_z + 0.1]), timeout=20, yaw=yaw)
                 break
             except AssertionError:
-                if margin_y == 0.06:
+                if margin_y == 0.025:
                     raise
         self.move(side, np.array([px, py, grip_z + 0.012]), yaw=yaw)
         self.grip(side, OPEN_GAP)

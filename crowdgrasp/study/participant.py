@@ -160,6 +160,7 @@ class BotParticipant(threading.Thread):
 
     def _choose(self, found: list[TableObject], failed: list[np.ndarray]) -> TableObject | None:
         """A graspable object, not where earlier tries failed; compact ones first, as people pick the easy ones."""
+        found = [o for o in found if o.within_reach()]
         fresh = [o for o in found if o.graspable()
                  and all(np.linalg.norm(o.centroid[:2] - spot[:2]) > 0.05 for spot in failed)]
         if not fresh:
@@ -193,12 +194,16 @@ class BotParticipant(threading.Thread):
         believed = PLAIN_NAMES.get(identify(target), "thing")
         label = self.labeller.label(believed)
         grasp_id = captured.get("grasp_id")
+        section = 0
         if label.text:
             answer = robot.label(label.text, grasp_id)
             if not answer.get("success"):
                 log.info("bot %d: the label was refused: %s", self.number, answer)
+            # the answer names the newly highlighted section; the latched topic may not have caught up yet
+            section = int(answer.get("highlighted_section") or 0)
         self.tally.labels.append({"grasp_id": str(grasp_id), "text": label.text, "kind": label.kind, "meant": label.meant})
-        section = robot.highlighted or self.choices.randint(1, 6)
+        # unlabelled, no section is highlighted for it: wherever there is room, as a person would
+        section = section or self.choices.randint(1, 6)
         self.tally.placements += 1
         try:
             placed = robot.place_in_section(side, section, target.grip_height(), yaw=yaw)
