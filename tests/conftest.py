@@ -3,10 +3,12 @@
 from __future__ import annotations
 
 import os
+import signal
 import subprocess
 from collections.abc import Iterator
 from pathlib import Path
 
+import psutil
 import pytest
 
 from backend.core.config import get_settings
@@ -29,11 +31,24 @@ def data_dir(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> Iterator[Path]:
     get_settings.cache_clear()
 
 
-def stop_process(process: subprocess.Popen, timeout: float = 15) -> None:  # type: ignore[type-arg]
-    """SIGTERM, then SIGKILL once ``timeout`` seconds pass without an exit (a hung child never hangs the run)."""
-    process.terminate()
+def stop_process(process: subprocess.Popen, timeout: float = 15,  # type: ignore[type-arg]
+                 signum: int = signal.SIGTERM) -> bool:
+    """``signum`` (SIGTERM), then SIGKILL once ``timeout`` seconds pass without an exit (a hung child never
+    hangs the run); True when the process exited of itself."""
+    process.send_signal(signum)
     try:
         process.wait(timeout=timeout)
+        return True
     except subprocess.TimeoutExpired:
         process.kill()
         process.wait(timeout=10)
+        return False
+
+
+def kill_leftovers(children: list[psutil.Process]) -> None:
+    """Kill whatever of ``children`` still runs (after a failed test: nothing may outlive it)."""
+    for child in children:
+        try:
+            child.kill()
+        except psutil.NoSuchProcess:
+            pass

@@ -16,6 +16,8 @@ from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 from typing import TYPE_CHECKING, Any, TypeVar
 
+from robot_bridge.ros2.probe import spin_until_shutdown
+
 if TYPE_CHECKING:
     import rclpy.node
 
@@ -104,25 +106,7 @@ class Ros2Runtime:
                  self.domain_id, os.environ.get("ROS_AUTOMATIC_DISCOVERY_RANGE", "default"))
 
     def _spin(self) -> None:
-        from rclpy.exceptions import InvalidHandle
-        from rclpy.executors import ExternalShutdownException
-
-        while not self._stopped:
-            try:
-                self._executor.spin()
-                return
-            except ExternalShutdownException:
-                return
-            except InvalidHandle as exc:
-                # rclpy 9.1 builds its wait set from a copy of the node's QoS event handlers: one whose
-                # subscription was destroyed meanwhile (a browser unsubscribing, the QoS watch matching
-                # again) raises here and would end spin(), leaving the bridge deaf to DDS for good; the
-                # next wait set no longer holds it
-                log.info("ROS 2 executor of %s: an entity was destroyed while it waited (%s); spinning on",
-                         self.node_name, exc)
-            except Exception:  # noqa: BLE001 - logged; the bridge stays up for its local topics
-                log.exception("ROS 2 executor of %s stopped", self.node_name)
-                return
+        spin_until_shutdown(self._executor, self.node_name, lambda: self._stopped)
 
     def stop(self) -> None:
         """Destroy the node and the context; idempotent."""

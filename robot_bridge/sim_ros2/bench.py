@@ -20,8 +20,9 @@ from typing import Any
 
 import numpy as np
 
-from robot_bridge.bench import ARM_JOINTS, HEAD_CAMERA, Latency, children, cpu_seconds
+from robot_bridge.bench import ARM_JOINTS, HEAD_CAMERA, Latency, children, cpu_seconds, stop_process
 from robot_bridge.ros2.domain import DomainClaim, claim_domain
+from robot_bridge.ros2.probe import Probe
 
 log = logging.getLogger(__name__)
 
@@ -63,43 +64,7 @@ class SimRos2Process:
                 self._ready.set()
 
     def stop(self) -> None:
-        self.process.terminate()
-        try:
-            self.process.wait(30)
-        except subprocess.TimeoutExpired:
-            self.process.kill()
-
-
-class Probe:
-    """A plain rclpy node (own context) on ``domain_id``, spun on a thread: it stands for any DDS client."""
-
-    def __init__(self, domain_id: int) -> None:
-        os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")  # before rclpy loads
-        import rclpy
-        from rclpy.context import Context
-        from rclpy.executors import SingleThreadedExecutor
-
-        self.context = Context()
-        rclpy.init(context=self.context, domain_id=domain_id)
-        self.node = rclpy.create_node("crowdgrasp_bench", context=self.context)
-        self.executor = SingleThreadedExecutor(context=self.context)
-        self.executor.add_node(self.node)
-        self._thread = threading.Thread(target=self._spin, name="bench-rclpy", daemon=True)
-        self._thread.start()
-
-    def _spin(self) -> None:
-        from rclpy.executors import ExternalShutdownException
-
-        try:
-            self.executor.spin()
-        except ExternalShutdownException:
-            pass
-
-    def close(self) -> None:
-        self.executor.shutdown(timeout_sec=2.0)
-        self._thread.join(5)
-        self.node.destroy_node()
-        self.context.try_shutdown()
+        stop_process(self.process)
 
 
 @dataclass
@@ -237,7 +202,7 @@ def measure(seconds: float, samples: int, spool: Path) -> DdsFigures:
 
 def _measure_on(domain_id: int, seconds: float, samples: int, spool: Path) -> DdsFigures:
     log.info("ROS 2 sim process on domain %d: joint states, latency, 320x240 stream", domain_id)
-    probe = Probe(domain_id)
+    probe = Probe("crowdgrasp_bench", domain_id)
     try:
         sim = SimRos2Process(domain_id, 320, 240, 30.0, spool / "dds-a")
         try:

@@ -17,6 +17,7 @@ import httpx
 import psutil
 import pytest
 
+from tests.conftest import kill_leftovers, stop_process
 from tests.e2e.conftest import ROOT, free_port
 
 pytestmark = [pytest.mark.slow, pytest.mark.timeout(120)]
@@ -72,8 +73,7 @@ def test_serve_stops_every_child_on_a_signal(tmp_path: Path, signum: signal.Sign
         assert any(" bridge " in c and "--sim" in c for c in commands), commands
         assert len(children) >= 3, commands  # worker, its pool process, the robot
 
-        server.send_signal(signum)
-        server.wait(timeout=40)
+        assert stop_process(server, timeout=40, signum=signum), f"serve still ran 40 s after {signum.name}"
         _, alive = psutil.wait_procs(children, timeout=5)
         assert alive == [], [(p.pid, " ".join(p.cmdline())) for p in alive]
         assert _port_free(bridge_port) and _port_free(port)
@@ -81,11 +81,5 @@ def test_serve_stops_every_child_on_a_signal(tmp_path: Path, signum: signal.Sign
         text = log.read_text()
         assert "Traceback" not in text.split("Shutting down")[-1], text[-3000:]
     finally:
-        if server.poll() is None:
-            server.kill()
-            server.wait()
-        for child in children:  # only if the test failed: nothing may outlive it
-            try:
-                child.kill()
-            except psutil.NoSuchProcess:
-                pass
+        stop_process(server, timeout=5)  # only if the test failed before it stopped
+        kill_leftovers(children)

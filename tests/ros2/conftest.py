@@ -1,4 +1,4 @@
-"""ROS 2 test set-up: DDS on loopback, a domain id of this run's own, and plain rclpy nodes in threads.
+"""ROS 2 test set-up: DDS on loopback, a domain id of this run's own, and plain rclpy nodes (Probes) in threads.
 
 The environment is set at import, before any test (or child process it starts) loads rclpy, so
 every participant of this run discovers only the others of this run, on 127.0.0.1.
@@ -8,15 +8,14 @@ from __future__ import annotations
 
 import os
 import sys
-import threading
 import uuid
 from collections.abc import Callable, Iterator
 from pathlib import Path
-from typing import Any
 
 import pytest
 
 from robot_bridge.ros2.domain import claim_domain
+from robot_bridge.ros2.probe import Probe
 
 os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
 # a domain claimed for this run (an exclusive lock held until pytest exits): two runs at once on this
@@ -31,51 +30,13 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "bridge"))  # bridg
 DOMAIN_ID = int(os.environ["ROS_DOMAIN_ID"])
 
 
-class PlainNode:
-    """A plain rclpy node (its own context) spun by a SingleThreadedExecutor on a daemon thread.
-
-    It stands for any program on the robot's graph: nothing of the bridge's code is used.
-    """
-
-    def __init__(self, name: str, domain_id: int = DOMAIN_ID) -> None:
-        import rclpy
-        from rclpy.context import Context
-        from rclpy.executors import SingleThreadedExecutor
-
-        self.context = Context()
-        rclpy.init(context=self.context, domain_id=domain_id)
-        self.node = rclpy.create_node(name, context=self.context)
-        self.executor = SingleThreadedExecutor(context=self.context)
-        self.executor.add_node(self.node)
-        self.thread = threading.Thread(target=self._spin, name=f"plain-{name}", daemon=True)
-        self.thread.start()
-        self._closed = False
-
-    def _spin(self) -> None:
-        from rclpy.executors import ExternalShutdownException
-
-        try:
-            self.executor.spin()
-        except ExternalShutdownException:
-            pass
-
-    def close(self) -> None:
-        if self._closed:
-            return
-        self._closed = True
-        self.executor.shutdown(timeout_sec=2.0)
-        self.thread.join(5)
-        self.node.destroy_node()
-        self.context.try_shutdown()
-
-
 @pytest.fixture()
-def make_rclpy_node() -> Iterator[Callable[..., PlainNode]]:
+def make_rclpy_node() -> Iterator[Callable[..., Probe]]:
     """A factory of plain rclpy nodes on this run's domain; all are shut down after the test."""
-    nodes: list[PlainNode] = []
+    nodes: list[Probe] = []
 
-    def make(name: str | None = None, **kwargs: Any) -> PlainNode:
-        node = PlainNode(name or f"plain_{uuid.uuid4().hex[:8]}", **kwargs)
+    def make(name: str | None = None, domain_id: int = DOMAIN_ID) -> Probe:
+        node = Probe(name or f"plain_{uuid.uuid4().hex[:8]}", domain_id)
         nodes.append(node)
         return node
 
@@ -85,6 +46,6 @@ def make_rclpy_node() -> Iterator[Callable[..., PlainNode]]:
 
 
 @pytest.fixture()
-def rclpy_node(make_rclpy_node: Callable[..., PlainNode]) -> PlainNode:
+def rclpy_node(make_rclpy_node: Callable[..., Probe]) -> Probe:
     """One plain rclpy node on this run's domain."""
     return make_rclpy_node()

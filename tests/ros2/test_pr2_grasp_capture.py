@@ -24,7 +24,7 @@ from robot_bridge.app import Bridge
 from robot_bridge.config import BridgeConfig
 from robot_bridge.pcd import read_pcd
 from robot_bridge.sim.scene import TABLE_TOP_Z
-from tests.ros2.conftest import DOMAIN_ID, PlainNode
+from tests.ros2.conftest import DOMAIN_ID, Probe
 from tests.ros2.pr2_harness import kill_sim, start_sim, stop_sim, top_down_goal, wait_until
 from tests.ros2.sim_table import lay_the_table
 
@@ -125,7 +125,7 @@ def grasp_fruit(platform: Platform, ros: roslibpy.Ros, events: list[dict[str, An
     return arm, (x, y, height)
 
 
-def highlight_listener(make_rclpy_node: Callable[..., PlainNode]) -> list[int]:
+def highlight_listener(make_rclpy_node: Callable[..., Probe]) -> list[int]:
     """What the bridge tells the robot on DDS of the highlighted section (std_msgs/Int32, transient-local)."""
     from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
     from std_msgs.msg import Int32
@@ -138,7 +138,7 @@ def highlight_listener(make_rclpy_node: Callable[..., PlainNode]) -> list[int]:
 
 
 def test_a_pickup_through_roslibpy_reaches_the_backend_with_its_cloud(platform: Platform, ros: roslibpy.Ros,
-                                                                     make_rclpy_node: Callable[..., PlainNode]) -> None:
+                                                                     make_rclpy_node: Callable[..., Probe]) -> None:
     events: list[dict[str, Any]] = []
     roslibpy.Topic(ros, "/crowdgrasp/grasp_events", "std_msgs/String").subscribe(lambda m: events.append(json.loads(m["data"])))
     time.sleep(0.3)

@@ -20,7 +20,7 @@ from websockets.sync.client import connect
 
 from robot_bridge.app import Bridge
 from robot_bridge.config import BridgeConfig
-from tests.ros2.conftest import PlainNode
+from tests.ros2.conftest import Probe
 from tests.ros2.generic_harness import GenericBridge, wait_until
 
 pytestmark = [pytest.mark.timeout(120), pytest.mark.slow]
@@ -128,11 +128,11 @@ def test_relay_in_upstream_mode(proxy: Mode) -> None:
     _check_relay(proxy)
 
 
-def test_relay_in_ros2_mode(ros2_bridge: GenericBridge, rclpy_node: PlainNode) -> None:
+def test_relay_in_ros2_mode(ros2_bridge: GenericBridge, rclpy_node: Probe) -> None:
     _check_relay(Mode("ros2", ros2_bridge.port, ros2_bridge.server))
 
 
-def test_a_browser_service_in_ros2_mode_answers_the_graph_and_other_clients(ros2_bridge: GenericBridge, rclpy_node: PlainNode) -> None:
+def test_a_browser_service_in_ros2_mode_answers_the_graph_and_other_clients(ros2_bridge: GenericBridge, rclpy_node: Probe) -> None:
     """The same advertised service reaches a node on DDS and the bridge's own clients."""
     from std_srvs.srv import Trigger
 

@@ -13,7 +13,7 @@ import roslibpy
 from bridge_helpers import recv_until
 from websockets.sync.client import connect
 
-from tests.ros2.conftest import PlainNode
+from tests.ros2.conftest import Probe
 from tests.ros2.generic_harness import LOCAL_TOPIC, GenericBridge, auth_raw, wait_until
 
 pytestmark = pytest.mark.timeout(60)
@@ -33,7 +33,7 @@ def ros(bridge: GenericBridge) -> Iterator[roslibpy.Ros]:
     client.close()
 
 
-def _listen(node: PlainNode, cls: Any, topic: str, qos: Any = 10) -> list[Any]:
+def _listen(node: Probe, cls: Any, topic: str, qos: Any = 10) -> list[Any]:
     received: list[Any] = []
     node.node.create_subscription(cls, topic, received.append, qos)
     return received
@@ -48,7 +48,7 @@ def _publish_until(publisher: Any, message: Any, done: Any, what: str, timeout: 
     assert done(), f"timed out after {timeout:.0f} s waiting for {what}"
 
 
-def test_string_both_ways(bridge: GenericBridge, ros: roslibpy.Ros, rclpy_node: PlainNode) -> None:
+def test_string_both_ways(bridge: GenericBridge, ros: roslibpy.Ros, rclpy_node: Probe) -> None:
     from std_msgs.msg import String
 
     got: list[dict[str, Any]] = []
@@ -65,7 +65,7 @@ def test_string_both_ways(bridge: GenericBridge, ros: roslibpy.Ros, rclpy_node: 
     assert heard[0].data == "hello from the browser"
 
 
-def test_joint_state_arrays_and_stamp_both_ways(bridge: GenericBridge, ros: roslibpy.Ros, rclpy_node: PlainNode) -> None:
+def test_joint_state_arrays_and_stamp_both_ways(bridge: GenericBridge, ros: roslibpy.Ros, rclpy_node: Probe) -> None:
     from builtin_interfaces.msg import Time
     from sensor_msgs.msg import JointState
     from std_msgs.msg import Header
@@ -89,7 +89,7 @@ def test_joint_state_arrays_and_stamp_both_ways(bridge: GenericBridge, ros: rosl
     assert list(heard[0].name) == ["j"] and list(heard[0].position) == [3.0]
 
 
-def test_compressed_image_bytes_as_base64(bridge: GenericBridge, ros: roslibpy.Ros, rclpy_node: PlainNode) -> None:
+def test_compressed_image_bytes_as_base64(bridge: GenericBridge, ros: roslibpy.Ros, rclpy_node: Probe) -> None:
     from sensor_msgs.msg import CompressedImage
 
     jpeg = bytes(range(256)) * 40
@@ -107,7 +107,7 @@ def test_compressed_image_bytes_as_base64(bridge: GenericBridge, ros: roslibpy.R
     assert bytes(heard[0].data) == b"\x89PNG\x00\xff"
 
 
-def test_nested_pose_stamped_from_the_browser(bridge: GenericBridge, ros: roslibpy.Ros, rclpy_node: PlainNode) -> None:
+def test_nested_pose_stamped_from_the_browser(bridge: GenericBridge, ros: roslibpy.Ros, rclpy_node: Probe) -> None:
     from geometry_msgs.msg import PoseStamped
 
     heard = _listen(rclpy_node, PoseStamped, "/l_arm_pose_goal_test")
@@ -121,7 +121,7 @@ def test_nested_pose_stamped_from_the_browser(bridge: GenericBridge, ros: roslib
     assert pose.orientation.w == pytest.approx(0.7071) and heard[0].header.frame_id == "base_link"
 
 
-def test_service_called_from_roslibpy_answered_by_rclpy(bridge: GenericBridge, ros: roslibpy.Ros, rclpy_node: PlainNode) -> None:
+def test_service_called_from_roslibpy_answered_by_rclpy(bridge: GenericBridge, ros: roslibpy.Ros, rclpy_node: Probe) -> None:
     from std_srvs.srv import SetBool
 
     def answer(request: Any, response: Any) -> Any:
@@ -139,7 +139,7 @@ def test_service_called_from_roslibpy_answered_by_rclpy(bridge: GenericBridge, r
     assert positional["result"] == {"success": True, "message": "got False"}, positional
 
 
-def test_service_advertised_by_roslibpy_called_by_rclpy(bridge: GenericBridge, ros: roslibpy.Ros, rclpy_node: PlainNode) -> None:
+def test_service_advertised_by_roslibpy_called_by_rclpy(bridge: GenericBridge, ros: roslibpy.Ros, rclpy_node: Probe) -> None:
     from std_srvs.srv import SetBool
 
     def handler(request: dict[str, Any], response: dict[str, Any]) -> bool:
@@ -158,7 +158,7 @@ def test_service_advertised_by_roslibpy_called_by_rclpy(bridge: GenericBridge, r
     wait_until(lambda: not client.service_is_ready(), 10, "the service gone from DDS once unadvertised")
 
 
-def test_transient_local_latching_both_ways(bridge: GenericBridge, ros: roslibpy.Ros, rclpy_node: PlainNode) -> None:
+def test_transient_local_latching_both_ways(bridge: GenericBridge, ros: roslibpy.Ros, rclpy_node: Probe) -> None:
     from rclpy.qos import DurabilityPolicy, QoSProfile
     from std_msgs.msg import String
 
@@ -189,7 +189,7 @@ def test_transient_local_latching_both_ways(bridge: GenericBridge, ros: roslibpy
     assert heard[0].data == "latched by the browser"
 
 
-def test_best_effort_sensor_topic(bridge: GenericBridge, ros: roslibpy.Ros, rclpy_node: PlainNode) -> None:
+def test_best_effort_sensor_topic(bridge: GenericBridge, ros: roslibpy.Ros, rclpy_node: Probe) -> None:
     from rclpy.qos import qos_profile_sensor_data
     from sensor_msgs.msg import CompressedImage
 
@@ -222,7 +222,7 @@ def test_rosapi_lists_the_graph_and_the_bridge(bridge: GenericBridge, ros: rosli
     assert publishers["publishers"] == ["/rosapi_probe"]
 
 
-def test_watch_clients_cannot_publish_or_call_control_services(bridge: GenericBridge, rclpy_node: PlainNode) -> None:
+def test_watch_clients_cannot_publish_or_call_control_services(bridge: GenericBridge, rclpy_node: Probe) -> None:
     from std_srvs.srv import Trigger
 
     called: list[bool] = []
@@ -251,7 +251,7 @@ def test_watch_clients_cannot_publish_or_call_control_services(bridge: GenericBr
     assert bridge.runtime.node.count_publishers("/watch_pub") == 0
 
 
-def test_bridge_local_topics_stay_local(bridge: GenericBridge, ros: roslibpy.Ros, rclpy_node: PlainNode) -> None:
+def test_bridge_local_topics_stay_local(bridge: GenericBridge, ros: roslibpy.Ros, rclpy_node: Probe) -> None:
     """The recorder's topics are served from the LocalGraph, never put onto DDS."""
     got: list[dict[str, Any]] = []
     roslibpy.Topic(ros, LOCAL_TOPIC, "std_msgs/String").subscribe(got.append)
@@ -262,7 +262,7 @@ def test_bridge_local_topics_stay_local(bridge: GenericBridge, ros: roslibpy.Ros
     assert rclpy_node.node.count_publishers(LOCAL_TOPIC) == 0
 
 
-def test_a_relative_topic_name(bridge: GenericBridge, ros: roslibpy.Ros, rclpy_node: PlainNode) -> None:
+def test_a_relative_topic_name(bridge: GenericBridge, ros: roslibpy.Ros, rclpy_node: Probe) -> None:
     """``chatter`` resolves to ``/chatter`` on the graph, and the client's frames keep the name it used."""
     from std_msgs.msg import String
 

@@ -16,7 +16,7 @@ import roslibpy
 from bridge_helpers import ROBOT_ID, SECRET, grant
 
 from tests.conftest import stop_process
-from tests.ros2.conftest import DOMAIN_ID, PlainNode
+from tests.ros2.conftest import DOMAIN_ID, Probe
 from tests.ros2.generic_harness import wait_until
 
 pytestmark = pytest.mark.timeout(90)
@@ -59,7 +59,7 @@ def cli_bridge(tmp_path: Path) -> Iterator[tuple[int, subprocess.Popen[bytes], P
         stop_process(process)
 
 
-def test_cli_bridge_on_the_given_domain(cli_bridge: tuple[int, Any, Path], rclpy_node: PlainNode) -> None:
+def test_cli_bridge_on_the_given_domain(cli_bridge: tuple[int, Any, Path], rclpy_node: Probe) -> None:
     from std_msgs.msg import String
 
     port, process, log_path = cli_bridge

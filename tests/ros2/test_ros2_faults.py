@@ -15,7 +15,7 @@ import roslibpy
 from bridge_helpers import recv_until
 from websockets.sync.client import connect
 
-from tests.ros2.conftest import PlainNode
+from tests.ros2.conftest import Probe
 from tests.ros2.generic_harness import LOCAL_TOPIC, GenericBridge, auth_raw, wait_until
 
 pytestmark = pytest.mark.timeout(60)
@@ -53,7 +53,7 @@ def test_unknown_types_get_an_error_naming_the_package(bridge: GenericBridge) ->
         assert recv_until(ws, lambda m: m.get("id") == "ok")["result"] is True
 
 
-def test_a_message_that_does_not_fit_names_the_field(bridge: GenericBridge, rclpy_node: PlainNode) -> None:
+def test_a_message_that_does_not_fit_names_the_field(bridge: GenericBridge, rclpy_node: Probe) -> None:
     from sensor_msgs.msg import JointState
 
     heard: list[Any] = []
@@ -159,7 +159,7 @@ def test_unsubscribes_during_a_flood_leave_the_bridge_hearing_dds(bridge: Generi
         recv_until(ws, lambda m: m.get("topic") == "/churn" and int(m["msg"]["data"]) > after_churn, timeout=10)
 
 
-def test_two_bridges_on_one_domain(bridge: GenericBridge, rclpy_node: PlainNode) -> None:
+def test_two_bridges_on_one_domain(bridge: GenericBridge, rclpy_node: Probe) -> None:
     """Each bridge's local topics stay its own; both reach the same graph."""
     from std_msgs.msg import String
 
@@ -244,7 +244,7 @@ def test_subscribed_before_the_robot_is_up(bridge: GenericBridge, make_rclpy_nod
         client.close()
 
 
-def test_a_type_other_than_the_graphs_and_invalid_names(bridge: GenericBridge, rclpy_node: PlainNode) -> None:
+def test_a_type_other_than_the_graphs_and_invalid_names(bridge: GenericBridge, rclpy_node: Probe) -> None:
     from std_msgs.msg import String
 
     rclpy_node.node.create_publisher(String, "/typed", 10)

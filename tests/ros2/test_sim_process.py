@@ -27,7 +27,7 @@ from robot_bridge.ros2.kinematics import UrdfKinematics
 from robot_bridge.ros2.robot_state import quiet_events
 from robot_bridge.sim.scene import TABLE_TOP_Z, table_sections
 from tests.conftest import stop_process
-from tests.ros2.conftest import DOMAIN_ID, PlainNode
+from tests.ros2.conftest import DOMAIN_ID, Probe
 
 pytest.importorskip("rclpy")
 
@@ -119,14 +119,14 @@ def sim(tmp_path_factory: pytest.TempPathFactory) -> Iterator[SimProcess]:
 
 
 @pytest.fixture(scope="module")
-def probe() -> Iterator[PlainNode]:
-    node = PlainNode("sim_probe")
+def probe() -> Iterator[Probe]:
+    node = Probe("sim_probe", DOMAIN_ID)
     yield node
     node.close()
 
 
 @pytest.fixture(scope="module")
-def joint_states(sim: SimProcess, probe: PlainNode) -> Inbox:
+def joint_states(sim: SimProcess, probe: Probe) -> Inbox:
     from sensor_msgs.msg import JointState
 
     inbox = Inbox()
@@ -136,7 +136,7 @@ def joint_states(sim: SimProcess, probe: PlainNode) -> Inbox:
 
 
 @pytest.fixture(scope="module")
-def goal_status(sim: SimProcess, probe: PlainNode) -> Inbox:
+def goal_status(sim: SimProcess, probe: Probe) -> Inbox:
     from std_msgs.msg import String
 
     inbox = Inbox()
@@ -145,7 +145,7 @@ def goal_status(sim: SimProcess, probe: PlainNode) -> Inbox:
 
 
 @pytest.fixture(scope="module")
-def kinematics(sim: SimProcess, probe: PlainNode) -> UrdfKinematics:
+def kinematics(sim: SimProcess, probe: Probe) -> UrdfKinematics:
     """Forward kinematics of the URDF the sim publishes on the latched /robot_description."""
     from rclpy.qos import DurabilityPolicy, QoSProfile
     from std_msgs.msg import String
@@ -202,7 +202,7 @@ def test_joint_states_come_at_about_100_hz_naming_every_urdf_joint_and_both_grip
     assert 0.07 < gap <= 0.091, "the grippers start open (gap in m)"
 
 
-def test_a_pose_goal_moves_the_tool_frame_there(probe: PlainNode, joint_states: Inbox, goal_status: Inbox,
+def test_a_pose_goal_moves_the_tool_frame_there(probe: Probe, joint_states: Inbox, goal_status: Inbox,
                                                 kinematics: UrdfKinematics) -> None:
     from geometry_msgs.msg import PoseStamped
 
@@ -225,7 +225,7 @@ def test_a_pose_goal_moves_the_tool_frame_there(probe: PlainNode, joint_states: 
     assert error < 0.1, f"orientation off by {error:.2f} rad"
 
 
-def test_goals_out_of_reach_or_in_unknown_frames_are_reported_not_obeyed(probe: PlainNode, goal_status: Inbox) -> None:
+def test_goals_out_of_reach_or_in_unknown_frames_are_reported_not_obeyed(probe: Probe, goal_status: Inbox) -> None:
     from geometry_msgs.msg import PoseStamped
 
     publisher = probe.node.create_publisher(PoseStamped, "/r_arm_pose_goal", 10)
@@ -246,7 +246,7 @@ def test_goals_out_of_reach_or_in_unknown_frames_are_reported_not_obeyed(probe: 
     assert status["state"] == "rejected" and "unknown frame 'no_such_link'" in status["error"]
 
 
-def test_a_gripper_command_closes_the_gap_and_opens_it_again(probe: PlainNode, joint_states: Inbox) -> None:
+def test_a_gripper_command_closes_the_gap_and_opens_it_again(probe: Probe, joint_states: Inbox) -> None:
     from sensor_msgs.msg import JointState
 
     publisher = probe.node.create_publisher(JointState, "/r_gripper_controller/command", 10)
@@ -257,7 +257,7 @@ def test_a_gripper_command_closes_the_gap_and_opens_it_again(probe: PlainNode, j
     wait_until(lambda: positions(joint_states.latest)["r_gripper_joint"] > 0.075, 5, "the gripper to open")
 
 
-def test_a_head_command_turns_the_head(probe: PlainNode, joint_states: Inbox) -> None:
+def test_a_head_command_turns_the_head(probe: Probe, joint_states: Inbox) -> None:
     from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 
     publisher = probe.node.create_publisher(JointTrajectory, "/head_traj_controller/command", 10)
@@ -270,7 +270,7 @@ def test_a_head_command_turns_the_head(probe: PlainNode, joint_states: Inbox) ->
     wait_until(lambda: abs(positions(joint_states.latest)["head_pan_joint"]) < 0.01, 5, "the head to come back")
 
 
-def test_pressure_comes_at_25_hz_as_two_finger_tips_of_22_cells(probe: PlainNode, joint_states: Inbox) -> None:
+def test_pressure_comes_at_25_hz_as_two_finger_tips_of_22_cells(probe: Probe, joint_states: Inbox) -> None:
     from std_msgs.msg import Int16MultiArray
 
     inbox = Inbox()
@@ -285,7 +285,7 @@ def test_pressure_comes_at_25_hz_as_two_finger_tips_of_22_cells(probe: PlainNode
     assert [(d.label, d.size, d.stride) for d in message.layout.dim] == [("finger", 2, 44), ("cell", 22, 22)]
 
 
-def test_camera_frames_come_only_while_subscribed_at_about_the_configured_fps(sim: SimProcess, probe: PlainNode) -> None:
+def test_camera_frames_come_only_while_subscribed_at_about_the_configured_fps(sim: SimProcess, probe: Probe) -> None:
     from rclpy.qos import QoSProfile, ReliabilityPolicy
     from sensor_msgs.msg import CompressedImage
 
@@ -309,7 +309,7 @@ def test_camera_frames_come_only_while_subscribed_at_about_the_configured_fps(si
     assert sim.render_idle_within(5), "rendering stops when the last subscriber goes"
 
 
-def test_the_kinect_cloud_parses_into_a_table_of_points(probe: PlainNode, joint_states: Inbox,
+def test_the_kinect_cloud_parses_into_a_table_of_points(probe: Probe, joint_states: Inbox,
                                                         kinematics: UrdfKinematics) -> None:
     from rclpy.qos import QoSProfile, ReliabilityPolicy
     from sensor_msgs.msg import PointCloud2
@@ -333,7 +333,7 @@ def test_the_kinect_cloud_parses_into_a_table_of_points(probe: PlainNode, joint_
     assert on_table.mean() > 0.3, f"{on_table.mean():.0%} of the points lie on the table top"
 
 
-def table_greenness(probe: PlainNode, joint_states: Inbox, kinematics: UrdfKinematics) -> dict[int, float]:
+def table_greenness(probe: Probe, joint_states: Inbox, kinematics: UrdfKinematics) -> dict[int, float]:
     """Per table section, the share of the Kinect cloud's table-top points coloured green (the highlight)."""
     from rclpy.qos import QoSProfile, ReliabilityPolicy
     from sensor_msgs.msg import PointCloud2
@@ -365,7 +365,7 @@ def table_greenness(probe: PlainNode, joint_states: Inbox, kinematics: UrdfKinem
     return shares
 
 
-def test_a_highlighted_section_from_dds_is_drawn_green_and_cleared(probe: PlainNode, joint_states: Inbox,
+def test_a_highlighted_section_from_dds_is_drawn_green_and_cleared(probe: Probe, joint_states: Inbox,
                                                                    kinematics: UrdfKinematics) -> None:
     """The bridge's recorder publishes std_msgs/Int32 (transient-local); the sim marks that section as in-process."""
     from rclpy.event_handler import PublisherEventCallbacks
@@ -392,7 +392,7 @@ def test_a_highlighted_section_from_dds_is_drawn_green_and_cleared(probe: PlainN
         probe.node.destroy_publisher(publisher)
 
 
-def test_reset_table_answers(probe: PlainNode) -> None:
+def test_reset_table_answers(probe: Probe) -> None:
     from std_srvs.srv import Trigger
 
     client = probe.node.create_client(Trigger, "/crowdgrasp/reset_table")

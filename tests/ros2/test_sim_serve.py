@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import os
-import signal
 import subprocess
 import sys
 import time
@@ -13,8 +12,9 @@ import httpx
 import psutil
 import pytest
 
+from tests.conftest import kill_leftovers, stop_process
 from tests.e2e.conftest import ROOT, free_port
-from tests.ros2.conftest import DOMAIN_ID, PlainNode
+from tests.ros2.conftest import DOMAIN_ID, Probe
 
 pytest.importorskip("rclpy")
 pytestmark = pytest.mark.timeout(120)
@@ -43,7 +43,7 @@ def _command(process: psutil.Process) -> str:
 
 @pytest.mark.slow
 def test_serve_ros2_runs_sim_and_bridge_on_one_domain_and_stops_both(tmp_path: Path,
-                                                                    rclpy_node: PlainNode) -> None:
+                                                                    rclpy_node: Probe) -> None:
     from sensor_msgs.msg import JointState
 
     port, bridge_port = free_port(), free_port()
@@ -70,20 +70,13 @@ def test_serve_ros2_runs_sim_and_bridge_on_one_domain_and_stops_both(tmp_path: P
             time.sleep(0.1)
         assert states, f"no /joint_states on domain {DOMAIN_ID}: {log.read_text()[-3000:]}"
 
-        server.send_signal(signal.SIGTERM)
-        server.wait(timeout=40)
+        assert stop_process(server, timeout=40), "serve still ran 40 s after SIGTERM"
         _, alive = psutil.wait_procs(children, timeout=5)
         assert alive == [], [(p.pid, _command(p)) for p in alive]
         assert (data / "sim-ros2" / "table-state.json").exists(), "the sim stopped cleanly, saving its table"
     finally:
-        if server.poll() is None:
-            server.kill()
-            server.wait()
-        for child in children:  # only if the test failed: nothing may outlive it
-            try:
-                child.kill()
-            except psutil.NoSuchProcess:
-                pass
+        stop_process(server, timeout=5)  # only if the test failed before it stopped
+        kill_leftovers(children)
 
 
 def test_serve_seed_needs_a_simulated_robot() -> None:
@@ -117,10 +110,5 @@ def test_serve_passes_its_seed_to_the_in_process_sim(tmp_path: Path) -> None:
             commands = [_command(child) for child in children]
         assert any(" bridge " in c and " --sim --seed 9 " in c for c in commands), commands
     finally:
-        server.send_signal(signal.SIGTERM)
-        try:
-            server.wait(timeout=40)
-        except subprocess.TimeoutExpired:
-            server.kill()
-            server.wait()
+        stop_process(server, timeout=40)
         psutil.wait_procs(children, timeout=10)
