@@ -28,6 +28,7 @@ from typing import Any
 
 import httpx
 
+from crowdgrasp.study.crowd_labels import plural
 from crowdgrasp.study.participant import BotParticipant, Tally
 
 log = logging.getLogger(__name__)
@@ -230,6 +231,8 @@ def curate(researcher: httpx.Client, study_id: int) -> dict[str, int]:
     for leader, labels in components.items():
         object_id = next((target_object[label] for label in labels if label in target_object), None)
         name = leader.strip().lower()
+        # an object is named in the singular when the group has it ("sugar box" over a more used "sugar boxes")
+        name = next((n for n in (label.strip().lower() for label in labels) if plural(n) == name), name)
         object_id = object_id if object_id is not None else objects.get(name)
         body: dict[str, Any] = {"raw_labels": labels}
         if object_id is not None:
