@@ -163,7 +163,7 @@ def serve(host: str, port: int, data_dir: Path | None, bridge_port: int, no_brid
 
     SIGTERM or SIGINT stops every child (worker, simulated robot) before this command exits."""
     if robot_count > 1 and (no_bridge or use_ros2):
-        raise click.UsageError("--robots starts that many simulated robots in-process: it cannot go with --no-bridge or --ros2")
+        raise click.UsageError("--robots starts that many simulated PR2s, each with its bridge: it cannot go with --no-bridge or --ros2")
     if demo_minutes and no_bridge:
         raise click.UsageError("--demo-study needs the simulated robot, which --no-bridge does not start")
     if use_ros2 and no_bridge:

@@ -49,8 +49,10 @@ def simulate_command(participants: int, minutes: int, robots: int, url: str | No
         logging.getLogger(chatty).setLevel(logging.WARNING)
     the_plan = plan(participants, minutes, robots, seed)
     stop = threading.Event()
-    for signum in (signal.SIGINT, signal.SIGTERM):  # the bots end their sessions, then everything stops
-        signal.signal(signum, lambda s, f: _interrupt(stop))
+    # Ctrl-C: the bots end their sessions and the loop closes on what was collected; SIGTERM (serve stopping
+    # its --demo-study, systemd): stop now, which still stops a platform this command started
+    signal.signal(signal.SIGINT, lambda s, f: _interrupt(stop))
+    signal.signal(signal.SIGTERM, lambda s, f: _exit(128 + s))
     if url is None:
         folder = data_dir or Path(tempfile.mkdtemp(prefix="crowdgrasp-study-"))
         click.echo(f"starting crowdgrasp serve with {robots} simulated robot(s) in {folder} ...", err=True)
@@ -72,6 +74,10 @@ def simulate_command(participants: int, minutes: int, robots: int, url: str | No
     if json_out is not None:
         json_out.write_text(json.dumps(report, indent=2, default=str))
         click.echo(f"report written to {json_out}")
+
+
+def _exit(code: int) -> None:
+    raise SystemExit(code)
 
 
 def _interrupt(stop: threading.Event) -> None:
