@@ -64,6 +64,11 @@ FINGER_CLEARANCE_M = 0.012  # a tool frame this close above the table puts the f
 # full 100 N a lying marker (2 cm round) squirts out from between the fingers (0 of 4 against 3 of 4)
 GRIP_EFFORT = 50.0
 HOVER_M = 0.30  # first waypoint: this high above the table, over the pre-grasp
+#: The arm did not get to the pre-grasp (the IK reached it, the joint-space path did not): the fingers
+#: never touched the object, so the next reachable grasp is tried (at most MAX_APPROACHES in all) and
+#: nothing is fed back, since the grasp itself was never tried.
+APPROACH_FAILED = "pre-grasp not reached"
+MAX_APPROACHES = 3
 ARM_TIMEOUT_S = 8.0  # simulated seconds a pose goal may take before the arm counts as stuck
 # graspable by the PR2's 9 cm parallel gripper in every rest pose (the clamps, hammer and tools lie too
 # flat or too wide for a top-down pinch; the crowd would not manage them either)
@@ -235,7 +240,7 @@ class SimRig:
         above[2, 3] = max(above[2, 3], TABLE_Z_IN_BASE + HOVER_M)
         self.grip(side, GRIPPER_MAX_GAP)
         if not self.move(side, above) or not self.move(side, pregrasp):
-            return Outcome(False, "pre-grasp not reached")
+            return Outcome(False, APPROACH_FAILED)
         if not self.move(side, grasp):
             return Outcome(False, "grasp pose not reached (blocked)")
         self.grip(side, 0.0)
@@ -542,9 +547,10 @@ def execution_order(grasps: list[dict[str, Any]]) -> list[int]:
     return sorted(range(len(grasps)), key=key)
 
 
-def best_reachable(rig: SimRig, grasps: list[np.ndarray], limit: int = 24) -> tuple[int, str, np.ndarray] | None:
-    """The first of ``grasps`` (best first) the fingers can reach without the table in the way, and
-    whose pre-grasp and grasp poses the arm on that side can reach: (its index, the side, the pose)."""
+def reachable_grasps(rig: SimRig, grasps: list[np.ndarray], limit: int = 24) -> Iterator[tuple[int, str, np.ndarray]]:
+    """Those of ``grasps`` (best first) the fingers can reach without the table in the way, and whose
+    pre-grasp and grasp poses the arm on that side can reach: (its index, the side, the pose), lazily
+    (the IK runs from wherever the arm is when the next one is asked for)."""
     for number, pose in enumerate(grasps[:limit]):
         pose = raised_clear_of_table(pose)
         if not clear_of_table(pose):
@@ -553,8 +559,12 @@ def best_reachable(rig: SimRig, grasps: list[np.ndarray], limit: int = 24) -> tu
         pregrasp = pose.copy()
         pregrasp[:3, 3] -= PREGRASP_BACKOFF_M * pose[:3, 0]
         if rig.reachable(side, pregrasp) and rig.reachable(side, pose):
-            return number, side, pose
-    return None
+            yield number, side, pose
+
+
+def best_reachable(rig: SimRig, grasps: list[np.ndarray], limit: int = 24) -> tuple[int, str, np.ndarray] | None:
+    """The first of :func:`reachable_grasps`, or None."""
+    return next(reachable_grasps(rig, grasps, limit), None)
 
 
 def raised_clear_of_table(pose: np.ndarray, max_tilt: float = MAX_UPRIGHT_TILT) -> np.ndarray:
@@ -627,8 +637,8 @@ def run_trial(rig: SimRig, settings: Any, placement: Placement, feedback: bool =
     recognised = recognise(settings, segmentation.points, segmentation.colours)
     result.recognised_as = recognised.label
     ordered = [group[i] for group in recognised.grasp_groups for i in execution_order(group)]
-    candidates: dict[str, tuple[int, str, np.ndarray] | None] = {
-        "recognised": best_reachable(rig, [centred_on_segment(np.asarray(g["pose"]), segmentation.points) for g in ordered])}
+    recognised_grasps = reachable_grasps(rig, [centred_on_segment(np.asarray(g["pose"]), segmentation.points) for g in ordered])
+    candidates: dict[str, tuple[int, str, np.ndarray] | None] = {"recognised": next(recognised_grasps, None)}
     candidates["centroid_top_down"] = best_reachable(rig, [centroid_grasp(segmentation.centroid)])
     raw = record_pose(settings, str(ordered[0]["grasp_id"])) if ordered else None
     candidates["raw_record"] = best_reachable(rig, [raw]) if raw is not None else None
@@ -644,9 +654,17 @@ def run_trial(rig: SimRig, settings: Any, placement: Placement, feedback: bool =
         if touched:
             rig.place(placement)  # every method starts from the same placement
         outcome = rig.execute(side, pose)
+        approaches = 1
+        while method == "recognised" and outcome.reason == APPROACH_FAILED and approaches < MAX_APPROACHES:
+            following = next(recognised_grasps, None)
+            if following is None:
+                break
+            number, side, pose = following
+            outcome = rig.execute(side, pose)
+            approaches += 1
         touched = True
         result.outcomes[method] = outcome
-        if method == "recognised" and feedback and recognised.model_id is not None:
+        if method == "recognised" and feedback and recognised.model_id is not None and outcome.reason != APPROACH_FAILED:
             record_outcome(settings, int(ordered[number]["model_id"]), str(ordered[number]["grasp_id"]), outcome.success)
             result.fed_back = True
     return result
@@ -733,13 +751,9 @@ def report(trials: list[TrialResult], crowd: dict[str, dict[str, int]], build: d
         count = sum(t.label == label for t in trials)
         per_object[label] = {"trials": count, "successes": successes("recognised", label),
                              "recognised": sum(t.label == label and t.recognised_as == label for t in trials),
-                             "baselines": {m: successes(m, label) for m in METHODS[1:]}}
-    failures: dict[str, dict[str, int]] = {}
-    for trial in trials:
-        for method, outcome in trial.outcomes.items():
-            if not outcome.success:
-                reasons = failures.setdefault(method, {})
-                reasons[outcome.reason] = reasons.get(outcome.reason, 0) + 1
+                             "baselines": {m: successes(m, label) for m in METHODS[1:]},
+                             "failures": failure_counts([t for t in trials if t.label == label], "recognised")}
+    failures = {method: failure_counts(trials, method) for method in METHODS}
     return {
         "success_rate": rate(successes("recognised"), len(trials)),
         "per_object": per_object,
@@ -756,6 +770,18 @@ def report(trials: list[TrialResult], crowd: dict[str, dict[str, int]], build: d
         "seconds": round(seconds, 1),
         "crowd_seconds": round(crowd_seconds, 1),
     }
+
+
+def failure_counts(trials: list[TrialResult], method: str) -> dict[str, int]:
+    """Why ``method`` failed, over ``trials``: recognition ("recognised as ..."), reach ("no reachable
+    grasp", "pre-grasp not reached"), collision ("grasp pose not reached (blocked)"), slip ("dropped",
+    "not lifted")."""
+    reasons: dict[str, int] = {}
+    for trial in trials:
+        outcome = trial.outcomes.get(method)
+        if outcome is not None and not outcome.success:
+            reasons[outcome.reason] = reasons.get(outcome.reason, 0) + 1
+    return reasons
 
 
 def format_table(result: dict[str, Any]) -> list[str]:

@@ -194,3 +194,17 @@ def test_an_upright_registration_a_centimetre_low_is_levelled_on_the_query_top()
     assert np.array_equal(level_with_query(tipped, model, query), tipped)  # not upright: as registered
     query[:, 2] += 0.05
     assert np.array_equal(level_with_query(low, model, query), low)  # 6 cm apart: another face, kept
+
+
+def test_failures_are_counted_per_reason_for_one_method() -> None:
+    from worker.grasp_eval import APPROACH_FAILED, Outcome, Placement, TrialResult, failure_counts
+
+    where = Placement(0, 0.0, 0.6, 0.0)
+    trials = [TrialResult("soap", where, "soap", {"recognised": Outcome(True, "lifted and held", 0.15),
+                                                  "centroid_top_down": Outcome(False, "dropped")}),
+              TrialResult("soap", where, "soap", {"recognised": Outcome(False, APPROACH_FAILED),
+                                                  "centroid_top_down": Outcome(False, "dropped")}),
+              TrialResult("soap", where, "unknown", {"recognised": Outcome(False, "recognised as unknown")})]
+    assert failure_counts(trials, "recognised") == {APPROACH_FAILED: 1, "recognised as unknown": 1}
+    assert failure_counts(trials, "centroid_top_down") == {"dropped": 2}
+    assert failure_counts(trials, "raw_record") == {}
