@@ -68,7 +68,7 @@ services:
   api:
     <<: *crowdgrasp
     command: ["uvicorn", "backend.asgi:app", "--host", "0.0.0.0", "--port", "8000", "--workers", "4",
-              "--proxy-headers", "--forwarded-allow-ips", "*"]
+              "--proxy-headers", "--forwarded-allow-ips", "*", "--timeout-keep-alive", "75"]
     # only the proxy on this host reaches it; browsers come through TLS
     ports: ["127.0.0.1:8000:8000"]
     depends_on:

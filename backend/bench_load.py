@@ -176,7 +176,7 @@ class Platform:
             extra = self.recognition_workers - 1
         else:
             self._spawn("uvicorn", [sys.executable, "-m", "uvicorn", "backend.asgi:app", "--host", "127.0.0.1",
-                                    "--port", str(self.port), "--workers", str(self.web_workers), "--no-access-log",
+                                    "--port", str(self.port), "--workers", str(self.web_workers), "--no-access-log", "--timeout-keep-alive", "75",
                                     "--log-level", "warning"])
             self._spawn("worker-builds", [*exe, "worker", "--concurrency", "1", "--queues", "builds,registration"])
             extra = self.recognition_workers

@@ -254,10 +254,10 @@ def _run_web(settings: Settings, host: str, port: int, bridge_url: str, email: s
     workers = web_workers or settings.web_workers
     if workers > 1:  # each process builds its app from the same environment (backend.asgi)
         uvicorn.run("backend.asgi:app", host=host, port=port, workers=workers, log_level="info",
-                    access_log=settings.web_access_log)
+                    access_log=settings.web_access_log, timeout_keep_alive=int(settings.web_keep_alive_seconds))
     else:
         uvicorn.run(create_app(settings), host=host, port=port, log_level="info",
-                    access_log=settings.web_access_log)
+                    access_log=settings.web_access_log, timeout_keep_alive=int(settings.web_keep_alive_seconds))
 
 
 def _exit_on_signal(signum: int, frame: object) -> None:

@@ -83,6 +83,11 @@ class Settings(BaseSettings):
                                                                 "starts beside the API: on one machine, answering "
                                                                 "participants comes before builds and recognitions.")
     web_access_log: bool = Field(True, description="Log every request (uvicorn's access log).")
+    web_keep_alive_seconds: float = Field(75.0, gt=0, description="How long an idle client connection is kept open "
+                                                                  "(uvicorn's --timeout-keep-alive). Longer than a "
+                                                                  "reverse proxy's idle keep-alive (nginx: 60 s), so "
+                                                                  "the client side closes first: uvicorn's own 5 s "
+                                                                  "races a client reusing the connection.")
 
     points_per_grasp: int = Field(10, description="Score for each successful pickup.")
     points_per_placement_hit: int = Field(5, description="Score for placing the object in the highlighted section.")
