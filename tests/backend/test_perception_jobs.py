@@ -18,7 +18,7 @@ from worker.perception.io import read_cloud
 pytestmark = pytest.mark.slow
 MOSD = REALDATA / "mosd_dev"
 OBJECTS = ("cookie_tin", "pringles_can", "white_bowl")
-TRAIN_VIEWS = 5  # per object: enough for merged models, small enough to build in seconds
+TRAIN_VIEWS = 4  # per object: enough for merged models (6 view pairs each), small enough to build in seconds
 
 
 def _split(tmp_path: Path, objects: tuple[str, ...] = OBJECTS, views: int = TRAIN_VIEWS) -> tuple[Path, dict[str, Path]]:
