@@ -77,6 +77,11 @@ class Ros2Runtime:
     def started(self) -> bool:
         return self._node is not None
 
+    @property
+    def spinning(self) -> bool:
+        """The executor thread runs (callbacks from DDS are delivered)."""
+        return self._spin_thread is not None and self._spin_thread.is_alive()
+
     def start(self, loop: asyncio.AbstractEventLoop) -> None:
         """Create the context and node on ``domain_id`` and start the spin thread."""
         require_rclpy()

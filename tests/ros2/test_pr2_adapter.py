@@ -88,7 +88,9 @@ def test_tf_and_tf_static_in_the_browsers_format(harness: Harness, ros: roslibpy
     count = len(moving)
     time.sleep(1.0)
     rate = (len(moving) - count) / (time.monotonic() - started)
-    assert 12 <= rate <= 25, f"/tf at {rate:.1f} Hz, expected about 20"
+    assert 12 <= rate <= 25, (f"/tf at {rate:.1f} Hz, expected about 20 (robot connected: {harness.pr2.adapter.connected}, "
+                              f"last joint state {harness.pr2.robot.age():.1f} s ago, executor spinning: "
+                              f"{harness.pr2.adapter.runtime.spinning})")
     fixed = {t["child_frame_id"]: t for t in static[0]["transforms"]}
     base = fixed["base_link"]
     assert base["header"]["frame_id"] == "base_footprint"

@@ -154,7 +154,7 @@ def test_unsubscribes_during_a_flood_leave_the_bridge_hearing_dds(bridge: Generi
                 time.sleep(0.02)
         finally:
             sys.setswitchinterval(switch_interval)
-        assert bridge.runtime._spin_thread is not None and bridge.runtime._spin_thread.is_alive(), "the executor stopped"
+        assert bridge.runtime.spinning, "the executor stopped"
         after_churn = sent[0]
         recv_until(ws, lambda m: m.get("topic") == "/churn" and int(m["msg"]["data"]) > after_churn, timeout=10)
 
