@@ -21,6 +21,7 @@ from backend.core.migrate import upgrade
 from backend.core.security import new_token, token_digest
 from backend.models import Condition, Robot, RobotKind, Role, Study, User
 from backend.services import accounts
+from crowdgrasp.stop_signals import StopSignals
 
 log = logging.getLogger(__name__)
 
@@ -184,7 +185,8 @@ def serve(host: str, port: int, data_dir: Path | None, bridge_port: int, no_brid
     exe = [sys.executable, "-m", "crowdgrasp.cli"]
     # SIGTERM (systemd, docker stop) must end in the clean-up below, not kill this process outright:
     # uvicorn re-raises the signal it captured once it has shut down, and this handler then exits.
-    signal.signal(signal.SIGTERM, _exit_on_signal)
+    stops = StopSignals()
+    stops.install(signal.SIGTERM)
     try:
         # each child leads its own process group, so stopping it also stops what it started
         # (the Celery pool processes) and a terminal's Ctrl-C reaches only this process
@@ -221,7 +223,7 @@ def serve(host: str, port: int, data_dir: Path | None, bridge_port: int, no_brid
                 [*exe, "study", "simulate", "--url", f"http://{host}:{port}", "--participants", "3",
                  "--minutes", str(demo_minutes), "--robots", str(robot_count), "--no-progress"],
                 env=env, start_new_session=True))
-        _run_web(settings, host, port, bridge_url, email, password, robot_id, no_bridge, web_workers)
+        _run_web(settings, host, port, bridge_url, email, password, robot_id, no_bridge, web_workers, stops)
     finally:
         _stop_children(children)
 
@@ -237,10 +239,17 @@ def _require_ros2() -> None:
 
 
 def _run_web(settings: Settings, host: str, port: int, bridge_url: str, email: str, password: str | None, robot_id: int,
-             no_bridge: bool, web_workers: int | None) -> None:
+             no_bridge: bool, web_workers: int | None, stops: StopSignals) -> None:
     import uvicorn
 
     from backend.main import create_app
+
+    class StoppableServer(uvicorn.Server):
+        """uvicorn's server, which also stops for a SIGTERM that came before it started and whose
+        ``SystemExit`` was dropped (see ``crowdgrasp.stop_signals``)."""
+
+        async def on_tick(self, counter: int) -> bool:
+            return stops.received is not None or await super().on_tick(counter)
 
     url = f"http://{host}:{port}"
     click.echo(f"\nCrowdGrasp is running at {url}  (API docs: {url}/docs)")
@@ -252,16 +261,14 @@ def _run_web(settings: Settings, host: str, port: int, bridge_url: str, email: s
         click.echo(f"Simulated PR2 (robot {robot_id}) at {bridge_url}")
     click.echo("")
     workers = web_workers or settings.web_workers
+    options = {"host": host, "port": port, "log_level": "info", "access_log": settings.web_access_log,
+               "timeout_keep_alive": int(settings.web_keep_alive_seconds)}
+    stops.exit_if_received()
     if workers > 1:  # each process builds its app from the same environment (backend.asgi)
-        uvicorn.run("backend.asgi:app", host=host, port=port, workers=workers, log_level="info",
-                    access_log=settings.web_access_log, timeout_keep_alive=int(settings.web_keep_alive_seconds))
+        uvicorn.run("backend.asgi:app", workers=workers, **options)  # type: ignore[arg-type]
     else:
-        uvicorn.run(create_app(settings), host=host, port=port, log_level="info",
-                    access_log=settings.web_access_log, timeout_keep_alive=int(settings.web_keep_alive_seconds))
-
-
-def _exit_on_signal(signum: int, frame: object) -> None:
-    raise SystemExit(128 + signum)
+        StoppableServer(uvicorn.Config(create_app(settings), **options)).run()  # type: ignore[arg-type]
+    stops.exit_if_received()
 
 
 def _stop_children(children: list[subprocess.Popen[bytes]], grace_s: float = 10.0) -> None:
