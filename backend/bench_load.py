@@ -182,7 +182,7 @@ class Platform:
             extra = self.recognition_workers
         if extra > 0:
             # below the API's priority: on a machine this small they share its cores (see docs/reliability.md)
-            self._spawn("worker-recognition", ["nice", "-n", str(self.worker_nice), *exe, "worker", "--concurrency",
+            self._spawn("worker-recognition", [*exe, "worker", "--nice", str(self.worker_nice), "--concurrency",
                                                str(extra), "--queues", "recognition"])
         deadline = time.monotonic() + 90
         while True:

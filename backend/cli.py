@@ -308,9 +308,29 @@ def worker(concurrency: int, queues: str, loglevel: str, niceness: int) -> None:
 
     if niceness:
         os.nice(niceness)  # before the pool forks: its processes inherit it
+        _nice_own_autogroup(niceness)
 
     get_celery().worker_main(["worker", f"--concurrency={concurrency}", f"--queues={queues}",
                               f"--loglevel={loglevel}", "--without-gossip", "--without-mingle"])
+
+
+def _nice_own_autogroup(niceness: int, autogroup: Path = Path("/proc/self/autogroup")) -> bool:
+    """Give this process's scheduler autogroup the same niceness, where it is the group's only member.
+
+    With Linux's autogroup scheduling (``kernel.sched_autogroup_enabled``, on in most distributions)
+    every session is a group, the CPU is shared fairly between groups, and a process's own niceness
+    counts only within its group: a worker that leads its own session (``crowdgrasp serve`` starts it
+    so, as systemd does) took as much CPU at nice 10 as the API beside it. The group's niceness is set
+    only when this process leads its session, so a worker started from a shell never slows the shell's
+    other programs. Returns whether it was set."""
+    if os.getsid(0) != os.getpid() or not autogroup.exists():
+        return False
+    try:
+        autogroup.write_text(str(niceness))
+    except OSError as exc:  # a kernel without autogroups, or a read-only /proc
+        log.info("could not set this worker's autogroup niceness: %s", exc)
+        return False
+    return True
 
 
 @click.command("import")

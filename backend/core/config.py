@@ -31,9 +31,10 @@ class Settings(BaseSettings):
     cookie_secure: bool = Field(False, description="Mark the cookie Secure (set true behind HTTPS).")
     auth_token_ttl_minutes: int = Field(60 * 24 * 7, description="Lifetime of a login (cookie and bearer token).")
     login_cache_seconds: float = Field(
-        30.0, ge=0, description="How long an API process keeps a checked login in memory, so that a request costs "
-                                "no login query (0: never). Any change to an account or a login clears every "
-                                "process's cache at once (backend/core/login_cache.py).")
+        300.0, ge=0, description="How long (at most) an API process keeps a checked login in memory, so that a "
+                                 "request costs no login query (0: never). It bounds nothing that matters: any "
+                                 "change to an account or a login clears every process's cache at once, and a "
+                                 "process that lost its change feed clears its own (backend/core/login_cache.py).")
 
     study_view_cache_seconds: float = Field(
         2.0, ge=0, description="How long an API process keeps the study list and study pages that every "

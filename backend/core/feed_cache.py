@@ -10,6 +10,7 @@ while a request is between reading the database and storing what it read is not 
 from __future__ import annotations
 
 import os
+import random
 import threading
 import time
 from pathlib import Path
@@ -22,6 +23,7 @@ from backend.core import change_feed
 K = TypeVar("K")
 V = TypeVar("V")
 MAX_ENTRIES = 50_000  # a bound on memory; beyond it the cache starts over
+JITTER = 0.25  # an entry lives between (1 - JITTER) and 1 times the time to live
 
 _listeners: dict[str, tuple[change_feed.PostgresListener, int]] = {}  # database URL -> listener, users
 _listeners_lock = threading.Lock()
@@ -37,7 +39,7 @@ def _mtime(path: Path | None) -> int:
 
 
 class FeedCache(Generic[K, V]):
-    """Key -> value for ``ttl_s`` seconds (0: nothing is kept), cleared by the ``feed``'s changes."""
+    """Key -> value for up to ``ttl_s`` seconds (0: nothing is kept), cleared by the ``feed``'s changes."""
 
     def __init__(self, feed: str, ttl_s: float, database_url: str) -> None:
         self.feed, self.ttl_s, self.database_url = feed, ttl_s, database_url
@@ -114,7 +116,9 @@ class FeedCache(Generic[K, V]):
                 return
             if len(self._entries) >= MAX_ENTRIES:
                 self._entries.clear()
-            self._entries[key] = (value, time.monotonic())
+            # backdated by up to a quarter of the time to live: entries kept in the same moment (a
+            # crowd's logins at a study's start) do not all expire, and miss, in the same moment again
+            self._entries[key] = (value, time.monotonic() - random.uniform(0.0, JITTER * self.ttl_s))
 
     def discard(self, key: K) -> None:
         self._entries.pop(key, None)
