@@ -37,6 +37,7 @@ CLOUDS = sorted(Path(os.environ.get("BENCH_CLOUDS", "/nonexistent")).glob("*.pcd
 STREAM_HOLD_S = float(os.environ.get("BENCH_STREAM_HOLD_S", "10"))
 API = "/api/v1"
 READS = ("GET /studies", "GET /users/me", "GET /studies/{id}")
+PACE_S = 1.0  # a paced participant's time between requests
 
 _participants = itertools.count()
 _watchers = itertools.count()
@@ -101,7 +102,7 @@ def independent_pacing(period_s: float) -> Callable[[User], float]:
 
     def wait(user: User) -> float:
         now = time.monotonic()
-        due = getattr(user, "_paced_next", None)
+        due = getattr(user, "_paced_next", None)  # set by a user that started at its own phase
         due = now + random.random() * period_s if due is None else due + period_s
         if due < now:
             due += math.ceil((now - due) / period_s) * period_s
@@ -114,12 +115,18 @@ def independent_pacing(period_s: float) -> Callable[[User], float]:
 class Participant(FastHttpUser):
     """One registered participant browsing and, now and then, recognising an object."""
 
-    wait_time = independent_pacing(1.0) if SHAPE == "paced" else constant(0)
+    wait_time = independent_pacing(PACE_S) if SHAPE == "paced" else constant(0)
     network_timeout = 30.0
     connection_timeout = 30.0
 
     def on_start(self) -> None:
         self.headers = {"Authorization": f"Bearer {TOKENS[next(_participants) % len(TOKENS)]}"}
+        if SHAPE == "paced":
+            # the first request at the participant's own phase too: Locust starts every user at once,
+            # and their first requests would otherwise all arrive in the same few milliseconds
+            phase = random.random() * PACE_S
+            self._paced_next = time.monotonic() + phase
+            gevent.sleep(phase)
 
     def _read(self, path: str, name: str) -> None:
         with self.client.get(f"{API}{path}", headers=self.headers, name=name, catch_response=True) as response:
