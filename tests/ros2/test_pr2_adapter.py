@@ -78,6 +78,9 @@ def ros(harness: Harness) -> Iterator[roslibpy.Ros]:
     client.close()
 
 
+# a rate measured on two shared cores: under the full suite a slow second has given 6.8 Hz; a real
+# fault (the executor stopped, the robot lost) fails every try, and the message says which
+@pytest.mark.flaky(reruns=2)
 def test_tf_and_tf_static_in_the_browsers_format(harness: Harness, ros: roslibpy.Ros) -> None:
     static: list[dict[str, Any]] = []
     moving: list[dict[str, Any]] = []

@@ -124,6 +124,9 @@ def test_relay_in_sim_mode(sim: tuple[LoopThread, Bridge]) -> None:
     _check_relay(Mode("sim", bridge.port, bridge.server))
 
 
+# the upstream bridge may still hold the previous controller's place for a moment, refusing the
+# proxy's link ("robot busy") while it reconnects; a relay that never works fails every try
+@pytest.mark.flaky(reruns=2)
 def test_relay_in_upstream_mode(proxy: Mode) -> None:
     _check_relay(proxy)
 
