@@ -28,6 +28,9 @@ def test_a_session_leading_worker_nices_its_autogroup() -> None:
 
 
 def test_a_worker_in_someone_elses_session_leaves_the_group_alone() -> None:
-    before = AUTOGROUP.read_text().split()[-1]
+    shown = AUTOGROUP.read_text().split()
+    if not shown:  # the kernel shows nothing for its own first group (a container's init session, as CI's)
+        pytest.skip("this test's session is in the kernel's default group, which has no niceness of its own")
+    before = shown[-1]
     assert _probe(new_session=False) == ("False", before)
     assert AUTOGROUP.read_text().split()[-1] == before

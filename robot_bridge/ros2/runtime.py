@@ -87,7 +87,7 @@ class Ros2Runtime:
         require_rclpy()
         import rclpy
         from rclpy.context import Context
-        from rclpy.executors import MultiThreadedExecutor
+        from rclpy.executors import SingleThreadedExecutor
 
         if self._node is not None:
             return
@@ -101,8 +101,11 @@ class Ros2Runtime:
         except Exception:
             context.try_shutdown()
             raise
-        # two threads: a slow service handler of a browser must not hold up topic callbacks
-        executor = MultiThreadedExecutor(num_threads=2, context=context)
+        # One thread is enough: every callback only hands its message to the asyncio loop, and a service
+        # a browser provides is served by a coroutine that waits without holding the thread. rclpy's
+        # MultiThreadedExecutor took 40% of a core for the sim's 100 Hz joint states alone (11% this way)
+        # and starved the event loop of the GIL: /tf fell to 7-12 Hz of its 20 on a busy machine.
+        executor = SingleThreadedExecutor(context=context)
         executor.add_node(node)
         self._context, self._node, self._executor = context, node, executor
         self._spin_thread = threading.Thread(target=self._spin, name=f"ros2-spin-{self.node_name}", daemon=True)

@@ -77,12 +77,6 @@ def test_a_message_that_does_not_fit_names_the_field(bridge: GenericBridge, rclp
     assert [list(m.position) for m in heard] == [[1.0]]  # nothing of the misfits was published
 
 
-# After tests/ros2/test_pr2_adapter.py in the same process, the throttled subscriber gets 1.3-1.5 Hz of
-# the 10 Hz it should during the flood (three tries of three; alone it passes): an order dependence not
-# yet found, so this is expected to fail for now. The assertions after that rate (the other client's
-# 10 Hz topic, the unthrottled subscriber, rosapi's latency, the bounded queues) then go unchecked here.
-@pytest.mark.xfail(reason="throttled subscriber starved after the PR2 adapter module (order dependence under study)",
-                   strict=False)
 def test_a_1khz_publisher_leaves_the_bridge_responsive(bridge: GenericBridge, make_rclpy_node: Any) -> None:
     from std_msgs.msg import String
 
