@@ -88,6 +88,21 @@ class MergeClassifier:
             out[r] = self.p_success[node]
         return out
 
+    def probability_at_depth(self, x: np.ndarray, depth: int) -> np.ndarray:
+        """P(successful merge) of each row of ``x`` (already filled) from this tree cut at ``depth``
+        levels: the share of the node a row reaches there, or of its leaf if that comes first."""
+        left, right = np.asarray(self.left), np.asarray(self.right)
+        feature, threshold = np.asarray(self.feature), np.asarray(self.threshold)
+        rows = np.arange(len(x))
+        node = np.zeros(len(x), dtype=int)
+        for _ in range(depth):
+            inner = left[node] >= 0
+            if not inner.any():
+                break
+            goes_left = x[rows, np.maximum(feature[node], 0)] <= threshold[node]
+            node = np.where(inner, np.where(goes_left, left[node], right[node]), node)
+        return np.asarray(self.p_success)[node]
+
     def predict(self, metrics: MergeMetrics | np.ndarray) -> np.ndarray:
         """Boolean array: accept each merge?"""
         return self.probability(metrics) >= self.accept_threshold
@@ -268,15 +283,27 @@ def train(x: np.ndarray, y: np.ndarray, *, max_fpr: float = 0.03, folds: int = 5
         k = max(2, min(folds, int(np.bincount(y).min())))
         splits = list(StratifiedKFold(k, shuffle=True, random_state=seed).split(x, y))
     k = len(splits)
+    # One tree per leaf size, class weight and fold, grown to the deepest depth searched: a shallower
+    # tree's splits are this tree's first levels (each split is chosen greedily at its node, whatever the
+    # depth limit), so its cross-validated probabilities are read off the deep tree cut at that depth.
+    # That fits a sixth of the trees (a researcher's retraining took 15 s, now a few).
+    cross_validated: dict[tuple[int, int, float], np.ndarray] = {}
+    for leaf in leaves:
+        for w in neg_weights:
+            by_depth = {depth: np.zeros(len(y)) for depth in depths}
+            for tr, te in splits:
+                clf = DecisionTreeClassifier(criterion="entropy", max_depth=max(depths), min_samples_leaf=leaf,
+                                             class_weight={0: w, 1: 1.0}, random_state=seed).fit(x[tr], y[tr])
+                tree = _from_sklearn(clf, 0.5, features)
+                for depth in depths:
+                    by_depth[depth][te] = tree.probability_at_depth(x[te], depth)
+            for depth in depths:
+                cross_validated[(depth, leaf, w)] = by_depth[depth]
     best = None
     for depth in depths:
         for leaf in leaves:
             for w in neg_weights:
-                probs = np.zeros(len(y))
-                for tr, te in splits:
-                    clf = DecisionTreeClassifier(criterion="entropy", max_depth=depth, min_samples_leaf=leaf,
-                                                 class_weight={0: w, 1: 1.0}, random_state=seed).fit(x[tr], y[tr])
-                    probs[te] = _from_sklearn(clf, 0.5, features).probability(x[te])
+                probs = cross_validated[(depth, leaf, w)]
                 for th in thresholds:
                     acc, fpr, tpr = rates(y, probs >= th)
                     if max_wrong_share is None:
