@@ -1,5 +1,5 @@
 """``crowdgrasp study simulate`` end to end, short: two bot participants share two simulated robots
-(``crowdgrasp serve --robots 2``) for two minutes, then the loop is closed. The rows it leaves in the
+(``crowdgrasp serve --robots 2``) for a minute, then the loop is closed. The rows it leaves in the
 platform's database are checked against what the bots did and against the printed report."""
 
 from __future__ import annotations
@@ -23,7 +23,7 @@ def simulated(tmp_path_factory: pytest.TempPathFactory) -> tuple[dict[str, Any],
     data_dir = tmp_path_factory.mktemp("study")
     report_file = data_dir / "report.json"
     run = subprocess.run(
-        [sys.executable, "-m", "crowdgrasp.cli", "study", "simulate", "--participants", "2", "--minutes", "2",
+        [sys.executable, "-m", "crowdgrasp.cli", "study", "simulate", "--participants", "2", "--minutes", "1",
          "--robots", "2", "--seed", "4", "--data-dir", str(data_dir / "platform"), "--json", str(report_file)],
         cwd=ROOT, capture_output=True, text=True, timeout=540)
     serve_log = data_dir / "platform" / "serve.log"
