@@ -10,14 +10,19 @@ signal, and the command's long waits look at ``received``.
 from __future__ import annotations
 
 import signal
+from collections.abc import Callable
 from types import FrameType
 
 
 class StopSignals:
-    """Installs handlers that record the signal and raise ``SystemExit(128 + signum)``."""
+    """Installs handlers that record the signal and raise ``SystemExit(128 + signum)``.
 
-    def __init__(self) -> None:
+    ``on_signal(signum)`` runs first: what it sets (a threading.Event the workers watch) takes effect
+    even when the ``SystemExit`` is dropped."""
+
+    def __init__(self, on_signal: Callable[[int], None] | None = None) -> None:
         self.received: int | None = None
+        self.on_signal = on_signal
 
     def install(self, *signums: signal.Signals) -> None:
         for signum in signums:
@@ -25,6 +30,8 @@ class StopSignals:
 
     def _handle(self, signum: int, frame: FrameType | None) -> None:
         self.received = signum
+        if self.on_signal is not None:
+            self.on_signal(signum)
         raise SystemExit(128 + signum)
 
     def exit_if_received(self) -> None:

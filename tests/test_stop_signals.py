@@ -15,9 +15,11 @@ class _Thing:
     pass
 
 
+@pytest.mark.filterwarnings("ignore::pytest.PytestUnraisableExceptionWarning")  # the dropped exit, on purpose
 def test_a_signal_whose_exit_python_dropped_is_still_received() -> None:
     previous = signal.getsignal(signal.SIGUSR1)
-    stops = StopSignals()
+    told: list[int] = []
+    stops = StopSignals(on_signal=told.append)  # e.g. a threading.Event that the workers watch
     stops.install(signal.SIGUSR1)
     try:
         thing = _Thing()
@@ -26,6 +28,7 @@ def test_a_signal_whose_exit_python_dropped_is_still_received() -> None:
         del thing
         gc.collect()
         assert keep() is None and stops.received == signal.SIGUSR1  # the code went on: the exit was dropped
+        assert told == [signal.SIGUSR1]  # what the hook set holds all the same
         with pytest.raises(SystemExit) as stopped:
             stops.exit_if_received()
         assert stopped.value.code == 128 + signal.SIGUSR1

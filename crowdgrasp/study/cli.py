@@ -13,6 +13,7 @@ from typing import Any
 
 import click
 
+from crowdgrasp.stop_signals import StopSignals
 from crowdgrasp.study.simulate import Progress, own_platform, plan, researcher_login, simulate
 
 log = logging.getLogger(__name__)
@@ -52,13 +53,16 @@ def simulate_command(participants: int, minutes: int, robots: int, url: str | No
     # Ctrl-C: the bots end their sessions and the loop closes on what was collected; SIGTERM (serve stopping
     # its --demo-study, systemd): stop now, which still stops a platform this command started
     signal.signal(signal.SIGINT, lambda s, f: _interrupt(stop))
-    signal.signal(signal.SIGTERM, lambda s, f: _exit(128 + s))
+    # the bots stop even if Python drops the SystemExit (see crowdgrasp.stop_signals); the checks below
+    # then end the command before it closes the loop
+    stops = StopSignals(on_signal=lambda _signum: stop.set())
+    stops.install(signal.SIGTERM)
     if url is None:
         folder = data_dir or Path(tempfile.mkdtemp(prefix="crowdgrasp-study-"))
         click.echo(f"starting crowdgrasp serve with {robots} simulated robot(s) in {folder} ...", err=True)
         with own_platform(folder, robots, seed) as own_url:
             login = (email, password) if email and password else researcher_login(folder)
-            report = _run(own_url, login, the_plan, stop, no_progress)
+            report = _run(own_url, login, the_plan, stop, no_progress, stops)
     else:
         if email and password:
             login = (email, password)
@@ -69,15 +73,11 @@ def simulate_command(participants: int, minutes: int, robots: int, url: str | No
                 login = researcher_login(data_dir or get_settings().data_dir)
             except ValueError as exc:
                 raise click.BadParameter(str(exc), param_hint="--email/--password") from exc
-        report = _run(url.rstrip("/"), login, the_plan, stop, no_progress)
+        report = _run(url.rstrip("/"), login, the_plan, stop, no_progress, stops)
     click.echo(format_report(report))
     if json_out is not None:
         json_out.write_text(json.dumps(report, indent=2, default=str))
         click.echo(f"report written to {json_out}")
-
-
-def _exit(code: int) -> None:
-    raise SystemExit(code)
 
 
 def _interrupt(stop: threading.Event) -> None:
@@ -87,11 +87,18 @@ def _interrupt(stop: threading.Event) -> None:
     stop.set()
 
 
-def _run(url: str, login: tuple[str, str], the_plan: Any, stop: threading.Event, quiet: bool) -> dict[str, Any]:
+def _run(url: str, login: tuple[str, str], the_plan: Any, stop: threading.Event, quiet: bool,
+         stops: StopSignals) -> dict[str, Any]:
     click.echo(f"study: {the_plan.participants} participants, {the_plan.minutes} min, {the_plan.robots} robot(s), "
                f"{the_plan.session_minutes}-min sessions, {the_plan.bookers} book slots, the rest queue", err=True)
+
+    def stage(text: str) -> None:  # each step of the run begins here: a signal whose exit was dropped ends it
+        stops.exit_if_received()
+        if quiet:
+            log.info("%s", text)
+
     if quiet:
-        return simulate(url, *login, the_plan, Progress(stage=lambda text: log.info("%s", text)), stop)
+        return simulate(url, *login, the_plan, Progress(stage=stage), stop)
 
     bar: Any = click.progressbar(length=the_plan.participants, label="sessions done (0 grasps)", show_pos=True,
                                  file=sys.stderr)
@@ -100,7 +107,7 @@ def _run(url: str, login: tuple[str, str], the_plan: Any, stop: threading.Event,
             bar.label = f"sessions done ({captured} grasps)"  # read at every render
             bar.update(done - bar.pos)
 
-        report = simulate(url, *login, the_plan, Progress(sessions=sessions, stage=lambda text: None), stop)
+        report = simulate(url, *login, the_plan, Progress(sessions=sessions, stage=stage), stop)
     return report
 
 

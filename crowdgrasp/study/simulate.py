@@ -28,6 +28,7 @@ from typing import Any
 
 import httpx
 
+from crowdgrasp.stop_signals import StopSignals
 from crowdgrasp.study.crowd_labels import plural
 from crowdgrasp.study.participant import BotParticipant, Tally
 
@@ -91,9 +92,14 @@ def own_platform(data_dir: Path, robots: int, seed: int | None) -> Iterator[str]
     log_file = open(data_dir / "serve.log", "ab")
     process = subprocess.Popen(command, stdout=log_file, stderr=subprocess.STDOUT, start_new_session=True)
     url = f"http://127.0.0.1:{port}"
-    previous = signal.signal(signal.SIGTERM, _exit_on_signal)
+    # a SIGTERM must still run the clean-up below: handled here unless the caller handles it already
+    previous = signal.getsignal(signal.SIGTERM)
+    stops = StopSignals()
+    if previous in (signal.SIG_DFL, None):
+        stops.install(signal.SIGTERM)
 
     def up() -> bool:
+        stops.exit_if_received()
         if process.poll() is not None:
             raise RuntimeError(f"crowdgrasp serve exited ({process.returncode}): see {data_dir / 'serve.log'}")
         try:
@@ -107,7 +113,8 @@ def own_platform(data_dir: Path, robots: int, seed: int | None) -> Iterator[str]
         wait_for(up, 180, "crowdgrasp serve and its simulated robots")
         yield url
     finally:
-        signal.signal(signal.SIGTERM, previous)
+        if previous in (signal.SIG_DFL, None):
+            signal.signal(signal.SIGTERM, signal.SIG_DFL)
         if process.poll() is None:
             process.send_signal(signal.SIGTERM)  # serve stops its worker and bridges itself
             try:
@@ -125,10 +132,6 @@ def _port_taken(port: int) -> bool:
             return True
     except OSError:
         return False
-
-
-def _exit_on_signal(signum: int, frame: object) -> None:
-    raise SystemExit(128 + signum)
 
 
 def researcher_login(data_dir: Path) -> tuple[str, str]:
