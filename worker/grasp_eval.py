@@ -31,7 +31,7 @@ import threading
 import time
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -46,7 +46,7 @@ from robot_bridge.perception import gripper_filter_boxes, segment_nearest_object
 from robot_bridge.recorder import Capture, GraspRecorder
 from robot_bridge.sim.objects import read_convex_parts, resting_orientations
 from robot_bridge.sim.physics import SPAWN_AREA, TUCKED, ArmMotion, SimWorld
-from robot_bridge.sim.pr2_urdf import GRIPPER_MAX_GAP
+from robot_bridge.sim.pr2_urdf import GRIPPER_MAX_GAP, PAD_X, TOOL_X
 from robot_bridge.sim.render import Renderer
 from robot_bridge.sim.robot import SimBody
 from robot_bridge.sim.scene import TABLE_CENTRE, TABLE_TOP_Z
@@ -69,6 +69,18 @@ HOVER_M = 0.30  # first waypoint: this high above the table, over the pre-grasp
 #: nothing is fed back, since the grasp itself was never tried.
 APPROACH_FAILED = "pre-grasp not reached"
 MAX_APPROACHES = 3
+# The finger pads (robot_bridge/sim/pr2_urdf.py): 5 cm long boxes centred 8 mm behind PAD_X, so they
+# reach only 5 mm past the tool frame and run 4.5 cm back from there towards the palm.
+PAD_LENGTH_M = 0.05
+PAD_TIP_PAST_TOOL_M = PAD_X - 0.008 + PAD_LENGTH_M / 2 - TOOL_X
+PAD_HALF_WIDTH_M = 0.012  # the finger pads' half width across the closing direction (tool z)
+PAD_HALF_LENGTH_M = 0.02  # and along the approach (tool x), about the tool frame
+PALM_BEHIND_TOOL_M = TOOL_X - 0.11  # the palm's front face (its 10 cm box starts 1 cm ahead of the wrist)
+PALM_CLEARANCE_M = 0.01  # the palm stays this far above a tall object's top
+PAD_COVER_M = 0.015  # the pads' tips go this far below the object's widest section (the arm's IK allows 5 mm)
+MIN_PAD_OVERLAP_M = 0.035  # and the tool frame at least this far below the object's top
+REACHED_TOLERANCE_M = 0.02  # a tool frame further than this from its goal did not get there
+STRAIGHT_STEP_M = 0.025  # the approach and the lift go in straight steps this long
 ARM_TIMEOUT_S = 8.0  # simulated seconds a pose goal may take before the arm counts as stuck
 # graspable by the PR2's 9 cm parallel gripper in every rest pose (the clamps, hammer and tools lie too
 # flat or too wide for a top-down pinch; the crowd would not manage them either)
@@ -104,6 +116,8 @@ class Outcome:
     success: bool
     reason: str
     lifted_m: float = 0.0
+    #: where the fingers were on the object as they began to close (``grasp_against_truth``)
+    truth: dict[str, float] = field(default_factory=dict)
 
 
 class SimRig:
@@ -124,6 +138,10 @@ class SimRig:
         self.object_body = self.world.scene.objects[0]
         self.extent = self.world.objects[0].mass.extent
         self.mesh_vertices = np.concatenate(read_convex_parts(object_dir / "collision.obj"))
+        # pybullet poses a body by its inertial frame (the centre of mass on the principal axes, which
+        # the sim's URDF turns away from the mesh's axes), not by the mesh's own frame
+        dynamics = p.getDynamicsInfo(self.object_body, -1, physicsClientId=self.world.client)
+        self.mesh_in_inertial = np.linalg.inv(pose_from(np.asarray(dynamics[3]), np.asarray(dynamics[4])))
         self.world.start()
 
     def close(self) -> None:
@@ -155,9 +173,14 @@ class SimRig:
         position, orientation = self.world.latest.object_poses[0]
         return np.asarray(position), np.asarray(orientation)
 
+    @property
+    def rest_poses(self) -> int:
+        """How many rest poses the sim lays this object in (``Placement.rest`` counts modulo this)."""
+        return len(resting_orientations(self.extent))
+
     def place(self, placement: Placement) -> None:
         """Lay the object in ``placement`` (dropped a few mm onto the table), arms tucked, gripper open."""
-        euler = resting_orientations(self.extent)[placement.rest % len(resting_orientations(self.extent))]
+        euler = resting_orientations(self.extent)[placement.rest % self.rest_poses]
         orientation = p.getQuaternionFromEuler((euler[0], euler[1], placement.yaw))
         client, body = self.world.client, self.object_body
 
@@ -185,15 +208,11 @@ class SimRig:
         self.on_physics(reset)
         self.wait(1.0)  # the object settles
 
-    def footprint_yaw(self) -> float:
-        """The yaw across the object's narrowest horizontal dimension (where fingers close on it)."""
+    def mesh_in_world(self) -> np.ndarray:
+        """The collision mesh's vertices where the object lies now (the sim's world frame)."""
         position, orientation = self.object_pose()
-        world = self.mesh_vertices @ Rotation.from_quat(orientation).as_matrix().T + position
-        xy = world[:, :2] - world[:, :2].mean(axis=0)
-        _, vectors = np.linalg.eigh(xy.T @ xy)
-        long_axis = vectors[:, 1]
-        # the tool's fingers close along its y axis; yaw puts that axis across the long one
-        return float(math.atan2(long_axis[1], long_axis[0]))
+        mesh_to_world = pose_from(position, orientation) @ self.mesh_in_inertial
+        return self.mesh_vertices @ mesh_to_world[:3, :3].T + mesh_to_world[:3, 3]
 
     # -- commands -------------------------------------------------------------------------------
     def reachable(self, side: str, pose: np.ndarray) -> bool:
@@ -213,7 +232,34 @@ class SimRig:
         while self.world.arms[side].goal is not None and self.world.sim_time < deadline:
             time.sleep(0.002)
         self.wait(0.3)  # the servos settle on the last command
-        return self.world.arms[side].goal is None
+        # the commanded path ending is not the arm getting there: an arm blocked by the table or the
+        # object ends its path elsewhere
+        return self.world.arms[side].goal is None and self.at(side, pose)
+
+    def at(self, side: str, pose: np.ndarray, tolerance_m: float = REACHED_TOLERANCE_M) -> bool:
+        """Whether ``side``'s tool frame is within ``tolerance_m`` of ``pose``'s position."""
+        return float(np.linalg.norm(self.tool_pose(side)[:3, 3] - pose[:3, 3])) <= tolerance_m
+
+    def move_straight(self, side: str, pose: np.ndarray, step_m: float = STRAIGHT_STEP_M) -> bool:
+        """``move`` along the straight line from where the tool is, in steps of at most ``step_m``.
+
+        Each step's IK starts from the last one's joints, so the arm keeps its configuration; one
+        joint-space move to a pose 10 cm away can take another IK branch and swing the arm under the
+        table (an apple's grasp ended 12 cm below the table top, 28 cm from the apple).
+        """
+        start = self.tool_pose(side)[:3, 3]
+        steps = max(1, math.ceil(float(np.linalg.norm(pose[:3, 3] - start)) / step_m))
+        for step in range(1, steps + 1):
+            waypoint = pose.copy()
+            waypoint[:3, 3] = start + (pose[:3, 3] - start) * step / steps
+            if not self.move(side, waypoint):
+                return False
+        return True
+
+    def hover(self, side: str, pose: np.ndarray) -> bool:
+        """From the tucked arm to ``pose`` high above the table: one joint-space move, and where the arm
+        catches on the way (its elbow on the table's edge), straight on from where it stopped."""
+        return self.move(side, pose) or self.move_straight(side, pose)
 
     def grip(self, side: str, gap: float) -> None:
         self.world.set_gripper(side, gap, GRIP_EFFORT)
@@ -239,19 +285,20 @@ class SimRig:
         above = pregrasp.copy()  # from the tucked pose the joint-space path could sweep under the table
         above[2, 3] = max(above[2, 3], TABLE_Z_IN_BASE + HOVER_M)
         self.grip(side, GRIPPER_MAX_GAP)
-        if not self.move(side, above) or not self.move(side, pregrasp):
+        if not self.hover(side, above) or not self.move_straight(side, pregrasp):
             return Outcome(False, APPROACH_FAILED)
-        if not self.move(side, grasp):
+        if not self.move_straight(side, grasp):
             return Outcome(False, "grasp pose not reached (blocked)")
+        truth = grasp_against_truth(self, self.tool_pose(side))
         self.grip(side, 0.0)
         lifted = grasp.copy()
         lifted[2, 3] += LIFT_TO_M
-        self.move(side, lifted)
+        self.move_straight(side, lifted)
         self.wait(HOLD_S)
         rise = float(self.object_pose()[0][2]) - start_z
         if rise >= LIFT_SUCCESS_M and self.holding(side):
-            return Outcome(True, "lifted and held", rise)
-        return Outcome(False, "dropped" if rise < LIFT_SUCCESS_M and self.holding(side) is False else "not lifted", rise)
+            return Outcome(True, "lifted and held", rise, truth)
+        return Outcome(False, "dropped" if rise < LIFT_SUCCESS_M and self.holding(side) is False else "not lifted", rise, truth)
 
 
 def side_for(y: float) -> str:
@@ -260,13 +307,52 @@ def side_for(y: float) -> str:
 
 # --- the crowd: a scripted participant's picks become grasp records -----------------------------------
 
+def footprint_yaw(vertices: np.ndarray) -> float:
+    """The yaw of ``top_down`` that closes the fingers across the narrowest horizontal side of the
+    object whose vertices these are (the tool's fingers close along its y axis, across the long one)."""
+    xy = vertices[:, :2] - vertices[:, :2].mean(axis=0)
+    _, vectors = np.linalg.eigh(xy.T @ xy)
+    long_axis = vectors[:, 1]
+    return float(math.atan2(long_axis[1], long_axis[0]))
+
+
+def widest_section_height(vertices: np.ndarray, closing: np.ndarray, along: np.ndarray, centre: np.ndarray,
+                          tolerance: float = 0.002) -> float:
+    """Where flat pads closing along ``closing`` (horizontal) first touch the object: the mean height of
+    its outermost vertices on both sides, among those within the pads' width of ``centre``.
+
+    A pad that closes above this height meets the object's upper flank, and the squeeze pushes the
+    object down out of the fingers (a lying bottle, a fruit below its equator).
+    """
+    offsets = vertices[:, :2] - centre
+    band = np.abs(offsets @ along) <= PAD_HALF_WIDTH_M
+    if int(band.sum()) < 4:
+        band = np.ones(len(vertices), dtype=bool)
+    across = offsets[band] @ closing
+    heights = vertices[band, 2]
+    sides = [heights[across >= across.max() - tolerance], heights[across <= across.min() + tolerance]]
+    return float(np.mean([side.mean() for side in sides]))
+
+
 def participant_grasp(rig: SimRig) -> tuple[str, np.ndarray]:
     """What a participant does on the teleop page: the gripper straight down over the object's middle,
-    fingers across its narrow side, closed half-way down it (the sim's truth stands in for their eyes)."""
-    low, high = p.getAABB(rig.object_body, physicsClientId=rig.world.client)
-    x, y, height = (low[0] + high[0]) / 2, (low[1] + high[1]) / 2, high[2] - TABLE_TOP_Z
-    depth = max(0.015, min(height * 0.5, height - 0.035))  # finger pads 3.5 cm below the top at least
-    return side_for(y), pose_from(np.array([x, y, TABLE_Z_IN_BASE + depth]), top_down(rig.footprint_yaw()))
+    fingers across its narrow side, the pads lowered past its widest section (the sim's truth stands in
+    for their eyes: a person watches the fingers in the forearm camera and stops them beside the object).
+
+    The pads reach only 5 mm past the tool frame (they run 4.5 cm back from there towards the palm), so
+    the tool frame goes a centimetre below the widest section, no lower than the table allows, at least
+    3.5 cm below the top (pads well down a tall object) and no deeper than keeps the palm above it.
+    """
+    vertices = rig.mesh_in_world()
+    yaw = footprint_yaw(vertices)
+    closing, along = np.array([-math.sin(yaw), math.cos(yaw)]), np.array([math.cos(yaw), math.sin(yaw)])
+    across, lengthwise = vertices[:, :2] @ closing, vertices[:, :2] @ along
+    centre = (closing * (across.min() + across.max()) / 2 + along * (lengthwise.min() + lengthwise.max()) / 2)
+    height = float(vertices[:, 2].max()) - TABLE_TOP_Z
+    contact = widest_section_height(vertices, closing, along, centre) - TABLE_TOP_Z
+    depth = min(contact - PAD_COVER_M + PAD_TIP_PAST_TOOL_M, height - MIN_PAD_OVERLAP_M)
+    depth = max(depth, FINGER_CLEARANCE_M, height - PALM_BEHIND_TOOL_M + PALM_CLEARANCE_M)
+    return side_for(float(centre[1])), pose_from(np.array([centre[0], centre[1], TABLE_Z_IN_BASE + depth]), top_down(yaw))
 
 
 def capture_held(rig: SimRig, side: str) -> tuple[np.ndarray, np.ndarray] | None:
@@ -287,36 +373,51 @@ class CrowdRecord:
     label: str
     cloud_pcd: bytes
     gripper_pose: dict[str, Any]  # {"frame", "position", "orientation"} in base_link, as the recorder writes it
+    rest: int = 0  # the rest pose the object lay in (index into ``resting_orientations``)
+
+
+def participant_pick(rig: SimRig, placement: Placement) -> CrowdRecord | None:
+    """One pick from ``placement`` as a participant makes it; its record if lifted and still held."""
+    rig.place(placement)
+    side, grasp = participant_grasp(rig)
+    start_z = float(rig.object_pose()[0][2])
+    pregrasp = grasp.copy()
+    pregrasp[2, 3] += PREGRASP_BACKOFF_M
+    above = pregrasp.copy()
+    above[2, 3] = max(above[2, 3], TABLE_Z_IN_BASE + HOVER_M)
+    rig.grip(side, GRIPPER_MAX_GAP)
+    if not (rig.hover(side, above) and rig.move_straight(side, pregrasp) and rig.move_straight(side, grasp)):
+        return None
+    rig.grip(side, 0.0)
+    lifted = grasp.copy()
+    lifted[2, 3] += LIFT_TO_M
+    rig.move_straight(side, lifted)
+    if float(rig.object_pose()[0][2]) - start_z < LIFT_SUCCESS_M / 2 or not rig.holding(side):
+        return None
+    held = capture_held(rig, side)
+    rig.wait(0.5)  # the recorder's success: still held half a second after the capture
+    if held is None or not rig.holding(side):
+        return None
+    tool = rig.tool_pose(side)
+    position, orientation = tool[:3, 3], Rotation.from_matrix(tool[:3, :3]).as_quat()
+    return CrowdRecord(rig.name, write_pcd(*held), {
+        "frame": "base_link", "position": [float(v) for v in position], "orientation": [float(v) for v in orientation]},
+        placement.rest)
 
 
 def crowd_picks(rig: SimRig, picks: int, rng: np.random.Generator) -> tuple[list[CrowdRecord], int]:
-    """``picks`` attempts from random rest poses; the records of those lifted and held, and the attempts."""
-    records = []
-    for _ in range(picks):
-        rig.place(random_placement(rng))
-        side, grasp = participant_grasp(rig)
-        start_z = float(rig.object_pose()[0][2])
-        pregrasp = grasp.copy()
-        pregrasp[2, 3] += PREGRASP_BACKOFF_M
-        above = pregrasp.copy()
-        above[2, 3] = max(above[2, 3], TABLE_Z_IN_BASE + HOVER_M)
-        rig.grip(side, GRIPPER_MAX_GAP)
-        if not (rig.move(side, above) and rig.move(side, pregrasp) and rig.move(side, grasp)):
-            continue
-        rig.grip(side, 0.0)
-        lifted = grasp.copy()
-        lifted[2, 3] += LIFT_TO_M
-        rig.move(side, lifted)
-        if float(rig.object_pose()[0][2]) - start_z < LIFT_SUCCESS_M / 2 or not rig.holding(side):
-            continue
-        held = capture_held(rig, side)
-        rig.wait(0.5)  # the recorder's success: still held half a second after the capture
-        if held is None or not rig.holding(side):
-            continue
-        tool = rig.tool_pose(side)
-        position, orientation = tool[:3, 3], Rotation.from_matrix(tool[:3, :3]).as_quat()
-        records.append(CrowdRecord(rig.name, write_pcd(*held), {
-            "frame": "base_link", "position": [float(v) for v in position], "orientation": [float(v) for v in orientation]}))
+    """``picks`` attempts; the records of those lifted and held, and the attempts.
+
+    A crowd sees each object lying every way it can: the picks take the object's rest poses in turn
+    (an equal share of the attempts each), at a random yaw and place.
+    """
+    records: list[CrowdRecord] = []
+    for number in range(picks):
+        placement = replace(random_placement(rng), rest=number % rig.rest_poses)
+        record = participant_pick(rig, placement)
+        log.info("crowd: %s in rest pose %d: %s", rig.name, placement.rest, "held" if record else "not held")
+        if record is not None:
+            records.append(record)
     return records, picks
 
 
@@ -392,6 +493,8 @@ def recognise(settings: Any, points: np.ndarray, colours: np.ndarray) -> Recogni
     poses has a model per pose, and the other models of the same label that the recognition registered
     follow, each carried into the query frame by its own registration, so that when none of the
     winner's grasps is reachable the crowd's other grasps of the object are tried before giving up.
+    The models registered upright (the query's rest pose) come before those of other rest poses, the
+    winner among them only when it is upright too.
     """
     from backend.core.blobstore import BlobStore
     from backend.core.db import session_scope
@@ -414,14 +517,17 @@ def recognise(settings: Any, points: np.ndarray, colours: np.ndarray) -> Recogni
         others += register_rest(query, index, result.label, {c.model_id for c in result.candidates})
         registered += [(c.model_id, np.linalg.inv(c.transformation)) for c in sorted(others, key=lambda c: c.s_err)
                        if c.model_id in models]
-    groups = []
+    groups: list[list[dict[str, Any]]] = []
+    other_poses: list[list[dict[str, Any]]] = []
     for registered_id, to_query in registered:
         model = models[registered_id]
         upright = level_with_query(upright_transform(to_query, model.cloud.points.mean(axis=0)), model.cloud.points,
                                    query.points)
-        groups.append([{**g.to_dict(), "model_id": int(registered_id)}
-                       for g in rank_grasps([g.transformed(upright) for g in model.grasps])])
-    return Recognised(result.label, model_id, groups, time.perf_counter() - t0)
+        group = [{**g.to_dict(), "model_id": int(registered_id)} for g in rank_grasps([g.transformed(upright) for g in model.grasps])]
+        # a model registered upright shows the object in the query's rest pose, and its grasps are the
+        # crowd's for that pose; another pose's grasps, turned with it, come from the side or below
+        (groups if registration_tilt(upright) <= MAX_UPRIGHT_TILT else other_poses).append(group)
+    return Recognised(result.label, model_id, groups + other_poses, time.perf_counter() - t0)
 
 
 def register_rest(query: Any, index: Any, label: str, already: set[str]) -> list[Any]:
@@ -447,6 +553,12 @@ def register_rest(query: Any, index: Any, label: str, already: set[str]) -> list
 
 
 MAX_UPRIGHT_TILT = math.radians(30)
+
+
+def registration_tilt(model_to_query: np.ndarray) -> float:
+    """Radians between the model's up (+z) and the query's, as the registration turns it."""
+    up = model_to_query[:3, :3] @ np.array([0.0, 0.0, 1.0])
+    return math.acos(float(np.clip(up[2], -1.0, 1.0)))
 
 
 def upright_transform(model_to_query: np.ndarray, model_centre: np.ndarray, max_tilt: float = MAX_UPRIGHT_TILT) -> np.ndarray:
@@ -582,8 +694,6 @@ def raised_clear_of_table(pose: np.ndarray, max_tilt: float = MAX_UPRIGHT_TILT) 
     return raised
 
 
-PAD_HALF_WIDTH_M = 0.012  # the finger pads' half width across the closing direction (tool z)
-PAD_HALF_LENGTH_M = 0.02  # and along the approach (tool x), about the tool frame
 MAX_CENTRING_SHIFT_M = 0.02  # a larger correction means the points are not the grasped part
 
 
@@ -607,6 +717,55 @@ def centred_on_segment(pose: np.ndarray, points: np.ndarray, min_points: int = 2
     return centred
 
 
+MAX_LENGTHWISE_SHIFT_M = 0.03  # a larger correction means the points are not the grasped part
+
+
+def centred_lengthwise(pose: np.ndarray, points: np.ndarray, min_points: int = 20) -> np.ndarray:
+    """A grasp from above shifted along the pads' faces (tool z, horizontal) to the middle of the query's
+    points between the open fingers.
+
+    The crowd pinches an object at its middle; the registration slides along a bar or a round fruit by
+    a centimetre or two, and pads a centimetre off a fruit's centre (they are 2.4 cm wide) touch it on a
+    flank, or a bar off its centre of mass tips in the fingers. A shift over 3 cm, too few points, or a
+    grasp from the side leaves the grasp as it is.
+    """
+    if approach_tilt(pose) > MAX_UPRIGHT_TILT:
+        return pose
+    local = (points - pose[:3, 3]) @ pose[:3, :3]
+    between = np.abs(local[:, 1]) <= GRIPPER_MAX_GAP / 2
+    if int(between.sum()) < min_points:
+        return pose
+    low, high = np.percentile(local[between, 2], [2.0, 98.0])
+    shift = float((low + high) / 2)
+    if abs(shift) > MAX_LENGTHWISE_SHIFT_M:
+        return pose
+    centred = pose.copy()
+    centred[:3, 3] += shift * pose[:3, 2]
+    return centred
+
+
+def centred(pose: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """A returned grasp centred on the query segment: along the pads first, then between the fingers."""
+    return centred_on_segment(centred_lengthwise(pose, points), points)
+
+
+def grasp_against_truth(rig: SimRig, pose: np.ndarray) -> dict[str, float]:
+    """Where a top-down grasp sits on the object as it truly lies (the sim's truth, for the log): metres
+    from the object's middle between the fingers (tool y) and along the pads (tool z), the tool frame
+    above the table and above the height where the pads first touch it."""
+    vertices = rig.mesh_in_world() - np.array([0.0, 0.0, BASE_LINK_Z])
+    local = (vertices - pose[:3, 3]) @ pose[:3, :3]
+    closing, along = pose[:2, 1], pose[:2, 2]
+    middle = np.array([(local[:, 1].min() + local[:, 1].max()) / 2, (local[:, 2].min() + local[:, 2].max()) / 2])
+    truth: dict[str, float] = {"across_m": float(middle[0]), "along_m": float(middle[1]),
+                               "tool_above_table_m": float(pose[2, 3] - TABLE_Z_IN_BASE)}
+    if approach_tilt(pose) <= MAX_UPRIGHT_TILT and np.linalg.norm(closing) > 0.5 and np.linalg.norm(along) > 0.5:
+        centre = pose[:2, 3] + middle[0] * pose[:2, 1] + middle[1] * pose[:2, 2]
+        contact = widest_section_height(vertices, closing / np.linalg.norm(closing), along / np.linalg.norm(along), centre)
+        truth["tool_above_widest_m"] = float(pose[2, 3] - contact)
+    return truth
+
+
 def centroid_grasp(centroid: np.ndarray) -> np.ndarray:
     """The baseline: straight down at the segment's centroid, fingers across the robot's y axis (yaw 0)."""
     z = max(float(centroid[2]), TABLE_Z_IN_BASE + FINGER_CLEARANCE_M + 0.005)
@@ -620,6 +779,7 @@ class TrialResult:
     recognised_as: str
     outcomes: dict[str, Outcome] = field(default_factory=dict)
     fed_back: bool = False  # the recognised grasp's outcome went into its model's statistics
+    pose_has_records: bool | None = None  # whether the crowd's records hold a view of this rest pose
 
 
 def run_trial(rig: SimRig, settings: Any, placement: Placement, feedback: bool = True) -> TrialResult:
@@ -637,7 +797,7 @@ def run_trial(rig: SimRig, settings: Any, placement: Placement, feedback: bool =
     recognised = recognise(settings, segmentation.points, segmentation.colours)
     result.recognised_as = recognised.label
     ordered = [group[i] for group in recognised.grasp_groups for i in execution_order(group)]
-    recognised_grasps = reachable_grasps(rig, [centred_on_segment(np.asarray(g["pose"]), segmentation.points) for g in ordered])
+    recognised_grasps = reachable_grasps(rig, [centred(np.asarray(g["pose"]), segmentation.points) for g in ordered])
     candidates: dict[str, tuple[int, str, np.ndarray] | None] = {"recognised": next(recognised_grasps, None)}
     candidates["centroid_top_down"] = best_reachable(rig, [centroid_grasp(segmentation.centroid)])
     raw = record_pose(settings, str(ordered[0]["grasp_id"])) if ordered else None
@@ -664,6 +824,8 @@ def run_trial(rig: SimRig, settings: Any, placement: Placement, feedback: bool =
             approaches += 1
         touched = True
         result.outcomes[method] = outcome
+        log.debug("%s, %s grasp: %s, lifted %.3f m; against the truth before the grasp: %s", rig.name, method,
+                  outcome.reason, outcome.lifted_m, {k: round(v, 4) for k, v in outcome.truth.items()})
         if method == "recognised" and feedback and recognised.model_id is not None and outcome.reason != APPROACH_FAILED:
             record_outcome(settings, int(ordered[number]["model_id"]), str(ordered[number]["grasp_id"]), outcome.success)
             result.fed_back = True
@@ -703,8 +865,13 @@ def rate(successes: int, trials: int) -> float | None:
     return successes / trials if trials else None
 
 
-def evaluate_grasping(config: GraspEvalConfig, data_dir: Path | None = None) -> dict[str, Any]:
-    """The whole evaluation; returns the report (the ``--json`` document)."""
+def evaluate_grasping(config: GraspEvalConfig, data_dir: Path | None = None, reuse: bool = False) -> dict[str, Any]:
+    """The whole evaluation; returns the report (the ``--json`` document).
+
+    With ``data_dir`` the database, blobs, crowd dataset and the crowd's counts (``crowd.json``) stay
+    there; with ``reuse`` too, the trials alone run against what an earlier run kept there (its models
+    with the outcomes fed back so far), on the placements that run drew for the same seed.
+    """
     from backend.core.config import Settings
 
     t0 = time.perf_counter()
@@ -714,52 +881,108 @@ def evaluate_grasping(config: GraspEvalConfig, data_dir: Path | None = None) -> 
     with tempfile.TemporaryDirectory(prefix="crowdgrasp-grasp-eval-") as scratch:
         root = data_dir or Path(scratch)
         settings = Settings(data_dir=root / "data")
-        records: list[CrowdRecord] = []
-        crowd: dict[str, dict[str, int]] = {}
-        for number, object_dir in enumerate(chosen):
-            with rig_for(object_dir, config.seed + number) as rig:
-                picked, attempts = crowd_picks(rig, config.crowd_picks, rng)
-            records.extend(picked)
-            crowd[object_dir.name] = {"attempts": attempts, "records": len(picked)}
-            log.info("crowd: %s picked %d of %d times", object_dir.name, len(picked), attempts)
-        crowd_seconds = time.perf_counter() - t0
-        if not records:
-            raise RuntimeError("the scripted crowd picked none of the objects: no grasp records to build models from")
-        build = store_and_build(records, settings, root / "crowd-dataset")
-        trials: list[TrialResult] = []
-        for number, object_dir in enumerate(chosen):
-            if not crowd[object_dir.name]["records"]:
-                continue  # no records, no model: the target is over the objects the crowd managed to pick
-            with rig_for(object_dir, config.seed + 100 + number) as rig:
-                for _ in range(config.trials):
-                    trial = run_trial(rig, settings, random_placement(rng), config.feedback)
-                    log.info("trial %s (as %s): %s", trial.label, trial.recognised_as,
-                             {m: o.reason for m, o in trial.outcomes.items()})
-                    trials.append(trial)
+        if reuse:
+            crowd, build = kept_crowd(root, chosen)
+            for counts in crowd.values():  # the draws the crowd's placements took in that run
+                for _ in range(int(counts["attempts"])):
+                    random_placement(rng)
+            crowd_seconds = 0.0
+        else:
+            crowd, build, crowd_seconds = crowd_and_build(chosen, config, rng, settings, root)
+        trials = run_trials(chosen, settings, config, rng, crowd)
     return report(trials, crowd, build, config, seconds=time.perf_counter() - t0, crowd_seconds=crowd_seconds)
 
 
-def report(trials: list[TrialResult], crowd: dict[str, dict[str, int]], build: dict[str, Any], config: GraspEvalConfig,
-           seconds: float, crowd_seconds: float) -> dict[str, Any]:
-    """The contract's keys (success_rate, per_object, baselines, trials) and what explains them."""
-    def successes(method: str, label: str | None = None) -> int:
-        return sum(t.outcomes[method].success for t in trials if label is None or t.label == label)
+def crowd_and_build(chosen: list[Path], config: GraspEvalConfig, rng: np.random.Generator, settings: Any, root: Path
+                    ) -> tuple[dict[str, dict[str, Any]], dict[str, Any], float]:
+    """The scripted crowd's picks of every object, imported and built into models: (the crowd's counts
+    per object, the build's result, the crowd's seconds)."""
+    t0 = time.perf_counter()
+    records: list[CrowdRecord] = []
+    crowd: dict[str, dict[str, Any]] = {}
+    for number, object_dir in enumerate(chosen):
+        with rig_for(object_dir, config.seed + number) as rig:
+            picked, attempts = crowd_picks(rig, config.crowd_picks, rng)
+            poses = rig.rest_poses
+        records.extend(picked)
+        crowd[object_dir.name] = {"attempts": attempts, "records": len(picked),
+                                  "records_per_rest_pose": [sum(r.rest == pose for r in picked) for pose in range(poses)]}
+        log.info("crowd: %s picked %d of %d times (per rest pose: %s)", object_dir.name, len(picked), attempts,
+                 crowd[object_dir.name]["records_per_rest_pose"])
+    crowd_seconds = time.perf_counter() - t0
+    if not records:
+        raise RuntimeError("the scripted crowd picked none of the objects: no grasp records to build models from")
+    build = store_and_build(records, settings, root / "crowd-dataset")
+    (root / "crowd.json").write_text(json.dumps({"crowd": crowd, "models": build.get("models")}))
+    return crowd, build, crowd_seconds
 
-    labels = sorted({t.label for t in trials})
+
+def kept_crowd(root: Path, chosen: list[Path]) -> tuple[dict[str, dict[str, Any]], dict[str, Any]]:
+    """The crowd's counts and the build's model count an earlier run kept in ``root``."""
+    path = root / "crowd.json"
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: no kept run to reuse (run with --keep {root} first)")
+    kept = json.loads(path.read_text())
+    missing = [d.name for d in chosen if d.name not in kept["crowd"]]
+    if missing:
+        raise ValueError(f"the run kept in {root} has no crowd records of {', '.join(missing)}")
+    return {d.name: kept["crowd"][d.name] for d in chosen}, {"models": kept.get("models")}
+
+
+def run_trials(chosen: list[Path], settings: Any, config: GraspEvalConfig, rng: np.random.Generator,
+               crowd: dict[str, dict[str, Any]]) -> list[TrialResult]:
+    """``config.trials`` placements of every object the crowd picked, each tried by every method."""
+    trials: list[TrialResult] = []
+    for number, object_dir in enumerate(chosen):
+        counts = crowd[object_dir.name]
+        if not counts["records"]:
+            continue  # no records, no model: the target is over the objects the crowd managed to pick
+        with rig_for(object_dir, config.seed + 100 + number) as rig:
+            for _ in range(config.trials):
+                drawn = random_placement(rng)
+                placement = replace(drawn, rest=drawn.rest % rig.rest_poses)
+                trial = run_trial(rig, settings, placement, config.feedback)
+                per_pose = counts.get("records_per_rest_pose")
+                trial.pose_has_records = bool(per_pose[placement.rest]) if per_pose else None
+                log.info("trial %s in rest pose %d (as %s): %s", trial.label, placement.rest, trial.recognised_as,
+                         {m: o.reason for m, o in trial.outcomes.items()})
+                trials.append(trial)
+    return trials
+
+
+def report(trials: list[TrialResult], crowd: dict[str, dict[str, Any]], build: dict[str, Any], config: GraspEvalConfig,
+           seconds: float, crowd_seconds: float) -> dict[str, Any]:
+    """The contract's keys (success_rate, per_object, baselines, trials) and what explains them.
+
+    ``success_rate`` is over every trial of the objects the crowd picked; ``by_rest_pose_coverage``
+    splits the same trials by whether the crowd's records hold a view of the rest pose each lay in.
+    """
+    def successes(method: str, subset: list[TrialResult]) -> int:
+        return sum(t.outcomes[method].success for t in subset)
+
+    def summary(subset: list[TrialResult]) -> dict[str, Any]:
+        return {"trials": len(subset), "successes": successes("recognised", subset),
+                "success_rate": rate(successes("recognised", subset), len(subset)),
+                "baselines": {m: rate(successes(m, subset), len(subset)) for m in METHODS[1:]}}
+
     per_object = {}
-    for label in labels:
-        count = sum(t.label == label for t in trials)
-        per_object[label] = {"trials": count, "successes": successes("recognised", label),
-                             "recognised": sum(t.label == label and t.recognised_as == label for t in trials),
-                             "baselines": {m: successes(m, label) for m in METHODS[1:]},
-                             "failures": failure_counts([t for t in trials if t.label == label], "recognised")}
+    for label in sorted({t.label for t in trials}):
+        of_label = [t for t in trials if t.label == label]
+        per_object[label] = {"trials": len(of_label), "successes": successes("recognised", of_label),
+                             "recognised": sum(t.recognised_as == label for t in of_label),
+                             "baselines": {m: successes(m, of_label) for m in METHODS[1:]},
+                             "failures": failure_counts(of_label, "recognised"),
+                             "trials_in_poses_with_records": sum(t.pose_has_records is True for t in of_label),
+                             "successes_in_poses_with_records": successes("recognised", [t for t in of_label if t.pose_has_records])}
     failures = {method: failure_counts(trials, method) for method in METHODS}
     return {
-        "success_rate": rate(successes("recognised"), len(trials)),
+        "success_rate": rate(successes("recognised", trials), len(trials)),
         "per_object": per_object,
-        "baselines": {m: rate(successes(m), len(trials)) for m in METHODS[1:]},
+        "baselines": {m: rate(successes(m, trials), len(trials)) for m in METHODS[1:]},
         "trials": len(trials),
         "recognition_accuracy": rate(sum(t.recognised_as == t.label for t in trials), len(trials)),
+        "by_rest_pose_coverage": {"poses_with_records": summary([t for t in trials if t.pose_has_records]),
+                                  "poses_without_records": summary([t for t in trials if t.pose_has_records is False])},
         "crowd": crowd,
         "objects_not_picked_by_crowd": sorted(label for label, c in crowd.items() if not c["records"]),
         "models": build.get("models"),
@@ -797,6 +1020,11 @@ def format_table(result: dict[str, Any]) -> list[str]:
     lines.append(f"{'overall':<20} {result['trials']:>6} {pct(result['recognition_accuracy']):>10} "
                  f"{pct(result['success_rate']):>8} {pct(result['baselines']['centroid_top_down']):>9} "
                  f"{pct(result['baselines']['raw_record']):>10}")
+    coverage = result["by_rest_pose_coverage"]
+    if coverage["poses_without_records"]["trials"]:
+        lines.append(f"in rest poses the crowd's records show: {coverage['poses_with_records']['trials']} trials, "
+                     f"{pct(coverage['poses_with_records']['success_rate'])}; in poses they do not: "
+                     f"{coverage['poses_without_records']['trials']} trials, {pct(coverage['poses_without_records']['success_rate'])}")
     if result["objects_not_picked_by_crowd"]:
         lines.append(f"not picked by the crowd (no model, not in the rate): {', '.join(result['objects_not_picked_by_crowd'])}")
     return lines
@@ -815,12 +1043,16 @@ def format_table(result: dict[str, Any]) -> list[str]:
               help="Write the report here as JSON.")
 @click.option("--keep", "keep_dir", type=click.Path(file_okay=False, path_type=Path), default=None,
               help="Keep the evaluation's database, blobs and crowd dataset in this folder (default: a temporary one).")
+@click.option("--reuse", is_flag=True,
+              help="With --keep: skip the crowd and the build, run the trials against the models kept there.")
 def grasp_eval_command(objects: int, trials: int, seed: int, crowd_picks: int, no_feedback: bool, json_out: Path | None,
-                       keep_dir: Path | None) -> None:
+                       keep_dir: Path | None, reuse: bool) -> None:
     """Recognise, then grasp: the simulated PR2 picks objects up with the crowd's grasps (and two baselines)."""
     config = GraspEvalConfig(objects=objects, trials=trials, seed=seed, crowd_picks=crowd_picks, feedback=not no_feedback)
+    if reuse and keep_dir is None:
+        raise click.UsageError("--reuse needs --keep DIR (the folder an earlier run kept)")
     try:
-        result = evaluate_grasping(config, keep_dir.resolve() if keep_dir else None)
+        result = evaluate_grasping(config, keep_dir.resolve() if keep_dir else None, reuse)
     except (FileNotFoundError, ValueError, RuntimeError) as exc:
         raise click.ClickException(str(exc)) from exc
     for line in format_table(result):

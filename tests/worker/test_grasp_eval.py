@@ -208,3 +208,86 @@ def test_failures_are_counted_per_reason_for_one_method() -> None:
     assert failure_counts(trials, "recognised") == {APPROACH_FAILED: 1, "recognised as unknown": 1}
     assert failure_counts(trials, "centroid_top_down") == {"dropped": 2}
     assert failure_counts(trials, "raw_record") == {}
+
+
+def test_the_pads_first_touch_a_round_fruit_at_its_equator_and_a_box_at_mid_height() -> None:
+    from worker.grasp_eval import widest_section_height
+
+    rng = np.random.default_rng(7)
+    directions = rng.normal(size=(2000, 3))
+    directions /= np.linalg.norm(directions, axis=1, keepdims=True)
+    centre = np.array([0.6, 0.1, 0.58])
+    sphere = centre + 0.028 * directions
+    closing, along = np.array([0.0, 1.0]), np.array([1.0, 0.0])
+    assert abs(widest_section_height(sphere, closing, along, centre[:2]) - centre[2]) < 0.004
+    corners = np.array([[x, y, z] for x in (-0.05, 0.05) for y in (-0.013, 0.013) for z in (0.55, 0.57)])
+    assert abs(widest_section_height(corners, closing, along, np.zeros(2)) - 0.56) < 1e-9
+
+
+def test_a_grasp_off_the_middle_of_a_bar_slides_along_the_pads_to_it() -> None:
+    from worker.grasp_eval import TABLE_Z_IN_BASE, centred_lengthwise, centroid_grasp
+
+    rng = np.random.default_rng(11)
+    # a 12 cm bar lying along x (the pads' faces, tool z, for a yaw-0 grasp from above), 2 cm wide
+    points = np.column_stack([rng.uniform(0.50, 0.62, 600), rng.uniform(-0.01, 0.01, 600),
+                              np.full(600, TABLE_Z_IN_BASE + 0.02)])
+    off = centroid_grasp(np.array([0.58, 0.0, TABLE_Z_IN_BASE + 0.02]))  # 2 cm past the bar's middle
+    assert np.allclose(np.abs(off[:3, 2]), [1, 0, 0], atol=1e-9)
+    centred = centred_lengthwise(off, points)
+    assert abs(centred[0, 3] - 0.56) < 0.003 and np.allclose(centred[1:3, 3], off[1:3, 3])
+    far = off.copy()
+    far[0, 3] = 0.61  # 5 cm off: the points are not the part the grasp was for
+    assert np.array_equal(centred_lengthwise(far, points), far)
+    from_the_side = off.copy()
+    from_the_side[:3, :3] = np.array([[1.0, 0, 0], [0, 1, 0], [0, 0, 1]])  # approach along +x
+    assert np.array_equal(centred_lengthwise(from_the_side, points), from_the_side)
+
+
+def test_the_report_splits_the_trials_by_whether_the_crowd_saw_the_rest_pose() -> None:
+    from worker.grasp_eval import GraspEvalConfig, Outcome, Placement, TrialResult, report
+
+    held, dropped = Outcome(True, "lifted and held", 0.15), Outcome(False, "dropped")
+
+    def trial(rest: int, success: bool, covered: bool) -> TrialResult:
+        outcome = held if success else dropped
+        return TrialResult("correction_fluid", Placement(rest, 0.0, 0.6, 0.0), "correction_fluid",
+                           {"recognised": outcome, "centroid_top_down": dropped, "raw_record": dropped},
+                           pose_has_records=covered)
+
+    trials = [trial(0, True, True), trial(0, True, True), trial(2, False, False), trial(1, True, True)]
+    crowd = {"correction_fluid": {"attempts": 6, "records": 4, "records_per_rest_pose": [2, 2, 0]}}
+    result = report(trials, crowd, {"models": 2}, GraspEvalConfig(objects=1, trials=4), seconds=1.0, crowd_seconds=0.5)
+    assert result["success_rate"] == 0.75 and result["trials"] == 4  # over every trial, uncovered ones too
+    coverage = result["by_rest_pose_coverage"]
+    assert (coverage["poses_with_records"]["trials"], coverage["poses_with_records"]["success_rate"]) == (3, 1.0)
+    assert (coverage["poses_without_records"]["trials"], coverage["poses_without_records"]["success_rate"]) == (1, 0.0)
+    row = result["per_object"]["correction_fluid"]
+    assert (row["trials_in_poses_with_records"], row["successes_in_poses_with_records"]) == (3, 3)
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(180)
+def test_the_scripted_participant_picks_a_thin_bottle_lying_flat_and_on_its_side() -> None:
+    """The correction fluid (2.7 x 11 x 2 cm) in the sim: the mesh is posed where pybullet has it (its
+    base pose is the inertial frame, turned from the mesh's axes), the fingers close across its narrow
+    side, and the pads, lowered past its widest section, lift it lying either way."""
+    import math
+
+    from robot_bridge.config import default_objects_dir
+    from robot_bridge.sim.scene import TABLE_TOP_Z
+    from worker.grasp_eval import Placement, footprint_yaw, participant_pick, rig_for
+
+    with rig_for(default_objects_dir() / "correction_fluid", 0) as rig:
+        assert rig.rest_poses == 3
+        rig.place(Placement(0, 0.4, 0.58, -0.15))
+        vertices = rig.mesh_in_world()
+        # lying flat on the table, 11 cm along the yaw it was laid at, 2.7 cm across, 2 cm high
+        along, across = np.array([math.cos(0.4), math.sin(0.4)]), np.array([-math.sin(0.4), math.cos(0.4)])
+        assert abs(vertices[:, 2].min() - TABLE_TOP_Z) < 0.003
+        assert np.allclose([np.ptp(vertices[:, :2] @ along), np.ptp(vertices[:, :2] @ across), np.ptp(vertices[:, 2])],
+                           [0.110, 0.027, 0.020], atol=0.004)
+        assert abs(math.sin(footprint_yaw(vertices) - 0.4)) < 0.1
+        for rest, yaw, y in ((0, 0.4, -0.15), (1, 2.0, 0.15)):
+            record = participant_pick(rig, Placement(rest, yaw, 0.58, y))
+            assert record is not None, f"rest pose {rest} not picked"
+            assert record.rest == rest and record.gripper_pose["frame"] == "base_link"
