@@ -717,7 +717,7 @@ def centred_on_segment(pose: np.ndarray, points: np.ndarray, min_points: int = 2
     return centred
 
 
-MAX_LENGTHWISE_SHIFT_M = 0.03  # a larger correction means the points are not the grasped part
+MAX_LENGTHWISE_SHIFT_M = 0.05  # a larger correction means the points are not the grasped part
 
 
 def centred_lengthwise(pose: np.ndarray, points: np.ndarray, min_points: int = 20) -> np.ndarray:
@@ -726,7 +726,7 @@ def centred_lengthwise(pose: np.ndarray, points: np.ndarray, min_points: int = 2
 
     The crowd pinches an object at its middle; the registration slides along a bar or a round fruit by
     a centimetre or two, and pads a centimetre off a fruit's centre (they are 2.4 cm wide) touch it on a
-    flank, or a bar off its centre of mass tips in the fingers. A shift over 3 cm, too few points, or a
+    flank, or a bar off its centre of mass tips in the fingers. A shift over 5 cm, too few points, or a
     grasp from the side leaves the grasp as it is.
     """
     if approach_tilt(pose) > MAX_UPRIGHT_TILT:
