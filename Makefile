@@ -64,7 +64,7 @@ lint: $(STAMP)
 	$(VENV)/bin/mypy
 
 test: install frontend services lint
-	$(PY) -m pytest -q -ra $(PYTEST_ARGS)
+	$(PY) -m pytest -q -ra --durations=25 $(PYTEST_ARGS)
 
 # The quick loop while developing: everything except the slow end-to-end tests.
 test-fast: install services
