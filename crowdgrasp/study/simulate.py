@@ -200,11 +200,11 @@ def wait_for_records(researcher: httpx.Client, study_id: int, expected: int, tim
         time.sleep(2)
 
 
-def curate(researcher: httpx.Client, study_id: int) -> dict[str, int]:
-    """Accept the dashboard's suggestions: each label goes to the object its suggestion names (an existing
-    object, or the more used label it resembles, made an object named after the most used spelling).
-    Returns how many labels were assigned and to how many objects."""
-    groups = researcher.get(f"/studies/{study_id}/labels").raise_for_status().json()
+def group_labels(groups: list[dict[str, Any]]) -> list[tuple[str, list[str], int | None]]:
+    """The dashboard's label groups (``GET /studies/{id}/labels``) joined by their first suggestion:
+    (leading label, every label of the group, the object a suggestion names or None). A label follows
+    an existing object its suggestion names, or joins the label it resembles; the more used label leads
+    a group, and of two used as often, the one suggested ("gluestick" joins "glue stick")."""
     parent: dict[str, str] = {g["raw_label"]: g["raw_label"] for g in groups}
     records = {g["raw_label"]: int(g["records"]) for g in groups}
     target_object: dict[str, int] = {}
@@ -223,16 +223,25 @@ def curate(researcher: httpx.Client, study_id: int) -> dict[str, int]:
             other = suggestion.get("name")
             if other in parent:
                 a, b = root(group["raw_label"]), root(other)
-                if a != b:  # the more used label leads the group
-                    parent[min(a, b, key=lambda x: records[x])] = max(a, b, key=lambda x: records[x])
+                if a != b:
+                    follower, leader = (b, a) if records[a] > records[b] else (a, b)
+                    parent[follower] = leader
                 break
     components: dict[str, list[str]] = {}
     for label in parent:
         components.setdefault(root(label), []).append(label)
+    return [(leader, labels, next((target_object[label] for label in labels if label in target_object), None))
+            for leader, labels in components.items()]
+
+
+def curate(researcher: httpx.Client, study_id: int) -> dict[str, int]:
+    """Accept the dashboard's suggestions (:func:`group_labels`): each group goes to the object its
+    suggestion names, or to a new object named after its leading label (in the singular when the group
+    has it). Returns how many labels were assigned and to how many objects."""
+    components = group_labels(researcher.get(f"/studies/{study_id}/labels").raise_for_status().json())
     objects = {o["name"].lower(): int(o["id"]) for o in researcher.get("/objects").raise_for_status().json()}
     assigned = 0
-    for leader, labels in components.items():
-        object_id = next((target_object[label] for label in labels if label in target_object), None)
+    for leader, labels, object_id in components:
         name = leader.strip().lower()
         # an object is named in the singular when the group has it ("sugar box" over a more used "sugar boxes")
         name = next((n for n in (label.strip().lower() for label in labels) if plural(n) == name), name)

@@ -108,3 +108,24 @@ def test_labels_suggest_assign_in_bulk_and_measure_agreement(api: Api) -> None:
         assert api.get(path, stranger).status_code == 403
     assert api.post(f"/studies/{study}/labels/assign", stranger,
                     json={"raw_labels": ["bowl"], "object_id": mug_id}).status_code == 403
+
+
+def test_the_study_simulations_curation_joins_labels_used_as_often(api: Api) -> None:
+    """``study simulate`` accepts the dashboard's suggestions as a researcher would: two spellings of one
+    name with a record each end as one group (the suggested spelling leads), a plural joins its singular,
+    a label whose suggestion names an existing object goes to it, an unrelated label stays alone."""
+    from crowdgrasp.study.simulate import group_labels
+
+    w, _, session_id = live_world(api)
+    study = w.study["id"]
+    _records(api, session_id, study, w.robot["id"],
+             {"gluestick": 1, "glue stick": 1, "lemons": 1, "lemon": 2, "Soap": 1, "lime": 1})
+    with api.session() as db:
+        soap = CanonicalObject(name="soap", aliases=[])
+        db.add(soap)
+        db.commit()
+        soap_id = soap.id
+    groups = api.get(f"/studies/{study}/labels", w.researcher).json()
+    joined = {leader: (sorted(labels), object_id) for leader, labels, object_id in group_labels(groups)}
+    assert joined == {"glue stick": (["glue stick", "gluestick"], None), "lemon": (["lemon", "lemons"], None),
+                      "Soap": (["Soap"], soap_id), "lime": (["lime"], None)}
