@@ -518,16 +518,50 @@ def recognise(settings: Any, points: np.ndarray, colours: np.ndarray) -> Recogni
         registered += [(c.model_id, np.linalg.inv(c.transformation)) for c in sorted(others, key=lambda c: c.s_err)
                        if c.model_id in models]
     groups: list[list[dict[str, Any]]] = []
+    stood_up: list[list[dict[str, Any]]] = []
     other_poses: list[list[dict[str, Any]]] = []
+
+    def grasps_through(registered_id: str, transform: np.ndarray) -> list[dict[str, Any]]:
+        model = models[registered_id]
+        return [{**g.to_dict(), "model_id": int(registered_id)} for g in rank_grasps([g.transformed(transform) for g in model.grasps])]
+
     for registered_id, to_query in registered:
         model = models[registered_id]
-        upright = level_with_query(upright_transform(to_query, model.cloud.points.mean(axis=0)), model.cloud.points,
-                                   query.points)
-        group = [{**g.to_dict(), "model_id": int(registered_id)} for g in rank_grasps([g.transformed(upright) for g in model.grasps])]
+        centre = model.cloud.points.mean(axis=0)
+        upright = level_with_query(upright_transform(to_query, centre), model.cloud.points, query.points)
         # a model registered upright shows the object in the query's rest pose, and its grasps are the
         # crowd's for that pose; another pose's grasps, turned with it, come from the side or below
-        (groups if registration_tilt(upright) <= MAX_UPRIGHT_TILT else other_poses).append(group)
-    return Recognised(result.label, model_id, groups + other_poses, time.perf_counter() - t0)
+        (groups if registration_tilt(upright) <= MAX_UPRIGHT_TILT else other_poses).append(grasps_through(registered_id, upright))
+        if registration_tilt(upright) > MAX_UPRIGHT_TILT:
+            stood = stood_upright_if_same_height(to_query, centre, model.cloud.points, query.points)
+            if stood is not None:
+                stood_up.append(grasps_through(registered_id, stood))
+    return Recognised(result.label, model_id, groups + stood_up + other_poses, time.perf_counter() - t0)
+
+
+MAX_STOOD_TOP_DIFFERENCE_M = 0.015  # a stood-up model whose top is further from the query's is another pose
+
+
+def stood_upright_if_same_height(model_to_query: np.ndarray, model_centre: np.ndarray, model_points: np.ndarray,
+                                 query_points: np.ndarray) -> np.ndarray | None:
+    """A strongly tilted registration stood upright (a yaw about +z through where it puts the model's
+    centre, levelled on the query's top), when the model stands as high as the query does; else None.
+
+    A bar or a bottle lying on the table fits its model rolled any way about its long axis, and the
+    registration often rolls it 40-180 degrees, turning the crowd's grasps from above into grasps from
+    the side or from below. When the model, upright, is as tall as the query, it shows the same rest
+    pose and its grasps from above are the ones to try.
+    """
+    x_axis = model_to_query[:3, :3] @ np.array([1.0, 0.0, 0.0])
+    if math.hypot(x_axis[0], x_axis[1]) < 0.5 or len(model_points) < 10 or len(query_points) < 10:
+        return None  # the model's x axis stands up: no yaw to keep
+    stood = upright_transform(model_to_query, model_centre, max_tilt=math.pi)
+    placed = model_points @ stood[:3, :3].T + stood[:3, 3]
+    heights = [np.percentile(points[:, 2], TOP_PERCENTILE) - np.percentile(points[:, 2], 100 - TOP_PERCENTILE)
+               for points in (placed, query_points)]
+    if abs(heights[0] - heights[1]) > MAX_STOOD_TOP_DIFFERENCE_M:
+        return None
+    return level_with_query(stood, model_points, query_points)
 
 
 def register_rest(query: Any, index: Any, label: str, already: set[str]) -> list[Any]:

@@ -291,3 +291,24 @@ def test_the_scripted_participant_picks_a_thin_bottle_lying_flat_and_on_its_side
             record = participant_pick(rig, Placement(rest, yaw, 0.58, y))
             assert record is not None, f"rest pose {rest} not picked"
             assert record.rest == rest and record.gripper_pose["frame"] == "base_link"
+
+
+def test_a_bar_registered_upside_down_is_stood_upright_when_it_stands_as_high_as_the_query() -> None:
+    import math
+
+    from scipy.spatial.transform import Rotation
+
+    from worker.grasp_eval import registration_tilt, stood_upright_if_same_height
+
+    rng = np.random.default_rng(13)
+    # a 12 cm bar, 2 cm thick, lying along its model frame's x axis (a lying marker's model)
+    bar = np.column_stack([rng.uniform(-0.06, 0.06, 500), rng.uniform(-0.01, 0.01, 500), rng.uniform(-0.01, 0.01, 500)])
+    flipped = np.eye(4)  # rolled 180 degrees about its long axis, laid at yaw 0.5: a cylinder fits either way
+    flipped[:3, :3] = Rotation.from_euler("xz", [math.pi, 0.5]).as_matrix()
+    flipped[:3, 3] = [0.6, 0.1, 0.51]
+    query = bar @ flipped[:3, :3].T + flipped[:3, 3]
+    stood = stood_upright_if_same_height(flipped, bar.mean(axis=0), bar, query)
+    assert stood is not None and registration_tilt(stood) < 1e-6
+    assert math.isclose(math.atan2(stood[1, 0], stood[0, 0]), 0.5, abs_tol=0.02)  # the bar's long axis kept
+    standing = np.column_stack([query[:, :2], 0.51 + (query[:, 2] - 0.51) * 6])  # the query 12 cm tall: another pose
+    assert stood_upright_if_same_height(flipped, bar.mean(axis=0), bar, standing) is None
