@@ -74,7 +74,6 @@ MAX_APPROACHES = 3
 PAD_LENGTH_M = 0.05
 PAD_TIP_PAST_TOOL_M = PAD_X - 0.008 + PAD_LENGTH_M / 2 - TOOL_X
 PAD_HALF_WIDTH_M = 0.012  # the finger pads' half width across the closing direction (tool z)
-PAD_HALF_LENGTH_M = 0.02  # and along the approach (tool x), about the tool frame
 PALM_BEHIND_TOOL_M = TOOL_X - 0.11  # the palm's front face (its 10 cm box starts 1 cm ahead of the wrist)
 PALM_CLEARANCE_M = 0.01  # the palm stays this far above a tall object's top
 PAD_COVER_M = 0.015  # the pads' tips go this far below the object's widest section (the arm's IK allows 5 mm)
@@ -693,13 +692,24 @@ def execution_order(grasps: list[dict[str, Any]]) -> list[int]:
     return sorted(range(len(grasps)), key=key)
 
 
-def reachable_grasps(rig: SimRig, grasps: list[np.ndarray], limit: int = 24) -> Iterator[tuple[int, str, np.ndarray]]:
+FOOTPRINT_MARGIN_M = 0.02  # a grasp's tool frame this far outside the query's footprint is for something else
+
+
+def over_footprint(pose: np.ndarray, points: np.ndarray, margin: float = FOOTPRINT_MARGIN_M) -> bool:
+    """Whether the tool frame lies over the query segment's horizontal extent (give or take ``margin``)."""
+    low, high = points[:, :2].min(axis=0) - margin, points[:, :2].max(axis=0) + margin
+    return bool(np.all(pose[:2, 3] >= low) and np.all(pose[:2, 3] <= high))
+
+
+def reachable_grasps(rig: SimRig, grasps: list[np.ndarray], limit: int = 24, over: np.ndarray | None = None
+                     ) -> Iterator[tuple[int, str, np.ndarray]]:
     """Those of ``grasps`` (best first) the fingers can reach without the table in the way, and whose
     pre-grasp and grasp poses the arm on that side can reach: (its index, the side, the pose), lazily
-    (the IK runs from wherever the arm is when the next one is asked for)."""
+    (the IK runs from wherever the arm is when the next one is asked for). With ``over`` (the query's
+    points), only grasps over them: a registration that failed puts its grasps 15-50 cm off the object."""
     for number, pose in enumerate(grasps[:limit]):
         pose = raised_clear_of_table(pose)
-        if not clear_of_table(pose):
+        if not clear_of_table(pose) or (over is not None and not over_footprint(pose, over)):
             continue
         side = side_for(float(pose[1, 3]))
         pregrasp = pose.copy()
@@ -728,18 +738,20 @@ def raised_clear_of_table(pose: np.ndarray, max_tilt: float = MAX_UPRIGHT_TILT) 
     return raised
 
 
-MAX_CENTRING_SHIFT_M = 0.02  # a larger correction means the points are not the grasped part
+MAX_CENTRING_SHIFT_M = 0.03  # a larger correction means the points are not the grasped part
 
 
 def centred_on_segment(pose: np.ndarray, points: np.ndarray, min_points: int = 20) -> np.ndarray:
     """The grasp shifted along its closing direction (tool y) to centre the fingers on the query's points
     between them: the registration's centimetre is what drops an 8 cm apple from 9 cm open fingers.
 
-    Only the points the pads would sweep as they close count (within the pads' width and length of the
-    tool frame, inside the open gap); a shift over 2 cm, or too few points, leaves the grasp as it is.
+    Only the points the pads would sweep as they close count (within the pads' width of the tool frame,
+    inside the open gap, no further down than a centimetre past the pads' tips; at any height above:
+    the head Kinect sees a tall object's top, 4-5 cm above the pads, better than its sides); a shift
+    over 3 cm, or too few points, leaves the grasp as it is.
     """
     local = (points - pose[:3, 3]) @ pose[:3, :3]
-    between = ((np.abs(local[:, 0]) <= PAD_HALF_LENGTH_M) & (np.abs(local[:, 2]) <= PAD_HALF_WIDTH_M)
+    between = ((local[:, 0] <= PAD_TIP_PAST_TOOL_M + 0.01) & (np.abs(local[:, 2]) <= PAD_HALF_WIDTH_M)
                & (np.abs(local[:, 1]) <= GRIPPER_MAX_GAP / 2))
     if int(between.sum()) < min_points:
         return pose
@@ -831,7 +843,8 @@ def run_trial(rig: SimRig, settings: Any, placement: Placement, feedback: bool =
     recognised = recognise(settings, segmentation.points, segmentation.colours)
     result.recognised_as = recognised.label
     ordered = [group[i] for group in recognised.grasp_groups for i in execution_order(group)]
-    recognised_grasps = reachable_grasps(rig, [centred(np.asarray(g["pose"]), segmentation.points) for g in ordered])
+    recognised_grasps = reachable_grasps(rig, [centred(np.asarray(g["pose"]), segmentation.points) for g in ordered],
+                                         over=segmentation.points)
     candidates: dict[str, tuple[int, str, np.ndarray] | None] = {"recognised": next(recognised_grasps, None)}
     candidates["centroid_top_down"] = best_reachable(rig, [centroid_grasp(segmentation.centroid)])
     raw = record_pose(settings, str(ordered[0]["grasp_id"])) if ordered else None
@@ -871,7 +884,7 @@ class GraspEvalConfig:
     objects: int = 6
     trials: int = 5  # placements per object; every method tries each
     seed: int = 0
-    crowd_picks: int = 6  # the scripted participant's attempts per object
+    crowd_picks: int = 9  # the scripted participant's attempts per object: three of each rest pose
     objects_dir: Path | None = None
     feedback: bool = True
 

@@ -168,7 +168,7 @@ def test_a_grasp_a_centimetre_off_is_centred_between_the_fingers_on_the_query_po
     # one step centres on the points inside the open gap (the 4.5 cm each side clips the far edge)
     assert abs(centred[1, 3]) < 0.003 and np.allclose(centred[[0, 2], 3], off[[0, 2], 3])
     assert np.array_equal(centred_on_segment(off, points[:5]), off)  # too few points: left as it is
-    far = np.column_stack([points[:, 0], points[:, 1] + 0.06, points[:, 2]])  # the points are not the grasped part
+    far = np.column_stack([points[:, 0], points[:, 1] + 0.075, points[:, 2]])  # the points are not the grasped part
     assert np.array_equal(centred_on_segment(off, far), off)
 
 
