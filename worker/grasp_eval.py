@@ -706,7 +706,7 @@ def reachable_grasps(rig: SimRig, grasps: list[np.ndarray], limit: int = 24, ove
     """Those of ``grasps`` (best first) the fingers can reach without the table in the way, and whose
     pre-grasp and grasp poses the arm on that side can reach: (its index, the side, the pose), lazily
     (the IK runs from wherever the arm is when the next one is asked for). With ``over`` (the query's
-    points), only grasps over them: a registration that failed puts its grasps 15-50 cm off the object."""
+    points), only grasps over them: a registration that failed puts its grasps 20-60 cm off the object."""
     for number, pose in enumerate(grasps[:limit]):
         pose = raised_clear_of_table(pose)
         if not clear_of_table(pose) or (over is not None and not over_footprint(pose, over)):

@@ -312,3 +312,12 @@ def test_a_bar_registered_upside_down_is_stood_upright_when_it_stands_as_high_as
     assert math.isclose(math.atan2(stood[1, 0], stood[0, 0]), 0.5, abs_tol=0.02)  # the bar's long axis kept
     standing = np.column_stack([query[:, :2], 0.51 + (query[:, 2] - 0.51) * 6])  # the query 12 cm tall: another pose
     assert stood_upright_if_same_height(flipped, bar.mean(axis=0), bar, standing) is None
+
+
+def test_a_grasp_away_from_the_query_segment_is_not_a_candidate() -> None:
+    from worker.grasp_eval import TABLE_Z_IN_BASE, centroid_grasp, over_footprint
+
+    points = np.array([[0.60, 0.10, TABLE_Z_IN_BASE + 0.02], [0.66, 0.13, TABLE_Z_IN_BASE + 0.03]])
+    assert over_footprint(centroid_grasp(np.array([0.63, 0.11, TABLE_Z_IN_BASE + 0.02])), points)
+    assert over_footprint(centroid_grasp(np.array([0.675, 0.11, TABLE_Z_IN_BASE + 0.02])), points)  # within 2 cm
+    assert not over_footprint(centroid_grasp(np.array([0.63, 0.30, TABLE_Z_IN_BASE + 0.02])), points)  # 17 cm off
