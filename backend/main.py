@@ -36,6 +36,7 @@ from backend.core.config import Settings, get_settings
 from backend.core.db import pool_limits, sessionmaker_for
 from backend.core.login_cache import LoginCache
 from backend.core.replies import ReplyListener, redis_url_of
+from backend.core.security import configure_password_hashing
 from backend.services.sessions import SessionReaper
 from backend.services.study_views import make_study_views
 
@@ -133,6 +134,7 @@ def api_router() -> APIRouter:
 def create_app(settings: Settings | None = None, *, run_reaper: bool = True) -> FastAPI:
     settings = settings or get_settings()
     settings.data_dir.mkdir(parents=True, exist_ok=True)
+    configure_password_hashing(settings.password_hash_time_cost, settings.password_hash_memory_kib)
     make_session = sessionmaker_for(settings.sqlalchemy_url, pool_limits(settings))
     replies = ReplyListener(redis_url_of(settings.celery_broker_url, settings.celery_result_backend))
     login_cache = LoginCache(settings.login_cache_seconds, settings.sqlalchemy_url)

@@ -11,7 +11,12 @@ from pathlib import Path
 import psutil
 import pytest
 
-from backend.core.config import get_settings
+# Passwords are hashed at a test's cost (argon2id's least memory), in this process and in every server
+# a test starts: at the real cost each registration and login took 0.16 s of CPU, minutes of the suite.
+os.environ.setdefault("CROWDGRASP_PASSWORD_HASH_TIME_COST", "1")
+os.environ.setdefault("CROWDGRASP_PASSWORD_HASH_MEMORY_KIB", "64")
+
+from backend.core.config import get_settings  # noqa: E402 - the settings read the environment above
 from crowdgrasp.shared_data import shared_dir
 
 POSTGRES_URL = os.environ.get("CROWDGRASP_TEST_POSTGRES_URL", "postgresql+psycopg://postgres@127.0.0.1:5432/test")

@@ -30,6 +30,13 @@ class Settings(BaseSettings):
     session_cookie_name: str = Field("crowdgrasp_session", description="Name of the HttpOnly login cookie.")
     cookie_secure: bool = Field(False, description="Mark the cookie Secure (set true behind HTTPS).")
     auth_token_ttl_minutes: int = Field(60 * 24 * 7, description="Lifetime of a login (cookie and bearer token).")
+    password_hash_time_cost: int = Field(
+        3, ge=1, description="argon2id passes over memory per password hash (RFC 9106's second recommended setting: "
+                             "3). With the memory cost it sets what a login or registration costs: about 0.1-0.2 s "
+                             "of one core. Stored hashes keep their own parameters, so a change applies to new ones.")
+    password_hash_memory_kib: int = Field(
+        65536, ge=32, description="argon2id memory per password hash, in KiB (64 MiB, RFC 9106's second recommended "
+                                  "setting; at least 32: 8 for each of its 4 lanes).")
     login_cache_seconds: float = Field(
         300.0, ge=0, description="How long (at most) an API process keeps a checked login in memory, so that a "
                                  "request costs no login query (0: never). It bounds nothing that matters: any "

@@ -11,19 +11,51 @@ import anyio
 from argon2 import PasswordHasher
 from argon2.exceptions import InvalidHashError, VerificationError
 
-_hasher = PasswordHasher()  # argon2id with the library's current recommended parameters
 
-# Verifying against this keeps a login for an unknown email as slow as one for a known email.
-_DUMMY_HASH = _hasher.hash("not-a-real-password")
+@dataclass(frozen=True)
+class _Hashing:
+    hasher: PasswordHasher
+    dummy_hash: str  # verifying against this keeps a login for an unknown email as slow as a known one's
+
+
+_hashing: _Hashing | None = None
+
+
+def configure_password_hashing(time_cost: int, memory_kib: int) -> None:
+    """argon2id at this cost from now on, in this process (``create_app`` passes its Settings' cost)."""
+    global _hashing
+    current = _hashing
+    if current is not None and (current.hasher.time_cost, current.hasher.memory_cost) == (time_cost, memory_kib):
+        return
+    hasher = PasswordHasher(time_cost=time_cost, memory_cost=memory_kib)
+    _hashing = _Hashing(hasher, hasher.hash("not-a-real-password"))
+
+
+def _configured() -> _Hashing:
+    if _hashing is None:  # a command without an app: the process-wide settings' cost
+        from backend.core.config import get_settings
+
+        settings = get_settings()
+        configure_password_hashing(settings.password_hash_time_cost, settings.password_hash_memory_kib)
+    assert _hashing is not None
+    return _hashing
+
+
+def _hasher() -> PasswordHasher:
+    return _configured().hasher
+
+
+def _dummy_hash() -> str:
+    return _configured().dummy_hash
 
 
 def hash_password(password: str) -> str:
-    return _hasher.hash(password)
+    return _hasher().hash(password)
 
 
 def verify_password(password: str, password_hash: str | None) -> bool:
     try:
-        return _hasher.verify(password_hash or _DUMMY_HASH, password) and password_hash is not None
+        return _hasher().verify(password_hash or _dummy_hash(), password) and password_hash is not None
     except (VerificationError, InvalidHashError):
         return False
 
