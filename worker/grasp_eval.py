@@ -297,7 +297,9 @@ class SimRig:
         rise = float(self.object_pose()[0][2]) - start_z
         if rise >= LIFT_SUCCESS_M and self.holding(side):
             return Outcome(True, "lifted and held", rise, truth)
-        return Outcome(False, "dropped" if rise < LIFT_SUCCESS_M and self.holding(side) is False else "not lifted", rise, truth)
+        if rise >= LIFT_SUCCESS_M:  # up, but resting on the gripper rather than held between the fingers
+            return Outcome(False, "lifted, not between the fingers", rise, truth)
+        return Outcome(False, "not lifted" if self.holding(side) else "dropped", rise, truth)
 
 
 def side_for(y: float) -> str:
@@ -1045,7 +1047,7 @@ def report(trials: list[TrialResult], crowd: dict[str, dict[str, Any]], build: d
 def failure_counts(trials: list[TrialResult], method: str) -> dict[str, int]:
     """Why ``method`` failed, over ``trials``: recognition ("recognised as ..."), reach ("no reachable
     grasp", "pre-grasp not reached"), collision ("grasp pose not reached (blocked)"), slip ("dropped",
-    "not lifted")."""
+    "not lifted", "lifted, not between the fingers")."""
     reasons: dict[str, int] = {}
     for trial in trials:
         outcome = trial.outcomes.get(method)
