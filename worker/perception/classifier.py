@@ -80,13 +80,7 @@ class MergeClassifier:
         """P(successful merge) of each row (the leaf's share of successful training pairs)."""
         x = fill_missing(metrics.as_vector(self.features) if isinstance(metrics, MergeMetrics) else metrics,
                          self.features)
-        out = np.empty(len(x))
-        for r, row in enumerate(x):
-            node = 0
-            while self.left[node] >= 0:
-                node = self.left[node] if row[self.feature[node]] <= self.threshold[node] else self.right[node]
-            out[r] = self.p_success[node]
-        return out
+        return self.probability_at_depth(x, len(self.left))  # no path is longer than the tree has nodes
 
     def probability_at_depth(self, x: np.ndarray, depth: int) -> np.ndarray:
         """P(successful merge) of each row of ``x`` (already filled) from this tree cut at ``depth``
