@@ -39,6 +39,8 @@ log = logging.getLogger(__name__)
 DATABASE_TIMEOUT_S = 2.0
 BROKER_TIMEOUT_S = 2.0
 WORKERS_TIMEOUT_S = 3.0
+# only a hung broker meets this one: the ping gives up at WORKERS_TIMEOUT_S first, saying which queues were silent
+WORKERS_OUTER_TIMEOUT_S = WORKERS_TIMEOUT_S + 2.0
 BRIDGE_TIMEOUT_S = 1.0
 #: A bridge posts a heartbeat every 5 s; this many seconds without one means it cannot reach the API.
 HEARTBEAT_STALE_S = 30.0
@@ -232,14 +234,16 @@ def _ping_workers(settings: Settings) -> tuple[bool, str, Any]:
 
     from backend.core.celery_app import get_celery
 
+    # the sends count against the timeout too: on a slow broker they are part of the wait
+    deadline = time.monotonic() + WORKERS_TIMEOUT_S
     celery = get_celery(settings)
     # a ping nobody took in time is dropped by the worker that takes it later
     sent = {queue: celery.send_task("worker.tasks.ping", queue=queue, expires=WORKERS_TIMEOUT_S + 2) for queue in QUEUES}
-    deadline = time.monotonic() + WORKERS_TIMEOUT_S
     answered: dict[str, bool] = {}
     for queue, result in sent.items():
         try:
-            result.get(timeout=max(0.05, deadline - time.monotonic()))
+            # a short poll interval: a database result backend otherwise overshoots the deadline by up to 0.5 s
+            result.get(timeout=max(0.05, deadline - time.monotonic()), interval=0.1)
             answered[queue] = True
         except NoAnswer:
             answered[queue] = False
@@ -313,7 +317,7 @@ async def check_readiness(settings: Settings, *, workers: bool = False, robots: 
     (db, robot_checks), broker, worker_check = await asyncio.gather(
         database_then_robots(),
         _timed(lambda: _broker(settings.celery_broker_url), BROKER_TIMEOUT_S, "the broker"),
-        _timed(lambda: _in_thread(lambda: _ping_workers(settings)), WORKERS_TIMEOUT_S + 0.5, "the workers")
+        _timed(lambda: _in_thread(lambda: _ping_workers(settings)), WORKERS_OUTER_TIMEOUT_S, "the workers")
         if workers else no_check())
     database_out = DatabaseCheckOut(ok=db.ok, latency_ms=db.latency_ms, detail=scrub(db.detail),
                                     revision=db.extra[0] if db.extra else None)

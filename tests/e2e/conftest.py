@@ -140,6 +140,19 @@ class RobotPlatform:
         token = login.raise_for_status().json()["access_token"]
         return httpx.Client(base_url=f"{self.url}/api/v1", timeout=10, headers={"Authorization": f"Bearer {token}"})
 
+    def admin(self) -> httpx.Client:
+        login = httpx.post(f"{self.url}/api/v1/auth/login", json={"email": ADMIN_EMAIL, "password": ADMIN_PASSWORD}, timeout=10)
+        token = login.raise_for_status().json()["access_token"]
+        return httpx.Client(base_url=f"{self.url}/api/v1", timeout=10, headers={"Authorization": f"Bearer {token}"})
+
+    def end_live_sessions(self) -> list[int]:
+        """End every live session (an admin's `status=live` view covers all studies); the ended ids."""
+        with self.admin() as admin:
+            live = admin.get("/sessions", params={"status": "live"}).raise_for_status().json()
+            for session in live:
+                admin.post(f"/sessions/{session['id']}/end", json={"reason": "test teardown"}).raise_for_status()
+        return [session["id"] for session in live]
+
     def start_bridge(self) -> None:
         log = open(self.data_dir / "bridge.log", "ab")
         self.bridge = subprocess.Popen(

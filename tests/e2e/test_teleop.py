@@ -3,7 +3,9 @@ picks, labels and places an object; the session timer ends a session; the link s
 
 from __future__ import annotations
 
+import statistics
 import time
+from collections.abc import Iterator
 from datetime import UTC, datetime, timedelta
 
 import numpy as np
@@ -26,6 +28,14 @@ from tests.e2e.participant import (
 
 pytestmark = [pytest.mark.slow, pytest.mark.timeout(300)]
 
+
+@pytest.fixture(autouse=True)
+def robot_free_afterwards(robot_platform: RobotPlatform) -> Iterator[None]:
+    """A test that fails mid-session would leave the robot held for the next; end whatever is still live."""
+    yield
+    robot_platform.end_live_sessions()
+
+
 def test_first_participant_picks_labels_and_places(robot_platform: RobotPlatform, gl_page: Page) -> None:
     # the database's canonical objects: with no views yet, all of them are wanted
     with robot_platform.researcher() as researcher:
@@ -46,7 +56,14 @@ def test_first_participant_picks_labels_and_places(robot_platform: RobotPlatform
     start = settle(page, "l")
     drag_marker(page, "l", "z+", 0, -70)
     wait_until(lambda: (p := tool_position(page, "l")) is not None and p[2] > start[2] + 0.03, 10, "the marker drag to lift the gripper")
-    assert page.evaluate("window.crowdgraspTeleop.goalLatencyMs()") < 50
+    # the target is a median over drags (docs/participant-interface.md): one drag's first goal can wait
+    # behind a software-WebGL frame on a busy machine
+    latencies = [page.evaluate("window.crowdgraspTeleop.goalLatencyMs()")]
+    for dy in (50, -50):
+        settle(page, "l")
+        drag_marker(page, "l", "z+", 0, dy)
+        latencies.append(page.evaluate("window.crowdgraspTeleop.goalLatencyMs()"))
+    assert statistics.median(latencies) < 50, f"first goal of each drag: {latencies} ms"
     screenshot(page, "11-marker-dragged")
 
     result = pick_label_place(page, "round fruit", shot=lambda name: screenshot(page, name))
