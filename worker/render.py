@@ -300,11 +300,26 @@ def render_dataset(out_dir: str | Path, objects: list[str] | None = None, views:
 # --- the renderer's ground truth, applied to a build -----------------------------------------------
 
 #: A merge is right when the target's points, placed by the merge, lie on the object's true surface
-#: in the base's frame: mean distance <= 1 v and 90th percentile <= 2.5 v (the rule that labels the
-#: merge classifier's training pairs, :mod:`worker.training`; symmetric objects aligned up to their
-#: symmetry count as right, as a person judging the merge would see them).
+#: in the base's frame: mean distance <= 1 v and 90th percentile <= 2.5 v, or, for a view whose own
+#: points lie further off than that even at its true pose (depth noise, table pixels bled into the
+#: segment), no more than 0.25 v (mean) and 1 v (90th percentile) further off than they lie there.
+#: The margins are under what the absolute bound leaves a typical view (its points at the true pose:
+#: mean 0.66 v, p90 1.31 v), so a noisy view is held to a stricter registration, not a looser one.
+#: The rule labels the merge classifier's training pairs too (:mod:`worker.training`); symmetric
+#: objects aligned up to their symmetry count as right, as a person judging the merge would see them.
 SURFACE_MEAN_FACTOR = 1.0
 SURFACE_P90_FACTOR = 2.5
+NOISE_MEAN_MARGIN_FACTOR = 0.25
+NOISE_P90_MARGIN_FACTOR = 1.0
+
+
+def surface_verdict(placed: np.ndarray, at_truth: np.ndarray, voxel: float) -> bool:
+    """True (a right merge) when ``placed``, the target's distances to the true surface as the merge
+    put its points, meet the bounds above; ``at_truth`` are the same points' distances at their true
+    pose (the floor the view's own noise sets)."""
+    mean_bound = max(SURFACE_MEAN_FACTOR * voxel, float(at_truth.mean()) + NOISE_MEAN_MARGIN_FACTOR * voxel)
+    p90_bound = max(SURFACE_P90_FACTOR * voxel, float(np.percentile(at_truth, 90)) + NOISE_P90_MARGIN_FACTOR * voxel)
+    return float(placed.mean()) <= mean_bound and float(np.percentile(placed, 90)) <= p90_bound
 
 
 @dataclass(frozen=True)
@@ -334,25 +349,27 @@ class MergeJudge:
             self._surfaces[label] = surface_samples(label, objects_dir=self.objects_dir)
         return self._surfaces[label]
 
-    def surface_distances(self, decision: dict) -> np.ndarray:
-        """Distances from the target node's points, moved by the decision's registration, to the true
-        surface placed in the base node's frame by its first view's true pose."""
+    def surface_distances(self, decision: dict) -> tuple[np.ndarray, np.ndarray]:
+        """Distances from the target node's points to the true surface placed in the base node's frame
+        by its first view's true pose: as the decision's registration moved them, and with each target
+        view at its own true pose."""
         from scipy.spatial import cKDTree
 
         label = decision["label"]
         root = decision["base_views"][0]
         to_base = np.asarray(root["transform"]) @ self.truth[root["view_id"]].object_pose
-        surface = self._surface(label) @ to_base[:3, :3].T + to_base[:3, 3]
+        surface = cKDTree(self._surface(label) @ to_base[:3, :3].T + to_base[:3, 3])
+        views = decision["target_views"]
         moved = [self.clouds[v["view_id"]].transformed(np.asarray(decision["transformation"]) @ np.asarray(v["transform"])).points
-                 for v in decision["target_views"]]
-        d, _ = cKDTree(surface).query(np.vstack(moved))
-        return d
+                 for v in views]
+        true = [self.clouds[v["view_id"]].transformed(to_base @ np.linalg.inv(self.truth[v["view_id"]].object_pose)).points
+                for v in views]
+        return surface.query(np.vstack(moved))[0], surface.query(np.vstack(true))[0]
 
     def is_wrong(self, decision: dict) -> bool:
-        """True when the merge puts the target off the object's true surface (see the module's rule)."""
-        d = self.surface_distances(decision)
-        return not (float(d.mean()) <= SURFACE_MEAN_FACTOR * self.voxel
-                    and float(np.percentile(d, 90)) <= SURFACE_P90_FACTOR * self.voxel)
+        """True when the merge puts the target off the object's true surface (see :func:`surface_verdict`)."""
+        placed, at_truth = self.surface_distances(decision)
+        return not surface_verdict(placed, at_truth, self.voxel)
 
     def judge(self, decisions: list[dict]) -> dict:
         """``{"accepted", "wrong", "wrong_merge_rate", "wrong_pairs"}`` over the accepted decisions that

@@ -40,9 +40,14 @@ from .perception.builder import evaluate_pair
 from .perception.cloud import Cloud, concatenate, validate
 from .perception.metrics import DELTA_FACTOR
 from .perception.preprocess import DEFAULT_VOXEL, prepare, voxel_downsample
-from .render import OBJECTS_DIR
+from .render import OBJECTS_DIR, surface_verdict
 
 log = logging.getLogger(__name__)
+
+
+#: How training pairs are labelled (:func:`worker.render.surface_verdict`), as the tree files record it.
+LABEL_RULE = ("surface mean <= max(1 v, its mean at the true pose + 0.25 v) and p90 <= max(2.5 v, its p90 at "
+              "the true pose + 1 v)")
 
 
 def surface_samples(name: str, n: int = 30000, objects_dir: Path = OBJECTS_DIR) -> np.ndarray:
@@ -124,10 +129,11 @@ def labelled_pairs(views: dict[str, list[tuple[Cloud, np.ndarray, np.ndarray | N
         if tlab != lab:
             ok, mean_d, p90 = False, float("nan"), float("nan")
         else:
-            surf = (surfaces[lab] @ pose0[:3, :3].T) + pose0[:3, 3]
-            d, _ = cKDTree(surf).query(target.cloud.transformed(reg.transformation).points)
+            surf = cKDTree((surfaces[lab] @ pose0[:3, :3].T) + pose0[:3, 3])
+            d, _ = surf.query(target.cloud.transformed(reg.transformation).points)
+            at_truth, _ = surf.query(target.cloud.transformed(pose0 @ np.linalg.inv(views[tlab][tid][1])).points)
             mean_d, p90 = float(d.mean()), float(np.percentile(d, 90))
-            ok = mean_d <= voxel and p90 <= 2.5 * voxel
+            ok = surface_verdict(d, at_truth, voxel)
         rows.append(m.as_vector())
         ys.append(int(ok))
         info.append({"base": lab, "base_views": base_ids, "target": tlab, "target_view": tid,
@@ -160,7 +166,7 @@ def train_default(views: dict[str, list[tuple[Cloud, np.ndarray, np.ndarray | No
                          provenance={"source": f"rendered views of the objects of {source}",
                                      "registration": kind, "objects": sorted(views), "render_seed": 100,
                                      "views_per_object": 20, "voxel": DEFAULT_VOXEL,
-                                     "label_rule": "surface mean <= 1 v and p90 <= 2.5 v", "pairs": info})
+                                     "label_rule": LABEL_RULE, "pairs": info})
 
 
 #: The extended tree's bound on the share of accepted in-build pair tests that are wrong (issue 13:
@@ -247,7 +253,7 @@ def train_extended(directory: str | Path, objects: tuple[str, ...] = CLASSIFIER_
     tree.provenance = {"source": "the seven-metric upright tree gated on pair tests of upright builds of rendered views "
                                  "(worker.training.build_pairs)", "registration": "upright", "features": list(EXTENDED_NAMES),
                        "objects": sorted(objects), "render_seed": 100, "views_per_build": 10, "builds": 2,
-                       "voxel": DEFAULT_VOXEL, "label_rule": "surface mean <= 1 v and p90 <= 2.5 v (worker.render.MergeJudge)"}
+                       "voxel": DEFAULT_VOXEL, "label_rule": f"{LABEL_RULE} (worker.render.MergeJudge)"}
     return tree
 
 

@@ -19,6 +19,7 @@ from worker.render import (
     models_per_rest_pose,
     rest_pose_ids,
     rest_up,
+    surface_verdict,
     truth_from_manifest,
 )
 
@@ -44,6 +45,21 @@ def test_rest_up_is_world_up_seen_from_the_object() -> None:
     camera_world[:3, 3] = [0, 0, 1.5]
     object_camera = np.linalg.inv(camera_world) @ object_world
     np.testing.assert_allclose(rest_up(object_camera, camera_world), [1, 0, 0], atol=1e-12)
+
+
+def test_a_merge_is_judged_against_where_its_views_points_lie_at_their_true_pose() -> None:
+    v = DEFAULT_VOXEL
+    rng = np.random.default_rng(0)
+    clean = np.abs(rng.normal(0.0, 0.8 * v, 2000))  # a typical view: mean 0.64 v, p90 1.3 v at its true pose
+    assert surface_verdict(clean, clean, v)
+    assert surface_verdict(clean + 0.3 * v, clean, v)  # within the absolute bound
+    assert not surface_verdict(clean + 0.5 * v, clean, v)  # mean 1.14 v: off the surface
+    # a noisy view (table pixels bled in): even at its true pose it is over the absolute bound
+    noisy = np.abs(rng.normal(0.0, 1.5 * v, 2000))  # mean 1.2 v
+    assert surface_verdict(noisy, noisy, v)  # its own noise is not the merge's error
+    assert surface_verdict(noisy + 0.2 * v, noisy, v)
+    assert not surface_verdict(noisy + 0.3 * v, noisy, v)  # but it may not slide further than 0.25 v
+    assert not surface_verdict(np.concatenate([noisy[:1700], noisy[1700:] + 3 * v]), noisy, v)  # nor move a part
 
 
 def test_models_per_rest_pose_counts_models_over_covered_poses() -> None:
