@@ -532,8 +532,9 @@ def recognise(settings: Any, points: np.ndarray, colours: np.ndarray) -> Recogni
         upright = level_with_query(upright_transform(to_query, centre), model.cloud.points, query.points)
         # a model registered upright shows the object in the query's rest pose, and its grasps are the
         # crowd's for that pose; another pose's grasps, turned with it, come from the side or below
-        (groups if registration_tilt(upright) <= MAX_UPRIGHT_TILT else other_poses).append(grasps_through(registered_id, upright))
-        if registration_tilt(upright) > MAX_UPRIGHT_TILT:
+        in_query_pose = registration_tilt(upright) <= MAX_UPRIGHT_TILT
+        (groups if in_query_pose else other_poses).append(grasps_through(registered_id, upright))
+        if not in_query_pose:
             stood = stood_upright_if_same_height(to_query, centre, model.cloud.points, query.points)
             if stood is not None:
                 stood_up.append(grasps_through(registered_id, stood))

@@ -41,21 +41,14 @@ def _configured() -> _Hashing:
     return _hashing
 
 
-def _hasher() -> PasswordHasher:
-    return _configured().hasher
-
-
-def _dummy_hash() -> str:
-    return _configured().dummy_hash
-
-
 def hash_password(password: str) -> str:
-    return _hasher().hash(password)
+    return _configured().hasher.hash(password)
 
 
 def verify_password(password: str, password_hash: str | None) -> bool:
-    try:
-        return _hasher().verify(password_hash or _dummy_hash(), password) and password_hash is not None
+    hashing = _configured()
+    try:  # an unknown account still costs one verification (against the dummy), so timing tells nothing
+        return hashing.hasher.verify(password_hash or hashing.dummy_hash, password) and password_hash is not None
     except (VerificationError, InvalidHashError):
         return False
 
