@@ -7,7 +7,15 @@ import pytest
 
 from worker.perception.io import read_cloud
 from worker.perception.preprocess import prepare
-from worker.perception.registration import register, register_upright, rotation_to_z
+from worker.perception.registration import (
+    UPRIGHT_DISTINCT_DEGREES,
+    refine_best_start,
+    register,
+    register_upright,
+    rotation_to_z,
+    upright_ransac,
+    upright_ransac_starts,
+)
 
 
 def _rotation(rng: np.random.Generator, angle: float) -> np.ndarray:
@@ -86,3 +94,38 @@ def test_upright_registration_recovers_a_turn_about_the_vertical(realdata):
     # the registration keeps the vertical: the target's up lands on the base's up
     np.testing.assert_allclose(r.transformation[:3, :3] @ tilt[:3, :3] @ up / np.linalg.norm(up),
                                up / np.linalg.norm(up), atol=1e-9)
+
+
+def _z_up_view(realdata):  # noqa: ANN001, ANN202
+    """A real Kinect view with +z up (its optical frame's up turned onto z), prepared."""
+    cloud = read_cloud(realdata / "mosd_dev" / "clouds" / "cookie_tin_00.pcd")
+    to_z = np.eye(4)
+    to_z[:3, :3] = rotation_to_z(np.array([0.0, -0.8, -0.6]))
+    return prepare(cloud.transformed(to_z), 0.004)
+
+
+def test_upright_starts_are_distinct_turns_best_first(realdata):
+    view = _z_up_view(realdata)
+    pts, fpfh = view.cloud.points, np.asarray(view.fpfh.data).T
+    starts = upright_ransac_starts(pts, pts, fpfh, fpfh, 0.004, starts=3)
+    assert 1 <= len(starts) <= 3
+    best_yaw, best_t = upright_ransac(pts, pts, fpfh, fpfh, 0.004)
+    assert starts[0][0] == best_yaw and np.array_equal(starts[0][1], best_t)
+    assert abs(np.angle(np.exp(1j * best_yaw))) < np.radians(5)  # a view onto itself: no turn
+    for i, (a, _) in enumerate(starts):
+        for b, _ in starts[i + 1:]:
+            assert abs(np.angle(np.exp(1j * (a - b)))) >= np.radians(UPRIGHT_DISTINCT_DEGREES)
+
+
+def test_the_refined_start_that_explains_most_of_the_target_wins(realdata):
+    """An end-for-end start listed first loses to the right one once both are refined."""
+    view = _z_up_view(realdata)
+    pts, normals = view.cloud.points, view.cloud.normals
+    assert normals is not None
+    centre = pts.mean(axis=0)
+    turned = np.array([[-1.0, 0, 0], [0, -1.0, 0], [0, 0, 1.0]])
+    flipped = (float(np.pi), centre - turned @ centre)  # half a revolution about the view's own centre
+    yaw, t = refine_best_start(pts, pts, normals, 0.004, [flipped, (0.05, np.array([0.003, -0.002, 0.0]))])
+    assert abs(np.angle(np.exp(1j * yaw))) < np.radians(1) and np.linalg.norm(t) < 0.002
+    yaw, t = refine_best_start(pts, pts, normals, 0.004, [flipped])  # one start: refined as it is
+    assert abs(abs(np.angle(np.exp(1j * yaw))) - np.pi) < np.radians(20)

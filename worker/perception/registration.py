@@ -31,7 +31,19 @@ pair length / height agreement     1.5 v   a pair must be rigid and level
 shortest pair (horizontal)         4 v     shorter pairs fix the turn poorly
 upright ICP maximum correspondence 2 v     point-to-plane, yaw + translation only
 upright ICP Tukey width            1 v     robust to the unshared parts
+starts refined                     3 + 1   RANSAC's best distinct turns, and the
+                                           best turned end for end: 10 ICP
+                                           iterations each, then the winner's 30
+distinct turns                     20°     apart, to count as another start
 =================================  ======  =====================================
+
+Each start gets a few upright ICP iterations, and the one that then explains most of the target
+(the share of its points within 1.5 v of the base, then the smaller mean distance) is refined to
+the end. RANSAC scores a hypothesis before refinement, and on a long, nearly symmetric object (a
+knife, a marker, a screwdriver) the hypothesis with most matches is often the object turned end for
+end or slid 1–4 cm along itself: refined, it fits worse than the right one. On the benchmark's
+30 × 10 build this took the default tree's merges from 134 to 163 and its models per rest pose from
+1.63 to 1.28, with 1 of the 163 merges wrong (docs/perception.md, "Compact, correct models").
 """
 
 from __future__ import annotations
@@ -61,6 +73,9 @@ UPRIGHT_MIN_PAIR_FACTOR = 4.0
 UPRIGHT_ICP_DISTANCE_FACTOR = 2.0
 UPRIGHT_ICP_TUKEY_FACTOR = 1.0
 UPRIGHT_ICP_ITERATIONS = 40
+UPRIGHT_STARTS = 3
+UPRIGHT_SCREEN_ITERATIONS = 10
+UPRIGHT_DISTINCT_DEGREES = 20.0
 
 
 @dataclass(frozen=True)
@@ -183,6 +198,14 @@ def upright_ransac(target_pts: np.ndarray, base_pts: np.ndarray, target_fpfh: np
     matches that are rigid and level (equal length and height difference within ``1.5 v``), and
     scores the matches it brings within ``1.5 v``. Returns ``(yaw, translation)``.
     """
+    return upright_ransac_starts(target_pts, base_pts, target_fpfh, base_fpfh, voxel, hypotheses, seed, 1)[0]
+
+
+def upright_ransac_starts(target_pts: np.ndarray, base_pts: np.ndarray, target_fpfh: np.ndarray,
+                          base_fpfh: np.ndarray, voxel: float, hypotheses: int = UPRIGHT_HYPOTHESES, seed: int = 0,
+                          starts: int = UPRIGHT_STARTS) -> list[tuple[float, np.ndarray]]:
+    """The best ``starts`` hypotheses of :func:`upright_ransac` whose turns lie at least
+    :data:`UPRIGHT_DISTINCT_DEGREES` apart, best first."""
     rng = np.random.default_rng(seed)
     _, nn = cKDTree(base_fpfh).query(target_fpfh, k=1)
     a, b = target_pts, base_pts[nn]
@@ -194,29 +217,36 @@ def upright_ransac(target_pts: np.ndarray, base_pts: np.ndarray, target_fpfh: np
     keep = np.nonzero((np.abs(la - lb) < tol) & (la > UPRIGHT_MIN_PAIR_FACTOR * voxel)
                       & (np.abs(da[:, 2] - db[:, 2]) < tol))[0]
     if len(keep) == 0:
-        return 0.0, (b.mean(axis=0) - a.mean(axis=0))
+        return [(0.0, b.mean(axis=0) - a.mean(axis=0))]
     theta = np.arctan2(db[keep, 1], db[keep, 0]) - np.arctan2(da[keep, 1], da[keep, 0])
     c, s = np.cos(theta), np.sin(theta)
     ma, mb = (a[i[keep]] + a[j[keep]]) / 2, (b[i[keep]] + b[j[keep]]) / 2
     t = mb - np.stack([c * ma[:, 0] - s * ma[:, 1], s * ma[:, 0] + c * ma[:, 1], ma[:, 2]], axis=1)
     bound2 = (UPRIGHT_INLIER_FACTOR * voxel) ** 2
-    best, best_k = -1, 0
+    scores = []
     for lo in range(0, len(keep), 256):  # score hypotheses in blocks (memory ~ 256 × n)
         cc, ss, tt = c[lo:lo + 256, None], s[lo:lo + 256, None], t[lo:lo + 256]
         dx = cc * a[None, :, 0] - ss * a[None, :, 1] + tt[:, 0:1] - b[None, :, 0]
         dy = ss * a[None, :, 0] + cc * a[None, :, 1] + tt[:, 1:2] - b[None, :, 1]
         dz = a[None, :, 2] + tt[:, 2:3] - b[None, :, 2]
-        score = ((dx * dx + dy * dy + dz * dz) < bound2).sum(axis=1)
-        k = int(score.argmax())
-        if score[k] > best:
-            best, best_k = int(score[k]), lo + k
-    return float(theta[best_k]), t[best_k].copy()
+        scores.append(((dx * dx + dy * dy + dz * dz) < bound2).sum(axis=1))
+    order = np.argsort(-np.concatenate(scores), kind="stable")  # ties: the earlier hypothesis, as before
+    chosen: list[int] = []
+    distinct = np.radians(UPRIGHT_DISTINCT_DEGREES)
+    for k in order:
+        if all(abs(np.angle(np.exp(1j * (theta[k] - theta[j])))) >= distinct for j in chosen):
+            chosen.append(int(k))
+            if len(chosen) == starts:
+                break
+    return [(float(theta[k]), t[k].copy()) for k in chosen]
 
 
 def upright_icp(target_pts: np.ndarray, base_pts: np.ndarray, base_normals: np.ndarray, voxel: float,
-                yaw: float, translation: np.ndarray, iterations: int = UPRIGHT_ICP_ITERATIONS) -> tuple[float, np.ndarray]:
-    """Point-to-plane ICP over yaw and translation only (Tukey-weighted, width ``1 v``)."""
-    tree = cKDTree(base_pts)
+                yaw: float, translation: np.ndarray, iterations: int = UPRIGHT_ICP_ITERATIONS,
+                tree: cKDTree | None = None) -> tuple[float, np.ndarray]:
+    """Point-to-plane ICP over yaw and translation only (Tukey-weighted, width ``1 v``); ``tree``, the
+    base points' k-d tree, when the caller has one."""
+    tree = cKDTree(base_pts) if tree is None else tree
     theta, t = float(yaw), np.asarray(translation, dtype=np.float64).copy()
     width = UPRIGHT_ICP_TUKEY_FACTOR * voxel
     for _ in range(iterations):
@@ -238,6 +268,26 @@ def upright_icp(target_pts: np.ndarray, base_pts: np.ndarray, base_normals: np.n
     return theta, t
 
 
+def refine_best_start(target_pts: np.ndarray, base_pts: np.ndarray, base_normals: np.ndarray, voxel: float,
+                  starts: list[tuple[float, np.ndarray]]) -> tuple[float, np.ndarray]:
+    """Refine each start by :func:`upright_icp`; the one explaining most of the target wins (share of
+    its points within 1.5 v of the base, then the smaller mean distance capped at 2 v; ties: the earlier)."""
+    tree = cKDTree(base_pts)
+    if len(starts) == 1:
+        return upright_icp(target_pts, base_pts, base_normals, voxel, *starts[0], tree=tree)
+    best: tuple[tuple[float, float], float, np.ndarray] | None = None
+    for yaw, t in starts:
+        # a few iterations tell the starts apart; only the winner is refined to the end
+        yaw, t = upright_icp(target_pts, base_pts, base_normals, voxel, yaw, t, UPRIGHT_SCREEN_ITERATIONS, tree)
+        d, _ = tree.query(target_pts @ _yaw(yaw).T + t)
+        key = (float((d < ICP_DISTANCE_FACTOR * voxel).mean()), -float(np.minimum(d, 2 * voxel).mean()))
+        if best is None or key > best[0]:
+            best = (key, yaw, t)
+    assert best is not None
+    return upright_icp(target_pts, base_pts, base_normals, voxel, best[1], best[2],
+                       UPRIGHT_ICP_ITERATIONS - UPRIGHT_SCREEN_ITERATIONS, tree)
+
+
 def register_upright(target: Prepared, base: Prepared, up_target: np.ndarray, up_base: np.ndarray,
                      seed: int | None = 0, hypotheses: int = UPRIGHT_HYPOTHESES) -> Registration:
     """Register ``target`` onto ``base`` by a turn about the vertical and a translation.
@@ -249,9 +299,13 @@ def register_upright(target: Prepared, base: Prepared, up_target: np.ndarray, up
     ut, ub = rotation_to_z(up_target), rotation_to_z(up_base)
     tp, bp = target.cloud.points @ ut.T, base.cloud.points @ ub.T
     bn = base.cloud.normals @ ub.T if base.cloud.normals is not None else np.asarray(base.pcd.normals) @ ub.T
-    yaw, t = upright_ransac(tp, bp, np.asarray(target.fpfh.data).T, np.asarray(base.fpfh.data).T, v,
-                           hypotheses, 0 if seed is None else int(seed))
-    yaw, t = upright_icp(tp, bp, bn, v, yaw, t)
+    starts = upright_ransac_starts(tp, bp, np.asarray(target.fpfh.data).T, np.asarray(base.fpfh.data).T, v,
+                                   hypotheses, 0 if seed is None else int(seed), UPRIGHT_STARTS)
+    centre = tp.mean(axis=0)
+    yaw0, t0 = starts[0]
+    placed = _yaw(yaw0) @ centre + t0
+    starts.append((yaw0 + np.pi, placed - _yaw(yaw0 + np.pi) @ centre))  # end for end, about the same place
+    yaw, t = refine_best_start(tp, bp, bn, v, starts)
     aligned = np.eye(4)
     aligned[:3, :3], aligned[:3, 3] = _yaw(yaw), t
     to_z_t, from_z_b = np.eye(4), np.eye(4)
