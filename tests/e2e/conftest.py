@@ -134,16 +134,17 @@ class RobotPlatform:
     robot_secret: str
     bridge: subprocess.Popen[bytes] | None = None
 
-    def researcher(self) -> httpx.Client:
-        email, password = (self.data_dir / "researcher-login.txt").read_text().split()
+    def _logged_in(self, email: str, password: str) -> httpx.Client:
         login = httpx.post(f"{self.url}/api/v1/auth/login", json={"email": email, "password": password}, timeout=10)
         token = login.raise_for_status().json()["access_token"]
         return httpx.Client(base_url=f"{self.url}/api/v1", timeout=10, headers={"Authorization": f"Bearer {token}"})
 
+    def researcher(self) -> httpx.Client:
+        email, password = (self.data_dir / "researcher-login.txt").read_text().split()
+        return self._logged_in(email, password)
+
     def admin(self) -> httpx.Client:
-        login = httpx.post(f"{self.url}/api/v1/auth/login", json={"email": ADMIN_EMAIL, "password": ADMIN_PASSWORD}, timeout=10)
-        token = login.raise_for_status().json()["access_token"]
-        return httpx.Client(base_url=f"{self.url}/api/v1", timeout=10, headers={"Authorization": f"Bearer {token}"})
+        return self._logged_in(ADMIN_EMAIL, ADMIN_PASSWORD)
 
     def end_live_sessions(self) -> list[int]:
         """End every live session (an admin's `status=live` view covers all studies); the ended ids."""

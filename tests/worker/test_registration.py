@@ -13,7 +13,6 @@ from worker.perception.registration import (
     register,
     register_upright,
     rotation_to_z,
-    upright_ransac,
     upright_ransac_starts,
 )
 
@@ -109,7 +108,7 @@ def test_upright_starts_are_distinct_turns_best_first(realdata):
     pts, fpfh = view.cloud.points, np.asarray(view.fpfh.data).T
     starts = upright_ransac_starts(pts, pts, fpfh, fpfh, 0.004, starts=3)
     assert 1 <= len(starts) <= 3
-    best_yaw, best_t = upright_ransac(pts, pts, fpfh, fpfh, 0.004)
+    [(best_yaw, best_t)] = upright_ransac_starts(pts, pts, fpfh, fpfh, 0.004, starts=1)
     assert starts[0][0] == best_yaw and np.array_equal(starts[0][1], best_t)
     assert abs(np.angle(np.exp(1j * best_yaw))) < np.radians(5)  # a view onto itself: no turn
     for i, (a, _) in enumerate(starts):
@@ -127,5 +126,5 @@ def test_the_refined_start_that_explains_most_of_the_target_wins(realdata):
     flipped = (float(np.pi), centre - turned @ centre)  # half a revolution about the view's own centre
     yaw, t = refine_best_start(pts, pts, normals, 0.004, [flipped, (0.05, np.array([0.003, -0.002, 0.0]))])
     assert abs(np.angle(np.exp(1j * yaw))) < np.radians(1) and np.linalg.norm(t) < 0.002
-    yaw, t = refine_best_start(pts, pts, normals, 0.004, [flipped])  # one start: refined as it is
+    yaw, t = refine_best_start(pts, pts, normals, 0.004, [flipped])  # one start: refined, it stays turned
     assert abs(abs(np.angle(np.exp(1j * yaw))) - np.pi) < np.radians(20)

@@ -190,22 +190,17 @@ def _yaw(theta: float) -> np.ndarray:
     return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
 
 
-def upright_ransac(target_pts: np.ndarray, base_pts: np.ndarray, target_fpfh: np.ndarray, base_fpfh: np.ndarray,
-                   voxel: float, hypotheses: int = UPRIGHT_HYPOTHESES, seed: int = 0) -> tuple[float, np.ndarray]:
-    """Yaw and translation taking ``target_pts`` onto ``base_pts`` (both with +z up), by RANSAC.
-
-    Each target point is matched to the base point of nearest FPFH; a hypothesis comes from two
-    matches that are rigid and level (equal length and height difference within ``1.5 v``), and
-    scores the matches it brings within ``1.5 v``. Returns ``(yaw, translation)``.
-    """
-    return upright_ransac_starts(target_pts, base_pts, target_fpfh, base_fpfh, voxel, hypotheses, seed, 1)[0]
-
-
 def upright_ransac_starts(target_pts: np.ndarray, base_pts: np.ndarray, target_fpfh: np.ndarray,
                           base_fpfh: np.ndarray, voxel: float, hypotheses: int = UPRIGHT_HYPOTHESES, seed: int = 0,
                           starts: int = UPRIGHT_STARTS) -> list[tuple[float, np.ndarray]]:
-    """The best ``starts`` hypotheses of :func:`upright_ransac` whose turns lie at least
-    :data:`UPRIGHT_DISTINCT_DEGREES` apart, best first."""
+    """Yaws and translations taking ``target_pts`` onto ``base_pts`` (both with +z up), by RANSAC:
+    the best ``starts`` hypotheses whose turns lie at least :data:`UPRIGHT_DISTINCT_DEGREES` apart,
+    best first, as ``(yaw, translation)``.
+
+    Each target point is matched to the base point of nearest FPFH; a hypothesis comes from two
+    matches that are rigid and level (equal length and height difference within ``1.5 v``), and
+    scores the matches it brings within ``1.5 v``.
+    """
     rng = np.random.default_rng(seed)
     _, nn = cKDTree(base_fpfh).query(target_fpfh, k=1)
     a, b = target_pts, base_pts[nn]
@@ -269,12 +264,10 @@ def upright_icp(target_pts: np.ndarray, base_pts: np.ndarray, base_normals: np.n
 
 
 def refine_best_start(target_pts: np.ndarray, base_pts: np.ndarray, base_normals: np.ndarray, voxel: float,
-                  starts: list[tuple[float, np.ndarray]]) -> tuple[float, np.ndarray]:
+                      starts: list[tuple[float, np.ndarray]]) -> tuple[float, np.ndarray]:
     """Refine each start by :func:`upright_icp`; the one explaining most of the target wins (share of
     its points within 1.5 v of the base, then the smaller mean distance capped at 2 v; ties: the earlier)."""
     tree = cKDTree(base_pts)
-    if len(starts) == 1:
-        return upright_icp(target_pts, base_pts, base_normals, voxel, *starts[0], tree=tree)
     best: tuple[tuple[float, float], float, np.ndarray] | None = None
     for yaw, t in starts:
         # a few iterations tell the starts apart; only the winner is refined to the end
