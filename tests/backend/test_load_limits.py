@@ -159,6 +159,9 @@ def test_health_answers_and_others_get_a_clear_503_when_places_or_connections_ru
     engine = sessionmaker_for(settings.sqlalchemy_url, pool_limits(settings)).kw["bind"]
     with TestClient(app) as client:
         me = {"headers": {"Authorization": f"Bearer {_participant_token(app.state.sessionmaker, 'held@example.org')}"}}
+        # the app's first request builds its middleware and response models (~0.1 s idle, over 1 s on a
+        # loaded CI machine): done here, so the bound below times the admission path alone
+        assert client.get("/api/v1/health").status_code == 200
         # every admission place taken (as by two slow requests): /health is not admitted through the
         # limit and answers at once; a request waits its 1.5 s for a place, then 503
         held = [client.portal.call(app.state.admission.acquire) for _ in range(2)]
