@@ -276,23 +276,35 @@ class SimRig:
         return self.body.kinect_view_sync(in_base=True)
 
     # -- one grasp, start to finish ---------------------------------------------------------------
-    def execute(self, side: str, grasp: np.ndarray) -> Outcome:
-        """Open, approach from 10 cm back along the tool's approach axis, close, lift 15 cm, hold 2 s."""
-        start_z = float(self.object_pose()[0][2])
+    def approach(self, side: str, grasp: np.ndarray) -> str | None:
+        """Open, come in from 10 cm back along the tool's approach axis to ``grasp``; None once there,
+        else why not."""
         pregrasp = grasp.copy()
         pregrasp[:3, 3] -= PREGRASP_BACKOFF_M * grasp[:3, 0]
         above = pregrasp.copy()  # from the tucked pose the joint-space path could sweep under the table
         above[2, 3] = max(above[2, 3], TABLE_Z_IN_BASE + HOVER_M)
         self.grip(side, GRIPPER_MAX_GAP)
         if not self.hover(side, above) or not self.move_straight(side, pregrasp):
-            return Outcome(False, APPROACH_FAILED)
+            return APPROACH_FAILED
         if not self.move_straight(side, grasp):
-            return Outcome(False, "grasp pose not reached (blocked)")
-        truth = grasp_against_truth(self, self.tool_pose(side))
+            return "grasp pose not reached (blocked)"
+        return None
+
+    def close_and_lift(self, side: str, grasp: np.ndarray) -> None:
+        """Close on what is between the fingers and lift it 15 cm straight up."""
         self.grip(side, 0.0)
         lifted = grasp.copy()
         lifted[2, 3] += LIFT_TO_M
         self.move_straight(side, lifted)
+
+    def execute(self, side: str, grasp: np.ndarray) -> Outcome:
+        """Open, approach from 10 cm back along the tool's approach axis, close, lift 15 cm, hold 2 s."""
+        start_z = float(self.object_pose()[0][2])
+        failure = self.approach(side, grasp)
+        if failure is not None:
+            return Outcome(False, failure)
+        truth = grasp_against_truth(self, self.tool_pose(side))
+        self.close_and_lift(side, grasp)
         self.wait(HOLD_S)
         rise = float(self.object_pose()[0][2]) - start_z
         if rise >= LIFT_SUCCESS_M and self.holding(side):
@@ -382,17 +394,9 @@ def participant_pick(rig: SimRig, placement: Placement) -> CrowdRecord | None:
     rig.place(placement)
     side, grasp = participant_grasp(rig)
     start_z = float(rig.object_pose()[0][2])
-    pregrasp = grasp.copy()
-    pregrasp[2, 3] += PREGRASP_BACKOFF_M
-    above = pregrasp.copy()
-    above[2, 3] = max(above[2, 3], TABLE_Z_IN_BASE + HOVER_M)
-    rig.grip(side, GRIPPER_MAX_GAP)
-    if not (rig.hover(side, above) and rig.move_straight(side, pregrasp) and rig.move_straight(side, grasp)):
+    if rig.approach(side, grasp) is not None:
         return None
-    rig.grip(side, 0.0)
-    lifted = grasp.copy()
-    lifted[2, 3] += LIFT_TO_M
-    rig.move_straight(side, lifted)
+    rig.close_and_lift(side, grasp)
     if float(rig.object_pose()[0][2]) - start_z < LIFT_SUCCESS_M / 2 or not rig.holding(side):
         return None
     held = capture_held(rig, side)
