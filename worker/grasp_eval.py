@@ -44,7 +44,7 @@ from robot_bridge.config import BridgeConfig, default_objects_dir
 from robot_bridge.pcd import write_pcd
 from robot_bridge.perception import gripper_filter_boxes, segment_nearest_object
 from robot_bridge.recorder import Capture, GraspRecorder
-from robot_bridge.sim.objects import read_convex_parts, resting_orientations
+from robot_bridge.sim.objects import read_convex_parts
 from robot_bridge.sim.physics import SPAWN_AREA, TUCKED, ArmMotion, SimWorld
 from robot_bridge.sim.pr2_urdf import GRIPPER_MAX_GAP, PAD_X, TOOL_X
 from robot_bridge.sim.render import Renderer
@@ -102,7 +102,7 @@ def pose_from(position: np.ndarray, quaternion_xyzw: np.ndarray) -> np.ndarray:
 
 @dataclass(frozen=True)
 class Placement:
-    """Where a trial lays its object: a rest pose (index into ``resting_orientations``), yaw, x, y."""
+    """Where a trial lays its object: a rest pose (index into ``SimRig.rest_orientations``), yaw, x, y."""
 
     rest: int
     yaw: float
@@ -135,7 +135,7 @@ class SimRig:
         self.statuses: list[dict[str, Any]] = []
         self.body = SimBody(self.config, self.world, self.renderer, self.statuses.append)
         self.object_body = self.world.scene.objects[0]
-        self.extent = self.world.objects[0].mass.extent
+        self.rest_orientations = self.world.objects[0].rest_orientations
         self.mesh_vertices = np.concatenate(read_convex_parts(object_dir / "collision.obj"))
         # pybullet poses a body by its inertial frame (the centre of mass on the principal axes, which
         # the sim's URDF turns away from the mesh's axes), not by the mesh's own frame
@@ -175,11 +175,11 @@ class SimRig:
     @property
     def rest_poses(self) -> int:
         """How many rest poses the sim lays this object in (``Placement.rest`` counts modulo this)."""
-        return len(resting_orientations(self.extent))
+        return len(self.rest_orientations)
 
     def place(self, placement: Placement) -> None:
         """Lay the object in ``placement`` (dropped a few mm onto the table), arms tucked, gripper open."""
-        euler = resting_orientations(self.extent)[placement.rest % self.rest_poses]
+        euler = self.rest_orientations[placement.rest % self.rest_poses]
         orientation = p.getQuaternionFromEuler((euler[0], euler[1], placement.yaw))
         client, body = self.world.client, self.object_body
 
@@ -386,7 +386,7 @@ class CrowdRecord:
     label: str
     cloud_pcd: bytes
     gripper_pose: dict[str, Any]  # {"frame", "position", "orientation"} in base_link, as the recorder writes it
-    rest: int = 0  # the rest pose the object lay in (index into ``resting_orientations``)
+    rest: int = 0  # the rest pose the object lay in (index into ``SimRig.rest_orientations``)
 
 
 def participant_pick(rig: SimRig, placement: Placement) -> CrowdRecord | None:

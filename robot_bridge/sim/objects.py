@@ -8,6 +8,7 @@ density gives the mass. A fresh URDF with those values (principal axes) is writt
 from __future__ import annotations
 
 import hashlib
+import json
 import logging
 import math
 import os
@@ -15,6 +16,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+import pybullet as p
 from scipy.spatial import ConvexHull
 from scipy.spatial.transform import Rotation
 
@@ -33,7 +35,12 @@ class MassProperties:
     mass: float
     centre_of_mass: np.ndarray  # (3,) in the mesh frame
     inertia: np.ndarray  # (3, 3) about the centre of mass
-    extent: np.ndarray  # (3,) bounding-box size
+    extent: np.ndarray  # (3,) bounding-box size along the mesh's axes
+    #: (3, 3) columns: the principal axes in the mesh frame, by ascending inertia, right-handed. The URDF's
+    #: inertial frame, and so the frame pybullet poses the body by: axis 0 is the long one, axis 2 the thinnest.
+    principal_axes: np.ndarray
+    principal_extent: np.ndarray  # (3,) size along ``principal_axes``
+    principal_moments: np.ndarray  # (3,) the inertia about each of them
 
 
 @dataclass(frozen=True)
@@ -41,6 +48,8 @@ class ObjectModel:
     name: str
     urdf_path: Path
     mass: MassProperties
+    #: Euler angles of the body's frame (yaw apart) it lies in and stays in: see :func:`rest_orientations`
+    rest_orientations: tuple[tuple[float, float, float], ...]
 
 
 def read_convex_parts(path: Path) -> list[np.ndarray]:
@@ -79,7 +88,11 @@ def mass_properties(parts: list[np.ndarray], density: float) -> MassProperties:
     all_vertices = np.concatenate(parts)
     mass = float(np.clip(density * total_volume, *MASS_RANGE))
     inertia = mass * (np.trace(covariance) * np.eye(3) - covariance)
-    return MassProperties(total_volume, mass, com, inertia, np.ptp(all_vertices, axis=0))
+    moments, axes = np.linalg.eigh(inertia)
+    if np.linalg.det(axes) < 0:
+        axes[:, 0] *= -1
+    return MassProperties(total_volume, mass, com, inertia, np.ptp(all_vertices, axis=0), axes,
+                          np.ptp((all_vertices - com) @ axes, axis=0), moments)
 
 
 def density_for(name: str) -> float:
@@ -93,10 +106,8 @@ def prepare_object(source_dir: Path, cache_dir: Path) -> ObjectModel:
     """Compute mass properties and write ``<cache>/<name>.urdf`` pointing at the source meshes."""
     name = source_dir.name
     properties = mass_properties(read_convex_parts(source_dir / "collision.obj"), density_for(name))
-    eigenvalues, axes = np.linalg.eigh(properties.inertia)
-    if np.linalg.det(axes) < 0:
-        axes[:, 0] *= -1
-    rpy = Rotation.from_matrix(axes).as_euler("xyz")
+    eigenvalues = properties.principal_moments
+    rpy = Rotation.from_matrix(properties.principal_axes).as_euler("xyz")
     com = properties.centre_of_mass
     urdf = "\n".join([
         '<?xml version="1.0"?>',
@@ -116,7 +127,8 @@ def prepare_object(source_dir: Path, cache_dir: Path) -> ObjectModel:
     path = cache_dir / f"{name}.urdf"
     path.write_text(urdf)
     log.debug("%s: volume %.1f cm^3, mass %.3f kg", name, properties.volume * 1e6, properties.mass)
-    return ObjectModel(name=name, urdf_path=path, mass=properties)
+    return ObjectModel(name=name, urdf_path=path, mass=properties,
+                       rest_orientations=rest_orientations(name, urdf, path, properties.principal_extent))
 
 
 def mesh_cache_dir() -> Path:
@@ -150,13 +162,81 @@ def _render_mesh(source_dir: Path, face_budget: int = 2500) -> Path:
     return target.resolve()
 
 
-def resting_orientations(extent: np.ndarray) -> list[tuple[float, float, float]]:
-    """Euler angles that lay an object on one of its broad faces (a stable pose to drop from)."""
-    options = [(0.0, 0.0, 0.0), (math.pi / 2, 0.0, 0.0), (0.0, math.pi / 2, 0.0)]
-    # an elongated object is never stood on its end: it would topple and roll off
-    if extent[2] > 2.0 * min(extent[0], extent[1]):
-        options = [options[1], options[2]]
-    return options
+#: An object is never stood on a side more than this many times as tall as its thinner footprint side:
+#: it would topple on landing and roll (off the table, or into a pose nobody asked for).
+TOPPLE_RATIO = 2.0
+#: A dropped object that tips further than this while it settles did not stay in the pose it was laid in.
+SETTLE_TILT_DEGREES = 15.0
+SETTLE_SECONDS = 2.0
+#: Part of the rest-pose cache's key: a change to how rest poses are found invalidates what is cached.
+REST_POSE_RULE = f"drop-{SETTLE_SECONDS}s-tilt-{SETTLE_TILT_DEGREES}-ratio-{TOPPLE_RATIO}-rolling-keeps-all"
+
+
+def candidate_orientations(principal_extent: np.ndarray) -> list[tuple[float, float, float]]:
+    """Euler angles of the body's frame that lay an object on one of its faces: flat on its broadest
+    face, on its side, on its end; a side more than :data:`TOPPLE_RATIO` times as tall as the thinner
+    side of its footprint is left out.
+
+    pybullet poses a body by its inertial frame, whose axes :func:`mass_properties` sorts by ascending
+    inertia (``principal_extent`` is the object's size along them), so zero angles leave axis 2, the
+    thinnest, vertical; a quarter roll stands axis 1 vertical, a quarter pitch axis 0, the long one.
+    The thinnest axis vertical always stays: the list is never empty.
+    """
+    options = (((0.0, 0.0, 0.0), 2), ((math.pi / 2, 0.0, 0.0), 1), ((0.0, math.pi / 2, 0.0), 0))
+    kept = []
+    for euler, vertical in options:
+        footprint = [float(principal_extent[axis]) for axis in range(3) if axis != vertical]
+        if principal_extent[vertical] <= TOPPLE_RATIO * min(footprint):
+            kept.append(euler)
+    return kept
+
+
+def settled_tilt(urdf_path: Path, euler: tuple[float, float, float]) -> float:
+    """Degrees the body's up axis tips when dropped laid at ``euler`` onto a floor and left for
+    :data:`SETTLE_SECONDS` (the sim's step and solver; a cross-section too round or too narrow to
+    stand on tips over: a bottle on its edge, a knife on its back)."""
+    client = p.connect(p.DIRECT)
+    try:
+        p.setGravity(0, 0, -9.81, physicsClientId=client)
+        p.setTimeStep(1.0 / 240.0, physicsClientId=client)
+        p.setPhysicsEngineParameter(numSolverIterations=30, physicsClientId=client)
+        p.createMultiBody(0, p.createCollisionShape(p.GEOM_PLANE, physicsClientId=client), physicsClientId=client)
+        body = p.loadURDF(str(urdf_path), physicsClientId=client)
+        orientation = p.getQuaternionFromEuler(euler)
+        p.resetBasePositionAndOrientation(body, [0, 0, 0.3], orientation, physicsClientId=client)
+        low = p.getAABB(body, physicsClientId=client)[0][2]
+        p.resetBasePositionAndOrientation(body, [0, 0, 0.3 - low + 0.003], orientation, physicsClientId=client)
+        for _ in range(int(SETTLE_SECONDS * 240)):
+            p.stepSimulation(physicsClientId=client)
+        settled = p.getBasePositionAndOrientation(body, physicsClientId=client)[1]
+    finally:
+        p.disconnect(client)
+    laid, now = Rotation.from_quat(orientation).as_matrix(), Rotation.from_quat(settled).as_matrix()
+    vertical = int(np.argmax(np.abs(laid[2])))  # the body axis that was laid pointing up (or down)
+    return float(np.degrees(np.arccos(min(1.0, abs(float(now[2, vertical]))))))
+
+
+def rest_orientations(name: str, urdf: str, urdf_path: Path,
+                      principal_extent: np.ndarray) -> tuple[tuple[float, float, float], ...]:
+    """The :func:`candidate_orientations` an object stays in when dropped (all of them for an object
+    that stays in none: a fruit that rolls), cached under :func:`mesh_cache_dir` by the URDF's text
+    and the rule."""
+    key = hashlib.sha256(f"{urdf}\n{REST_POSE_RULE}".encode()).hexdigest()[:16]
+    cached = mesh_cache_dir() / "rest-poses" / f"{name}-{key}.json"
+    try:
+        return tuple(tuple(float(a) for a in euler) for euler in json.loads(cached.read_text()))  # type: ignore[misc]
+    except (OSError, ValueError, TypeError):
+        pass
+    candidates = candidate_orientations(principal_extent)
+    tilts = [settled_tilt(urdf_path, euler) for euler in candidates]
+    # a round object rolls whichever way it is laid: every way is one of its continuum of rest poses
+    kept = [euler for euler, tilt in zip(candidates, tilts) if tilt < SETTLE_TILT_DEGREES] or candidates
+    log.debug("%s: rest poses %s (tilts %s deg)", name, kept, [round(t) for t in tilts])
+    cached.parent.mkdir(parents=True, exist_ok=True)
+    temporary = cached.with_suffix(f".{os.getpid()}.tmp")
+    temporary.write_text(json.dumps(kept))
+    os.replace(temporary, cached)  # atomic: two sims starting together never read half a file
+    return tuple(kept)
 
 
 def decimate_obj(source: Path, target: Path, cells_across: int = 24) -> int:

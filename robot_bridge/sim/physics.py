@@ -21,7 +21,7 @@ import numpy as np
 import pybullet as p
 
 from robot_bridge.sim.kinematics import ARM_JOINT_NAMES
-from robot_bridge.sim.objects import ObjectModel, prepare_object, resting_orientations
+from robot_bridge.sim.objects import ObjectModel, prepare_object
 from robot_bridge.sim.pr2_urdf import ARM_JOINTS, GRIPPER_MAX_GAP, pr2_urdf
 from robot_bridge.sim.scene import TABLE_TOP_Z, Scene, SceneSpec, build_scene, set_highlight
 from robot_bridge.sim.state import Snapshot
@@ -127,12 +127,12 @@ class SimWorld:
         self._settle(1.5)
 
     def _drop_at_random(self, model: ObjectModel, body: int, placed: list[tuple[float, float, float]]) -> None:
-        radius = float(np.linalg.norm(model.mass.extent[:2])) / 2
+        radius = float(np.linalg.norm(np.sort(model.mass.principal_extent)[1:])) / 2  # lying any way, any yaw
         for _ in range(200):
             x, y = self.rng.uniform(*SPAWN_AREA[0]), self.rng.uniform(*SPAWN_AREA[1])
             if all(math.hypot(x - px, y - py) > radius + pr + 0.02 for px, py, pr in placed):
                 break
-        options = resting_orientations(model.mass.extent)
+        options = model.rest_orientations
         euler = options[int(self.rng.integers(len(options)))]
         orientation = p.getQuaternionFromEuler((euler[0], euler[1], float(self.rng.uniform(-math.pi, math.pi))))
         p.resetBasePositionAndOrientation(body, [x, y, TABLE_TOP_Z + 0.3], orientation, physicsClientId=self.client)

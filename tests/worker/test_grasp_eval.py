@@ -267,10 +267,11 @@ def test_the_report_splits_the_trials_by_whether_the_crowd_saw_the_rest_pose() -
 
 @pytest.mark.slow
 @pytest.mark.timeout(180)
-def test_the_scripted_participant_picks_a_thin_bottle_lying_flat_and_on_its_side() -> None:
+def test_the_scripted_participant_picks_a_thin_bottle_lying_flat_at_any_yaw() -> None:
     """The correction fluid (2.7 x 11 x 2 cm) in the sim: the mesh is posed where pybullet has it (its
     base pose is the inertial frame, turned from the mesh's axes), the fingers close across its narrow
-    side, and the pads, lowered past its widest section, lift it lying either way."""
+    side, and the pads, lowered past its widest section, lift it. It lies only flat: stood on its
+    2 cm edge it tips over (tests/bridge/test_sim_rest_poses.py)."""
     import math
 
     from robot_bridge.config import default_objects_dir
@@ -278,7 +279,7 @@ def test_the_scripted_participant_picks_a_thin_bottle_lying_flat_and_on_its_side
     from worker.grasp_eval import Placement, footprint_yaw, participant_pick, rig_for
 
     with rig_for(default_objects_dir() / "correction_fluid", 0) as rig:
-        assert rig.rest_poses == 3
+        assert rig.rest_poses == 1
         rig.place(Placement(0, 0.4, 0.58, -0.15))
         vertices = rig.mesh_in_world()
         # lying flat on the table, 11 cm along the yaw it was laid at, 2.7 cm across, 2 cm high
@@ -287,7 +288,7 @@ def test_the_scripted_participant_picks_a_thin_bottle_lying_flat_and_on_its_side
         assert np.allclose([np.ptp(vertices[:, :2] @ along), np.ptp(vertices[:, :2] @ across), np.ptp(vertices[:, 2])],
                            [0.110, 0.027, 0.020], atol=0.004)
         assert abs(math.sin(footprint_yaw(vertices) - 0.4)) < 0.1
-        for rest, yaw, y in ((0, 0.4, -0.15), (1, 2.0, 0.15)):
+        for rest, yaw, y in ((0, 0.4, -0.15), (0, 2.0, 0.15)):
             record = participant_pick(rig, Placement(rest, yaw, 0.58, y))
             assert record is not None, f"rest pose {rest} not picked"
             assert record.rest == rest and record.gripper_pose["frame"] == "base_link"
