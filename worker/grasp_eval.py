@@ -889,9 +889,9 @@ def run_trial(rig: SimRig, settings: Any, placement: Placement, feedback: bool =
 @dataclass(frozen=True)
 class GraspEvalConfig:
     objects: int = 6
-    trials: int = 5  # placements per object; every method tries each
+    trials: int = 8  # placements per object (N = 48 over the six); every method tries each
     seed: int = 0
-    crowd_picks: int = 9  # the scripted participant's attempts per object: three of each rest pose
+    crowd_picks: int = 9  # the scripted participant's attempts per object, its rest poses in turn
     objects_dir: Path | None = None
     feedback: bool = True
 
