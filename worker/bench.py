@@ -35,7 +35,7 @@ import numpy as np
 from crowdgrasp.shared_data import shared_dir
 
 from .datasets import EVAL10_OBJECTS, TUNING_OBJECTS, load_dataset
-from .evaluate import EvalConfig, calibrate_stranger_rule, evaluate, evaluate_open_set
+from .evaluate import EvalConfig, calibrate_stranger_rule, evaluate, evaluate_open_set, stranger_rule_rates
 from .perception.classifier import fill_missing, load_default, load_free_default, rates
 from .perception.recognition import DEFAULT_STRANGER_BAR, DEFAULT_STRANGER_WEIGHT
 from .render import list_objects, render_dataset
@@ -268,9 +268,14 @@ def main(argv: list[str] | None = None) -> dict:
         print("\n== unknown objects (tuning objects, rule off): what calibration picks", flush=True)
         tq = evaluate_open_set(_items(data, set(TUNING_OBJECTS)), EvalConfig(iterations=args.iterations, seed=args.seed,
                                                                            stranger_bar=None), clf)["queries"]
-        res["open_set_calibration"] = {"objects": list(TUNING_OBJECTS), **calibrate_stranger_rule(tq, max_distance=None)}
-        print(f"{'':<28} calibrated on the tuning objects: {res['open_set_calibration']} (shipped: weight "
-              f"{DEFAULT_STRANGER_WEIGHT:g}, bar {DEFAULT_STRANGER_BAR:g})", flush=True)
+        picked = calibrate_stranger_rule(tq, max_distance=None)
+        shipped = stranger_rule_rates(tq, DEFAULT_STRANGER_WEIGHT, DEFAULT_STRANGER_BAR, max_distance=None)
+        res["open_set_calibration"] = {"objects": list(TUNING_OBJECTS), **picked, "shipped": {
+            "stranger_weight": DEFAULT_STRANGER_WEIGHT, "stranger_bar": DEFAULT_STRANGER_BAR, **shipped}}
+        for name, rule in (("calibrated here", picked), ("shipped", res["open_set_calibration"]["shipped"])):
+            print(f"{'':<28} {name}: weight {rule['stranger_weight']:g}, bar {rule['stranger_bar']:.2f}: evidence alone "
+                  f"answers {100 * rule['strangers_unknown']:.1f}% of the tuning strangers unknown, loses "
+                  f"{100 * rule['known_lost']:.1f}% of {rule['known_queries']} known", flush=True)
         open_sets: list[tuple[str, Path, set[str] | None]] = [("sim10", data, set(EVAL10_OBJECTS))]
         if (REALDATA / "mosd_dev" / "manifest.csv").exists():
             open_sets.append(("mosd_dev", REALDATA / "mosd_dev", None))

@@ -199,6 +199,18 @@ def is_stranger(query: dict, weight: float, stranger_bar: float | None) -> bool:
     return stranger_evidence(query["winner_distance"], query["view_spread"], query["score"], weight) > stranger_bar
 
 
+def stranger_rule_rates(queries: list[dict], weight: float, stranger_bar: float,
+                        max_distance: float | None = DEFAULT_MAX_DISTANCE) -> dict:
+    """What the open-set rule with these constants does to recorded queries (:func:`evaluate_open_set`'s,
+    run with the rule off): ``strangers_unknown``, and ``known_lost`` of the correctly recognised known ones."""
+    known = [q for q in queries if q["known"] and q["best_label"] == q["label"]]
+    strangers = [q for q in queries if not q["known"]]
+    far = max_distance if max_distance is not None else float("inf")
+    caught = float(np.mean([q["distance"] > far or is_stranger(q, weight, stranger_bar) for q in strangers]))
+    lost = float(np.mean([q["distance"] > far or is_stranger(q, weight, stranger_bar) for q in known]))
+    return {"strangers_unknown": caught, "known_lost": lost, "known_queries": len(known), "stranger_queries": len(strangers)}
+
+
 def calibrate_stranger_rule(queries: list[dict], max_known_lost: float = 0.01,
                             weights: tuple[float, ...] = (0.0, 0.5, 1.0, 2.0, 3.0, 4.0, 6.0),
                             max_distance: float | None = DEFAULT_MAX_DISTANCE) -> dict:
@@ -224,11 +236,9 @@ def calibrate_stranger_rule(queries: list[dict], max_known_lost: float = 0.01,
     for w in weights:
         ev = np.sort([stranger_evidence(q["winner_distance"], q["view_spread"], q["score"], w) for q in near_known])
         bar = float(ev[len(ev) - 1 - min(allowed_here, len(ev) - 1)])
-        caught = float(np.mean([q["distance"] > far or is_stranger(q, w, bar) for q in strangers]))
-        lost = float(np.mean([q["distance"] > far or is_stranger(q, w, bar) for q in known]))
-        if not best or (caught, -lost) > (best["strangers_unknown"], -best["known_lost"]):
-            best = {"stranger_weight": w, "stranger_bar": bar, "strangers_unknown": caught, "known_lost": lost,
-                    "known_queries": len(known), "stranger_queries": len(strangers)}
+        rates = stranger_rule_rates(queries, w, bar, max_distance)
+        if not best or (rates["strangers_unknown"], -rates["known_lost"]) > (best["strangers_unknown"], -best["known_lost"]):
+            best = {"stranger_weight": w, "stranger_bar": bar, **rates}
     return best
 
 
