@@ -128,16 +128,10 @@ class SimWorld:
 
     def _drop_at_random(self, model: ObjectModel, body: int, placed: list[tuple[float, float, float]]) -> None:
         radius = float(np.linalg.norm(np.sort(model.mass.principal_extent)[1:])) / 2  # lying any way, any yaw
-        # the first spot 2 cm clear of every object dropped so far; on a full table, the clearest one tried
-        best, best_clearance = (0.0, 0.0), -math.inf
         for _ in range(200):
             x, y = self.rng.uniform(*SPAWN_AREA[0]), self.rng.uniform(*SPAWN_AREA[1])
-            clearance = min((math.hypot(x - px, y - py) - radius - pr for px, py, pr in placed), default=math.inf)
-            if clearance > best_clearance:
-                best, best_clearance = (x, y), clearance
-            if clearance > 0.02:
+            if all(math.hypot(x - px, y - py) > radius + pr + 0.02 for px, py, pr in placed):
                 break
-        x, y = best
         options = model.rest_orientations
         euler = options[int(self.rng.integers(len(options)))]
         orientation = p.getQuaternionFromEuler((euler[0], euler[1], float(self.rng.uniform(-math.pi, math.pi))))
