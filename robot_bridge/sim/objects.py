@@ -20,8 +20,6 @@ import pybullet as p
 from scipy.spatial import ConvexHull
 from scipy.spatial.transform import Rotation
 
-from robot_bridge.sim.scene import TABLE_FRICTION
-
 log = logging.getLogger(__name__)
 
 # Plausible bulk densities (kg/m^3) of the scanned objects' hulls; plastic fruit is hollow.
@@ -107,8 +105,7 @@ def density_for(name: str) -> float:
 def prepare_object(source_dir: Path, cache_dir: Path) -> ObjectModel:
     """Compute mass properties and write ``<cache>/<name>.urdf`` pointing at the source meshes."""
     name = source_dir.name
-    parts = read_convex_parts(source_dir / "collision.obj")
-    properties = mass_properties(parts, density_for(name))
+    properties = mass_properties(read_convex_parts(source_dir / "collision.obj"), density_for(name))
     eigenvalues = properties.principal_moments
     rpy = Rotation.from_matrix(properties.principal_axes).as_euler("xyz")
     com = properties.centre_of_mass
@@ -131,9 +128,7 @@ def prepare_object(source_dir: Path, cache_dir: Path) -> ObjectModel:
     path.write_text(urdf)
     log.debug("%s: volume %.1f cm^3, mass %.3f kg", name, properties.volume * 1e6, properties.mass)
     return ObjectModel(name=name, urdf_path=path, mass=properties,
-                       rest_orientations=rest_orientations(
-                           name, urdf, path, properties.principal_extent,
-                           (np.concatenate(parts) - properties.centre_of_mass) @ properties.principal_axes))
+                       rest_orientations=rest_orientations(name, urdf, path, properties.principal_extent))
 
 
 def mesh_cache_dir() -> Path:
@@ -170,13 +165,11 @@ def _render_mesh(source_dir: Path, face_budget: int = 2500) -> Path:
 #: An object is never stood on a side more than this many times as tall as its thinner footprint side:
 #: it would topple on landing and roll (off the table, or into a pose nobody asked for).
 TOPPLE_RATIO = 2.0
-#: A dropped object whose centre of mass settles lower than this share of its height as laid tipped
-#: out of the pose, into a flatter one. Rolling keeps the height: a marker that rolls still lies.
-SETTLE_HEIGHT_RATIO = 0.9
+#: A dropped object that tips further than this while it settles did not stay in the pose it was laid in.
+SETTLE_TILT_DEGREES = 15.0
 SETTLE_SECONDS = 2.0
 #: Part of the rest-pose cache's key: a change to how rest poses are found invalidates what is cached.
-REST_POSE_RULE = (f"drop-{SETTLE_SECONDS}s-on-{TABLE_FRICTION}-com-height-{SETTLE_HEIGHT_RATIO}-ratio-{TOPPLE_RATIO}"
-                  "-laid-from-mesh-none-stays-keeps-all")
+REST_POSE_RULE = f"drop-{SETTLE_SECONDS}s-tilt-{SETTLE_TILT_DEGREES}-ratio-{TOPPLE_RATIO}-rolling-keeps-all"
 
 
 def candidate_orientations(principal_extent: np.ndarray) -> list[tuple[float, float, float]]:
@@ -198,35 +191,36 @@ def candidate_orientations(principal_extent: np.ndarray) -> list[tuple[float, fl
     return kept
 
 
-def settled_height_ratio(urdf_path: Path, body_vertices: np.ndarray, euler: tuple[float, float, float]) -> float:
-    """The height of the body's centre of mass after it is dropped laid at ``euler`` onto a floor of
-    the table's friction and left for :data:`SETTLE_SECONDS` (the sim's step and solver), over its
-    height resting as laid: about 1 where it stays, lower where it tips over (a bottle off its narrow
-    edge, a knife off its back). ``body_vertices``: the collision mesh in the body's inertial frame."""
-    orientation = p.getQuaternionFromEuler(euler)
-    laid = -float((body_vertices @ Rotation.from_quat(orientation).as_matrix().T)[:, 2].min())
+def settled_tilt(urdf_path: Path, euler: tuple[float, float, float]) -> float:
+    """Degrees the body's up axis tips when dropped laid at ``euler`` onto a floor and left for
+    :data:`SETTLE_SECONDS` (the sim's step and solver; a cross-section too round or too narrow to
+    stand on tips over: a bottle on its edge, a knife on its back)."""
     client = p.connect(p.DIRECT)
     try:
         p.setGravity(0, 0, -9.81, physicsClientId=client)
         p.setTimeStep(1.0 / 240.0, physicsClientId=client)
         p.setPhysicsEngineParameter(numSolverIterations=30, physicsClientId=client)
-        floor = p.createMultiBody(0, p.createCollisionShape(p.GEOM_PLANE, physicsClientId=client), physicsClientId=client)
-        p.changeDynamics(floor, -1, lateralFriction=TABLE_FRICTION, physicsClientId=client)
+        p.createMultiBody(0, p.createCollisionShape(p.GEOM_PLANE, physicsClientId=client), physicsClientId=client)
         body = p.loadURDF(str(urdf_path), physicsClientId=client)
-        p.resetBasePositionAndOrientation(body, [0, 0, laid + 0.003], orientation, physicsClientId=client)
+        orientation = p.getQuaternionFromEuler(euler)
+        p.resetBasePositionAndOrientation(body, [0, 0, 0.3], orientation, physicsClientId=client)
+        low = p.getAABB(body, physicsClientId=client)[0][2]
+        p.resetBasePositionAndOrientation(body, [0, 0, 0.3 - low + 0.003], orientation, physicsClientId=client)
         for _ in range(int(SETTLE_SECONDS * 240)):
             p.stepSimulation(physicsClientId=client)
-        settled = float(p.getBasePositionAndOrientation(body, physicsClientId=client)[0][2])
+        settled = p.getBasePositionAndOrientation(body, physicsClientId=client)[1]
     finally:
         p.disconnect(client)
-    return settled / laid
+    laid, now = Rotation.from_quat(orientation).as_matrix(), Rotation.from_quat(settled).as_matrix()
+    vertical = int(np.argmax(np.abs(laid[2])))  # the body axis that was laid pointing up (or down)
+    return float(np.degrees(np.arccos(min(1.0, abs(float(now[2, vertical]))))))
 
 
-def rest_orientations(name: str, urdf: str, urdf_path: Path, principal_extent: np.ndarray,
-                      body_vertices: np.ndarray) -> tuple[tuple[float, float, float], ...]:
-    """The :func:`candidate_orientations` an object stays in when dropped (all of them for one that
-    stays in none), cached under :func:`mesh_cache_dir` by the URDF's text and the rule.
-    ``body_vertices``: the collision mesh in the body's inertial frame."""
+def rest_orientations(name: str, urdf: str, urdf_path: Path,
+                      principal_extent: np.ndarray) -> tuple[tuple[float, float, float], ...]:
+    """The :func:`candidate_orientations` an object stays in when dropped (all of them for an object
+    that stays in none: a fruit that rolls), cached under :func:`mesh_cache_dir` by the URDF's text
+    and the rule."""
     key = hashlib.sha256(f"{urdf}\n{REST_POSE_RULE}".encode()).hexdigest()[:16]
     cached = mesh_cache_dir() / "rest-poses" / f"{name}-{key}.json"
     try:
@@ -234,10 +228,10 @@ def rest_orientations(name: str, urdf: str, urdf_path: Path, principal_extent: n
     except (OSError, ValueError, TypeError):
         pass
     candidates = candidate_orientations(principal_extent)
-    ratios = [settled_height_ratio(urdf_path, body_vertices, euler) for euler in candidates]
-    # an object that tips out of every candidate has no pose that is clearly its own: keep them all
-    kept = [euler for euler, ratio in zip(candidates, ratios) if ratio >= SETTLE_HEIGHT_RATIO] or candidates
-    log.debug("%s: rest poses %s (centre of mass settled at %s of its height)", name, kept, [round(r, 2) for r in ratios])
+    tilts = [settled_tilt(urdf_path, euler) for euler in candidates]
+    # a round object rolls whichever way it is laid: every way is one of its continuum of rest poses
+    kept = [euler for euler, tilt in zip(candidates, tilts) if tilt < SETTLE_TILT_DEGREES] or candidates
+    log.debug("%s: rest poses %s (tilts %s deg)", name, kept, [round(t) for t in tilts])
     cached.parent.mkdir(parents=True, exist_ok=True)
     temporary = cached.with_suffix(f".{os.getpid()}.tmp")
     temporary.write_text(json.dumps(kept))

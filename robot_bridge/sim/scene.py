@@ -12,7 +12,6 @@ from pathlib import Path
 import pybullet as p
 
 TABLE_TOP_Z = 0.55
-TABLE_FRICTION = 0.8  # the table top's lateral friction (pybullet multiplies it by the object's)
 TABLE_CENTRE = (0.62, 0.0)
 TABLE_SIZE = (0.5, 1.2)  # x (depth), y (width)
 TABLE_THICKNESS = 0.04
@@ -124,7 +123,7 @@ def _table(client: int) -> int:
         linkInertialFrameOrientations=[[0, 0, 0, 1]] * 4, linkParentIndices=[0] * 4, linkJointTypes=[p.JOINT_FIXED] * 4,
         linkJointAxis=[[0, 0, 1]] * 4, physicsClientId=client,
     )
-    p.changeDynamics(table, -1, lateralFriction=TABLE_FRICTION, physicsClientId=client)
+    p.changeDynamics(table, -1, lateralFriction=0.8, physicsClientId=client)
     p.changeVisualShape(table, -1, rgbaColor=TABLE_COLOUR, physicsClientId=client)
     return table
 
