@@ -35,7 +35,6 @@ class MassProperties:
     mass: float
     centre_of_mass: np.ndarray  # (3,) in the mesh frame
     inertia: np.ndarray  # (3, 3) about the centre of mass
-    extent: np.ndarray  # (3,) bounding-box size along the mesh's axes
     #: (3, 3) columns: the principal axes in the mesh frame, by ascending inertia, right-handed. The URDF's
     #: inertial frame, and so the frame pybullet poses the body by: axis 0 is the long one, axis 2 the thinnest.
     principal_axes: np.ndarray
@@ -91,8 +90,7 @@ def mass_properties(parts: list[np.ndarray], density: float) -> MassProperties:
     moments, axes = np.linalg.eigh(inertia)
     if np.linalg.det(axes) < 0:
         axes[:, 0] *= -1
-    return MassProperties(total_volume, mass, com, inertia, np.ptp(all_vertices, axis=0), axes,
-                          np.ptp((all_vertices - com) @ axes, axis=0), moments)
+    return MassProperties(total_volume, mass, com, inertia, axes, np.ptp((all_vertices - com) @ axes, axis=0), moments)
 
 
 def density_for(name: str) -> float:
@@ -106,7 +104,7 @@ def prepare_object(source_dir: Path, cache_dir: Path) -> ObjectModel:
     """Compute mass properties and write ``<cache>/<name>.urdf`` pointing at the source meshes."""
     name = source_dir.name
     properties = mass_properties(read_convex_parts(source_dir / "collision.obj"), density_for(name))
-    eigenvalues = properties.principal_moments
+    eigenvalues = properties.principal_moments  # the URDF's diagonal inertia, in the principal frame
     rpy = Rotation.from_matrix(properties.principal_axes).as_euler("xyz")
     com = properties.centre_of_mass
     urdf = "\n".join([

@@ -6,17 +6,11 @@ from pathlib import Path
 
 import numpy as np
 import pybullet as p
-from scipy.spatial.transform import Rotation
 
 from robot_bridge.config import DEFAULT_OBJECTS, default_objects_dir
 from robot_bridge.sim.objects import read_convex_parts
 from robot_bridge.sim.scene import TABLE_TOP_Z
-
-
-def _pose(position: tuple[float, ...], quaternion: tuple[float, ...]) -> np.ndarray:
-    pose = np.eye(4)
-    pose[:3, :3], pose[:3, 3] = Rotation.from_quat(quaternion).as_matrix(), position
-    return pose
+from worker.grasp_eval import pose_from
 
 
 def lay_the_table(spool: Path, seed: int) -> dict[str, tuple[float, float, float]]:
@@ -33,8 +27,8 @@ def lay_the_table(spool: Path, seed: int) -> dict[str, tuple[float, float, float
     try:
         out = {}
         for name, body, directory in zip(world.spec.object_names, world.scene.objects, directories):
-            base = _pose(*p.getBasePositionAndOrientation(body, physicsClientId=world.client))
-            inertial = _pose(*p.getDynamicsInfo(body, -1, physicsClientId=world.client)[3:5])
+            base = pose_from(*map(np.asarray, p.getBasePositionAndOrientation(body, physicsClientId=world.client)))
+            inertial = pose_from(*map(np.asarray, p.getDynamicsInfo(body, -1, physicsClientId=world.client)[3:5]))
             mesh_to_world = base @ np.linalg.inv(inertial)  # the base pose is the inertial frame's
             vertices = np.concatenate(read_convex_parts(directory / "collision.obj"))
             world_vertices = vertices @ mesh_to_world[:3, :3].T + mesh_to_world[:3, 3]
