@@ -7,6 +7,10 @@ curvature, descriptors) skipped. PLY: ``vertex`` elements with ``x y z`` and opt
 
 Every malformed input raises :class:`~worker.perception.errors.CloudError` naming the problem.
 Reading does not validate geometry; call :func:`worker.perception.cloud.validate` for that.
+
+Uploads are hostile until read (the web process parses them), so every count or size a header
+declares is checked against the bytes actually present and against :class:`ReadLimits` before
+anything loops over it or allocates for it: a refusal costs milliseconds whatever the header claims.
 """
 
 from __future__ import annotations
@@ -14,6 +18,8 @@ from __future__ import annotations
 import io as _io
 import logging
 import struct
+import warnings
+from dataclasses import dataclass
 from pathlib import Path
 from typing import BinaryIO
 
@@ -29,7 +35,37 @@ _PCD_TYPES = {("F", 4): "f4", ("F", 8): "f8", ("U", 1): "u1", ("U", 2): "u2", ("
 _PLY_TYPES = {"char": "i1", "int8": "i1", "uchar": "u1", "uint8": "u1", "short": "i2", "int16": "i2",
               "ushort": "u2", "uint16": "u2", "int": "i4", "int32": "i4", "uint": "u4", "uint32": "u4",
               "float": "f4", "float32": "f4", "double": "f8", "float64": "f8"}
-_MAX_POINTS = 50_000_000
+
+#: The library's own ceilings; the API passes tighter ones from its settings (backend/core/config.py).
+MAX_POINTS = 50_000_000
+MAX_DECODED_BYTES = 1 << 30
+#: Fields of one PCD point, or properties of one PLY element (PCL's largest descriptors have a few dozen).
+MAX_FIELDS = 256
+#: Elements of one PLY file (vertex, face, edge, material, ...).
+MAX_PLY_ELEMENTS = 64
+#: Bytes of one PCD point or one fixed-size PLY row (a SHOT descriptor point is about 1.4 KiB).
+MAX_POINT_BYTES = 8192
+#: Header lines read before giving up on finding its end.
+MAX_HEADER_LINES = 200
+#: An LZF back-reference of 3 bytes yields at most 264 bytes, so no stream expands more than this.
+LZF_MAX_EXPANSION = 88
+#: Rows of a binary PLY element whose list lengths vary that are walked one by one before the
+#: vertices (uniform lists, such as triangles, are skipped by arithmetic whatever their number).
+MAX_VARYING_LIST_ROWS = 100_000
+
+_WHITESPACE = np.zeros(256, dtype=bool)
+_WHITESPACE[[9, 10, 11, 12, 13, 32]] = True
+
+
+@dataclass(frozen=True)
+class ReadLimits:
+    """What one file may declare: points (PCD points, PLY vertices) and bytes once decompressed."""
+
+    max_points: int = MAX_POINTS
+    max_decoded_bytes: int = MAX_DECODED_BYTES
+
+
+DEFAULT_LIMITS = ReadLimits()
 
 
 def detect_format(data: bytes, name: str = "") -> str:
@@ -53,10 +89,12 @@ def detect_format(data: bytes, name: str = "") -> str:
     )
 
 
-def read_cloud(source: str | Path | bytes | BinaryIO, fmt: str | None = None, name: str | None = None) -> Cloud:
+def read_cloud(source: str | Path | bytes | BinaryIO, fmt: str | None = None, name: str | None = None,
+               limits: ReadLimits = DEFAULT_LIMITS) -> Cloud:
     """Read a PCD or PLY cloud from a path, bytes or a binary file object.
 
-    ``fmt`` (``"pcd"`` / ``"ply"``) overrides detection from the content.
+    ``fmt`` (``"pcd"`` / ``"ply"``) overrides detection from the content; ``limits`` bounds what the
+    file may declare (a header beyond them is refused before its data is read).
     """
     if isinstance(source, (str, Path)):
         name = name or str(source)
@@ -73,13 +111,13 @@ def read_cloud(source: str | Path | bytes | BinaryIO, fmt: str | None = None, na
         raise CloudError(f"{name}: empty file", "empty")
     fmt = fmt or detect_format(data, name)
     if fmt == "pcd":
-        return parse_pcd(data, name)
+        return parse_pcd(data, name, limits)
     if fmt == "ply":
-        return parse_ply(data, name)
+        return parse_ply(data, name, limits)
     raise CloudError(f"{name}: unknown point-cloud format {fmt!r}", "unknown_format")
 
 
-# --------------------------------------------------------------------------------------------- PCD
+# ------------------------------------------------------------------------------------ shared checks
 
 def _split_header(data: bytes, name: str, terminator: str) -> tuple[list[str], int]:
     """Header lines up to and including the ``terminator`` keyword, and the body offset."""
@@ -94,12 +132,69 @@ def _split_header(data: bytes, name: str, terminator: str) -> tuple[list[str], i
         lines.append(line)
         if line.split(maxsplit=1)[:1] and line.split()[0].upper() == terminator.upper():
             return lines, pos
-        if len(lines) > 200:
-            raise CloudError(f"{name}: header has no {terminator} line in its first 200 lines", "bad_header")
+        if len(lines) > MAX_HEADER_LINES:
+            raise CloudError(f"{name}: header has no {terminator} line in its first {MAX_HEADER_LINES} lines", "bad_header")
 
 
-def lzf_decompress(data: bytes, expected: int) -> bytes:
-    """Decompress an LZF stream (the codec of PCD ``binary_compressed``)."""
+def _check_points(name: str, what: str, declared: int, limits: ReadLimits) -> None:
+    """A declared point count is a count, and within the limit."""
+    if declared < 0:
+        raise CloudError(f"{name}: the header declares {declared} {what}, a negative count", "bad_header")
+    if declared > limits.max_points:
+        raise CloudError(f"{name}: the header declares {declared} {what}; at most {limits.max_points} are accepted",
+                         "too_many")
+
+
+def _check_present(name: str, what: str, need: int, have: int) -> None:
+    """The bytes a header declares are in the file."""
+    if need > have:
+        raise CloudError(f"{name}: truncated data: the header declares {what}, {need} bytes, "
+                         f"but only {have} bytes follow", "truncated")
+
+
+def _token_ends(text: memoryview | bytes) -> np.ndarray:
+    """Offsets just past each whitespace-separated token (vectorised: no Python loop over tokens)."""
+    ws = _WHITESPACE[np.frombuffer(text, dtype=np.uint8)]
+    if ws.size == 0:
+        return np.zeros(0, dtype=np.intp)
+    # a token ends where a non-space is followed by a space, or by the end of the text
+    ends = np.flatnonzero(~ws[:-1] & ws[1:]) + 1
+    return np.append(ends, ws.size) if not ws[-1] else ends
+
+
+def _ascii_values(text: memoryview | bytes, count: int, name: str, what: str) -> np.ndarray:
+    """The first ``count`` numbers of an ascii body as float64, or CloudError (too few, not numbers).
+
+    Bounded by the text actually present: tokens are counted before any is converted."""
+    if count == 0:
+        return np.zeros(0)
+    # every value takes at least one character and one separator: refuse a count the text cannot hold
+    if count > (len(text) + 1) // 2:
+        raise CloudError(f"{name}: truncated data: the header declares {what}, {count} values, but the "
+                         f"{len(text)} bytes of text hold at most {(len(text) + 1) // 2}", "truncated")
+    ends = _token_ends(text)
+    if len(ends) < count:
+        raise CloudError(f"{name}: truncated data: the header declares {what}, {count} values, "
+                         f"but the file holds {len(ends)}", "truncated")
+    chunk = bytes(text[: int(ends[count - 1])]).decode("latin-1")
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # NumPy warns (or raises) on text that is not a number
+        try:
+            values = np.fromstring(chunk, dtype=np.float64, sep=" ")
+        except (ValueError, DeprecationWarning) as exc:
+            raise CloudError(f"{name}: a value of {what} is not a number", "truncated") from exc
+    if len(values) != count:
+        raise CloudError(f"{name}: a value of {what} is not a number", "truncated")
+    return values
+
+
+# --------------------------------------------------------------------------------------------- PCD
+
+def lzf_decompress(data: bytes | memoryview, expected: int) -> bytes:
+    """Decompress an LZF stream (the codec of PCD ``binary_compressed``) that must yield ``expected`` bytes.
+
+    Stops at the first byte beyond ``expected``: a stream never decodes to more than its header said.
+    Overlapping back-references (runs) are copied by repetition, not byte by byte."""
     out = bytearray()
     i, n = 0, len(data)
     try:
@@ -110,23 +205,28 @@ def lzf_decompress(data: bytes, expected: int) -> bytes:
                 length = ctrl + 1
                 if i + length > n:
                     raise CloudError("truncated compressed data", "truncated")
+                if len(out) + length > expected:
+                    raise CloudError(f"compressed data decodes to more than the {expected} bytes the header says", "truncated")
                 out += data[i:i + length]
                 i += length
-            else:
-                length = ctrl >> 5
-                if length == 7:
-                    length += data[i]
-                    i += 1
-                ref = len(out) - ((ctrl & 0x1F) << 8) - data[i] - 1
+                continue
+            length = ctrl >> 5
+            if length == 7:
+                length += data[i]
                 i += 1
-                length += 2
-                if ref < 0:
-                    raise CloudError("corrupt compressed data (back-reference before start)", "truncated")
-                if ref + length <= len(out):
-                    out += out[ref:ref + length]
-                else:
-                    for k in range(length):
-                        out.append(out[ref + k])
+            distance = ((ctrl & 0x1F) << 8) + data[i] + 1
+            i += 1
+            length += 2
+            ref = len(out) - distance
+            if ref < 0:
+                raise CloudError("corrupt compressed data (back-reference before start)", "truncated")
+            if len(out) + length > expected:
+                raise CloudError(f"compressed data decodes to more than the {expected} bytes the header says", "truncated")
+            if distance >= length:
+                out += out[ref:ref + length]
+            else:  # the copy overlaps what it writes: a period of `distance` bytes, repeated
+                period = bytes(out[ref:])
+                out += (period * (length // distance + 1))[:length]
     except IndexError as exc:
         raise CloudError("truncated compressed data", "truncated") from exc
     if len(out) != expected:
@@ -160,9 +260,20 @@ def _pack_rgb(colors: np.ndarray) -> np.ndarray:
     return (c[:, 0] << 16) | (c[:, 1] << 8) | c[:, 2]
 
 
-def parse_pcd(data: bytes, name: str = "input") -> Cloud:
-    """Parse PCD bytes (v0.5–0.7; ascii, binary or binary_compressed)."""
-    lines, body = _split_header(data, name, "DATA")
+@dataclass(frozen=True)
+class _PcdHeader:
+    fields: list[str]
+    sizes: list[int]
+    types: list[str]
+    counts: list[int]
+    width: int
+    height: int
+    n_points: int
+    mode: str
+
+
+def _pcd_header(lines: list[str], name: str, limits: ReadLimits) -> _PcdHeader:
+    """The header's fields and counts, each checked against the limits before any data is read."""
     header: dict[str, list[str]] = {}
     for line in lines:
         if not line or line.startswith("#"):
@@ -172,6 +283,8 @@ def parse_pcd(data: bytes, name: str = "input") -> Cloud:
     try:
         fields = header["FIELDS"]
         n_fields = len(fields)
+        if n_fields > MAX_FIELDS:
+            raise CloudError(f"{name}: wrong PCD header: {n_fields} fields; at most {MAX_FIELDS} are read", "bad_header")
         sizes = [int(s) for s in header.get("SIZE", ["4"] * n_fields)]
         types = [t.upper() for t in header.get("TYPE", ["F"] * n_fields)]
         counts = [int(c) for c in header.get("COUNT", ["1"] * n_fields)]
@@ -180,86 +293,121 @@ def parse_pcd(data: bytes, name: str = "input") -> Cloud:
         n_points = int(header.get("POINTS", [str(width * height)])[0])
         mode = header["DATA"][0].lower()
     except (KeyError, ValueError, IndexError) as exc:
+        if isinstance(exc, CloudError):
+            raise
         raise CloudError(f"{name}: wrong PCD header ({exc.__class__.__name__}: {exc})", "bad_header") from exc
     if not (len(sizes) == len(types) == len(counts) == n_fields):
         raise CloudError(
             f"{name}: wrong PCD header: FIELDS/SIZE/TYPE/COUNT have {n_fields}/{len(sizes)}/{len(types)}/{len(counts)} entries",
             "bad_header",
         )
-    if n_points < 0 or n_points > _MAX_POINTS or n_points != width * height:
+    _check_points(name, "points", n_points, limits)
+    if width < 0 or height < 0 or n_points != width * height:
         raise CloudError(f"{name}: wrong PCD header: POINTS {n_points} vs WIDTH×HEIGHT {width}×{height}", "bad_header")
     for axis in ("x", "y", "z"):
         if axis not in fields:
             raise CloudError(f"{name}: wrong PCD header: no '{axis}' field", "bad_header")
+    for field_name, count in zip(fields, counts):
+        if not 1 <= count <= MAX_POINT_BYTES:
+            raise CloudError(f"{name}: wrong PCD header: field '{field_name}' has COUNT {count}", "bad_header")
+    for t, s in zip(types, sizes):
+        if (t, s) not in _PCD_TYPES:
+            raise CloudError(f"{name}: wrong PCD header: unsupported TYPE/SIZE {(t, s)}", "bad_header")
+    point_bytes = sum(s * c for s, c in zip(sizes, counts))
+    if point_bytes > MAX_POINT_BYTES:
+        raise CloudError(f"{name}: wrong PCD header: a point of {point_bytes} bytes; at most {MAX_POINT_BYTES} are read",
+                         "bad_header")
+    return _PcdHeader(fields, sizes, types, counts, width, height, n_points, mode)
+
+
+def _pcd_ascii_columns(h: _PcdHeader, body: memoryview, name: str) -> dict[str, np.ndarray]:
+    cols = sum(h.counts)
+    values = _ascii_values(body, cols * h.n_points, name, f"{h.n_points} points × {cols} columns")
+    table = values.reshape(h.n_points, cols)
+    offsets = np.cumsum([0] + h.counts)
+    columns = {}
+    for f, t, off in zip(h.fields, h.types, offsets[:-1]):
+        col = table[:, off]
+        if f in ("rgb", "rgba"):
+            # ascii PCL writes packed rgb as the float of the bit pattern, or as an integer
+            col = col.astype(np.float32).view(np.uint32) if t == "F" else _to_uint32(col)
+        columns[f] = col
+    return columns
+
+
+def _to_uint32(values: np.ndarray) -> np.ndarray:
+    """Numbers as uint32 without overflow warnings (a hostile file may hold NaN or 1e300 as rgb)."""
+    return np.nan_to_num(np.asarray(values, dtype=np.float64), nan=0.0, posinf=0.0, neginf=0.0).clip(0, 2**32 - 1).astype(np.uint32)
+
+
+def _pcd_binary_columns(h: _PcdHeader, payload: memoryview, name: str, limits: ReadLimits) -> dict[str, np.ndarray]:
+    dtypes = [_PCD_TYPES[(t, s)] for t, s in zip(h.types, h.sizes)]
+    row = np.dtype([(f"{f}__{i}", dt, (c,)) if c > 1 else (f"{f}__{i}", dt)
+                    for i, (f, dt, c) in enumerate(zip(h.fields, dtypes, h.counts))])
+    need = row.itemsize * h.n_points
+    what = f"{h.n_points} points × {row.itemsize} bytes"
+    if h.mode == "binary":
+        _check_present(name, what, need, len(payload))
+        arr = np.frombuffer(payload, dtype=row, count=h.n_points)
+        return {f: arr[f"{f}__{i}"] for i, f in enumerate(h.fields)}
+    if len(payload) < 8:
+        raise CloudError(f"{name}: truncated data: no compressed-size header", "truncated")
+    csize, usize = struct.unpack("<II", payload[:8])
+    if usize != need:
+        raise CloudError(f"{name}: wrong PCD header: the compressed block says it holds {usize} bytes, but {what} "
+                         f"are {need}", "bad_header")
+    if need > limits.max_decoded_bytes:
+        raise CloudError(f"{name}: {what} decompress to {need} bytes; at most {limits.max_decoded_bytes} are accepted",
+                         "too_large")
+    if len(payload) - 8 < csize:
+        raise CloudError(f"{name}: truncated data: {len(payload) - 8} of {csize} compressed bytes", "truncated")
+    if usize > csize * LZF_MAX_EXPANSION:
+        raise CloudError(f"{name}: corrupt compressed data: {csize} compressed bytes cannot hold the {usize} bytes "
+                         f"the header says (LZF expands at most {LZF_MAX_EXPANSION}×)", "truncated")
     try:
-        dtypes = [_PCD_TYPES[(t, s)] for t, s in zip(types, sizes)]
-    except KeyError as exc:
-        raise CloudError(f"{name}: wrong PCD header: unsupported TYPE/SIZE {exc.args[0]}", "bad_header") from exc
+        raw = lzf_decompress(payload[8:8 + csize], usize)
+    except CloudError as exc:
+        raise CloudError(f"{name}: {exc}", exc.code) from exc
+    # binary_compressed is column-major: all of field 0, then all of field 1, ...
+    columns, pos = {}, 0
+    for f, dt, c in zip(h.fields, dtypes, h.counts):
+        nbytes = np.dtype(dt).itemsize * c * h.n_points
+        col = np.frombuffer(raw, dtype=dt, count=c * h.n_points, offset=pos)
+        columns[f] = col.reshape(h.n_points, c) if c > 1 else col
+        pos += nbytes
+    return columns
 
-    if mode == "ascii":
-        cols = sum(counts)
-        text = data[body:].decode("latin-1").split()
-        if len(text) < cols * n_points:
-            raise CloudError(
-                f"{name}: truncated data: {len(text)} values for {n_points} points × {cols} columns", "truncated"
-            )
-        try:
-            table = np.array(text[: cols * n_points], dtype=np.float64).reshape(n_points, cols)
-        except ValueError as exc:
-            raise CloudError(f"{name}: non-numeric value in ascii data", "truncated") from exc
-        offsets = np.cumsum([0] + counts)
-        columns = {}
-        for f, t, _size, off in zip(fields, types, sizes, offsets[:-1]):
-            col = table[:, off]
-            if f in ("rgb", "rgba"):
-                # ascii PCL writes packed rgb as the float of the bit pattern, or as an integer
-                col = col.astype(np.float32).view(np.uint32) if t == "F" else col.astype(np.uint32)
-            columns[f] = col
-    elif mode in ("binary", "binary_compressed"):
-        row = np.dtype([(f"{f}__{i}", dt, (c,)) if c > 1 else (f"{f}__{i}", dt)
-                        for i, (f, dt, c) in enumerate(zip(fields, dtypes, counts))])
-        need = row.itemsize * n_points
-        payload = data[body:]
-        if mode == "binary":
-            if len(payload) < need:
-                raise CloudError(f"{name}: truncated data: {len(payload)} bytes for {n_points} points × {row.itemsize}", "truncated")
-            arr = np.frombuffer(payload[:need], dtype=row)
-            columns = {f: arr[f"{f}__{i}"] for i, f in enumerate(fields)}
-        else:
-            if len(payload) < 8:
-                raise CloudError(f"{name}: truncated data: no compressed-size header", "truncated")
-            csize, usize = struct.unpack("<II", payload[:8])
-            if usize != need:
-                raise CloudError(f"{name}: wrong PCD header: compressed block holds {usize} bytes, expected {need}", "bad_header")
-            if len(payload) < 8 + csize:
-                raise CloudError(f"{name}: truncated data: {len(payload) - 8} of {csize} compressed bytes", "truncated")
-            try:
-                raw = lzf_decompress(payload[8:8 + csize], usize)
-            except CloudError as exc:
-                raise CloudError(f"{name}: {exc}", exc.code) from exc
-            # binary_compressed is column-major: all of field 0, then all of field 1, ...
-            columns, pos = {}, 0
-            for f, dt, c in zip(fields, dtypes, counts):
-                nbytes = np.dtype(dt).itemsize * c * n_points
-                col = np.frombuffer(raw[pos:pos + nbytes], dtype=dt)
-                columns[f] = col.reshape(n_points, c) if c > 1 else col
-                pos += nbytes
+
+def _first(col: np.ndarray) -> np.ndarray:
+    """A field's first value per point (a field with COUNT > 1 is (N, COUNT))."""
+    return col[:, 0] if col.ndim == 2 else col
+
+
+def parse_pcd(data: bytes, name: str = "input", limits: ReadLimits = DEFAULT_LIMITS) -> Cloud:
+    """Parse PCD bytes (v0.5–0.7; ascii, binary or binary_compressed)."""
+    lines, body = _split_header(data, name, "DATA")
+    h = _pcd_header(lines, name, limits)
+    payload = memoryview(data)[body:]
+    if h.mode == "ascii":
+        columns = _pcd_ascii_columns(h, payload, name)
+    elif h.mode in ("binary", "binary_compressed"):
+        columns = _pcd_binary_columns(h, payload, name, limits)
     else:
-        raise CloudError(f"{name}: wrong PCD header: unknown DATA mode {mode!r}", "bad_header")
+        raise CloudError(f"{name}: wrong PCD header: unknown DATA mode {h.mode!r}", "bad_header")
 
-    pts = np.stack([np.asarray(columns[a], dtype=np.float64) for a in ("x", "y", "z")], axis=1)
+    pts = np.stack([np.asarray(_first(columns[a]), dtype=np.float64) for a in ("x", "y", "z")], axis=1)
     colors = None
     for key in ("rgb", "rgba"):
         if key in columns:
-            raw_col = np.ascontiguousarray(columns[key])
+            raw_col = np.ascontiguousarray(_first(columns[key]))
             if raw_col.dtype.kind == "f" and raw_col.dtype.itemsize == 4:
                 raw_col = raw_col.view(np.uint32)
-            colors = _unpack_rgb(raw_col.astype(np.uint32))
+            colors = _unpack_rgb(raw_col if raw_col.dtype == np.uint32 else _to_uint32(raw_col))
             break
     if colors is None and all(k in columns for k in ("r", "g", "b")):
         scale = 255.0 if np.asarray(columns["r"]).dtype.kind in "ui" else 1.0
-        colors = np.stack([np.asarray(columns[k], dtype=np.float64) / scale for k in "rgb"], axis=1)
-    return Cloud(pts, colors, {"source": name, "width": width, "height": height})
+        colors = np.stack([np.asarray(_first(columns[k]), dtype=np.float64) / scale for k in "rgb"], axis=1)
+    return Cloud(pts, colors, {"source": name, "width": h.width, "height": h.height})
 
 
 def write_pcd(path_or_file: str | Path | BinaryIO, cloud: Cloud, mode: str = "binary") -> None:
@@ -315,13 +463,31 @@ def pcd_bytes(cloud: Cloud, mode: str = "binary") -> bytes:
 
 # --------------------------------------------------------------------------------------------- PLY
 
-def parse_ply(data: bytes, name: str = "input") -> Cloud:
-    """Parse PLY bytes (ascii, binary_little_endian or binary_big_endian)."""
-    lines, body = _split_header(data, name, "end_header")
+@dataclass(frozen=True)
+class _PlyProperty:
+    name: str
+    dtype: str  # the value's (a list's items') NumPy type code, without byte order
+    count_dtype: str | None = None  # a list's length type; None for a scalar property
+
+
+@dataclass(frozen=True)
+class _PlyElement:
+    name: str
+    count: int
+    props: tuple[_PlyProperty, ...]
+
+    @property
+    def has_lists(self) -> bool:
+        return any(p.count_dtype is not None for p in self.props)
+
+
+def _ply_header(lines: list[str], name: str, limits: ReadLimits) -> tuple[str, list[_PlyElement]]:
+    """The format and the elements, every count and property checked before any data is read."""
     if not lines or lines[0] != "ply":
         raise CloudError(f"{name}: wrong PLY header: first line is not 'ply'", "bad_header")
     fmt = None
-    elements: list[tuple[str, int, list[tuple[str, str, str | None]]]] = []
+    raw: list[tuple[str, int, list[_PlyProperty]]] = []
+    line = ""
     try:
         for line in lines[1:]:
             parts = line.split()
@@ -330,72 +496,162 @@ def parse_ply(data: bytes, name: str = "input") -> Cloud:
             if parts[0] == "format":
                 fmt = parts[1]
             elif parts[0] == "element":
-                elements.append((parts[1], int(parts[2]), []))
+                if len(raw) >= MAX_PLY_ELEMENTS:
+                    raise CloudError(f"{name}: wrong PLY header: more than {MAX_PLY_ELEMENTS} elements", "bad_header")
+                count = int(parts[2])
+                if count < 0:
+                    raise CloudError(f"{name}: wrong PLY header: element '{parts[1]}' declares {count} items, "
+                                     "a negative count", "bad_header")
+                raw.append((parts[1], count, []))
             elif parts[0] == "property":
+                props = raw[-1][2]
+                if len(props) >= MAX_FIELDS:
+                    raise CloudError(f"{name}: wrong PLY header: element '{raw[-1][0]}' has more than {MAX_FIELDS} "
+                                     "properties", "bad_header")
                 if parts[1] == "list":
-                    elements[-1][2].append((parts[4], _PLY_TYPES[parts[3]], _PLY_TYPES[parts[2]]))
+                    count_type = _PLY_TYPES[parts[2]]
+                    if count_type[0] == "f":
+                        raise CloudError(f"{name}: wrong PLY header: list '{parts[4]}' of element '{raw[-1][0]}' has a "
+                                         f"{parts[2]} length; a length is an integer", "bad_header")
+                    prop = _PlyProperty(parts[4], _PLY_TYPES[parts[3]], count_type)
                 else:
-                    elements[-1][2].append((parts[2], _PLY_TYPES[parts[1]], None))
+                    prop = _PlyProperty(parts[2], _PLY_TYPES[parts[1]])
+                if any(p.name == prop.name for p in props):
+                    raise CloudError(f"{name}: wrong PLY header: element '{raw[-1][0]}' has two properties "
+                                     f"'{prop.name}'", "bad_header")
+                props.append(prop)
     except (IndexError, KeyError, ValueError) as exc:
+        if isinstance(exc, CloudError):
+            raise
         raise CloudError(f"{name}: wrong PLY header near {line!r}", "bad_header") from exc
     if fmt not in ("ascii", "binary_little_endian", "binary_big_endian"):
         raise CloudError(f"{name}: wrong PLY header: format {fmt!r}", "bad_header")
-    vertex = next((e for e in elements if e[0] == "vertex"), None)
+    elements = [_PlyElement(e, count, tuple(props)) for e, count, props in raw]
+    vertex = next((e for e in elements if e.name == "vertex"), None)
     if vertex is None:
         raise CloudError(f"{name}: wrong PLY header: no vertex element", "bad_header")
-    names = [p[0] for p in vertex[2]]
+    names = [p.name for p in vertex.props]
     for axis in ("x", "y", "z"):
         if axis not in names:
             raise CloudError(f"{name}: wrong PLY header: vertex has no '{axis}' property", "bad_header")
-    n = vertex[1]
-    if n < 0 or n > _MAX_POINTS:
-        raise CloudError(f"{name}: wrong PLY header: {n} vertices", "bad_header")
-    if fmt == "ascii":
-        text = data[body:].decode("latin-1").splitlines()
-        idx = 0
-        columns = None
-        for ename, count, props in elements:
-            if ename == "vertex":
-                rows = text[idx: idx + count]
-                if len(rows) < count:
-                    raise CloudError(f"{name}: truncated data: {len(rows)} of {count} vertices", "truncated")
-                try:
-                    table = np.array([r.split()[: len(props)] for r in rows], dtype=np.float64)
-                except ValueError as exc:
-                    raise CloudError(f"{name}: truncated or malformed vertex rows", "truncated") from exc
-                if table.shape != (count, len(props)):
-                    raise CloudError(f"{name}: truncated data: vertex rows shorter than the header", "truncated")
-                columns = {p[0]: (table[:, i], p[1]) for i, p in enumerate(props)}
-                break
-            idx += count
-    else:
-        endian = "<" if fmt == "binary_little_endian" else ">"
-        pos = body
-        columns = None
-        for ename, count, props in elements:
-            if any(p[2] is not None for p in props):
-                if ename == "vertex":
-                    raise CloudError(f"{name}: list properties on vertices are not supported", "bad_header")
-                # a list element (faces) before the vertices: walk it
-                if columns is None:
-                    for _ in range(count):
-                        for _pname, dt, ct in props:
-                            if ct is not None:
-                                k = int(np.frombuffer(data, endian + ct, 1, pos)[0])
-                                pos += np.dtype(ct).itemsize + k * np.dtype(dt).itemsize
-                            else:
-                                pos += np.dtype(dt).itemsize
+    if vertex.has_lists:
+        raise CloudError(f"{name}: list properties on vertices are not supported", "bad_header")
+    _check_points(name, "vertices", vertex.count, limits)
+    return fmt, elements
+
+
+def _ply_ascii_columns(data: bytes, body: int, elements: list[_PlyElement], name: str) -> dict[str, tuple[np.ndarray, str]]:
+    """Vertex columns of an ascii PLY: one line per item, so the elements before the vertices are skipped
+    by counting lines (vectorised), and every element's declared count must have its lines."""
+    text = memoryview(data)[body:]
+    line_starts = np.concatenate(([0], np.flatnonzero(np.frombuffer(text, dtype=np.uint8) == 10) + 1))
+    lines = len(line_starts) - (1 if line_starts[-1] == len(text) else 0)
+    first = 0
+    columns: dict[str, tuple[np.ndarray, str]] = {}
+    for element in elements:
+        if first + element.count > lines:
+            raise CloudError(f"{name}: truncated data: the header declares {element.count} items of '{element.name}', "
+                             f"but only {max(0, lines - first)} lines are left for them", "truncated")
+        if element.name == "vertex" and not columns:
+            start = int(line_starts[first])
+            end = int(line_starts[first + element.count]) if first + element.count < len(line_starts) else len(text)
+            n_props = len(element.props)
+            values = _ascii_values(text[start:end], element.count * n_props, name,
+                                   f"{element.count} vertices × {n_props} properties")
+            if len(_token_ends(text[start:end])) != element.count * n_props:
+                raise CloudError(f"{name}: malformed vertex rows: they hold more values than "
+                                 f"{element.count} vertices × {n_props} properties", "truncated")
+            table = values.reshape(element.count, n_props)
+            columns = {p.name: (table[:, i], p.dtype) for i, p in enumerate(element.props)}
+        first += element.count
+    return columns
+
+
+def _list_rows_size(data: bytes, pos: int, element: _PlyElement, endian: str, name: str) -> int:
+    """Bytes taken by the rows of a binary element with list properties, from the bytes present.
+
+    Lists of one length in every row (triangles) are measured by arithmetic and checked with one
+    strided read of their lengths; lists whose lengths vary are walked, up to MAX_VARYING_LIST_ROWS rows."""
+    count, have = element.count, len(data) - pos
+    sizes = [(np.dtype(p.dtype).itemsize, np.dtype(p.count_dtype).itemsize if p.count_dtype else 0) for p in element.props]
+    min_row = sum(count_size if p.count_dtype else item for p, (item, count_size) in zip(element.props, sizes))
+    _check_present(name, f"{count} items of '{element.name}' of at least {min_row} byte(s) each", count * min_row, have)
+    if count == 0:
+        return 0
+
+    def row_at(start: int, row: int) -> tuple[int, list[tuple[int, int]]]:
+        """(row size, [(offset in row, length)] of each list) of the row at ``start``."""
+        offset, lists = 0, []
+        for p, (item, count_size) in zip(element.props, sizes):
+            if p.count_dtype is None:
+                offset += item
                 continue
-            row = np.dtype([(p[0], endian + p[1]) for p in props])
-            need = row.itemsize * count
-            if ename == "vertex":
-                if len(data) - pos < need:
-                    raise CloudError(f"{name}: truncated data: {len(data) - pos} bytes for {count} vertices × {row.itemsize}", "truncated")
-                arr = np.frombuffer(data, dtype=row, count=count, offset=pos)
-                columns = {p[0]: (arr[p[0]], p[1]) for p in props}
-                break
-            pos += need
-    assert columns is not None
+            _check_present(name, f"item {row} of '{element.name}'", start + offset + count_size - pos, have)
+            length = int(np.frombuffer(data, endian + p.count_dtype, 1, start + offset)[0])
+            if length < 0:
+                raise CloudError(f"{name}: item {row} of '{element.name}': list '{p.name}' has length {length}", "bad_header")
+            lists.append((offset, length))
+            offset += count_size + length * item
+        _check_present(name, f"item {row} of '{element.name}'", start + offset - pos, have)
+        return offset, lists
+
+    stride, lists = row_at(pos, 0)
+    _check_present(name, f"{count} items of '{element.name}' of {stride} bytes each (as the first one)", stride * count, have)
+    uniform = True
+    list_types = [p.count_dtype for p in element.props if p.count_dtype is not None]
+    for (offset, length), count_dtype in zip(lists, list_types):
+        lengths = np.ndarray((count,), dtype=endian + count_dtype, buffer=data, offset=pos + offset, strides=(stride,))
+        uniform = uniform and bool((lengths == length).all())
+    if uniform:
+        return stride * count
+    if count > MAX_VARYING_LIST_ROWS:
+        raise CloudError(f"{name}: '{element.name}' declares {count} items whose list lengths vary, before the vertices; "
+                         f"at most {MAX_VARYING_LIST_ROWS} such items are read (write the vertex element first)", "too_many")
+    start = pos
+    for row in range(count):
+        size, _ = row_at(start, row)
+        start += size
+    return start - pos
+
+
+def _ply_binary_columns(data: bytes, body: int, elements: list[_PlyElement], fmt: str,
+                        name: str) -> dict[str, tuple[np.ndarray, str]]:
+    """Vertex columns of a binary PLY: the elements before the vertices are skipped by their sizes,
+    those after checked to fit in the bytes left."""
+    endian = "<" if fmt == "binary_little_endian" else ">"
+    pos = body
+    columns: dict[str, tuple[np.ndarray, str]] = {}
+    for element in elements:
+        if columns:
+            # after the vertices nothing is read: each element must only fit, at its smallest, in what is left
+            least = sum(np.dtype(p.count_dtype or p.dtype).itemsize for p in element.props) * element.count
+            _check_present(name, f"{element.count} items of '{element.name}'", least, len(data) - pos)
+            pos += least
+            continue
+        if element.has_lists:
+            pos += _list_rows_size(data, pos, element, endian, name)
+            continue
+        row = np.dtype([(p.name, endian + p.dtype) for p in element.props])
+        if row.itemsize > MAX_POINT_BYTES:
+            raise CloudError(f"{name}: wrong PLY header: an item of '{element.name}' has {row.itemsize} bytes; "
+                             f"at most {MAX_POINT_BYTES} are read", "bad_header")
+        need = row.itemsize * element.count
+        _check_present(name, f"{element.count} items of '{element.name}' × {row.itemsize} bytes", need, len(data) - pos)
+        if element.name == "vertex":
+            arr = np.frombuffer(data, dtype=row, count=element.count, offset=pos)
+            columns = {p.name: (arr[p.name], p.dtype) for p in element.props}
+        pos += need
+    return columns
+
+
+def parse_ply(data: bytes, name: str = "input", limits: ReadLimits = DEFAULT_LIMITS) -> Cloud:
+    """Parse PLY bytes (ascii, binary_little_endian or binary_big_endian)."""
+    lines, body = _split_header(data, name, "end_header")
+    fmt, elements = _ply_header(lines, name, limits)
+    if fmt == "ascii":
+        columns = _ply_ascii_columns(data, body, elements, name)
+    else:
+        columns = _ply_binary_columns(data, body, elements, fmt, name)
     pts = np.stack([np.asarray(columns[a][0], dtype=np.float64) for a in ("x", "y", "z")], axis=1)
     colors = None
     keys = [("red", "green", "blue"), ("r", "g", "b"), ("diffuse_red", "diffuse_green", "diffuse_blue")]
