@@ -119,6 +119,31 @@ class HeartbeatIn(BaseModel):
     connected_clients: int = Field(0, ge=0, le=100_000, description="Browser clients connected to the bridge now.")
 
 
+class GrantWatchIn(BaseModel):
+    """A bridge's long-poll (robot token): the MACs of its connected clients, by their ``rand``."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    rands: list[Annotated[str, Field(min_length=1, max_length=256)]] = Field(
+        ..., max_length=1000, description="The `rand` of each connected client's MAC.")
+    wait_s: float = Field(10.0, ge=0, le=30, description="How long to wait for one of them to end before answering "
+                                                         "that all are live.")
+
+
+class GrantStateOut(BaseModel):
+    rand: str
+    status: Literal["live", "ended", "unknown"] = Field(
+        description="`unknown`: this backend never issued the MAC for this robot, or its session was deleted.")
+    session_id: int | None = None
+    end_reason: str | None = None
+
+
+class GrantWatchOut(BaseModel):
+    """Each asked-about MAC's state, sent as soon as one is not live (or after `wait_s`, all live)."""
+
+    grants: list[GrantStateOut]
+
+
 class RobotHealthOut(BaseModel):
     robot_id: int
     name: str

@@ -14,6 +14,7 @@ from robot_bridge.connection import ClientConnection
 from robot_bridge.graph import LocalGraph, ServiceFailure
 from robot_bridge.recorder import GraspRecorder, GraspSource
 from robot_bridge.server import OpHandler, RosbridgeServer
+from robot_bridge.session_watch import GateTimings, SessionGate
 from robot_bridge.uploader import GraspUploader
 
 log = logging.getLogger(__name__)
@@ -42,6 +43,7 @@ class Bridge:
         self.ros2_robot: Any = None  # kind "ros2": what _attach_ros2_robot attached (stopped with the bridge)
         self.port: int | None = None
         self.http_transport = http_transport
+        self.gate: SessionGate | None = None
         self._watch: asyncio.Task[None] | None = None
         self._watch_stop = asyncio.Event()
         self._heartbeat: asyncio.Task[None] | None = None
@@ -78,17 +80,27 @@ class Bridge:
                                       on_event=self._publish_event)
         self._add_recorder_services(self.recorder)
         self.recorder.start()
+        self.gate = self._make_gate()
         self.server = RosbridgeServer(handler, config.robot_id, config.secret, config.clock_skew_s, config.default_queue_length,
-                                      config.max_message_bytes, config.send_timeout_s, on_control_lost=self._control_lost)
+                                      config.max_message_bytes, config.send_timeout_s, on_control_lost=self._control_lost,
+                                      auth_timeout_s=config.auth_timeout_s, publish_topics=config.publish_allow_list(),
+                                      gate=self.gate)
         self.port = await self.server.start(config.host, config.port)
-        if config.backend_url and config.robot_token:
-            from robot_bridge.session_watch import watch_sessions
-
-            self._watch_stop = asyncio.Event()
-            self._watch = loop.create_task(watch_sessions(self.server, config.backend_url, config.robot_token,
-                                                          config.session_check_s, self._watch_stop, self.http_transport))
+        self._watch_stop = asyncio.Event()
+        if self.gate is not None:
+            self.gate.server = self.server
+            self._watch = loop.create_task(self.gate.run(self._watch_stop), name="bridge-grant-watch")
             self._start_heartbeat(loop)
         return self.port
+
+    def _make_gate(self) -> SessionGate | None:
+        """The backend's word on each MAC, when the bridge knows its backend (else MACs end at their end)."""
+        config = self.config
+        if not (config.backend_url and config.robot_token):
+            return None
+        timings = GateTimings(config.grant_check_timeout_s, config.grant_watch_wait_s,
+                              config.grant_watch_retry_initial_s, config.grant_watch_retry_max_s)
+        return SessionGate(config.backend_url, config.robot_token, timings, transport=self.http_transport)
 
     def _start_heartbeat(self, loop: asyncio.AbstractEventLoop) -> None:
         from robot_bridge.heartbeat import StepRate, send_heartbeats

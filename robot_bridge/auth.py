@@ -13,6 +13,8 @@ from dataclasses import dataclass
 from typing import Any
 
 LEVELS = ("control", "watch")
+MAX_FIELD_CHARS = 256  # a MAC is 128 hex characters; rand, client and dest are short: longer is not a grant
+MAX_EPOCH_S = 2**40  # about year 36000: anything beyond is not a time
 
 
 class AuthError(Exception):
@@ -41,20 +43,46 @@ def compute_mac(secret: str, client: str, dest: str, rand: str, t: int, level: s
     return hashlib.sha512(text.encode("utf-8")).hexdigest()
 
 
+def shown(value: str, limit: int = 40) -> str:
+    """A client's text as it may appear in a status message: short, and printable ASCII only."""
+    text = value if len(value) <= limit else value[:limit] + "..."
+    return text.encode("ascii", "backslashreplace").decode("ascii")
+
+
 def _as_epoch_seconds(value: Any, name: str) -> int:
     """Accept int, float, numeric string or a ROS time dict; rosauth uses only whole seconds."""
+    wrong = AuthError(f"auth: '{name}' must be epoch seconds")
     if isinstance(value, dict):
         value = value.get("secs", value.get("sec"))
     if isinstance(value, bool):
-        raise AuthError(f"auth: '{name}' must be epoch seconds")
+        raise wrong
     if isinstance(value, str):
+        if len(value) > 32:
+            raise wrong
         try:
             value = float(value)
         except ValueError as exc:
-            raise AuthError(f"auth: '{name}' must be epoch seconds") from exc
-    if not isinstance(value, (int, float)) or not math.isfinite(value):
-        raise AuthError(f"auth: '{name}' must be epoch seconds")
+            raise wrong from exc
+    if isinstance(value, int):
+        value = float(value) if abs(value) <= MAX_EPOCH_S else math.inf  # JSON integers may have any length
+    if not isinstance(value, float) or not math.isfinite(value) or abs(value) > MAX_EPOCH_S:
+        raise wrong
     return int(value)
+
+
+def _text_field(message: dict[str, Any], name: str) -> str:
+    """A string field of the auth op: present, not too long, and valid Unicode (JSON may carry lone
+    surrogates, which no hash can take)."""
+    value = message.get(name)
+    if not isinstance(value, str):
+        raise AuthError(f"auth: field '{name}' missing or not a string")
+    if len(value) > MAX_FIELD_CHARS:
+        raise AuthError(f"auth: field '{name}' is longer than {MAX_FIELD_CHARS} characters")
+    try:
+        value.encode("utf-8")
+    except UnicodeEncodeError as exc:
+        raise AuthError(f"auth: field '{name}' is not valid text (it has an unpaired surrogate)") from exc
+    return value
 
 
 def verify_auth(message: dict[str, Any], secret: str, robot_id: str, now: float, clock_skew_s: float = 30.0) -> Grant:
@@ -64,18 +92,13 @@ def verify_auth(message: dict[str, Any], secret: str, robot_id: str, now: float,
     than ``clock_skew_s`` in the future is refused. ``client`` is not compared with the socket's
     address because participants usually sit behind proxies.
     """
-    fields: dict[str, str] = {}
-    for name in ("mac", "client", "dest", "rand", "level"):
-        value = message.get(name)
-        if not isinstance(value, str):
-            raise AuthError(f"auth: field '{name}' missing or not a string")
-        fields[name] = value
+    fields = {name: _text_field(message, name) for name in ("mac", "client", "dest", "rand", "level")}
     t = _as_epoch_seconds(message.get("t"), "t")
     end = _as_epoch_seconds(message.get("end"), "end")
     if fields["level"] not in LEVELS:
-        raise AuthError(f"auth: unknown level '{fields['level']}' (expected one of {', '.join(LEVELS)})")
+        raise AuthError(f"auth: unknown level '{shown(fields['level'])}' (expected one of {', '.join(LEVELS)})")
     if fields["dest"] != f"robot:{robot_id}":
-        raise AuthError(f"auth: MAC is for '{fields['dest']}', this is robot:{robot_id}")
+        raise AuthError(f"auth: MAC is for '{shown(fields['dest'])}', this is robot:{robot_id}")
     if now >= end:
         raise AuthError("auth: session has ended")
     if t > now + clock_skew_s:

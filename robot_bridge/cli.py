@@ -56,10 +56,13 @@ def _topics(overrides: tuple[str, ...]) -> TopicNames:
 @click.option("--seed", type=int, help="Random seed for object placement and highlighted sections (sim).")
 @click.option("--topic", "topic_overrides", multiple=True, metavar="FIELD=NAME",
               help="Override a topic or service name, e.g. head_points=/camera/depth/points (see TopicNames).")
+@click.option("--controller-topic", "controller_topics", multiple=True, metavar="PATTERN",
+              help="A topic (fnmatch pattern) the controller may publish; repeat for more. Default: the teleop "
+                   "page's command topics and /relay/*. '*' allows any topic (a simulated robot only).")
 def bridge(robot_id: str, use_sim: bool, upstream: str | None, use_ros2: bool, domain_id: int | None, port: int, host: str, backend_url: str | None,
            robot_token: str | None, secret: str, spool_dir: Path | None, upstream_secret: str | None,
            objects_dir: Path | None, camera_size: str, camera_fps: float, seed: int | None,
-           topic_overrides: tuple[str, ...]) -> None:
+           topic_overrides: tuple[str, ...], controller_topics: tuple[str, ...]) -> None:
     """Serve a robot over rosbridge v2 to authenticated browsers, and post its grasp records."""
     if sum((use_sim, bool(upstream), use_ros2)) > 1:
         raise click.UsageError("give one of --sim, --upstream and --ros2")
@@ -83,6 +86,7 @@ def bridge(robot_id: str, use_sim: bool, upstream: str | None, use_ros2: bool, d
         upstream_secret=upstream_secret, backend_url=backend_url, robot_token=robot_token,
         spool_dir=spool_dir or Path("var") / f"bridge-{robot_id}", objects_dir=objects_dir or default_objects_dir(),
         camera_width=width, camera_height=height, camera_fps=camera_fps, seed=seed, topics=_topics(topic_overrides),
+        controller_topics=controller_topics or None,
     )
     try:
         asyncio.run(_serve(config))

@@ -58,6 +58,16 @@ class TopicNames:
     def side(self, template: str, side: str) -> str:
         return template.format(side=side[0])
 
+    def commands(self) -> tuple[str, ...]:
+        """The topics the teleop page and the bots publish: arm pose goals, gripper and head commands."""
+        per_side = (self.pose_goal, self.gripper_command)
+        return tuple(self.side(t, s) for t in per_side for s in ("l", "r")) + (self.head_command,)
+
+
+# Client-to-client relay topics (rosbridge's drop-in behaviour) live here: no robot driver listens
+# under it, so relaying cannot move hardware.
+RELAY_NAMESPACE = "/relay/*"
+
 
 @dataclass(frozen=True)
 class Ros2TopicTypes:
@@ -107,11 +117,26 @@ class BridgeConfig:
     kinect_height: int = 480
     # protocol server
     default_queue_length: int = 4  # per subscription, when the client asks for 0
+    auth_timeout_s: float = 10.0  # a socket that has not sent its auth op by then is closed
+    # What a controller may advertise and publish (fnmatch patterns; "*" matches "/" too). None: the
+    # interface's command topics (TopicNames.commands) and the relay namespace. ("*",) allows any topic,
+    # as plain rosbridge_server does: only for a simulated robot among trusted clients.
+    controller_topics: tuple[str, ...] | None = None
     max_message_bytes: int = 8 * 1024 * 1024
     send_timeout_s: float = 10.0
     # grasp upload
     upload_retry_initial_s: float = 1.0
     upload_retry_max_s: float = 60.0
     upload_timeout_s: float = 15.0
-    session_check_s: float = 2.0  # how often the controller's session is checked with the backend
+    # the backend's word on each MAC (robot_bridge.session_watch)
+    grant_check_timeout_s: float = 3.0  # the on-connect question; past it the MAC's end bounds it
+    grant_watch_wait_s: float = 10.0  # how long the backend holds a watch request with nothing ended
+    grant_watch_retry_initial_s: float = 0.5  # backoff after a failed watch request, doubling...
+    grant_watch_retry_max_s: float = 10.0  # ...up to this
     heartbeat_s: float = 5.0  # how often the bridge reports its health to the backend (POST /robot/heartbeat)
+
+    def publish_allow_list(self) -> tuple[str, ...]:
+        """``controller_topics``, or by default what the interface publishes plus the relay namespace."""
+        if self.controller_topics is not None:
+            return self.controller_topics
+        return self.topics.commands() + (RELAY_NAMESPACE,)

@@ -1,11 +1,13 @@
 """Announcing commits that change what the API processes keep in memory, so that they forget it.
 
-Two feeds, each named after what it invalidates:
+Three feeds, each named after what it invalidates (or, for ``sessions``, wakes):
 
 - ``logins``: a changed or deleted row of ``users`` or ``auth_tokens`` (a new login is a new key and
   changes nothing already kept);
 - ``studies``: a new, changed or deleted row of ``studies`` or ``conditions`` (what a participant's
   study list and study page show).
+- ``sessions``: a changed or deleted row of ``sessions`` (a session ended: the bridges' waits on
+  ``POST /robot/grants/watch`` look again, ``backend.services.grant_watch``).
 
 Imported by ``backend.core.db``, so its hooks are on every session of every process that uses the
 database (API, worker, CLI). A commit that touches a feed's tables:
@@ -40,6 +42,7 @@ CHANNEL = "crowdgrasp_changes"
 FEEDS: dict[str, tuple[frozenset[str], bool]] = {
     "logins": (frozenset({"users", "auth_tokens"}), False),
     "studies": (frozenset({"studies", "conditions"}), True),
+    "sessions": (frozenset({"sessions"}), False),  # a session ended: bridges' long-polls look again
 }
 _subscribers: dict[str, set[Callable[[], None]]] = {feed: set() for feed in FEEDS}
 

@@ -9,7 +9,7 @@ from datetime import datetime
 from typing import Annotated
 from urllib.parse import urlsplit
 
-from fastapi import APIRouter, HTTPException, Path, status
+from fastapi import APIRouter, HTTPException, Path, Request, status
 from sqlalchemy import func, select
 from starlette.concurrency import run_in_threadpool
 
@@ -19,6 +19,8 @@ from backend.core.db import utcnow
 from backend.core.security import new_token, token_digest
 from backend.models import Grasp, Robot, RobotSession, SessionGrant, SessionStatus
 from backend.schemas import (
+    GrantWatchIn,
+    GrantWatchOut,
     HeartbeatIn,
     Message,
     RobotCredentials,
@@ -28,6 +30,7 @@ from backend.schemas import (
     RobotUpdate,
     SessionOut,
 )
+from backend.services.grant_watch import SessionChanges, wait_for_change
 
 log = logging.getLogger(__name__)
 
@@ -165,6 +168,25 @@ def grant_session(rand: Annotated[str, Path(min_length=1, max_length=64)], robot
         raise HTTPException(status.HTTP_404_NOT_FOUND, "this backend issued no such MAC for this robot")
     session: RobotSession = get_or_404(db, RobotSession, grant.session_id, "session")
     return session_out(db, session, settings)
+
+
+@router.post("/robot/grants/watch", response_model=GrantWatchOut, tags=["robots"])
+async def watch_grants(body: GrantWatchIn, robot: CurrentRobot, db: SessionDep, request: Request) -> GrantWatchOut:
+    """For bridges (robot token), held open: the state of each MAC given by its `rand` (`live`, `ended`,
+    `unknown`), answered as soon as one of them is not live (a participant or researcher ended the
+    session), else after `wait_s` seconds with all live. The bridge sends the MACs of its connected
+    clients and asks again at once, so the end of a session reaches it within moments, from any API
+    process, and a bridge that reconnects after a restart learns what it missed from its first answer."""
+    robot_id = robot.id
+    await run_in_threadpool(db.close)  # the wait reads with sessions of its own; hold no connection meanwhile
+    changes = getattr(request.app.state, "session_changes", None)
+    if changes is None:  # made on first use: only backends with bridges need the feed's listener
+        changes = request.app.state.session_changes = SessionChanges(request.app.state.settings.sqlalchemy_url)
+    if not body.rands:
+        return GrantWatchOut(grants=[])
+    states = await wait_for_change(request.app.state.sessionmaker, changes, robot_id, body.rands, body.wait_s,
+                                   request.is_disconnected)
+    return GrantWatchOut(grants=states)
 
 
 @router.post("/robot/heartbeat", response_model=Message, tags=["robots"])
