@@ -395,7 +395,13 @@ def parse_pcd(data: bytes, name: str = "input", limits: ReadLimits = DEFAULT_LIM
     else:
         raise CloudError(f"{name}: wrong PCD header: unknown DATA mode {h.mode!r}", "bad_header")
 
-    pts = np.stack([np.asarray(_first(columns[a]), dtype=np.float64) for a in ("x", "y", "z")], axis=1)
+    with np.errstate(invalid="ignore", over="ignore"):  # a signalling NaN in the file is just a NaN point
+        pts = np.stack([np.asarray(_first(columns[a]), dtype=np.float64) for a in ("x", "y", "z")], axis=1)
+        colors = _pcd_colors(columns)
+    return Cloud(pts, colors, {"source": name, "width": h.width, "height": h.height})
+
+
+def _pcd_colors(columns: dict[str, np.ndarray]) -> np.ndarray | None:
     colors = None
     for key in ("rgb", "rgba"):
         if key in columns:
@@ -407,7 +413,7 @@ def parse_pcd(data: bytes, name: str = "input", limits: ReadLimits = DEFAULT_LIM
     if colors is None and all(k in columns for k in ("r", "g", "b")):
         scale = 255.0 if np.asarray(columns["r"]).dtype.kind in "ui" else 1.0
         colors = np.stack([np.asarray(_first(columns[k]), dtype=np.float64) / scale for k in "rgb"], axis=1)
-    return Cloud(pts, colors, {"source": name, "width": h.width, "height": h.height})
+    return colors
 
 
 def write_pcd(path_or_file: str | Path | BinaryIO, cloud: Cloud, mode: str = "binary") -> None:
@@ -652,16 +658,20 @@ def parse_ply(data: bytes, name: str = "input", limits: ReadLimits = DEFAULT_LIM
         columns = _ply_ascii_columns(data, body, elements, name)
     else:
         columns = _ply_binary_columns(data, body, elements, fmt, name)
-    pts = np.stack([np.asarray(columns[a][0], dtype=np.float64) for a in ("x", "y", "z")], axis=1)
-    colors = None
+    with np.errstate(invalid="ignore", over="ignore"):  # a signalling NaN in the file is just a NaN point
+        pts = np.stack([np.asarray(columns[a][0], dtype=np.float64) for a in ("x", "y", "z")], axis=1)
+        colors = _ply_colors(columns)
+    return Cloud(pts, colors, {"source": name})
+
+
+def _ply_colors(columns: dict[str, tuple[np.ndarray, str]]) -> np.ndarray | None:
     keys = [("red", "green", "blue"), ("r", "g", "b"), ("diffuse_red", "diffuse_green", "diffuse_blue")]
     for ks in keys:
         if all(k in columns for k in ks):
             kind = np.dtype(columns[ks[0]][1]).kind
             scale = 255.0 if kind in "ui" and np.dtype(columns[ks[0]][1]).itemsize == 1 else (65535.0 if kind in "ui" else 1.0)
-            colors = np.stack([np.asarray(columns[k][0], dtype=np.float64) / scale for k in ks], axis=1)
-            break
-    return Cloud(pts, colors, {"source": name})
+            return np.stack([np.asarray(columns[k][0], dtype=np.float64) / scale for k in ks], axis=1)
+    return None
 
 
 def ply_bytes(cloud: Cloud, binary: bool = True) -> bytes:
