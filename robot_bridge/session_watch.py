@@ -67,7 +67,8 @@ class SessionGate:
         self._issued: set[str] = set()  # rands the backend vouched for
         self._unissued: set[str] = set()  # rands the backend never issued (maintenance MACs)
         self._changed = asyncio.Event()
-        self.answers = 0  # watch answers received (tests and the benchmark wait on it)
+        self.answers = 0  # watch answers received
+        self.watching: frozenset[str] = frozenset()  # the rands of the watch request in flight (tests wait on it)
 
     # -- GrantGate ------------------------------------------------------------------------
     async def check(self, grant: Grant) -> str | None:
@@ -111,7 +112,11 @@ class SessionGate:
 
     async def _watch_once(self, rands: list[str]) -> list[dict[str, Any]]:
         wait_s = self.timings.watch_wait_s
-        answer = await self._http.post(WATCH_PATH, json={"rands": rands, "wait_s": wait_s}, timeout=wait_s + 10.0)
+        self.watching = frozenset(rands)
+        try:
+            answer = await self._http.post(WATCH_PATH, json={"rands": rands, "wait_s": wait_s}, timeout=wait_s + 10.0)
+        finally:
+            self.watching = frozenset()
         if answer.status_code != 200:
             raise httpx.HTTPStatusError(f"HTTP {answer.status_code}: {answer.text[:200]}", request=answer.request,
                                         response=answer)

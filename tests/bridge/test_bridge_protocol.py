@@ -270,3 +270,100 @@ def test_client_topics_are_bounded_and_forgotten(bridge: Fixture) -> None:
         assert status["id"] == "s256" and "at most" in status["msg"]
         assert len([t for t in bridge.graph.topics if t.startswith("/junk/")]) == 256
     assert wait_for(lambda: not any(t.startswith("/junk/") for t in bridge.graph.topics))
+
+
+# -- hostile clients: what the product's Bridge sets (an allow-list, an auth deadline) ---------------
+@pytest.fixture()
+def strict() -> Iterator[Fixture]:
+    """A server with a controller topic allow-list (as ``Bridge`` always has) and a short auth deadline."""
+    loop = LoopThread()
+    graph = LocalGraph()
+    server = RosbridgeServer(graph, ROBOT_ID, SECRET, auth_timeout_s=0.5, publish_topics=("/goal", "/relay/*"))
+    fixture = Fixture(loop, graph, server, loop.run(server.start("127.0.0.1", 0)))
+    graph.add_topic("/goal", "std_msgs/String", on_publish=lambda msg, client: fixture.goals.append(msg))
+    yield fixture
+    loop.run(server.close())
+    loop.close()
+
+
+def _closed_with(ws: Any, timeout: float = 5.0) -> int | None:
+    """Read until the server closes; the close code it sent."""
+    with pytest.raises(ConnectionClosed) as closed:
+        while True:
+            ws.recv(timeout=timeout)
+    return closed.value.rcvd.code if closed.value.rcvd is not None else None
+
+
+def _auth_text(**replace: str) -> str:
+    """A valid auth op as JSON text, with some fields replaced by raw JSON (so lone surrogates survive)."""
+    fields = {k: json.dumps(v) for k, v in grant().items()}
+    fields.update(replace)
+    return "{" + ",".join(f'"{k}":{v}' for k, v in fields.items()) + "}"
+
+
+@pytest.mark.parametrize("frame", [
+    _auth_text(rand='"ab\\ud800cd"'),  # a lone surrogate: no hash takes it
+    _auth_text(mac='"\\udfff"'),
+    _auth_text(rand='{"nested": {"deeper": [1, {"x": null}]}}'),
+    _auth_text(client='"' + "x" * 2_000_000 + '"'),
+    _auth_text(t='{"secs": {"secs": 1}}'),
+    _auth_text(end="1" + "0" * 400),
+    _auth_text(level='["control"]'),
+    _auth_text(level='"\\ud800' + "é" * 500 + '"'),  # echoed in the refusal: cut short, ASCII
+    _auth_text(id='{"a": [1, 2]}', mac='"0"'),
+    '{"op": "\\ud800\\udc00\\ud800"}',  # not auth, named in the refusal and the close reason
+    '{"op": "auth"}',
+], ids=["surrogate-rand", "surrogate-mac", "nested-rand", "huge-client", "nested-t", "huge-end", "list-level",
+        "surrogate-level", "object-id", "surrogate-op", "no-fields"])
+def test_any_auth_payload_gets_a_status_and_a_policy_close(strict: Fixture, frame: str) -> None:
+    with connect(strict.url, open_timeout=5, max_size=None) as ws:
+        ws.send(frame)
+        status = recv_json(ws)
+        assert status["op"] == "status" and status["level"] == "error", status
+        assert status["msg"].isascii() and len(status["msg"]) < 300, status
+        assert _closed_with(ws) == 1008  # a refusal, never 1011 (a crashed handler)
+    assert strict.server.controller is None and wait_for(lambda: not strict.server.clients)
+
+
+def test_a_socket_that_never_authenticates_is_closed(strict: Fixture) -> None:
+    with connect(strict.url, open_timeout=5) as idle, connect(strict.url, open_timeout=5) as chatty:
+        chatty.send("{not json")  # frames that are not ops do not hold the deadline off
+        assert "malformed JSON" in recv_json(chatty)["msg"]
+        for ws in (idle, chatty):
+            status = recv_json(ws)
+            assert "no 'auth' op within 0.5 s" in status["msg"], status
+            assert _closed_with(ws) == 1008
+    with connect(strict.url, open_timeout=5) as prompt:
+        prompt.send(json.dumps(grant()))
+        time.sleep(1.0)  # past the deadline: an authenticated socket stays
+        prompt.send(json.dumps({"op": "call_service", "id": "x", "service": "/rosapi/topics"}))
+        assert recv_json(prompt)["id"] == "x"
+
+
+def test_a_controller_publishes_only_allowed_topics(strict: Fixture) -> None:
+    with connect(strict.url, open_timeout=5) as watcher, connect(strict.url, open_timeout=5) as controller:
+        watcher.send(json.dumps(grant("watch")))
+        for topic in ("/cmd_vel", "/rosout", "/relay/chatter"):
+            watcher.send(json.dumps({"op": "subscribe", "id": topic, "topic": topic, "type": "std_msgs/String"}))
+        controller.send(json.dumps(grant("control")))
+        assert wait_for(lambda: strict.server.controller is not None)
+        refused = [
+            {"op": "advertise", "id": "a", "topic": "/cmd_vel", "type": "geometry_msgs/Twist"},
+            {"op": "publish", "id": "b", "topic": "/rosout", "msg": {"data": "hi"}},
+            {"op": "advertise", "id": "c", "topic": "cmd_vel", "type": "std_msgs/String"},  # relative: /cmd_vel
+            {"op": "advertise", "id": "d", "topic": "/relay", "type": "std_msgs/String"},
+        ]
+        for op in refused:
+            controller.send(json.dumps(op))
+            status = recv_json(controller)
+            assert status["id"] == op["id"] and "is not a topic this robot's interface takes" in status["msg"], status
+            assert "/goal, /relay/*" in status["msg"]
+        controller.send(json.dumps({"op": "advertise", "id": "e", "topic": "/relay/chatter", "type": "std_msgs/String"}))
+        controller.send(json.dumps({"op": "publish", "id": "f", "topic": "/relay/chatter", "msg": {"data": "relayed"}}))
+        controller.send(json.dumps({"op": "advertise", "id": "g", "topic": "/goal", "type": "std_msgs/String"}))
+        controller.send(json.dumps({"op": "publish", "id": "h", "topic": "/goal", "msg": {"data": "go"}}))
+        relayed = recv_json(watcher)
+        assert relayed == {"op": "publish", "topic": "/relay/chatter", "msg": {"data": "relayed"}}
+        assert wait_for(lambda: strict.goals == [{"data": "go"}])
+        with pytest.raises(TimeoutError):
+            recv_json(watcher, timeout=0.3)  # nothing on /cmd_vel or /rosout

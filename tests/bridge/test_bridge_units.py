@@ -143,12 +143,56 @@ def test_point_cloud2_round_trip_and_pose_validation() -> None:
     assert frame == "base_link" and np.allclose(orientation, [0, 0, 0, 1])
 
 
-def test_session_watch_reads_the_backends_answer() -> None:
+def test_the_grant_gate_reads_the_backends_answer() -> None:
+    """On connect: an ended session refuses (and is remembered), live and never-issued MACs pass, and a
+    MAC the backend vouched for that later answers 404 had its session deleted."""
     import httpx
 
-    from robot_bridge.session_watch import session_ended
+    from robot_bridge.auth import Grant
+    from robot_bridge.session_watch import SessionGate
 
-    assert session_ended(httpx.Response(200, json={"id": 3, "status": "ended"})) is True
-    assert session_ended(httpx.Response(200, json={"id": 3, "status": "live"})) is False
-    assert session_ended(httpx.Response(404, json={"detail": "this backend issued no such MAC"})) is False
-    assert session_ended(httpx.Response(503, json={"detail": "busy"})) is False
+    gate = SessionGate("http://backend.invalid", "token")
+
+    def mac(rand: str) -> Grant:
+        return Grant(client="10.0.0.7", dest="robot:1", rand=rand, level="control", t=0, end=2**40)
+
+    ended = gate._judge_check(mac("a"), httpx.Response(200, json={"id": 3, "status": "ended",
+                                                                   "end_reason": "ended_by_researcher"}))
+    assert ended is not None and "ended_by_researcher" in ended and "has ended" in ended
+    assert "a" in gate._ended
+    assert gate._judge_check(mac("b"), httpx.Response(200, json={"id": 3, "status": "live"})) is None
+    assert gate._judge_check(mac("c"), httpx.Response(404, json={"detail": "no such MAC"})) is None
+    assert "c" in gate._unissued
+    assert gate._judge_check(mac("d"), httpx.Response(503, json={"detail": "busy"})) is None
+    deleted = gate._judge_check(mac("b"), httpx.Response(404, json={"detail": "no such MAC"}))
+    assert deleted is not None and "deleted" in deleted
+
+
+@pytest.mark.parametrize(("field", "value", "why"), [
+    ("rand", "ab\ud800cd", "unpaired surrogate"),
+    ("mac", "\udfff" * 128, "unpaired surrogate"),
+    ("client", "x" * 1_000_000, "longer than"),
+    ("level", {"nested": {"deeper": [1, 2]}}, "not a string"),
+    ("dest", ["robot:1"], "not a string"),
+    ("t", {"secs": {"secs": 3}}, "epoch seconds"),
+    ("end", 10**400, "epoch seconds"),
+    ("end", "9" * 5000, "epoch seconds"),
+    ("t", "1e400", "epoch seconds"),
+    ("end", True, "epoch seconds"),
+])
+def test_hostile_auth_fields_get_plain_refusals(field: str, value: object, why: str) -> None:
+    now = int(time.time())
+    message: dict[str, object] = {"mac": "0" * 128, "client": "10.0.0.7", "dest": "robot:1", "rand": "r1", "t": now,
+                                  "level": "control", "end": now + 60}
+    message[field] = value
+    with pytest.raises(AuthError, match=why):
+        verify_auth(message, "secret", "1", now)
+
+
+def test_refusals_quote_client_text_short_and_in_ascii() -> None:
+    now = int(time.time())
+    message = {"mac": "0" * 128, "client": "c", "dest": "robot:1", "rand": "r", "t": now, "end": now + 60,
+               "level": "é" * 200}
+    with pytest.raises(AuthError) as refused:
+        verify_auth(message, "secret", "1", now)
+    assert str(refused.value).isascii() and len(str(refused.value)) < 400

@@ -6,9 +6,7 @@ ended, and a backend outage that loses nothing."""
 from __future__ import annotations
 
 import json
-import socket
 import sys
-import threading
 import time
 from collections.abc import Iterator
 from pathlib import Path
@@ -16,10 +14,10 @@ from typing import Any
 
 import pytest
 import roslibpy
-import uvicorn
 
 from backend.main import create_app
 from tests.backend.conftest import Api, _truncate, live_slot, make_settings, make_world, register
+from tests.integration.live_backend import LiveBackend
 from worker.perception.io import read_cloud
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "bridge"))
@@ -29,34 +27,6 @@ from robot_bridge.app import Bridge  # noqa: E402
 from robot_bridge.config import BridgeConfig  # noqa: E402
 
 pytestmark = [pytest.mark.slow, pytest.mark.timeout(300)]
-
-
-def _free_port() -> int:
-    with socket.socket() as sock:
-        sock.bind(("127.0.0.1", 0))
-        return sock.getsockname()[1]
-
-
-class LiveBackend:
-    """The real app under uvicorn in a thread, stoppable and restartable on the same port."""
-
-    def __init__(self, app: Any) -> None:
-        self.app, self.port = app, _free_port()
-        self.url = f"http://127.0.0.1:{self.port}"
-        self.server: uvicorn.Server | None = None
-        self.thread: threading.Thread | None = None
-
-    def start(self) -> None:
-        self.server = uvicorn.Server(uvicorn.Config(self.app, host="127.0.0.1", port=self.port, log_level="warning",
-                                                    lifespan="off"))
-        self.thread = threading.Thread(target=self.server.run, daemon=True)
-        self.thread.start()
-        assert wait_for(lambda: self.server is not None and self.server.started, timeout=20)
-
-    def stop(self) -> None:
-        assert self.server is not None and self.thread is not None
-        self.server.should_exit = True
-        self.thread.join(10)
 
 
 @pytest.fixture
@@ -136,10 +106,10 @@ def test_grasp_reaches_the_backend_and_survives_an_outage(stack, tmp_path: Path)
             cloud = read_cloud(api.get(f"/grasps/{grasp['id']}/cloud.pcd", w.researcher).content)
             assert len(cloud) == grasp["cloud_points"] == captured["points"] and cloud.colors is not None
             assert api.get(f"/sessions/{started['session_id']}", participant).json()["score"] >= 10
-            # the participant ends the session early: the bridge hears it from the backend and
-            # takes control away, long before the MAC's end
+            # the participant ends the session early: the backend tells the bridge (its held-open grant
+            # watch), which takes control away, long before the MAC's end
             api.post(f"/sessions/{started['session_id']}/end", participant)
-            assert wait_for(lambda: bridge.server.controller is None, timeout=3 * bridge.config.session_check_s + 2)
+            assert wait_for(lambda: bridge.server.controller is None, timeout=10)
         finally:
             ros.close()
 
