@@ -51,6 +51,23 @@ def db_upgrade(data_dir: Path | None) -> None:
     click.echo(f"database at {settings.sqlalchemy_url} is up to date")
 
 
+@click.command()
+@click.option("--workers", is_flag=True, help="Also ask a Celery worker on every queue to answer.")
+@click.option("--no-robots", is_flag=True, help="Leave out the robots' bridges.")
+@click.option("--data-dir", type=click.Path(path_type=Path), default=None, help="Overrides CROWDGRASP_DATA_DIR.")
+def health(workers: bool, no_robots: bool, data_dir: Path | None) -> None:
+    """Print the full readiness report (GET /health?deep=true as researchers see it) from this install's own
+    configuration, the database down included; exit 1 when a check failed."""
+    import asyncio
+
+    from backend.api.readiness import check_readiness
+
+    report = asyncio.run(check_readiness(_settings(data_dir), workers=workers, robots=not no_robots))
+    click.echo(report.model_dump_json(indent=2))
+    if report.failed:
+        raise SystemExit(1)
+
+
 @click.group()
 def users() -> None:
     """Manage accounts."""
@@ -261,8 +278,9 @@ def _run_web(settings: Settings, host: str, port: int, bridge_url: str, email: s
         click.echo(f"Simulated PR2 (robot {robot_id}) at {bridge_url}")
     click.echo("")
     workers = web_workers or settings.web_workers
+    # the app reads X-Forwarded-For itself, from CROWDGRASP_TRUSTED_PROXIES only (backend/core/forwarded.py)
     options = {"host": host, "port": port, "log_level": "info", "access_log": settings.web_access_log,
-               "timeout_keep_alive": int(settings.web_keep_alive_seconds)}
+               "timeout_keep_alive": int(settings.web_keep_alive_seconds), "proxy_headers": False}
     stops.exit_if_received()
     if workers > 1:  # each process builds its app from the same environment (backend.asgi)
         uvicorn.run("backend.asgi:app", workers=workers, **options)  # type: ignore[arg-type]

@@ -12,8 +12,9 @@ from fastapi.responses import FileResponse, HTMLResponse, JSONResponse, Response
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from backend.api.capacity import Admission, AdmissionLimit, RecognitionLimit
+from backend.api.deps import caller_is_staff
 from backend.api.errors import install_error_handlers
-from backend.api.readiness import HealthOut, ReadinessOut, check_readiness
+from backend.api.readiness import HealthOut, ReadinessOut, ReadyOut, check_readiness
 from backend.api.routes import (
     appointments,
     auth,
@@ -30,10 +31,12 @@ from backend.api.routes import (
     studies,
     users,
 )
+from backend.api.web_security import ClientAddress, SameOriginWrites, SecurityHeaders
 from backend.core.blobstore import BlobStore
 from backend.core.celery_app import QUEUE_BUILDS
 from backend.core.config import Settings, get_settings
 from backend.core.db import pool_limits, sessionmaker_for
+from backend.core.forwarded import TrustedProxies
 from backend.core.login_cache import LoginCache
 from backend.core.replies import ReplyListener, redis_url_of
 from backend.core.security import configure_password_hashing
@@ -95,27 +98,33 @@ def api_router() -> APIRouter:
         router.include_router(module.router)
     router.include_router(objects.wanted_router)
 
-    @router.get("/health", tags=["meta"], response_model=HealthOut | ReadinessOut,
-                responses={503: {"model": ReadinessOut, "description": "deep=true: a check failed (named in `failed`)"}})
+    @router.get("/health", tags=["meta"], response_model=HealthOut | ReadinessOut | ReadyOut,
+                responses={503: {"model": ReadinessOut | ReadyOut,
+                                 "description": "deep=true: a check failed (named in `failed` for staff)"}})
     async def health(request: Request, workers: bool = False, deep: bool = False,
                      robots: bool = True) -> JSONResponse:
-        """Liveness probe: answers at once whatever the load (it touches neither the database nor a
-        thread, and is never held back by the admission limit). With `workers=true`, also asks a
-        Celery worker to answer within 5 s (`workers: "ok"` with who answered, or `"unreachable"`).
+        """Liveness probe, public: `{"status": "ok"}` at once whatever the load (it touches neither the
+        database nor a thread, and is never held back by the admission limit). With `workers=true`, also
+        asks a Celery worker to answer within 5 s (`workers: "ok"` or `"unreachable"`; researchers and
+        admins also get who answered).
 
         Readiness probe with `deep=true`: checks the database (a query and its migration revision), the
         broker (PING and queue lengths), with `workers=true` a worker, and unless `robots=false` every
         robot's bridge (a TCP connection and a recent heartbeat), all at once, each within a few seconds.
-        200 with every check's outcome and latency, or 503 with the same body naming the checks that
-        failed and why. A load balancer wants `deep=true&robots=false`; monitoring wants it all."""
+        200 when all pass, else 503 with `Retry-After`. Researchers and admins get every check's outcome
+        and latency and the failed checks' names and reasons; anyone else (a load balancer, a container
+        healthcheck) gets only `{"status": "ready"}` or `{"status": "not ready"}`, since the details name
+        the robots, their bridges' addresses, the migration and the queues. A load balancer wants
+        `deep=true&robots=false`; monitoring, with a researcher's token, wants it all."""
         settings: Settings = request.app.state.settings
+        if not deep and not workers:
+            return JSONResponse({"status": "ok"})
+        staff = await caller_is_staff(request)
         if deep:
             report = await check_readiness(settings, workers=workers, robots=robots)
             headers = {"Retry-After": "5"} if report.failed else None
-            return JSONResponse(report.model_dump(mode="json"), status_code=503 if report.failed else 200,
-                                headers=headers)
-        if not workers:
-            return JSONResponse({"status": "ok"})
+            body = report.model_dump(mode="json") if staff else {"status": report.status}
+            return JSONResponse(body, status_code=503 if report.failed else 200, headers=headers)
         from backend.core.celery_app import get_celery
 
         def ping() -> object:
@@ -126,7 +135,7 @@ def api_router() -> APIRouter:
         except Exception as exc:  # broker down, no worker, timeout: all mean "not reachable" here
             log.warning("worker health check failed: %s", exc)
             return JSONResponse({"status": "ok", "workers": "unreachable"})
-        return JSONResponse({"status": "ok", "workers": "ok", "answered_by": answer})
+        return JSONResponse({"status": "ok", "workers": "ok", **({"answered_by": answer} if staff else {})})
 
     return router
 
@@ -180,6 +189,12 @@ def create_app(settings: Settings | None = None, *, run_reaper: bool = True) -> 
     app.add_middleware(RecognitionLimit, state=app.state, limit=settings.recognition_max_in_flight,
                        api_prefix=settings.api_prefix)
     app.add_middleware(BodySizeLimit, limit=settings.max_upload_bytes + 1024 * 1024)
+    # outermost last: every answer (a 413 or 503 included) gets the headers; the client address is
+    # known before anything counts requests by it
+    app.add_middleware(SameOriginWrites, cookie_name=settings.session_cookie_name,
+                       allowed_origins=settings.allowed_origins)
+    app.add_middleware(ClientAddress, trusted=TrustedProxies(settings.trusted_proxies))
+    app.add_middleware(SecurityHeaders, docs_path="/docs", hsts_seconds=settings.hsts_seconds)
     _mount_frontend(app, settings)
     return app
 

@@ -41,6 +41,7 @@ class LazyGroup(click.Group):
         "users": "backend.cli:users",
         "worker": "backend.cli:worker",
         "db": "backend.cli:db",
+        "health": "backend.cli:health",
         "dataset": "crowdgrasp.cli:dataset",
         "models": "worker.platform_cli:models",
         "recognize": "worker.platform_cli:recognize",

@@ -12,16 +12,25 @@ from __future__ import annotations
 
 import csv
 import logging
+from collections.abc import Iterable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+
+from backend.core.csv_safety import unguard_record
 
 from .perception.cloud import Cloud
 from .perception.errors import CloudError
 from .perception.io import read_cloud
 
 log = logging.getLogger(__name__)
+
+#: Rows a manifest may hold (the API's import takes CROWDGRASP_MAX_DATASET_ROWS).
+MAX_MANIFEST_ROWS = 100_000
+#: Characters of one manifest record: below the csv module's own field limit (131,072), which it
+#: would report as a bare csv.Error.
+MAX_MANIFEST_RECORD_CHARS = 65_536
 
 TUNING_OBJECTS: tuple[str, ...] = (
     "black_marker", "blue_cup", "fork", "large_clamp", "plastic_apple", "plastic_banana", "shampoo",
@@ -93,17 +102,40 @@ def _matrix(text: str | None, path: str | Path, column: str) -> np.ndarray | Non
     return None if m is None else m.reshape(4, 4)
 
 
+def manifest_lines(handle: Iterable[str], path: str | Path, max_rows: int = MAX_MANIFEST_ROWS) -> Iterator[str]:
+    """The lines of a manifest for ``csv``, refusing (CloudError) more than ``max_rows`` records or a
+    record longer than MAX_MANIFEST_RECORD_CHARS, and text that is not UTF-8, as they are read."""
+    rows, record, quoted = 0, 0, False
+    try:
+        for line in handle:
+            record += len(line)
+            if record > MAX_MANIFEST_RECORD_CHARS:
+                raise CloudError(f"{path}: record {rows + 1} is longer than {MAX_MANIFEST_RECORD_CHARS} characters",
+                                 "bad_manifest")
+            quoted ^= line.count('"') % 2 == 1  # an odd number of quotes opens or closes a quoted field
+            if not quoted:
+                rows, record = rows + 1, 0
+                if rows > max_rows + 1:  # the header is a record too
+                    raise CloudError(f"{path}: more than {max_rows} rows; at most {max_rows} are read", "bad_manifest")
+            yield line
+    except UnicodeDecodeError as exc:
+        raise CloudError(f"{path}: not UTF-8 text near byte {exc.start} of a line", "bad_manifest") from exc
+
+
 def read_manifest(directory: str | Path) -> list[Entry]:
     """Entries of ``directory/manifest.csv`` (header ``cloud,label``; more columns allowed)."""
     d = Path(directory)
     path = d / "manifest.csv"
     if not path.exists():
         raise CloudError(f"{d}: no manifest.csv (dataset folders hold manifest.csv + clouds)", "missing")
-    with open(path, newline="") as f:
+    with open(path, newline="", encoding="utf-8-sig") as handle:
+        f = manifest_lines(handle, path)
         reader = csv.DictReader(f)
         if not reader.fieldnames or "cloud" not in reader.fieldnames or "label" not in reader.fieldnames:
             raise CloudError(f"{path}: header must have 'cloud' and 'label' columns", "bad_header")
-        return [Entry(d / r["cloud"], r["label"].strip(), dict(r)) for r in reader if r.get("cloud")]
+        # cells as they were before a CrowdGrasp export guarded them against spreadsheets
+        rows = [unguard_record(r) for r in reader]
+        return [Entry(d / r["cloud"], r["label"].strip(), r) for r in rows if r.get("cloud")]
 
 
 def load_dataset(directory: str | Path, labels: set[str] | None = None) -> tuple[list[tuple[Entry, Cloud]], list[tuple[str, str]]]:

@@ -436,6 +436,8 @@ def write_dataset(records: list[CrowdRecord], directory: Path) -> None:
     """The records as a dataset folder ``crowdgrasp dataset import`` reads (clouds in base_link, +z up)."""
     import csv
 
+    from backend.core.csv_safety import guard_record
+
     directory.mkdir(parents=True, exist_ok=True)
     with (directory / "manifest.csv").open("w", newline="") as handle:
         writer = csv.DictWriter(handle, fieldnames=["cloud", "label", "grasp_pose", "up"])
@@ -443,8 +445,8 @@ def write_dataset(records: list[CrowdRecord], directory: Path) -> None:
         for number, record in enumerate(records):
             name = f"{record.label}-{number:03d}.pcd"
             (directory / name).write_bytes(record.cloud_pcd)
-            writer.writerow({"cloud": name, "label": record.label, "grasp_pose": json.dumps(record.gripper_pose),
-                             "up": "0 0 1"})
+            writer.writerow(guard_record({"cloud": name, "label": record.label,
+                                          "grasp_pose": json.dumps(record.gripper_pose), "up": "0 0 1"}))
 
 
 # --- the database: import the crowd's records, build the models -----------------------------------------

@@ -3,15 +3,17 @@ against the install's database and blob store (the same code the Celery tasks ru
 
 from __future__ import annotations
 
+import hashlib
 import json
 import sys
+import uuid
 from pathlib import Path
 from typing import TYPE_CHECKING
 
 import click
 from tqdm import tqdm
 
-from backend.core.blobstore import BlobStore
+from backend.core.blobstore import UploadStore
 from backend.core.config import get_settings
 from backend.core.db import session_scope, utcnow
 from backend.core.migrate import upgrade
@@ -115,8 +117,15 @@ def recognize(cloud: Path, study_id: int | None, segment: bool, as_json: bool) -
 
     settings = get_settings()
     upgrade(settings.sqlalchemy_url)
-    digest = BlobStore(settings.blob_root).put(cloud.read_bytes())
-    answer = recognize_task(digest, cloud.name, {"study_id": study_id, "segment": segment})
+    # like the API, the query is kept only while it is recognised
+    data = cloud.read_bytes()
+    uploads, key = UploadStore(settings.upload_root), str(uuid.uuid4())
+    uploads.put(key, data)
+    try:
+        answer = recognize_task(hashlib.sha256(data).hexdigest(), cloud.name,
+                                {"study_id": study_id, "segment": segment, "upload": key})
+    finally:
+        uploads.delete(key)
     if "error" in answer:
         raise click.ClickException(answer["error"])
     if as_json:

@@ -36,6 +36,7 @@ from pathlib import Path
 
 import numpy as np
 
+from backend.core.csv_safety import guard_record
 from crowdgrasp.shared_data import shared_dir
 
 from .perception.cloud import Cloud
@@ -292,7 +293,7 @@ def render_dataset(out_dir: str | Path, objects: list[str] | None = None, views:
         w = csv.DictWriter(f, fieldnames=["cloud", "label", "object", "object_pose", "camera_pose", "rest_pose",
                                            "rest_up"])
         w.writeheader()
-        w.writerows(rows)
+        w.writerows(guard_record(row) for row in rows)
     log.info("rendered %d views of %d objects into %s", len(rows), len(names), out)
     return out
 

@@ -21,7 +21,7 @@ from celery import Task
 from sqlalchemy import func, select
 from sqlalchemy.orm import Session
 
-from backend.core.blobstore import BlobStore
+from backend.core.blobstore import BlobStore, UploadStore
 from backend.core.celery_app import QUEUE_BUILDS, QUEUE_REGISTRATION, get_celery
 from backend.core.config import Settings, get_settings
 from backend.core.db import session_scope, utcnow
@@ -507,9 +507,10 @@ def active_index(db: Session, blobs: BlobStore, study_id: int | None = None) -> 
 
 @app.task(bind=True, name="worker.tasks.recognize", acks_late=True, autoretry_for=TRANSIENT, max_retries=2)
 def recognize(self: Task, cloud_sha256: str, filename: str, params: dict[str, Any]) -> dict[str, Any]:
-    """Recognise an uploaded cloud (already in the blob store) against the active models.
+    """Recognise an uploaded cloud against the active models.
 
-    ``params``: ``study_id`` (None: the global models), ``segment`` (a whole tabletop scene: answer per
+    The cloud is ``params["upload"]``, a file the API deletes once it has the answer (else the blob
+    ``cloud_sha256``). ``params``: ``study_id`` (None: the global models), ``segment`` (a whole tabletop scene: answer per
     object), ``alpha``, ``open_set``, and ``reply_to``: the API process's reply channel, where the answer
     is pushed (``backend/core/replies.py``) instead of being polled for. Answers ``{"error": ...,
     "status_code": ...}`` for a cloud the library refuses (the API makes it a 422) or no models (409).
@@ -547,8 +548,13 @@ def recognize_stored(cloud_sha256: str, filename: str, params: dict[str, Any]) -
     if not rows:
         return {"error": "no models have been built yet: run a model build first", "status_code": 409}
     try:
+        data = _query_cloud(settings, blobs, cloud_sha256, params.get("upload"))
+    except FileNotFoundError:
+        # the requester stopped waiting (its timeout) and deleted the upload: nobody reads this answer
+        return {"error": "the uploaded cloud is gone: its request was already answered", "status_code": 410}
+    try:
         index = _index_for(rows, blobs)
-        cloud = read_cloud(blobs.get(cloud_sha256), name=filename)
+        cloud = read_cloud(data, name=filename)
         alpha = float(params.get("alpha", 0.5))
         max_distance = DEFAULT_MAX_DISTANCE if params.get("open_set", True) else None
         if params.get("segment"):
@@ -559,6 +565,14 @@ def recognize_stored(cloud_sha256: str, filename: str, params: dict[str, Any]) -
         return jsonable({**answer, "ms": 1000 * (time.perf_counter() - t0)})
     except PerceptionError as exc:
         return {"error": str(exc), "status_code": 422}
+
+
+def _query_cloud(settings: Settings, blobs: BlobStore, cloud_sha256: str, upload: str | None) -> bytes:
+    """The query's bytes: the API's per-request upload file (deleted by the API once it answers), or a
+    blob (``crowdgrasp recognize`` and tasks queued before uploads had their own files)."""
+    if upload:
+        return UploadStore(settings.upload_root).get(upload, cloud_sha256)
+    return blobs.get(cloud_sha256)
 
 
 def _answer(doc: dict[str, Any], labels_to_objects: dict[int, int | None]) -> dict[str, Any]:

@@ -194,6 +194,24 @@ def is_staff(user: User) -> bool:
     return user.role in (Role.researcher, Role.admin)
 
 
+async def caller_is_staff(request: Request) -> bool:
+    """Whether the request's login (bearer token or cookie) is an active researcher's or admin's, for a
+    route that answers anyone but tells staff more. Without a token it costs nothing (no session)."""
+    token = await bearer_or_cookie(request, request.app.state.settings)
+    if not token:
+        return False
+    session: Session = request.app.state.sessionmaker()
+    try:
+        row = await _resolve_login(request, session, token)
+        return row is not None and row.user.is_active and is_staff(row.user)
+    except SQLAlchemyError as exc:  # the database is down: nobody can be told more (`crowdgrasp health` can)
+        log.info("could not check a login for a health probe: %s", exc)
+        return False
+    finally:
+        with anyio.CancelScope(shield=True):
+            await anyio.to_thread.run_sync(_end_session, session, limiter=_TEARDOWN_THREADS)
+
+
 def get_or_404(db: Session, model: type[Row], item_id: int, what: str) -> Row:
     obj = db.get(model, item_id)
     if obj is None:

@@ -62,6 +62,12 @@ class HealthOut(BaseModel):
     answered_by: dict[str, Any] | None = Field(None, description="The worker that answered (host name, pid).")
 
 
+class ReadyOut(BaseModel):
+    """The readiness answer (deep=true) to anyone but researchers and admins: the outcome only."""
+
+    status: Literal["ready", "not ready"]
+
+
 class CheckOut(BaseModel):
     ok: bool
     latency_ms: float = Field(description="How long the check took, in milliseconds.")

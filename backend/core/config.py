@@ -7,11 +7,13 @@ install (server, worker, bridge, CLI) sees the same database, blobs and embedded
 
 from __future__ import annotations
 
+import ipaddress
 from functools import lru_cache
 from pathlib import Path
+from typing import Annotated
 
-from pydantic import Field, computed_field
-from pydantic_settings import BaseSettings, SettingsConfigDict
+from pydantic import Field, computed_field, field_validator
+from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
 
 
 class Settings(BaseSettings):
@@ -48,14 +50,39 @@ class Settings(BaseSettings):
                                "participant sees (0: never). A change to a study or condition, from any process, "
                                "clears them at once; this bounds only a study that has just ended staying listed.")
 
-    login_max_failures_per_account: int = Field(5, description="Failed logins per account within the window before 429.")
-    login_max_attempts_per_ip: int = Field(30, description="Login attempts per client address within the window before 429.")
-    login_window_seconds: int = Field(300, description="The login rate-limit window.")
+    login_max_failures_per_account: int = Field(
+        5, ge=1, description="Failed logins for one account from one client address within the window before that "
+                             "address gets 429 for that account (the owner, logging in from elsewhere, is not "
+                             "locked out).")
+    login_max_attempts_per_ip: int = Field(30, ge=1, description="Login attempts per client address within the window "
+                                                                 "before 429.")
+    login_window_seconds: int = Field(300, ge=1, description="The login rate-limit window.")
+    guest_max_per_ip: int = Field(20, ge=1, description="Guest accounts one client address may start within the guest "
+                                                        "window before 429 (a lab behind one NAT shares an address).")
+    guest_window_seconds: int = Field(600, ge=1, description="The guest rate-limit window.")
+
+    trusted_proxies: Annotated[list[str], NoDecode] = Field(
+        [], description="Reverse proxies whose X-Forwarded-For and X-Forwarded-Proto are believed: addresses or "
+                        "networks, comma-separated (127.0.0.1,10.0.0.0/8). Default none: the client address is the "
+                        "connection's peer. From a trusted peer the client is the rightmost address of "
+                        "X-Forwarded-For that is not itself a trusted proxy (docs/deploy.md).")
+    allowed_origins: Annotated[list[str], NoDecode] = Field(
+        [], description="Origins (scheme://host[:port], comma-separated) besides the app's own whose pages may send "
+                        "changes with the login cookie; any other page's are refused 403.")
+    hsts_seconds: int = Field(31_536_000, ge=0, description="Strict-Transport-Security max-age sent with every answer "
+                                                            "served over HTTPS (0: none).")
 
     max_upload_bytes: int = Field(32 * 1024 * 1024, description="Largest accepted cloud upload (413 above).")
     max_cloud_points: int = Field(2_000_000, description="Most points accepted in one cloud.")
     min_cloud_points: int = Field(10, description="Fewest points accepted in one cloud.")
     max_cloud_extent_m: float = Field(5.0, description="Widest accepted cloud, in metres (catches millimetres).")
+    max_cloud_decoded_bytes: int = Field(
+        256 * 1024 * 1024, ge=1, description="Most bytes a compressed cloud (PCD binary_compressed) may decompress to; "
+                                             "its header must say so before anything is decompressed (422 above).")
+    guest_upload_max_bytes: int = Field(
+        256 * 1024 * 1024, ge=0, description="Most bytes of clouds one guest account may upload in all (recognitions), "
+                                             "refused or not; beyond it uploads answer 403 until the guest registers.")
+    max_dataset_rows: int = Field(100_000, ge=1, description="Most rows a dataset folder's manifest.csv may hold (import).")
 
     queue_offer_seconds: int = Field(90, description="How long a participant at the head of the queue has to begin.")
     unlimited_session_default_minutes: int = Field(10, description="Wait estimate for studies with unlimited sessions.")
@@ -102,6 +129,23 @@ class Settings(BaseSettings):
     points_wanted_bonus: int = Field(5, description="Bonus for a pickup of an object the database needs most.")
     wanted_objects_max: int = Field(3, description="How many objects are marked wanted at a time.")
 
+    @field_validator("trusted_proxies", mode="before")
+    @classmethod
+    def _proxy_networks(cls, value: object) -> object:
+        entries = _comma_list(value)
+        for entry in entries if isinstance(entries, list) else []:
+            try:
+                ipaddress.ip_network(entry, strict=False)
+            except ValueError as exc:
+                raise ValueError(f"trusted_proxies: {entry!r} is not an address or network") from exc
+        return entries
+
+    @field_validator("allowed_origins", mode="before")
+    @classmethod
+    def _origins(cls, value: object) -> object:
+        entries = _comma_list(value)
+        return [e.rstrip("/").lower() for e in entries] if isinstance(entries, list) else entries
+
     @computed_field  # type: ignore[prop-decorator]
     @property
     def sqlalchemy_url(self) -> str:
@@ -121,6 +165,11 @@ class Settings(BaseSettings):
     @property
     def blob_root(self) -> Path:
         return (self.blob_dir or self.data_dir / "blobs").resolve()
+
+    @property
+    def upload_root(self) -> Path:
+        """Recognition uploads while a worker reads them (beside the blobs: every worker sees them)."""
+        return self.blob_root / "uploads"
 
     @property
     def is_sqlite(self) -> bool:
@@ -145,6 +194,13 @@ class Settings(BaseSettings):
     @property
     def request_threads(self) -> int:
         return self.web_threads or self.admitted_requests + 8
+
+
+def _comma_list(value: object) -> object:
+    """A list setting from the environment is comma-separated text; in code it may be a list already."""
+    if isinstance(value, str):
+        return [item.strip() for item in value.split(",") if item.strip()]
+    return value
 
 
 @lru_cache

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import logging
 from dataclasses import dataclass
-from datetime import timedelta
+from datetime import datetime, timedelta
 
 from sqlalchemy import delete, func, select
 from sqlalchemy.orm import Session
@@ -62,19 +62,68 @@ def issue_login_token(db: Session, user: User, settings: Settings) -> tuple[str,
     return token, row
 
 
+#: The ``email`` of a login_attempts row that records a guest account started from ``ip`` (no email
+#: has no "@", so it never counts as an account's failure).
+GUEST_MARKER = "(guest)"
+
+
+def _retry_after(oldest: datetime | None, window_s: int) -> int:
+    """Seconds until the oldest counted attempt leaves the window (and the limit lets one more through)."""
+    if oldest is None:
+        return window_s
+    return max(1, min(window_s, int((oldest + timedelta(seconds=window_s) - utcnow()).total_seconds()) + 1))
+
+
+def _in_minutes(seconds: int) -> str:
+    minutes = max(1, round(seconds / 60))
+    return "a minute" if minutes == 1 else f"{minutes} minutes"
+
+
 def check_login_rate(db: Session, email: str, ip: str, settings: Settings) -> None:
-    """Refuse when this account had too many failures, or this IP too many attempts, in the window."""
+    """Refuse when this address had too many failures for this account, or too many attempts of any
+    kind, in the window. An account is never locked as such: its owner, from their own address, still
+    logs in while someone elsewhere guesses its password (each guessing address is slowed instead)."""
     since = utcnow() - timedelta(seconds=settings.login_window_seconds)
-    failures = db.scalar(select(func.count()).select_from(LoginAttempt).where(
-        LoginAttempt.email == email, LoginAttempt.at >= since, LoginAttempt.success.is_(False))) or 0
-    if failures >= settings.login_max_failures_per_account:
-        raise AccountError(429, f"too many failed logins for {email}; try again in a few minutes",
-                           retry_after=settings.login_window_seconds)
-    attempts = db.scalar(select(func.count()).select_from(LoginAttempt).where(
-        LoginAttempt.ip == ip, LoginAttempt.at >= since)) or 0
-    if attempts >= settings.login_max_attempts_per_ip:
-        raise AccountError(429, "too many login attempts from this address; try again in a few minutes",
-                           retry_after=settings.login_window_seconds)
+    failures, oldest = db.execute(select(func.count(), func.min(LoginAttempt.at)).where(
+        LoginAttempt.email == email, LoginAttempt.ip == ip, LoginAttempt.at >= since,
+        LoginAttempt.success.is_(False))).one()
+    if (failures or 0) >= settings.login_max_failures_per_account:
+        wait = _retry_after(oldest, settings.login_window_seconds)
+        raise AccountError(429, f"too many failed logins for {email} from this address; try again in "
+                                f"{_in_minutes(wait)}", retry_after=wait)
+    attempts, oldest = db.execute(select(func.count(), func.min(LoginAttempt.at)).where(
+        LoginAttempt.ip == ip, LoginAttempt.at >= since, LoginAttempt.email != GUEST_MARKER)).one()
+    if (attempts or 0) >= settings.login_max_attempts_per_ip:
+        wait = _retry_after(oldest, settings.login_window_seconds)
+        raise AccountError(429, f"too many login attempts from this address; try again in {_in_minutes(wait)}",
+                           retry_after=wait)
+
+
+def check_guest_rate(db: Session, ip: str, settings: Settings) -> None:
+    """Refuse a new guest account when this address started too many within the guest window."""
+    since = utcnow() - timedelta(seconds=settings.guest_window_seconds)
+    started, oldest = db.execute(select(func.count(), func.min(LoginAttempt.at)).where(
+        LoginAttempt.email == GUEST_MARKER, LoginAttempt.ip == ip, LoginAttempt.at >= since)).one()
+    if (started or 0) >= settings.guest_max_per_ip:
+        wait = _retry_after(oldest, settings.guest_window_seconds)
+        raise AccountError(429, f"Too many guest accounts were started from your network in the last few minutes. "
+                                f"Please try again in {_in_minutes(wait)}, or register and log in with an email "
+                                "address.", retry_after=wait)
+
+
+def _trim_attempts(db: Session, settings: Settings) -> None:
+    """Old attempts are only needed for the windows; trim them as we go."""
+    keep_s = 2 * max(settings.login_window_seconds, settings.guest_window_seconds)
+    db.execute(delete(LoginAttempt).where(LoginAttempt.at < utcnow() - timedelta(seconds=keep_s)))
+
+
+def start_guest(db: Session, ip: str, settings: Settings) -> User:
+    """A guest account for a visitor from ``ip``, within the per-address guest limit (counted in the
+    login_attempts table, so the limit holds across API processes)."""
+    check_guest_rate(db, ip, settings)
+    db.add(LoginAttempt(email=GUEST_MARKER, ip=ip, success=True))
+    _trim_attempts(db, settings)
+    return create_guest(db)
 
 
 @dataclass(frozen=True)
@@ -105,8 +154,7 @@ def complete_login(db: Session, candidate: LoginCandidate, password_ok: bool, ip
     user = db.get(User, candidate.user_id) if candidate.user_id is not None else None
     ok = password_ok and user is not None and user.password_hash == candidate.password_hash
     db.add(LoginAttempt(email=email, ip=ip, success=ok))
-    # Old attempts are only needed for the window; trim them as we go.
-    db.execute(delete(LoginAttempt).where(LoginAttempt.at < utcnow() - timedelta(seconds=settings.login_window_seconds * 2)))
+    _trim_attempts(db, settings)
     if not ok or user is None:
         db.commit()  # the failure must count even though the request fails
         raise AccountError(401, "wrong email or password")

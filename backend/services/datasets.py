@@ -24,6 +24,7 @@ from sqlalchemy.orm import Session
 
 from backend.core.blobstore import BlobCorrupt, BlobStore
 from backend.core.config import Settings
+from backend.core.csv_safety import guard_record, unguard_record
 from backend.core.db import utcnow
 from backend.models import CanonicalObject, Grasp, Study
 from backend.services.errors import ServiceError
@@ -94,7 +95,7 @@ def _manifest_text(rows: list[dict[str, str]]) -> str:
     out = io.StringIO()
     writer = csv.DictWriter(out, fieldnames=EXPORT_COLUMNS)
     writer.writeheader()
-    writer.writerows(rows)
+    writer.writerows(guard_record(row) for row in rows)  # crowd labels: no cell may run as a formula
     return out.getvalue()
 
 
@@ -154,6 +155,8 @@ class _Row:
 
 
 def read_manifest(directory: Path) -> list[dict[str, str]]:
+    """The manifest's rows, each cell as it was before export guarded it against spreadsheets
+    (``backend.core.csv_safety``), so an exported dataset imports with the same labels."""
     manifest = directory / MANIFEST
     if not manifest.is_file():
         raise ServiceError(422, f"{manifest}: no manifest.csv in the dataset folder")
@@ -161,7 +164,7 @@ def read_manifest(directory: Path) -> list[dict[str, str]]:
         reader = csv.DictReader(handle)
         if reader.fieldnames is None or not {"cloud", "label"} <= set(reader.fieldnames):
             raise ServiceError(422, f"{manifest}: the header must include the columns cloud,label")
-        return list(reader)
+        return [unguard_record(record) for record in reader]
 
 
 def import_folder(db: Session, blobs: BlobStore, directory: Path, settings: Settings,

@@ -16,17 +16,21 @@ from backend.services.errors import ServiceError, conflict
 from backend.services.wanted import award_bonus
 from worker.perception.cloud import Cloud, validate
 from worker.perception.errors import CloudError
-from worker.perception.io import detect_format, read_cloud
+from worker.perception.io import ReadLimits, detect_format, read_cloud
 
 log = logging.getLogger(__name__)
 
 
 def validate_cloud(data: bytes, filename: str | None, settings: Settings) -> tuple[str, Cloud]:
     """Parse an upload with the perception library's reader (NumPy only: no Open3D in the web process)
-    and check it is a plausible cloud; raises CloudError naming the problem. Returns (format, cloud)."""
+    and check it is a plausible cloud; raises CloudError naming the problem. Returns (format, cloud).
+
+    The reader checks what the header declares against the configured limits before reading data,
+    so a hostile header is refused in milliseconds."""
     name = filename or "cloud"
     fmt = detect_format(data, name)
-    cloud = read_cloud(data, fmt=fmt, name=name)
+    limits = ReadLimits(max_points=settings.max_cloud_points, max_decoded_bytes=settings.max_cloud_decoded_bytes)
+    cloud = read_cloud(data, fmt=fmt, name=name, limits=limits)
     if len(cloud) > settings.max_cloud_points:
         raise CloudError(f"{name}: {len(cloud)} points; at most {settings.max_cloud_points} are accepted", "too_many")
     checked = validate(cloud, require_color=False, max_extent_m=settings.max_cloud_extent_m,

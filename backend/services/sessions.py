@@ -115,8 +115,10 @@ def end_if_time_up(db: Session, session: RobotSession, settings: Settings) -> bo
 
 
 def scores(db: Session, session_ids: list[int], settings: Settings) -> dict[int, float]:
-    """Points per session, for many sessions in two queries: each successful pickup, each placement in
-    the highlighted section, bonuses for wanted objects, plus `score` log entries."""
+    """Points per session, for many sessions in one query: each successful pickup, each placement in
+    the highlighted section, bonuses for wanted objects. Only the robot's grasp records count (the
+    bridge reports pickups and placements; the server awards the bonuses): a `score` log entry, which
+    the participant's page may post, stays a log entry for the export and never changes the score."""
     totals = {sid: 0.0 for sid in session_ids}
     if not session_ids:
         return totals
@@ -130,9 +132,6 @@ def scores(db: Session, session_ids: list[int], settings: Settings) -> dict[int,
             continue
         totals[sid] += (successes or 0) * settings.points_per_grasp + (hits or 0) * settings.points_per_placement_hit \
             + (bonus or 0)
-    for sid, entry in db.execute(select(SessionLog.session_id, SessionLog.entry).where(
-            SessionLog.session_id.in_(session_ids), SessionLog.type == LogType.score)):
-        totals[sid] += float(entry)
     return totals
 
 

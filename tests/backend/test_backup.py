@@ -178,7 +178,7 @@ def test_backup_while_running_restores_every_record_and_blob(api: Api, database_
                 assert get(f"/grasps/{grasp_id}/cloud.pcd") == data
             model = seeded["model"]
             assert get(f"/models/{model}/cloud.ply") == api.get(f"/models/{model}/cloud.ply", w.researcher).content
-            assert client.get("/api/v1/health?deep=true&robots=false").json()["database"]["ok"]
+            assert get("/health?deep=true&robots=false")["database"]["ok"]  # type: ignore[index]
 
         # a second restore onto the restored install is refused without --force, and changes nothing
         with pytest.raises(BackupError, match="is not empty; give --force"):

@@ -6,6 +6,7 @@ nothing listens), whose checks must fail fast, name themselves and never show a 
 
 from __future__ import annotations
 
+import asyncio
 import socket
 import time
 from collections.abc import Iterator
@@ -15,7 +16,9 @@ import pytest
 from fastapi.testclient import TestClient
 from sqlalchemy.engine import make_url
 
+from backend.api.readiness import check_readiness
 from backend.core.celery_app import QUEUE_BUILDS, get_celery
+from backend.core.config import Settings
 from backend.core.migrate import downgrade, upgrade
 from backend.main import create_app
 from tests.backend.conftest import Api, make_robot, make_settings, staff
@@ -36,9 +39,22 @@ def closed_port() -> int:
 
 
 def deep(api: Api, query: str = "") -> tuple[int, dict, float]:
+    """The probe as a researcher sees it (with every check's details)."""
+    token = staff(api, "researcher")
     started = time.perf_counter()
-    response = api.get(f"/health?deep=true{query}")
+    response = api.get(f"/health?deep=true{query}", token)
     return response.status_code, response.json(), time.perf_counter() - started
+
+
+def anonymous_probe(client: TestClient, settings: Settings, query: str = "") -> tuple[int, dict, float]:
+    """The probe with no login (it gets the outcome only), and the report it stands for, from
+    ``check_readiness`` (what `crowdgrasp health` prints): an unusable database can check no login."""
+    started = time.perf_counter()
+    response = client.get(f"/api/v1/health?deep=true{query}")
+    elapsed = time.perf_counter() - started
+    report = asyncio.run(check_readiness(settings, workers="workers=true" in query, robots="robots=false" not in query))
+    assert response.json() == {"status": report.status}, response.text
+    return response.status_code, report.model_dump(mode="json"), elapsed
 
 
 def test_ready_when_database_broker_and_robots_answer(api: Api, listening_port: int) -> None:
@@ -59,7 +75,13 @@ def test_ready_when_database_broker_and_robots_answer(api: Api, listening_port: 
     # the liveness probe is unchanged: it answers at once and touches nothing
     assert api.get("/health").json() == {"status": "ok"}
     # robots=false leaves them out (what a load balancer asks)
-    assert api.get("/health?deep=true&robots=false").json()["robots"] is None
+    assert deep(api, "&robots=false")[1]["robots"] is None
+    # anyone else (a load balancer, a participant) learns the outcome only: no robots, no addresses
+    anonymous = api.get("/health?deep=true")
+    assert anonymous.status_code == 200 and anonymous.json() == {"status": "ready"}
+    participant = api.post("/auth/guest").json()["access_token"]
+    api.client.cookies.clear()
+    assert api.get("/health?deep=true", participant).json() == {"status": "ready"}
 
 
 def test_each_failure_is_named_with_its_reason_and_fast(api: Api, listening_port: int) -> None:
@@ -89,11 +111,8 @@ def test_workers_check_fails_within_its_timeout_when_none_consumes(tmp_path: Pat
     upgrade(settings.sqlalchemy_url)
     get_celery(settings).send_task("worker.tasks.ping", queue=QUEUE_BUILDS)  # creates the broker's tables
     with TestClient(create_app(settings, run_reaper=False)) as client:
-        started = time.perf_counter()
-        response = client.get("/api/v1/health?deep=true&workers=true")
-        elapsed = time.perf_counter() - started
-    body = response.json()
-    assert response.status_code == 503 and body["failed"] == ["workers"], body
+        status, body, elapsed = anonymous_probe(client, settings, "&workers=true")
+    assert status == 503 and body["failed"] == ["workers"], body
     assert "no worker answered on builds, registration, recognition within" in body["workers"]["detail"]
     assert body["workers"]["queues"] == {"builds": False, "registration": False, "recognition": False}
     assert elapsed < 6, f"the probe took {elapsed:.1f} s"
@@ -114,13 +133,10 @@ def test_unreachable_database_fails_fast_without_showing_its_password(tmp_path: 
     url = make_url(POSTGRES_URL).set(password="db-secret-pw", port=closed_port()).render_as_string(hide_password=False)
     settings = make_settings(url, tmp_path, broker_url=REDIS_URL, result_backend=REDIS_URL)
     with TestClient(create_app(settings, run_reaper=False)) as client:
-        started = time.perf_counter()
-        response = client.get("/api/v1/health?deep=true")
-        elapsed = time.perf_counter() - started
-    body = response.json()
-    assert response.status_code == 503 and body["failed"] == ["database"], body
+        status, body, elapsed = anonymous_probe(client, settings)
+    assert status == 503 and body["failed"] == ["database"], body
     assert body["database"]["detail"] and body["broker"]["ok"] and body["robots"] == []
-    assert "db-secret-pw" not in response.text
+    assert "db-secret-pw" not in str(body)
     assert elapsed < 4, f"the probe took {elapsed:.1f} s"
 
 
@@ -129,9 +145,8 @@ def test_a_database_behind_the_code_is_not_ready(tmp_path: Path) -> None:
     upgrade(settings.sqlalchemy_url)
     downgrade(settings.sqlalchemy_url, "-1")
     with TestClient(create_app(settings, run_reaper=False)) as client:
-        response = client.get("/api/v1/health?deep=true")
-    body = response.json()
-    assert response.status_code == 503 and body["failed"] == ["database"], body
+        status, body, _ = anonymous_probe(client, settings)
+    assert status == 503 and body["failed"] == ["database"], body
     assert "crowdgrasp db upgrade" in body["database"]["detail"]
 
 
@@ -139,9 +154,9 @@ def test_a_missing_sqlite_database_is_reported_not_created(tmp_path: Path) -> No
     missing = tmp_path / "nowhere.sqlite"
     settings = make_settings(f"sqlite:///{missing}", tmp_path, broker_url=REDIS_URL)
     with TestClient(create_app(settings, run_reaper=False)) as client:
-        response = client.get("/api/v1/health?deep=true")
-    assert response.status_code == 503 and response.json()["failed"] == ["database"], response.text
-    assert "does not exist" in response.json()["database"]["detail"] and not missing.exists()
+        status, body, _ = anonymous_probe(client, settings)
+    assert status == 503 and body["failed"] == ["database"], body
+    assert "does not exist" in body["database"]["detail"] and not missing.exists()
 
 
 def test_a_broker_that_accepts_but_never_answers_is_given_up_on(api: Api, listening_port: int) -> None:

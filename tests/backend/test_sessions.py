@@ -150,7 +150,8 @@ def test_logs_during_session_and_csv_export(api: Api) -> None:
     stranger = register(api, "stranger@example.org")
     assert api.post(f"/sessions/{session_id}/logs", stranger,
                     json={"type": "string", "label": "x", "entry": "y"}).status_code == 403
-    assert api.get(f"/sessions/{session_id}", p).json()["score"] == 7
+    # the page's own `score` entry is kept as a log entry but scores nothing: points come from the robot
+    assert api.get(f"/sessions/{session_id}", p).json()["score"] == 0
     logs = api.get(f"/sessions/{session_id}/logs", p).json()
     assert [entry["type"] for entry in logs] == ["string", "numeric", "json", "score"]
 

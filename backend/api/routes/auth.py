@@ -21,6 +21,8 @@ T = TypeVar("T")
 
 
 def client_ip(request: Request) -> str:
+    """The client's address: the connection's peer, or behind a trusted proxy the address it forwarded
+    (``backend.api.web_security.ClientAddress`` rewrote the scope)."""
     return request.client.host if request.client else "unknown"
 
 
@@ -99,9 +101,15 @@ async def login(body: LoginIn, request: Request, db: SessionDep, settings: Setti
 
 @router.post("/guest", response_model=LoginOut, status_code=status.HTTP_201_CREATED)
 def guest(request: Request, db: SessionDep, settings: SettingsDep, response: Response) -> LoginOut:
-    """Start an anonymous participant account (for studies that allow anonymous participants)."""
+    """Start an anonymous participant account (for studies that allow anonymous participants).
+
+    Rate-limited per client address: beyond `CROWDGRASP_GUEST_MAX_PER_IP` within the guest window,
+    answers 429 with `Retry-After`."""
     generation = login_generation(request)
-    user = accounts.create_guest(db)
+    try:
+        user = accounts.start_guest(db, client_ip(request), settings)
+    except accounts.AccountError as exc:
+        _raise(exc)
     token, row = accounts.issue_login_token(db, user, settings)
     db.commit()
     remember_login(request, token, row, generation)

@@ -10,6 +10,8 @@ from sqlalchemy import select
 
 from backend.api import access
 from backend.api.deps import BlobsDep, ItemId, ResearcherUser, SessionDep
+from backend.api.responses import attachment
+from backend.core.csv_safety import guard_row
 from backend.models import Condition, RobotSession, SessionLog
 from backend.services import datasets
 
@@ -36,11 +38,13 @@ def export_logs(study_id: ItemId, user: ResearcherUser, db: SessionDep) -> Respo
                 session.ended_at.isoformat() if session.ended_at else "", session.end_reason or ""]
         logs = list(db.scalars(select(SessionLog).where(SessionLog.session_id == session.id).order_by(SessionLog.id)))
         if not logs:
-            writer.writerow(head + [""] * 5)
+            writer.writerow(guard_row(head + [""] * 5))
         for entry in logs:
-            writer.writerow(head + [entry.id, entry.created_at.isoformat(), entry.type.value, entry.label, entry.entry])
+            # labels and entries are what participants and robots typed: no cell may run as a formula
+            writer.writerow(guard_row(head + [entry.id, entry.created_at.isoformat(), entry.type.value, entry.label,
+                                              entry.entry]))
     return Response(out.getvalue(), media_type="text/csv",
-                    headers={"Content-Disposition": f'attachment; filename="study-{study.id}-logs.csv"'})
+                    headers={"Content-Disposition": attachment(f"study-{study.id}-logs.csv")})
 
 
 @router.get("/studies/{study_id}/dataset.zip", response_class=Response,
@@ -51,4 +55,4 @@ def export_dataset(study_id: ItemId, user: ResearcherUser, db: SessionDep, blobs
     access.require_study_access(db, user, study_id)
     data = datasets.export_zip(db, blobs, study_id)
     return Response(data, media_type="application/zip",
-                    headers={"Content-Disposition": f'attachment; filename="study-{study_id}-dataset.zip"'})
+                    headers={"Content-Disposition": attachment(f"study-{study_id}-dataset.zip")})

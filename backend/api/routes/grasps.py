@@ -22,6 +22,7 @@ from backend.api.deps import (
     is_staff,
     not_logged_in,
 )
+from backend.api.responses import attachment
 from backend.core.blobstore import BlobCorrupt
 from backend.models import CanonicalObject, Grasp, RobotSession, SessionStatus, User
 from backend.schemas import AwareDatetime, GraspMetadata, GraspOut, GraspPage, GraspUpdate
@@ -149,7 +150,7 @@ def grasp_cloud_pcd(grasp_id: ItemId, db: SessionDep, user: OptionalUser, blobs:
     if grasp.cloud_format != "pcd":
         data = pcd_bytes(read_cloud(data, fmt=grasp.cloud_format))
     return Response(data, media_type="application/octet-stream", headers={
-        "Content-Disposition": f'attachment; filename="grasp-{grasp.id}.pcd"', "X-Content-SHA256": grasp.cloud_sha256})
+        "Content-Disposition": attachment(f"grasp-{grasp.id}.pcd"), "X-Content-SHA256": grasp.cloud_sha256})
 
 
 @router.get("/{grasp_id}/cloud.ply", response_class=Response,
@@ -161,7 +162,7 @@ def grasp_cloud_ply(grasp_id: ItemId, db: SessionDep, user: OptionalUser, blobs:
     if grasp.cloud_format != "ply":
         data = ply_bytes(read_cloud(data, fmt=grasp.cloud_format))
     return Response(data, media_type="application/octet-stream",
-                    headers={"Content-Disposition": f'attachment; filename="grasp-{grasp.id}.ply"'})
+                    headers={"Content-Disposition": attachment(f"grasp-{grasp.id}.ply")})
 
 
 @router.patch("/{grasp_id}", response_model=GraspOut)

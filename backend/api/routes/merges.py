@@ -15,6 +15,7 @@ from sqlalchemy.orm import Session
 
 from backend.api import access
 from backend.api.deps import BlobsDep, ItemId, ResearcherUser, SessionDep, get_or_404
+from backend.api.responses import attachment
 from backend.api.routes.perception import _enqueue
 from backend.core.celery_app import QUEUE_BUILDS
 from backend.models import Job, JobKind, MergeCandidate, MergeClassifierRow, User
@@ -93,7 +94,7 @@ def merge_cloud(candidate_id: ItemId, user: ResearcherUser, db: SessionDep, blob
     candidate = _candidate(db, user, candidate_id)
     cloud, base_points = merges.candidate_cloud(db, blobs, candidate, tint=tint)
     return Response(ply_bytes(cloud), media_type="application/octet-stream",
-                    headers={"Content-Disposition": f'attachment; filename="merge-{candidate.id}.ply"',
+                    headers={"Content-Disposition": attachment(f"merge-{candidate.id}.ply"),
                              "X-Base-Points": str(base_points)})
 
 

@@ -27,6 +27,7 @@ from backend.api.deps import (
     get_or_404,
     release_request_capacity,
 )
+from backend.api.responses import attachment
 from backend.core.blobstore import BlobCorrupt, BlobStore
 from backend.core.celery_app import QUEUE_BUILDS, QUEUE_RECOGNITION, get_celery
 from backend.core.config import Settings
@@ -138,7 +139,7 @@ def model_cloud(model_id: ItemId, user: ResearcherUser, db: SessionDep, blobs: B
     except (FileNotFoundError, BlobCorrupt, KeyError, ValueError) as exc:
         raise ServiceError(410, f"model {model_id}: its stored cloud is missing or unreadable") from exc
     return Response(ply_bytes(Cloud(points, colors)), media_type="application/octet-stream",
-                    headers={"Content-Disposition": f'attachment; filename="model-{row.id}-{row.label}.ply"'})
+                    headers={"Content-Disposition": attachment(f"model-{row.id}-{row.label}.ply", f"model-{row.id}.ply")})
 
 
 def _active_model_count(db: Session, study_id: int | None) -> int:
