@@ -163,6 +163,9 @@ class RosbridgeServer:
         except ValueError as exc:
             client.status("error", f"malformed JSON: {exc}")
             return None
+        except RecursionError:  # thousands of nested arrays or objects: no op is shaped like that
+            client.status("error", "malformed JSON: nested too deeply")
+            return None
         if not isinstance(message, dict):
             client.status("error", "a message must be a JSON object")
             return None

@@ -100,7 +100,9 @@ class SessionGate:
                 try:
                     answer = await _first(self._watch_once(rands), stop.wait(), self._changed.wait())
                 except (httpx.HTTPError, ValueError) as exc:
-                    log.info("grant watch failed (%s); again in %.1f s", exc, backoff)
+                    # a backend that is down or restarting is routine; one that refuses the token is not
+                    level = logging.WARNING if isinstance(exc, httpx.HTTPStatusError) else logging.INFO
+                    log.log(level, "grant watch failed (%s); again in %.1f s", exc, backoff)
                     await _first(stop.wait(), asyncio.sleep(backoff))
                     backoff = min(backoff * 2, self.timings.retry_max_s)
                     continue

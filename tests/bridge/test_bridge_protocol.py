@@ -313,8 +313,9 @@ def _auth_text(**replace: str) -> str:
     _auth_text(id='{"a": [1, 2]}', mac='"0"'),
     '{"op": "\\ud800\\udc00\\ud800"}',  # not auth, named in the refusal and the close reason
     '{"op": "auth"}',
+    '{"op": "auth", "rand": ' + "[" * 200_000 + "]" * 200_000 + "}",  # deeper than the JSON parser recurses
 ], ids=["surrogate-rand", "surrogate-mac", "nested-rand", "huge-client", "nested-t", "huge-end", "list-level",
-        "surrogate-level", "object-id", "surrogate-op", "no-fields"])
+        "surrogate-level", "object-id", "surrogate-op", "no-fields", "deeply-nested"])
 def test_any_auth_payload_gets_a_status_and_a_policy_close(strict: Fixture, frame: str) -> None:
     with connect(strict.url, open_timeout=5, max_size=None) as ws:
         ws.send(frame)

@@ -196,3 +196,15 @@ def test_refusals_quote_client_text_short_and_in_ascii() -> None:
     with pytest.raises(AuthError) as refused:
         verify_auth(message, "secret", "1", now)
     assert str(refused.value).isascii() and len(str(refused.value)) < 400
+
+
+def test_the_default_allow_list_is_what_the_interface_publishes() -> None:
+    """The topics the teleop page (frontend/src/teleop/commands.ts) and the bots publish, and /relay/*."""
+    from robot_bridge.config import BridgeConfig, TopicNames
+
+    allowed = BridgeConfig(robot_id="1", secret="s").publish_allow_list()
+    assert set(allowed) == {"/l_arm_pose_goal", "/r_arm_pose_goal", "/l_gripper_controller/command",
+                            "/r_gripper_controller/command", "/head_traj_controller/command", "/relay/*"}
+    renamed = BridgeConfig(robot_id="1", secret="s", topics=TopicNames(head_command="/head/command"))
+    assert "/head/command" in renamed.publish_allow_list()
+    assert BridgeConfig(robot_id="1", secret="s", controller_topics=("*",)).publish_allow_list() == ("*",)
