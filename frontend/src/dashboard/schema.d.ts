@@ -59,6 +59,9 @@ export interface paths {
         /**
          * Guest
          * @description Start an anonymous participant account (for studies that allow anonymous participants).
+         *
+         *     Rate-limited per client address: beyond `CROWDGRASP_GUEST_MAX_PER_IP` within the guest window,
+         *     answers 429 with `Retry-After`.
          */
         post: operations["guest_api_v1_auth_guest_post"];
         delete?: never;
@@ -276,6 +279,30 @@ export interface paths {
         get: operations["grant_session_api_v1_robot_grants__rand__get"];
         put?: never;
         post?: never;
+        delete?: never;
+        options?: never;
+        head?: never;
+        patch?: never;
+        trace?: never;
+    };
+    "/api/v1/robot/grants/watch": {
+        parameters: {
+            query?: never;
+            header?: never;
+            path?: never;
+            cookie?: never;
+        };
+        get?: never;
+        put?: never;
+        /**
+         * Watch Grants
+         * @description For bridges (robot token), held open: the state of each MAC given by its `rand` (`live`, `ended`,
+         *     `unknown`), answered as soon as one of them is not live (a participant or researcher ended the
+         *     session), else after `wait_s` seconds with all live. The bridge sends the MACs of its connected
+         *     clients and asks again at once, so the end of a session reaches it within moments, from any API
+         *     process, and a bridge that reconnects after a restart learns what it missed from its first answer.
+         */
+        post: operations["watch_grants_api_v1_robot_grants_watch_post"];
         delete?: never;
         options?: never;
         head?: never;
@@ -1501,15 +1528,19 @@ export interface paths {
         };
         /**
          * Health
-         * @description Liveness probe: answers at once whatever the load (it touches neither the database nor a
-         *     thread, and is never held back by the admission limit). With `workers=true`, also asks a
-         *     Celery worker to answer within 5 s (`workers: "ok"` with who answered, or `"unreachable"`).
+         * @description Liveness probe, public: `{"status": "ok"}` at once whatever the load (it touches neither the
+         *     database nor a thread, and is never held back by the admission limit). With `workers=true`, also
+         *     asks a Celery worker to answer within 5 s (`workers: "ok"` or `"unreachable"`; researchers and
+         *     admins also get who answered).
          *
          *     Readiness probe with `deep=true`: checks the database (a query and its migration revision), the
          *     broker (PING and queue lengths), with `workers=true` a worker, and unless `robots=false` every
          *     robot's bridge (a TCP connection and a recent heartbeat), all at once, each within a few seconds.
-         *     200 with every check's outcome and latency, or 503 with the same body naming the checks that
-         *     failed and why. A load balancer wants `deep=true&robots=false`; monitoring wants it all.
+         *     200 when all pass, else 503 with `Retry-After`. Researchers and admins get every check's outcome
+         *     and latency and the failed checks' names and reasons; anyone else (a load balancer, a container
+         *     healthcheck) gets only `{"status": "ready"}` or `{"status": "not ready"}`, since the details name
+         *     the robots, their bridges' addresses, the migration and the queues. A load balancer wants
+         *     `deep=true&robots=false`; monitoring, with a researcher's token, wants it all.
          */
         get: operations["health_api_v1_health_get"];
         put?: never;
@@ -1693,6 +1724,46 @@ export interface components {
              * @default 0
              */
             seed: number;
+        };
+        /** GrantStateOut */
+        GrantStateOut: {
+            /** Rand */
+            rand: string;
+            /**
+             * Status
+             * @description `unknown`: this backend never issued the MAC for this robot, or its session was deleted.
+             * @enum {string}
+             */
+            status: "live" | "ended" | "unknown";
+            /** Session Id */
+            session_id?: number | null;
+            /** End Reason */
+            end_reason?: string | null;
+        };
+        /**
+         * GrantWatchIn
+         * @description A bridge's long-poll (robot token): the MACs of its connected clients, by their ``rand``.
+         */
+        GrantWatchIn: {
+            /**
+             * Rands
+             * @description The `rand` of each connected client's MAC.
+             */
+            rands: string[];
+            /**
+             * Wait S
+             * @description How long to wait for one of them to end before answering that all are live.
+             * @default 10
+             */
+            wait_s: number;
+        };
+        /**
+         * GrantWatchOut
+         * @description Each asked-about MAC's state, sent as soon as one is not live (or after `wait_s`, all live).
+         */
+        GrantWatchOut: {
+            /** Grants */
+            grants: components["schemas"]["GrantStateOut"][];
         };
         /** GraspOut */
         GraspOut: {
@@ -2553,6 +2624,17 @@ export interface components {
             robots?: components["schemas"]["RobotCheckOut"][] | null;
             /** Failed */
             failed: string[];
+        };
+        /**
+         * ReadyOut
+         * @description The readiness answer (deep=true) to anyone but researchers and admins: the outcome only.
+         */
+        ReadyOut: {
+            /**
+             * Status
+             * @enum {string}
+             */
+            status: "ready" | "not ready";
         };
         /** RecognitionOut */
         RecognitionOut: {
@@ -3899,6 +3981,39 @@ export interface operations {
                 };
                 content: {
                     "application/json": components["schemas"]["SessionOut"];
+                };
+            };
+            /** @description Validation Error */
+            422: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["HTTPValidationError"];
+                };
+            };
+        };
+    };
+    watch_grants_api_v1_robot_grants_watch_post: {
+        parameters: {
+            query?: never;
+            header?: never;
+            path?: never;
+            cookie?: never;
+        };
+        requestBody: {
+            content: {
+                "application/json": components["schemas"]["GrantWatchIn"];
+            };
+        };
+        responses: {
+            /** @description Successful Response */
+            200: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["GrantWatchOut"];
                 };
             };
             /** @description Validation Error */
@@ -6166,7 +6281,7 @@ export interface operations {
                     [name: string]: unknown;
                 };
                 content: {
-                    "application/json": components["schemas"]["HealthOut"] | components["schemas"]["ReadinessOut"];
+                    "application/json": components["schemas"]["HealthOut"] | components["schemas"]["ReadinessOut"] | components["schemas"]["ReadyOut"];
                 };
             };
             /** @description Validation Error */
@@ -6178,13 +6293,13 @@ export interface operations {
                     "application/json": components["schemas"]["HTTPValidationError"];
                 };
             };
-            /** @description deep=true: a check failed (named in `failed`) */
+            /** @description deep=true: a check failed (named in `failed` for staff) */
             503: {
                 headers: {
                     [name: string]: unknown;
                 };
                 content: {
-                    "application/json": components["schemas"]["ReadinessOut"];
+                    "application/json": components["schemas"]["ReadinessOut"] | components["schemas"]["ReadyOut"];
                 };
             };
         };
