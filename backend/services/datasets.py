@@ -26,10 +26,11 @@ from backend.core.blobstore import BlobCorrupt, BlobStore
 from backend.core.config import Settings
 from backend.core.csv_safety import guard_record, unguard_record
 from backend.core.db import utcnow
+from backend.core.units import in_words
 from backend.models import CanonicalObject, Grasp, Study
 from backend.services.errors import ServiceError
 from backend.services.grasps import object_for_label, validate_cloud
-from worker.datasets import up_from_columns
+from worker.datasets import manifest_lines, up_from_columns
 from worker.perception.errors import CloudError
 from worker.perception.io import pcd_bytes, read_cloud
 
@@ -154,13 +155,14 @@ class _Row:
     extra: dict
 
 
-def read_manifest(directory: Path) -> list[dict[str, str]]:
+def read_manifest(directory: Path, max_rows: int = 100_000) -> list[dict[str, str]]:
     """The manifest's rows, each cell as it was before export guarded it against spreadsheets
     (``backend.core.csv_safety``), so an exported dataset imports with the same labels."""
     manifest = directory / MANIFEST
     if not manifest.is_file():
         raise ServiceError(422, f"{manifest}: no manifest.csv in the dataset folder")
-    with manifest.open(newline="", encoding="utf-8-sig") as handle:
+    with manifest.open(newline="", encoding="utf-8-sig") as raw:
+        handle = manifest_lines(raw, manifest, max_rows)  # bounded as it is read
         reader = csv.DictReader(handle)
         if reader.fieldnames is None or not {"cloud", "label"} <= set(reader.fieldnames):
             raise ServiceError(422, f"{manifest}: the header must include the columns cloud,label")
@@ -175,7 +177,11 @@ def import_folder(db: Session, blobs: BlobStore, directory: Path, settings: Sett
     report = ImportReport()
     rows: list[_Row] = []
     root = directory.resolve()
-    for line, record in enumerate(read_manifest(directory), start=2):
+    try:
+        records = read_manifest(directory, settings.max_dataset_rows)
+    except CloudError as exc:
+        raise ServiceError(422, str(exc)) from exc
+    for line, record in enumerate(records, start=2):
         where = f"{MANIFEST} line {line}"
         cloud_name, label = (record.get("cloud") or "").strip(), (record.get("label") or "").strip()
         if not cloud_name or not label:
@@ -187,6 +193,11 @@ def import_folder(db: Session, blobs: BlobStore, directory: Path, settings: Sett
             continue
         if not path.is_file():
             report.problems.append(f"{where}: {cloud_name} does not exist")
+            continue
+        size = path.stat().st_size
+        if size > settings.max_upload_bytes:  # the same bound as an upload, checked before reading
+            report.problems.append(f"{where}: {cloud_name} is {in_words(size)}; clouds of at most "
+                                   f"{in_words(settings.max_upload_bytes)} are imported")
             continue
         data = path.read_bytes()
         try:

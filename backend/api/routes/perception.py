@@ -7,6 +7,8 @@ their results from the job rows (or, for recognition, waits for the answer).
 from __future__ import annotations
 
 import asyncio
+import hashlib
+import time
 import uuid
 from typing import Annotated
 
@@ -28,7 +30,8 @@ from backend.api.deps import (
     release_request_capacity,
 )
 from backend.api.responses import attachment
-from backend.core.blobstore import BlobCorrupt, BlobStore
+from backend.api.upload_quota import charge_upload
+from backend.core.blobstore import BlobCorrupt, UploadStore
 from backend.core.celery_app import QUEUE_BUILDS, QUEUE_RECOGNITION, get_celery
 from backend.core.config import Settings
 from backend.models import Job, JobKind, ObjectModelRow, User
@@ -147,10 +150,29 @@ def _active_model_count(db: Session, study_id: int | None) -> int:
     return db.scalar(select(func.count()).select_from(ObjectModelRow).where(ObjectModelRow.active.is_(True), scope)) or 0
 
 
-def _check_and_store(data: bytes, filename: str | None, settings: Settings, blobs: BlobStore) -> str:
-    """Parse and check the upload (CPU work: run in a thread) and store it for the worker."""
+#: Uploads older than this many recognition timeouts were left by a process that died waiting.
+UPLOAD_STALE_TIMEOUTS = 4
+#: How often (seconds) a process looks for such uploads.
+UPLOAD_SWEEP_EVERY_S = 60.0
+
+
+def _check(data: bytes, filename: str | None, settings: Settings) -> str:
+    """Parse and check the upload (CPU work: run in a thread); its sha256, for the worker to verify."""
     validate_cloud(data, filename, settings)
-    return blobs.put(data)
+    return hashlib.sha256(data).hexdigest()
+
+
+def _upload_store(request: Request, settings: Settings) -> UploadStore:
+    """This process's store of recognition uploads, swept of stale ones at most once a minute."""
+    state = request.app.state
+    store = getattr(state, "recognition_uploads", None)
+    if store is None:
+        store = state.recognition_uploads = UploadStore(settings.upload_root)
+        state.recognition_uploads_swept = 0.0
+    if time.monotonic() - state.recognition_uploads_swept > UPLOAD_SWEEP_EVERY_S:
+        state.recognition_uploads_swept = time.monotonic()
+        store.sweep(UPLOAD_STALE_TIMEOUTS * settings.recognition_timeout_seconds)
+    return store
 
 
 @router.post("/recognitions", response_model=RecognitionOut,
@@ -160,7 +182,6 @@ async def recognise(
     request: Request,
     user: CurrentUser,
     db: SessionDep,
-    blobs: BlobsDep,
     settings: SettingsDep,
     cloud: Annotated[UploadFile, File(description="A segmented object cloud, or with segment=true a whole tabletop scene; PCD or PLY, metres.")],
     segment: Annotated[bool, Form(description="Segment a whole scene and answer per object.")] = False,
@@ -173,6 +194,10 @@ async def recognise(
     model's grasps transformed into the query cloud's frame, best success rate first: what a robot
     needs to pick it up. With `segment=true`, one such answer per object in the scene, with centroid
     and bounding box.
+
+    The cloud is not kept: the worker reads it from a file deleted once the request is answered,
+    whatever the answer. A guest account may upload at most `CROWDGRASP_GUEST_UPLOAD_MAX_BYTES` in
+    all (403 beyond, saying so).
 
     Refused before any work is queued: 422 for a cloud that cannot be read or checked, 409 when the
     scope has no active models, 403 for a `study_id` of a study that is not the caller's. Each API
@@ -187,18 +212,19 @@ async def recognise(
         return overloaded(recognitions_busy(settings.recognition_max_in_flight))  # type: ignore[return-value]
     state.recognitions_in_flight += 1
     try:
-        return await _recognise(request, db, blobs, settings, cloud, {
+        return await _recognise(request, db, user, settings, cloud, {
             "study_id": study_id, "segment": segment, "alpha": alpha, "open_set": open_set})
     finally:
         state.recognitions_in_flight -= 1
 
 
-async def _recognise(request: Request, db: Session, blobs: BlobStore, settings: Settings, cloud: UploadFile,
+async def _recognise(request: Request, db: Session, user: User, settings: Settings, cloud: UploadFile,
                      params: dict) -> dict:
     data = await cloud.read(settings.max_upload_bytes + 1)
     if len(data) > settings.max_upload_bytes:
         raise ServiceError(413, f"cloud: larger than the {settings.max_upload_bytes} byte limit")
-    digest = await run_in_threadpool(_check_and_store, data, cloud.filename, settings, blobs)
+    charge_upload(request, user, len(data), settings)  # before parsing: a refused upload cost its bytes too
+    digest = await run_in_threadpool(_check, data, cloud.filename, settings)
     if await run_in_threadpool(_active_model_count, db, params["study_id"]) == 0:
         scope = f"study {params['study_id']}" if params["study_id"] is not None else "the global scope"
         raise ServiceError(409, f"no models have been built yet for {scope}: run a model build first")
@@ -207,13 +233,17 @@ async def _recognise(request: Request, db: Session, blobs: BlobStore, settings: 
 
     replies = request.app.state.replies
     task_id = str(uuid.uuid4())
-    answer_arrives = replies.expect(task_id)
     timeout = settings.recognition_timeout_seconds
+    uploads = _upload_store(request, settings)
+    # The worker reads the cloud from a file of this request only; it goes once the request is answered.
+    await run_in_threadpool(uploads.put, task_id, data)
+    answer_arrives = replies.expect(task_id)
 
     def enqueue() -> None:
         # No result is stored: the worker pushes the answer to this process's reply channel.
         get_celery(settings).send_task("worker.tasks.recognize", task_id=task_id, queue=QUEUE_RECOGNITION,
-                                       args=[digest, cloud.filename or "cloud", {**params, "reply_to": replies.address}],
+                                       args=[digest, cloud.filename or "cloud",
+                                             {**params, "reply_to": replies.address, "upload": task_id}],
                                        ignore_result=True, expires=timeout)
 
     try:
@@ -227,6 +257,7 @@ async def _recognise(request: Request, db: Session, blobs: BlobStore, settings: 
             raise ServiceError(503, f"no recognition worker answered within {timeout:.0f} s; retry shortly") from exc
     finally:
         replies.forget(task_id)
+        await run_in_threadpool(uploads.delete, task_id)
     if "error" in answer:
         code = int(answer.get("status_code", 422))
         raise ServiceError(code, f"cloud: {answer['error']}" if code == 422 else answer["error"])
