@@ -23,4 +23,5 @@ RUN useradd --create-home crowdgrasp && mkdir -p /data && chown crowdgrasp /data
 USER crowdgrasp
 ENV CROWDGRASP_DATA_DIR=/data
 EXPOSE 8000 9090
-CMD ["uvicorn", "backend.asgi:app", "--host", "0.0.0.0", "--port", "8000", "--workers", "4"]
+# --no-proxy-headers: the app reads X-Forwarded-For itself, from CROWDGRASP_TRUSTED_PROXIES only
+CMD ["uvicorn", "backend.asgi:app", "--host", "0.0.0.0", "--port", "8000", "--workers", "4", "--no-proxy-headers"]

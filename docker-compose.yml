@@ -67,8 +67,15 @@ services:
 
   api:
     <<: *crowdgrasp
+    # The app reads X-Forwarded-For itself, from CROWDGRASP_TRUSTED_PROXIES only: uvicorn must not
+    # rewrite the client first (with --forwarded-allow-ips '*' it believed any client's header).
     command: ["uvicorn", "backend.asgi:app", "--host", "0.0.0.0", "--port", "8000", "--workers", "4",
-              "--proxy-headers", "--forwarded-allow-ips", "*", "--timeout-keep-alive", "75"]
+              "--no-proxy-headers", "--timeout-keep-alive", "75"]
+    environment:
+      <<: *env
+      # The proxy on this host reaches the container from Docker's gateway (172.16.0.0/12 is Docker's
+      # default pool; `docker network inspect` shows yours). Nothing else reaches port 8000.
+      CROWDGRASP_TRUSTED_PROXIES: ${CROWDGRASP_TRUSTED_PROXIES:-127.0.0.1,172.16.0.0/12}
     # only the proxy on this host reaches it; browsers come through TLS
     ports: ["127.0.0.1:8000:8000"]
     depends_on:

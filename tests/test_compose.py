@@ -49,7 +49,9 @@ def _resolve(command: list[str]) -> tuple[click.Command, list[str]]:
 def _options(command: list[str]) -> dict[str, str | bool]:
     """``--option value`` pairs (flags: True) of a command line, each checked to exist on its command."""
     cmd, args = _resolve(command)
-    params = {opt: param for param in cmd.params for opt in getattr(param, "opts", [])}
+    # a boolean flag's "off" spelling (uvicorn's --no-proxy-headers) is one of its secondary_opts
+    params = {opt: param for param in cmd.params
+              for opt in [*getattr(param, "opts", []), *getattr(param, "secondary_opts", [])]}
     found: dict[str, str | bool] = {}
     rest = list(args)
     while rest:
