@@ -242,10 +242,11 @@ class RosbridgeServer:
             self._lose_control()
         await self._refuse(client, msg, None)
 
-    async def revoke_rand(self, rand: str, msg: str) -> int:
-        """End every connected client's grant of the MAC with this ``rand``; returns how many there were."""
+    async def revoke_rand(self, rand: str, why: str) -> int:
+        """End every connected client's grant of the MAC with this ``rand`` (``why``: "the session has
+        ended on the server (…)"; each client is told which level it loses); returns how many there were."""
         holders = [c for c in self.clients if c.grant is not None and c.grant.rand == rand]
-        await asyncio.gather(*(self.revoke(c, msg) for c in holders))
+        await asyncio.gather(*(self.revoke(c, f"{why}: {c.grant.level} revoked") for c in holders if c.grant))
         return len(holders)
 
     def connected_grants(self) -> list[Grant]:

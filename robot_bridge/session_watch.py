@@ -146,8 +146,7 @@ class SessionGate:
         assert self.server is not None
         end = max((g.end for g in self.server.connected_grants() if g.rand == rand), default=int(self.clock()) + 86400)
         self._ended[rand] = (end, reason)
-        revoked = await self.server.revoke_rand(rand, f"the session has ended on the server ({reason}): "
-                                                      "control and watching are over")
+        revoked = await self.server.revoke_rand(rand, f"the session has ended on the server ({reason})")
         log.info("session of MAC %s ended (%s): %d client(s) revoked", rand[:8], reason, revoked)
 
     # -- bookkeeping ----------------------------------------------------------------------
@@ -175,8 +174,8 @@ class SessionGate:
 
     @staticmethod
     def _refusal(reason: str) -> str:
-        return (f"auth: the session this MAC was issued for has ended ({reason}); "
-                "it no longer gives control or watch. Join again from the study page")
+        return (f"auth: this MAC's session has ended ({reason}); it no longer gives control or watch. "
+                "Join again from the study page")
 
     def _watched(self) -> list[str]:
         """The connected grants the backend may still end: not maintenance MACs, not already ended."""

@@ -190,8 +190,8 @@ def test_an_ended_sessions_mac_is_refused_on_reconnect(world: tuple[Api, World, 
         assert gated.controller_rand() == started["auth"]["rand"]
         assert _watched(gated, started["auth"]["rand"]) and _watched(gated, watch["rand"])
         _end(api, participant, started["session_id"])
-        for ws in (controller, watcher):
-            assert "ended_by_participant" in _revoked(ws)
+        for ws, level in ((controller, "control"), (watcher, "watch")):
+            assert _revoked(ws).endswith(f"(ended_by_participant): {level} revoked")
         assert gated.server.controller is None
         # at once, with the same MACs: refused, naming why (control and watch)
         for fields in (started["auth"], watch):
