@@ -23,10 +23,11 @@ from backend.core.forwarded import TrustedProxies
 
 log = logging.getLogger(__name__)
 
-#: The built frontend's needs: its own scripts only; inline styles (the charts and the 3-D viewers set
-#: style attributes); camera frames as data: images and downloads as blob: URLs; WebSockets to the
-#: robots' bridges, which live on other hosts and ports (any ws:/wss:), and the API itself.
-APP_CSP = ("default-src 'self'; script-src 'self'; style-src 'self' 'unsafe-inline'; img-src 'self' data: blob:; "
+#: The built frontend's needs: its own scripts only (and WebAssembly compilation, which the teleop
+#: page's 64-bit integer helper uses; it allows no JavaScript eval); inline styles (the charts and the
+#: 3-D viewers set style attributes); camera frames as data: images and downloads as blob: URLs;
+#: WebSockets to the robots' bridges, which live on other hosts and ports (any ws:/wss:), and the API.
+APP_CSP = ("default-src 'self'; script-src 'self' 'wasm-unsafe-eval'; style-src 'self' 'unsafe-inline'; img-src 'self' data: blob:; "
            "font-src 'self' data:; connect-src 'self' ws: wss:; worker-src 'self' blob:; object-src 'none'; "
            "base-uri 'self'; form-action 'self'; frame-ancestors 'none'")
 #: FastAPI's /docs page loads Swagger UI from jsDelivr and starts it with an inline script.

@@ -279,7 +279,7 @@ def test_every_answer_carries_the_security_headers(database_url: str, tmp_path: 
             assert headers["referrer-policy"] == "strict-origin-when-cross-origin", path
             assert "strict-transport-security" not in headers, path  # plain HTTP
         app_csp = api.client.get("/").headers["content-security-policy"]
-        assert "script-src 'self';" in app_csp and "connect-src 'self' ws: wss:" in app_csp
+        assert "script-src 'self' 'wasm-unsafe-eval';" in app_csp and "connect-src 'self' ws: wss:" in app_csp
         assert "cdn.jsdelivr.net" in api.client.get("/docs").headers["content-security-policy"]
         refused = api.post("/auth/login", content=b"x" * 10, headers={"content-type": "application/json"})
         assert refused.headers["x-frame-options"] == "DENY"  # errors too

@@ -82,8 +82,10 @@ def _launch(args: list[str]) -> Iterator[object]:
         instance.close()
 
 
-def _page(browser, width: int, height: int):  # noqa: ANN001, ANN202
-    context = browser.new_context(viewport={"width": width, "height": height})
+def _page(browser, width: int, height: int, bypass_csp: bool = True):  # noqa: ANN001, ANN202
+    # Playwright's wait_for_function compiles its predicate with eval, which the app's
+    # Content-Security-Policy (no 'unsafe-eval') refuses; tests/e2e/test_csp.py runs under the policy.
+    context = browser.new_context(viewport={"width": width, "height": height}, bypass_csp=bypass_csp)
     page = context.new_page()
     page.set_default_timeout(15_000)
     yield page
