@@ -72,6 +72,7 @@ test-fast: install services
 
 bench: install services
 	$(PY) -m backend.bench
+	$(PY) -m backend.bench_hostile
 	$(PY) -m worker.bench
 	$(PY) -m worker.bench_index
 	$(PY) -m worker.bench_build

@@ -170,3 +170,12 @@ def test_a_guests_upload_volume_is_bounded_in_words(api: Api) -> None:
     api.client.cookies.clear()
     for _ in range(4):  # registered accounts are not bounded
         assert _recognise(api, registered.json()["access_token"], "milk.pcd", data).status_code == 409
+
+
+@pytest.mark.slow
+def test_the_hostile_upload_benchmark_runs(capsys: pytest.CaptureFixture[str]) -> None:
+    from backend import bench_hostile
+
+    assert bench_hostile.main(["--seconds", "1", "--rounds", "1", "--burst", "4", "--readers", "2"]) == 0
+    out = capsys.readouterr().out
+    assert "reads alone" in out and "hostile {422: " in out and "files left in the blob store: 0" in out
