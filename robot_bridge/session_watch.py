@@ -136,7 +136,7 @@ class SessionGate:
             if status == "live":
                 self._issued.add(rand)
             elif status == "ended":
-                await self._end(rand, str(state.get("end_reason") or "ended"))
+                await self._end(rand, plain_reason(state.get("end_reason")))
             elif status == "unknown" and rand in self._issued:
                 await self._end(rand, "the session was deleted")
             elif status == "unknown":
@@ -166,7 +166,7 @@ class SessionGate:
         except ValueError:
             return None
         if body.get("status") == "ended":
-            reason = str(body.get("end_reason") or "ended")
+            reason = plain_reason(body.get("end_reason"))
             self._ended[grant.rand] = (grant.end, reason)
             return self._refusal(reason)
         self._issued.add(grant.rand)
@@ -193,6 +193,19 @@ class SessionGate:
         if len(self._issued) + len(self._unissued) > 10_000:  # bounded memory: keep only what is connected
             self._issued &= connected
             self._unissued &= connected
+
+
+# the backend's machine-readable causes (RobotSession.end_reason), in words for the status message
+_CAUSES = {"time_up": "its time was up", "ended_by_participant": "the participant ended it",
+           "ended_by_researcher": "a researcher ended it"}
+
+
+def plain_reason(end_reason: Any) -> str:
+    """``ended_by_researcher: left the room`` -> ``a researcher ended it: left the room``."""
+    if not isinstance(end_reason, str) or not end_reason:
+        return "it was ended"
+    cause, _, words = end_reason.partition(": ")
+    return _CAUSES.get(cause, cause) + (f": {words}" if words else "")
 
 
 async def _first(*awaitables: Any) -> Any:

@@ -158,7 +158,7 @@ def test_the_grant_gate_reads_the_backends_answer() -> None:
 
     ended = gate._judge_check(mac("a"), httpx.Response(200, json={"id": 3, "status": "ended",
                                                                    "end_reason": "ended_by_researcher"}))
-    assert ended is not None and "ended_by_researcher" in ended and "has ended" in ended
+    assert ended is not None and "has ended (a researcher ended it)" in ended
     assert "a" in gate._ended
     assert gate._judge_check(mac("b"), httpx.Response(200, json={"id": 3, "status": "live"})) is None
     assert gate._judge_check(mac("c"), httpx.Response(404, json={"detail": "no such MAC"})) is None

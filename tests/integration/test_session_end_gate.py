@@ -191,12 +191,12 @@ def test_an_ended_sessions_mac_is_refused_on_reconnect(world: tuple[Api, World, 
         assert _watched(gated, started["auth"]["rand"]) and _watched(gated, watch["rand"])
         _end(api, participant, started["session_id"])
         for ws, level in ((controller, "control"), (watcher, "watch")):
-            assert _revoked(ws).endswith(f"(ended_by_participant): {level} revoked")
+            assert _revoked(ws).endswith(f"(the participant ended it): {level} revoked")
         assert gated.server.controller is None
         # at once, with the same MACs: refused, naming why (control and watch)
         for fields in (started["auth"], watch):
             msg = _refused(gated, fields)
-            assert "has ended (ended_by_participant)" in msg and "no longer gives control or watch" in msg, msg
+            assert "has ended (the participant ended it)" in msg and "no longer gives control or watch" in msg, msg
         # the backend goes away: the bridge still remembers those MACs are over
         live.stop()
         for fields in (started["auth"], watch):
@@ -216,7 +216,7 @@ def test_an_old_mac_cannot_take_the_robot_from_the_next_participant(world: tuple
     new = _begin(api, w, second, seconds_left=600)
     gated = _start_robot(w.robot, live.url)
     try:
-        assert "ended_by_researcher: left the room" in _refused(gated, old["auth"])
+        assert "a researcher ended it: left the room" in _refused(gated, old["auth"])
         rightful = _authenticated(gated, new["auth"])
         assert gated.controller_rand() == new["auth"]["rand"]
         # while the second participant is in control, the old MAC is refused as ended, not as "busy"
@@ -323,7 +323,7 @@ def test_ends_reach_the_bridge_from_other_processes_and_across_a_backend_restart
         time.sleep(1.0)
         assert gated.controller_rand() == started["auth"]["rand"]  # unreachable: the MAC's end bounds it
         backend.start()
-        assert "ended_by_participant" in _revoked(ws, timeout=30)
+        assert "the participant ended it" in _revoked(ws, timeout=30)
         assert "has ended" in _refused(gated, started["auth"])
     finally:
         _stop_robot(gated)
