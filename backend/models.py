@@ -259,12 +259,17 @@ class QueueEntry(Base):
 
 
 class CanonicalObject(Base):
-    """A physical object in the study; crowd labels are mapped onto it."""
+    """A physical object of one study; that study's crowd labels are mapped onto it. Objects with no
+    study (``study_id`` NULL) are for records imported without a study: every researcher reads them,
+    admins change them (see ``backend.api.access``)."""
 
     __tablename__ = "objects"
+    # NULLs never clash in a unique constraint: names of objects with no study are kept apart in code
+    __table_args__ = (UniqueConstraint("study_id", "name", name="uq_objects_study_name"),)
 
     id: Mapped[int] = mapped_column(primary_key=True)
-    name: Mapped[str] = mapped_column(String(200), unique=True)
+    study_id: Mapped[int | None] = mapped_column(ForeignKey("studies.id", ondelete="CASCADE"), index=True)
+    name: Mapped[str] = mapped_column(String(200))
     description: Mapped[str] = mapped_column(Text, default="")
     aliases: Mapped[list[str]] = mapped_column(JSON, default=list)
     created_at: Mapped[datetime] = mapped_column(UTCDateTime, default=utcnow)

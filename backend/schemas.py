@@ -506,8 +506,16 @@ class ObjectIn(BaseModel):
     aliases: list[Annotated[str, Field(min_length=1, max_length=200), AfterValidator(_no_nul)]] = Field(default_factory=list, max_length=200)
 
 
+class ObjectCreate(ObjectIn):
+    study_id: int | None = Field(None, ge=1, le=2_147_483_647, description=(
+        "The study the object belongs to: its staff manage it, and only its records map onto it. "
+        "Researchers must give one of their studies; an admin may leave it out for records imported "
+        "without a study."))
+
+
 class ObjectOut(ORMModel):
     id: int
+    study_id: int | None = Field(description="The study it belongs to; null: the records imported without a study.")
     name: str
     description: str
     aliases: list[str]

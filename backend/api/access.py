@@ -5,7 +5,10 @@
   merge classifiers, jobs, evaluations and exports; admins see everything.
 - Rows that belong to no study (a dataset imported without ``--study``, a global model build) are
   visible to every researcher; starting work over every study's data at once is admin-only.
-- Participants get 403 on every staff endpoint (``require_researcher``, in ``deps``).
+- Participants get 403 on every staff endpoint (``require_researcher``, in ``deps``): a refusal for
+  their role, given before anything is looked up, so it tells nothing about which ids exist.
+- Another researcher's study, and every row of it, is 404 with the same words as an id that does not
+  exist (GitHub's rule): a refusal must not confirm that the id is someone's.
 
 Listing endpoints filter with :func:`visible_study_clause`, so they never leak another study's rows.
 """
@@ -14,11 +17,12 @@ from __future__ import annotations
 
 from typing import Any
 
+from fastapi import HTTPException, status
 from sqlalchemy import ColumnElement, Select, false, or_, select, true, union
 from sqlalchemy.orm import Session
 
-from backend.api.deps import get_or_404, is_staff
-from backend.models import Role, Study, StudyMember, User
+from backend.api.deps import is_staff
+from backend.models import Appointment, QueueEntry, RobotSession, Role, Study, StudyMember, User
 from backend.services.errors import forbidden
 
 
@@ -67,28 +71,38 @@ def can_access_study(db: Session, user: User, study_id: int | None) -> bool:
     return db.get(StudyMember, (study_id, user.id)) is not None
 
 
-def _refusal(study_id: int) -> Exception:
-    return forbidden(f"study {study_id} belongs to another researcher: ask its owner to add you as a member")
+def takes_part(db: Session, user: User, study_id: int) -> bool:
+    """Whether the participant takes part in the study: a booking, a place in its queue or a session."""
+    return any(db.scalar(select(model.id).where(model.study_id == study_id, model.user_id == user.id).limit(1))
+               is not None for model in (RobotSession, Appointment, QueueEntry))
+
+
+def not_found(what: str) -> HTTPException:
+    """The one answer for an id that does not exist and for one that is someone else's."""
+    return HTTPException(status.HTTP_404_NOT_FOUND, f"{what} not found")
+
+
+def require_staff(user: User) -> None:
+    if not is_staff(user):
+        raise forbidden("this needs a researcher or admin account")
 
 
 def require_study_access(db: Session, user: User, study_id: int) -> Study:
-    """The study, if this staff user may see and change it: 404 when unknown, 403 when it is another
-    researcher's (or the caller is no researcher)."""
-    study: Study = get_or_404(db, Study, study_id, "study")
-    if not is_staff(user):
-        raise forbidden("this needs a researcher or admin account")
-    if not can_access_study(db, user, study.id):
-        raise _refusal(study.id)
+    """The study, if this staff user may see and change it: 403 for a participant (before any lookup),
+    404 when it does not exist or is another researcher's."""
+    require_staff(user)
+    study = db.get(Study, study_id)
+    if study is None or not can_access_study(db, user, study.id):
+        raise not_found(f"study {study_id}")
     return study
 
 
 def require_row_access(db: Session, user: User, study_id: int | None, what: str) -> None:
-    """403 unless the staff user may see a row of this study (``what`` names the row, e.g. "grasp 7")."""
-    if not is_staff(user):
-        raise forbidden("this needs a researcher or admin account")
+    """403 for a participant; 404 (as if it did not exist) unless the staff user may see a row of this
+    study (``what`` names the row, e.g. "grasp 7")."""
+    require_staff(user)
     if not can_access_study(db, user, study_id):
-        raise forbidden(f"{what} belongs to study {study_id}, which is another researcher's: "
-                        "ask its owner to add you as a member")
+        raise not_found(what)
 
 
 def require_global_scope(user: User, what: str) -> None:

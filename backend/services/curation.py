@@ -152,7 +152,8 @@ def _models_by_grasp(db: Session, study_id: int, grasp_ids: set[int]) -> dict[in
 def label_groups(db: Session, study_id: int) -> list[LabelGroup]:
     """The study's distinct labels, most records first, each with its object and suggestions."""
     records = _study_records(db, study_id)
-    objects = {o.id: o for o in db.scalars(select(CanonicalObject).order_by(CanonicalObject.id))}
+    objects = {o.id: o for o in db.scalars(select(CanonicalObject).where(CanonicalObject.study_id == study_id)
+                                           .order_by(CanonicalObject.id))}
     by_label: dict[str, list[tuple[int, int | None]]] = defaultdict(list)
     for gid, label, object_id in records:
         by_label[label].append((gid, object_id))
@@ -251,17 +252,17 @@ def assign_labels(db: Session, study_id: int, raw_labels: list[str], object_id: 
                                 f"study {study_id}")
     if object_id is not None:
         obj = db.get(CanonicalObject, object_id)
-        if obj is None:
-            raise ServiceError(404, f"object_id: object {object_id} not found")
+        if obj is None or obj.study_id != study_id:  # another study's object is not there for this one
+            raise ServiceError(404, f"object {object_id} is not one of study {study_id}'s objects")
     else:
         name = (new_object_name or "").strip()
         if not name:
             raise ServiceError(422, "new_object_name: must not be blank")
-        clash = db.scalar(select(CanonicalObject).where(CanonicalObject.name == name))
+        clash = db.scalar(select(CanonicalObject).where(CanonicalObject.study_id == study_id, CanonicalObject.name == name))
         if clash is not None:
-            raise conflict(f"new_object_name: an object named {name!r} exists already (object {clash.id}); "
-                           "send its object_id instead")
-        obj = CanonicalObject(name=name, description="", aliases=[])
+            raise conflict(f"study {study_id} already has an object named {name!r} (object {clash.id}): "
+                           "map the labels onto it instead")
+        obj = CanonicalObject(study_id=study_id, name=name, description="", aliases=[])
         db.add(obj)
         db.flush()
     chosen = set(wanted)

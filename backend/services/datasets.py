@@ -29,7 +29,8 @@ from backend.core.db import utcnow
 from backend.core.units import in_words
 from backend.models import CanonicalObject, Grasp, Study
 from backend.services.errors import ServiceError
-from backend.services.grasps import object_for_label, validate_cloud
+from backend.services.grasps import validate_cloud
+from backend.services.objects import object_for_label
 from worker.datasets import manifest_lines, up_from_columns
 from worker.perception.errors import CloudError
 from worker.perception.io import pcd_bytes, read_cloud
@@ -68,7 +69,8 @@ def iter_export(db: Session, blobs: BlobStore, study_id: int) -> Iterator[tuple[
     """(manifest row, PCD bytes) for every labelled, successful grasp of the study."""
     if db.get(Study, study_id) is None:
         raise ServiceError(404, f"study {study_id} not found")
-    objects = dict(db.execute(select(CanonicalObject.id, CanonicalObject.name)).all())
+    objects = dict(db.execute(select(CanonicalObject.id, CanonicalObject.name).where(
+        CanonicalObject.study_id == study_id)).all())
     grasps = db.scalars(select(Grasp).where(Grasp.study_id == study_id, Grasp.success.is_(True)).order_by(Grasp.id))
     for grasp in grasps:
         label = export_label(grasp, objects)
@@ -225,7 +227,7 @@ def import_folder(db: Session, blobs: BlobStore, directory: Path, settings: Sett
             report.already_present += 1
             continue
         db.add(Grasp(source="import", study_id=study_id, captured_at=row.captured_at, raw_label=row.label,
-                     object_id=object_for_label(db, row.label), cloud_sha256=digest, cloud_format=row.fmt,
+                     object_id=object_for_label(db, study_id, row.label), cloud_sha256=digest, cloud_format=row.fmt,
                      cloud_points=row.points, cloud_has_color=row.has_color, gripper_pose=row.gripper_pose,
                      finger_forces=None, success=True, extra={"manifest": row.extra, "source_dir": str(directory)}))
         report.imported += 1

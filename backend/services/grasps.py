@@ -10,9 +10,10 @@ from sqlalchemy.orm import Session
 
 from backend.core.blobstore import BlobStore
 from backend.core.config import Settings
-from backend.models import CanonicalObject, Grasp, Robot, RobotSession
+from backend.models import Grasp, Robot, RobotSession
 from backend.schemas import GraspMetadata
 from backend.services.errors import ServiceError, conflict
+from backend.services.objects import object_for_label
 from backend.services.wanted import award_bonus
 from worker.perception.cloud import Cloud, validate
 from worker.perception.errors import CloudError
@@ -55,17 +56,6 @@ def session_at(db: Session, robot: Robot, metadata: GraspMetadata, settings: Set
     return session
 
 
-def object_for_label(db: Session, label: str | None) -> int | None:
-    """Map a crowd label onto a canonical object by name or alias (case-insensitive)."""
-    if not label:
-        return None
-    wanted = label.strip().lower()
-    for obj in db.scalars(select(CanonicalObject)):
-        if obj.name.lower() == wanted or wanted in (a.lower() for a in obj.aliases or []):
-            return obj.id
-    return None
-
-
 def store_grasp(db: Session, blobs: BlobStore, robot: Robot, metadata: GraspMetadata, data: bytes,
                 filename: str | None, idempotency_key: str | None, settings: Settings) -> tuple[Grasp, bool]:
     """Returns (grasp, created). A repeated idempotency key returns the stored record unchanged."""
@@ -81,7 +71,7 @@ def store_grasp(db: Session, blobs: BlobStore, robot: Robot, metadata: GraspMeta
     grasp = Grasp(
         session_id=session.id, study_id=session.study_id, robot_id=robot.id, source="robot",
         idempotency_key=idempotency_key, captured_at=metadata.captured_at, raw_label=metadata.raw_label,
-        object_id=object_for_label(db, metadata.raw_label), cloud_sha256=digest, cloud_format=fmt,
+        object_id=object_for_label(db, session.study_id, metadata.raw_label), cloud_sha256=digest, cloud_format=fmt,
         cloud_points=len(cloud), cloud_has_color=cloud.colors is not None, sensor_frame=metadata.sensor_frame,
         camera_pose=metadata.camera_pose.model_dump() if metadata.camera_pose else None,
         gripper_pose=metadata.gripper_pose.model_dump(), finger_forces=metadata.finger_forces, arm=metadata.arm,

@@ -30,7 +30,7 @@ from backend.models import (
     User,
 )
 from backend.services import scheduling
-from backend.services.errors import ServiceError, conflict, forbidden
+from backend.services.errors import ServiceError, conflict
 
 log = logging.getLogger(__name__)
 
@@ -54,7 +54,7 @@ def session_mac(db: Session, session: RobotSession, robot: Robot, client_ip: str
 def begin(db: Session, appointment: Appointment, user: User, settings: Settings) -> RobotSession:
     """Start (or resume) the appointment's session: only its owner, only inside the slot's window."""
     if appointment.user_id != user.id:
-        raise forbidden(f"appointment {appointment.id} belongs to another participant")
+        raise ServiceError(404, f"appointment {appointment.id} not found")
     slot: Slot = appointment.slot
     now = utcnow()
     live = db.scalar(select(RobotSession).where(RobotSession.appointment_id == appointment.id))

@@ -32,7 +32,8 @@ def view_counts(db: Session, study_id: int, exclude_grasp_id: int | None = None)
 
 
 def wanted_objects(db: Session, study_id: int, settings: Settings, exclude_grasp_id: int | None = None) -> list[WantedObject]:
-    objects = list(db.scalars(select(CanonicalObject).order_by(CanonicalObject.name)))
+    objects = list(db.scalars(select(CanonicalObject).where(CanonicalObject.study_id == study_id)
+                              .order_by(CanonicalObject.name)))
     if not objects:
         return []
     counts = view_counts(db, study_id, exclude_grasp_id)

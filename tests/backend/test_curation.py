@@ -48,7 +48,7 @@ def test_labels_suggest_assign_in_bulk_and_measure_agreement(api: Api) -> None:
     ids = _records(api, session_id, study, w.robot["id"],
                    {"Mug": 3, "mugs": 1, "mgu": 1, "coffee cup": 2, "bowl": 2})
     with api.session() as db:
-        mug = CanonicalObject(name="mug", aliases=["tasse"])
+        mug = CanonicalObject(study_id=study, name="mug", aliases=["tasse"])
         db.add(mug)
         db.flush()
         # A built model of the study that merged two "Mug" views with both "coffee cup" views.
@@ -105,9 +105,9 @@ def test_labels_suggest_assign_in_bulk_and_measure_agreement(api: Api) -> None:
 
     stranger = account(api, "researcher")
     for path in (f"/studies/{study}/labels", f"/studies/{study}/objects/agreement"):
-        assert api.get(path, stranger).status_code == 403
+        assert api.get(path, stranger).status_code == 404  # another researcher's study: as if it did not exist
     assert api.post(f"/studies/{study}/labels/assign", stranger,
-                    json={"raw_labels": ["bowl"], "object_id": mug_id}).status_code == 403
+                    json={"raw_labels": ["bowl"], "object_id": mug_id}).status_code == 404
 
 
 def test_the_study_simulations_curation_joins_labels_used_as_often(api: Api) -> None:
@@ -121,7 +121,7 @@ def test_the_study_simulations_curation_joins_labels_used_as_often(api: Api) -> 
     _records(api, session_id, study, w.robot["id"],
              {"gluestick": 1, "glue stick": 1, "lemons": 1, "lemon": 2, "Soap": 1, "lime": 1})
     with api.session() as db:
-        soap = CanonicalObject(name="soap", aliases=[])
+        soap = CanonicalObject(study_id=study, name="soap", aliases=[])
         db.add(soap)
         db.commit()
         soap_id = soap.id

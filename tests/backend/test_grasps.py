@@ -182,8 +182,8 @@ def test_label_editing_rules(api: Api) -> None:
     assert api.patch(f"/grasps/{grasp_id}", p, json={"raw_label": "coffee mug"}).json()["raw_label"] == "coffee mug"
     assert api.patch(f"/grasps/{grasp_id}", p, json={"placement_hit": True}).status_code == 403
     other = register(api, "other@example.org")
-    assert api.patch(f"/grasps/{grasp_id}", other, json={"raw_label": "spam"}).status_code == 403
-    assert api.get(f"/grasps/{grasp_id}", other).status_code == 403
+    assert api.patch(f"/grasps/{grasp_id}", other, json={"raw_label": "spam"}).status_code == 404  # not theirs: as if it did not exist
+    assert api.get(f"/grasps/{grasp_id}", other).status_code == 404
     placed = api.patch(f"/grasps/{grasp_id}", w.robot["token"], json={"placement_section": 3, "placement_hit": True})
     assert placed.status_code == 200 and placed.json()["placement_hit"] is True
     assert api.get(f"/sessions/{session_id}", p).json()["score"] == (
@@ -192,17 +192,18 @@ def test_label_editing_rules(api: Api) -> None:
     late = api.patch(f"/grasps/{grasp_id}", p, json={"raw_label": "changed my mind"})
     assert late.status_code == 409 and "ended" in late.json()["detail"]
     assert api.get(f"/grasps/{grasp_id}", p).json()["raw_label"] == "coffee mug"
-    obj = api.post("/objects", w.researcher, json={"name": "mug", "aliases": ["coffee mug"]}).json()
+    obj = api.post("/objects", w.researcher, json={"name": "mug", "aliases": ["coffee mug"], "study_id": w.study["id"]}).json()
     assert api.get(f"/grasps/{grasp_id}", w.researcher).json()["object_id"] == obj["id"]  # mapped by alias
     assert api.patch(f"/grasps/{grasp_id}", w.researcher, json={"object_id": 424242}).status_code == 404
 
 
 def test_new_grasps_are_mapped_onto_objects_by_label(api: Api) -> None:
     w, p, _ = live_world(api)
-    obj = api.post("/objects", w.researcher, json={"name": "Blue Cup", "aliases": ["cup", "blue mug"]}).json()
+    obj = api.post("/objects", w.researcher, json={"name": "Blue Cup", "aliases": ["cup", "blue mug"],
+                                                   "study_id": w.study["id"]}).json()
     grasp = upload(api, w.robot["token"], write_pcd(small_cloud()), metadata(raw_label="Blue mug")).json()
     assert grasp["object_id"] == obj["id"]
-    assert api.post("/objects", w.researcher, json={"name": "Blue Cup"}).status_code == 409
+    assert api.post("/objects", w.researcher, json={"name": "Blue Cup", "study_id": w.study["id"]}).status_code == 409
 
 
 def test_listing_filters_and_visibility(api: Api) -> None:
@@ -223,7 +224,7 @@ def test_wanted_objects_and_bonus_points(api: Api) -> None:
     w, p, session_id = live_world(api)
     assert api.get(f"/studies/{w.study['id']}/wanted", p).json() == []
     for name in ("banana", "cup", "drill", "mug"):
-        api.post("/objects", w.researcher, json={"name": name})
+        api.post("/objects", w.researcher, json={"name": name, "study_id": w.study["id"]}).raise_for_status()
     wanted = api.get(f"/studies/{w.study['id']}/wanted", p).json()
     assert [o["name"] for o in wanted] == ["banana", "cup", "drill"]  # all at zero views: the first three
     first = upload(api, w.robot["token"], write_pcd(small_cloud()), metadata(raw_label="cup")).json()

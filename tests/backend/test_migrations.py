@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import pytest
 from alembic.autogenerate import compare_metadata
 from alembic.migration import MigrationContext
 
@@ -21,7 +22,7 @@ def test_downgrade_to_base_and_back(database_url: str) -> None:
     downgrade(database_url, "base")
     upgrade(database_url)
     with engine_for(database_url).connect() as connection:
-        assert MigrationContext.configure(connection).get_current_revision() == "0007"
+        assert MigrationContext.configure(connection).get_current_revision() == "0008"
 
 
 def test_upgrade_keeps_every_row(tmp_path: Path) -> None:
@@ -65,3 +66,47 @@ def test_upgrade_keeps_every_row(tmp_path: Path) -> None:
         assert connection.exec_driver_sql("SELECT count(*) FROM conditions").scalar_one() == 1
         assert connection.exec_driver_sql("PRAGMA foreign_key_check").fetchall() == []
     engine.dispose()
+
+
+@pytest.mark.parametrize("kind", ["sqlite", "postgres"])
+def test_0008_moves_global_objects_into_the_studies_that_use_them(kind: str, tmp_path_factory: pytest.TempPathFactory) -> None:
+    """Objects were global until 0007: each moves into the study whose records use it, one used by two
+    studies is copied into each (every record and model follows its own study's copy), one nobody uses
+    yet into every study, and the records of no study keep an object of no study. No mapping is lost."""
+    from tests.backend.conftest import fresh_database
+
+    with fresh_database(kind, tmp_path_factory, "objects0008") as url:
+        downgrade(url, "0007")
+        now = "2026-01-01 10:00:00"
+        study = ("INSERT INTO studies (id, name, description, start_date, end_date, session_minutes, anonymous_allowed, "
+                 "on_the_fly_allowed, parallel_allowed, repeatable, owner_id, created_at) VALUES ({id}, 'S{id}', '', "
+                 f"'{now}', '2027-01-01 00:00:00', 10, false, true, false, false, NULL, '{now}')")
+        obj = "INSERT INTO objects (id, name, description, aliases, created_at) VALUES ({id}, '{name}', '', '[\"{alias}\"]', '" + now + "')"
+        grasp = ("INSERT INTO grasps (id, study_id, source, created_at, captured_at, raw_label, object_id, cloud_sha256, "
+                 "cloud_format, cloud_points, cloud_has_color, sensor_frame, success, bonus_points, extra) VALUES "
+                 f"({{id}}, {{study}}, 'import', '{now}', '{now}', '{{label}}', {{object}}, 'abc', 'pcd', 10, true, 'f', true, 0, '{{{{}}}}')")
+        model = ("INSERT INTO object_models (id, study_id, label, object_id, blob_sha256, points, views, grasps, active, created_at) "
+                 f"VALUES ({{id}}, {{study}}, 'mug', {{object}}, 'abc', 10, '[]', '[]', true, '{now}')")
+        engine = engine_for(url)
+        with engine.begin() as connection:
+            for sql in (study.format(id=1), study.format(id=2), obj.format(id=1, name="mug", alias="tasse"),
+                        obj.format(id=2, name="apple", alias="pomme"), obj.format(id=3, name="banana", alias="b"),
+                        grasp.format(id=1, study=1, label="mug", object=1), grasp.format(id=2, study=2, label="tasse", object=1),
+                        grasp.format(id=3, study="NULL", label="mug", object=1), grasp.format(id=4, study=1, label="apple", object=2),
+                        model.format(id=1, study=2, object=1)):
+                connection.exec_driver_sql(sql)
+            if kind == "postgres":  # the rows above gave their ids: the copies need the sequence past them
+                connection.exec_driver_sql("SELECT setval('objects_id_seq', 3)")
+        upgrade(url)
+        with engine.connect() as connection:
+            objects = {(row.study_id, row.name): (row.id, row.aliases) for row in connection.exec_driver_sql(
+                "SELECT id, study_id, name, CAST(aliases AS TEXT) AS aliases FROM objects")}
+            grasps = dict(connection.exec_driver_sql("SELECT id, object_id FROM grasps").all())
+            models = dict(connection.exec_driver_sql("SELECT id, object_id FROM object_models").all())
+        engine.dispose()
+        assert set(objects) == {(1, "mug"), (2, "mug"), (None, "mug"), (1, "apple"), (1, "banana"), (2, "banana")}
+        assert objects[(1, "mug")][0] == 1 and objects[(1, "apple")][0] == 2  # the first user keeps the row
+        assert all("tasse" in aliases for (_, name), (_, aliases) in objects.items() if name == "mug")
+        assert grasps == {1: objects[(1, "mug")][0], 2: objects[(2, "mug")][0], 3: objects[(None, "mug")][0],
+                          4: objects[(1, "apple")][0]}
+        assert models == {1: objects[(2, "mug")][0]}

@@ -209,7 +209,9 @@ def test_reading_a_studys_rows(world: OwnedWorld, index: int, role: str) -> None
     if role in ("owner", "member", "admin"):
         assert response.status_code == 200, (path, role, response.text)
     else:
-        assert response.status_code == 403, (path, role, response.text)
+        # another researcher: as if it did not exist; a participant: refused for the role, or not theirs
+        assert response.status_code == (404 if role == "other" else 403) or (
+            role == "participant" and response.status_code == 404), (path, role, response.text)
         assert "detail" in response.json()
 
 
@@ -218,16 +220,16 @@ def test_rows_of_no_study_are_every_researchers(world: OwnedWorld, role: str) ->
     r = world.rows["none"]
     for path in (f"/grasps/{r.grasp}", f"/models/{r.model}", f"/merges/{r.candidate}", f"/jobs/{r.build_job}"):
         assert world.api.get(path, world.tokens[role]).status_code == 200, (path, role)
-    assert world.api.get(f"/grasps/{r.grasp}", world.tokens["participant"]).status_code == 403
+    assert world.api.get(f"/grasps/{r.grasp}", world.tokens["participant"]).status_code == 404
 
 
 def test_a_trained_classifier_is_its_studys(world: OwnedWorld) -> None:
     path = f"/merge-classifiers/{world.rows['mine'].classifier}"
-    assert world.api.get(path, world.tokens["other"]).status_code == 403
+    assert world.api.get(path, world.tokens["other"]).status_code == 404
     assert world.api.get(path, world.tokens["participant"]).status_code == 403
     # The member gets past the access check; this row's classifier file was never stored.
     assert world.api.get(path, world.tokens["member"]).status_code == 409
-    assert world.api.post(f"{path}/activate", world.tokens["other"]).status_code == 403
+    assert world.api.post(f"{path}/activate", world.tokens["other"]).status_code == 404
 
 
 # --- participants read what taking part needs, and no staff detail ----------------------------------
@@ -241,11 +243,12 @@ def test_participants_read_studies_slots_without_who_booked(world: OwnedWorld) -
     assert slots and all(s["bookings"] is None for s in slots)
     staff_view = world.api.get(f"/studies/{study}/slots", world.tokens["member"]).json()
     assert [b["email"] for b in staff_view[0]["bookings"]] == ["doer@example.org"]
-    assert world.api.get(f"/studies/{study}", world.tokens["other"]).status_code == 403
-    assert world.api.get(f"/studies/{study}/slots", world.tokens["other"]).status_code == 403
-    assert world.api.get(f"/studies/{study}/wanted", p).status_code == 200
-    assert world.api.get(f"/studies/{study}/wanted", world.tokens["other"]).status_code == 403
-    assert world.api.get(f"/studies/{study}/conditions", world.tokens["other"]).status_code == 403
+    assert world.api.get(f"/studies/{study}", world.tokens["other"]).status_code == 404
+    assert world.api.get(f"/studies/{study}/slots", world.tokens["other"]).status_code == 404
+    # the wanted names are for the study's participants, not for any signed-up account
+    assert world.api.get(f"/studies/{study}/wanted", p).status_code == 403
+    assert world.api.get(f"/studies/{study}/wanted", world.tokens["other"]).status_code == 404
+    assert world.api.get(f"/studies/{study}/conditions", world.tokens["other"]).status_code == 404
 
 
 def test_study_out_says_who_may_edit_and_manage(world: OwnedWorld) -> None:
@@ -278,9 +281,10 @@ def test_changing_a_studys_rows(world: OwnedWorld, role: str) -> None:
                                             headers={"Authorization": f"Bearer {world.tokens[role]}"})
         if role == "member":
             # Past the access check: done, or refused for a reason of its own (no worker, slot booked...).
-            assert response.status_code != 403 and response.status_code < 500, (method, path, response.text)
+            assert response.status_code not in (403, 404) and response.status_code < 500, (method, path, response.text)
         else:
-            assert response.status_code == 403, (method, path, role, response.text)
+            # another researcher: as if it did not exist; a participant: refused for the role, or not theirs
+            assert response.status_code in ((404,) if role == "other" else (403, 404)), (method, path, role, response.text)
 
 
 def test_work_over_every_study_is_admin_only(world: OwnedWorld) -> None:
@@ -292,8 +296,8 @@ def test_work_over_every_study_is_admin_only(world: OwnedWorld) -> None:
 
 def test_watching_and_ending_another_researchers_session_is_refused(world: OwnedWorld) -> None:
     session = world.rows["theirs"].session
-    assert world.api.post(f"/sessions/{session}/watch", world.tokens["owner"]).status_code == 403
-    assert world.api.post(f"/sessions/{session}/end", world.tokens["owner"], json={"reason": "x"}).status_code == 403
+    assert world.api.post(f"/sessions/{session}/watch", world.tokens["owner"]).status_code == 404
+    assert world.api.post(f"/sessions/{session}/end", world.tokens["owner"], json={"reason": "x"}).status_code == 404
     assert world.api.get(f"/sessions/{session}", world.tokens["other"]).json()["status"] == "live"
 
 
@@ -303,7 +307,7 @@ def test_recognising_against_another_researchers_models_is_refused(world: OwnedW
     upload = {"cloud": ("tin.pcd", CLOUD.read_bytes(), "application/octet-stream")}
     for role in ("owner", "participant"):
         refused = world.api.post("/recognitions", world.tokens[role], files=upload, data={"study_id": str(theirs)})
-        assert refused.status_code == 403, (role, refused.text)
+        assert refused.status_code == (404 if role == "owner" else 403), (role, refused.text)
         assert f"study {theirs}" in refused.json()["detail"] or role == "participant", refused.text
     unknown = world.api.post("/recognitions", world.tokens["owner"], files=upload, data={"study_id": "999999"})
     assert unknown.status_code == 404, unknown.text
@@ -315,7 +319,7 @@ def test_members_are_managed_by_the_owner_or_an_admin(world: OwnedWorld) -> None
     api, t = world.api, world.tokens
     study = make_study(api, t["owner"], name=f"Members {uuid.uuid4().hex[:4]}")
     path = f"/studies/{study['id']}/members"
-    assert api.get(f"/studies/{study['id']}", t["other"]).status_code == 403
+    assert api.get(f"/studies/{study['id']}", t["other"]).status_code == 404
     unknown = api.post(path, t["owner"], json={"email": "nobody@example.org"})
     assert unknown.status_code == 404 and unknown.json()["detail"].startswith("email:")
     participant = api.post(path, t["owner"], json={"email": world.emails["participant"]})
@@ -335,7 +339,7 @@ def test_members_are_managed_by_the_owner_or_an_admin(world: OwnedWorld) -> None
     assert api.delete(f"{path}/{other_id}", t["other"]).status_code == 403
     removed = api.delete(f"{path}/{other_id}", t["admin"])
     assert removed.status_code == 200 and len(removed.json()) == 1
-    assert api.get(f"/studies/{study['id']}", t["other"]).status_code == 403
+    assert api.get(f"/studies/{study['id']}", t["other"]).status_code == 404
     assert api.delete(f"{path}/{other_id}", t["owner"]).status_code == 404
     assert api.get(path, t["participant"]).status_code == 403
 

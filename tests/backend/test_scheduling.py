@@ -152,7 +152,7 @@ def test_cancel_frees_the_slot_and_only_owner_or_researcher_may_cancel(api: Api)
     a, *_ = _future_slots(api, w)
     p1, p2 = register(api, "one@example.org"), register(api, "two@example.org")
     appointment = api.post(f"/slots/{a['id']}/book", p1).json()
-    assert api.delete(f"/appointments/{appointment['id']}", p2).status_code == 403
+    assert api.delete(f"/appointments/{appointment['id']}", p2).status_code == 404  # not theirs: as if it did not exist
     assert api.delete(f"/appointments/{appointment['id']}", p1).status_code == 200
     assert api.delete(f"/appointments/{appointment['id']}", p1).status_code == 409
     assert api.post(f"/slots/{a['id']}/book", p2).status_code == 201

@@ -26,7 +26,7 @@ def seeded(api: Api) -> Api:
              json={"condition_id": w.condition["id"], "starts": [iso(now() + timedelta(hours=2))]})
     p = register(api)
     api.post(f"/appointments/{live_slot(api, w, p)}/begin", p)
-    api.post("/objects", w.researcher, json={"name": "cup"})
+    api.post("/objects", w.researcher, json={"name": "cup", "study_id": w.study["id"]})
     return api
 
 

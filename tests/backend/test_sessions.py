@@ -47,8 +47,8 @@ def test_only_the_owner_may_begin(api: Api) -> None:
     appointment_id = live_slot(api, w, owner)
     before = table_counts(api)
     refused = api.post(f"/appointments/{appointment_id}/begin", intruder)
-    assert refused.status_code == 403 and "another participant" in refused.json()["detail"]
-    assert api.post(f"/appointments/{appointment_id}/begin", w.researcher).status_code == 403
+    assert refused.status_code == 404 and refused.json()["detail"] == f"appointment {appointment_id} not found"
+    assert api.post(f"/appointments/{appointment_id}/begin", w.researcher).status_code == 404
     assert api.post("/appointments/31337/begin", owner).status_code == 404
     assert table_counts(api) == before
 
@@ -87,7 +87,7 @@ def test_end_session_and_view_it(api: Api) -> None:
     assert ended["status"] == "ended" and ended["end_reason"] == "ended_by_participant"
     assert api.post(f"/sessions/{session_id}/end", p).json()["ended_at"] == ended["ended_at"]
     other = register(api, "nosy@example.org")
-    assert api.get(f"/sessions/{session_id}", other).status_code == 403
+    assert api.get(f"/sessions/{session_id}", other).status_code == 404
     assert api.get(f"/sessions/{session_id}", w.researcher).status_code == 200
     assert [s["id"] for s in api.get("/sessions", p).json()] == [session_id]
 
@@ -149,7 +149,7 @@ def test_logs_during_session_and_csv_export(api: Api) -> None:
     assert bad.status_code == 422 and "number" in bad.json()["detail"]
     stranger = register(api, "stranger@example.org")
     assert api.post(f"/sessions/{session_id}/logs", stranger,
-                    json={"type": "string", "label": "x", "entry": "y"}).status_code == 403
+                    json={"type": "string", "label": "x", "entry": "y"}).status_code == 404
     # the page's own `score` entry is kept as a log entry but scores nothing: points come from the robot
     assert api.get(f"/sessions/{session_id}", p).json()["score"] == 0
     logs = api.get(f"/sessions/{session_id}/logs", p).json()

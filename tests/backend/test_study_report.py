@@ -208,7 +208,7 @@ def test_owner_members_and_admins_read_the_report_no_one_else(api: Api) -> None:
     for token in (w.researcher, member, w.admin):
         assert api.get(path, token).status_code == 200
     refused = api.get(path, stranger)
-    assert refused.status_code == 403 and "another researcher" in refused.json()["detail"]
+    assert refused.status_code == 404 and refused.json()["detail"] == f"study {w.study['id']} not found"
     assert api.get(path, participant).status_code == 403
     assert api.get(path).status_code == 401
     missing = api.get("/studies/999999/report", w.researcher)

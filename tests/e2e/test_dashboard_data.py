@@ -295,7 +295,7 @@ def test_researcher_curates_builds_judges_evaluates_and_recognises(researcher: P
     _shot(page, "labels")
     page.get_by_test_id("labels-assign").click()
     expect(page.get_by_test_id("labels-assigned")).to_contain_text("2 records now map to Toffifee")
-    toffifee = next(o for o in data_server.api.get("/objects").json() if o["name"] == "Toffifee")
+    toffifee = next(o for o in data_server.api.get(f"/objects?study_id={study}").json() if o["name"] == "Toffifee")
     mapped = data_server.api.get(f"/grasps?study_id={study}&object_id={toffifee['id']}").json()
     assert sorted(g["raw_label"] for g in mapped["items"]) == ["Toffifee boxes", "toffee box"]
     expect(page.get_by_test_id("agreement-table")).to_contain_text("Toffifee")

@@ -39,8 +39,10 @@ def robot_free_afterwards(robot_platform: RobotPlatform) -> Iterator[None]:
 def test_first_participant_picks_labels_and_places(robot_platform: RobotPlatform, gl_page: Page) -> None:
     # the database's canonical objects: with no views yet, all of them are wanted
     with robot_platform.researcher() as researcher:
+        study_id = researcher.get("/studies").raise_for_status().json()[0]["id"]  # the seeded study the participant joins
         for name, aliases in (("round fruit", ["orange", "apple", "lemon"]), ("banana", [])):
-            researcher.post("/objects", json={"name": name, "description": "", "aliases": aliases}).raise_for_status()
+            researcher.post("/objects", json={"name": name, "description": "", "aliases": aliases,
+                                              "study_id": study_id}).raise_for_status()
     page = gl_page
     sign_up(page, robot_platform.url, "picker@example.org", "Robin")
     join_and_begin(page)

@@ -11,7 +11,6 @@ from backend.api.routes.auth import client_ip
 from backend.models import Appointment, Condition, Robot, Slot
 from backend.schemas import AppointmentOut, MacOut, Message, SessionStartOut
 from backend.services import scheduling, sessions
-from backend.services.errors import forbidden
 
 router = APIRouter(tags=["booking"])
 
@@ -20,7 +19,7 @@ def _own_appointment(db: SessionDep, appointment_id: int, user: CurrentUser, sta
     appointment: Appointment = get_or_404(db, Appointment, appointment_id, "appointment")
     if appointment.user_id != user.id:
         if not (staff_ok and is_staff(user)):
-            raise forbidden(f"appointment {appointment_id} belongs to another participant")
+            raise access.not_found(f"appointment {appointment_id}")
         access.require_row_access(db, user, appointment.study_id, f"appointment {appointment_id}")
     return appointment
 
@@ -30,6 +29,8 @@ def book(slot_id: ItemId, user: CurrentUser, db: SessionDep) -> Appointment:
     """Book a future slot for yourself. One open booking per study; none again in a non-repeatable
     study once you took part; a booked, started or past slot is refused (409)."""
     slot: Slot = get_or_404(db, Slot, slot_id, "slot")
+    if is_staff(user) and not access.can_access_study(db, user, slot.study_id):
+        raise access.not_found(f"slot {slot_id}")  # another researcher's study: as if it did not exist
     appointment = scheduling.book_slot(db, slot, user)
     db.commit()
     return appointment

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 from fastapi import APIRouter
 
-from backend.api import access
+from backend.api import access, guards
 from backend.api.deps import ItemId, ResearcherUser, SessionDep
 from backend.schemas import (
     LabelAssignIn,
@@ -33,7 +33,7 @@ def study_labels(study_id: ItemId, user: ResearcherUser, db: SessionDep) -> list
             for g in curation.label_groups(db, study_id)]
 
 
-@router.post("/studies/{study_id}/labels/assign", response_model=LabelAssignOut)
+@router.post("/studies/{study_id}/labels/assign", response_model=LabelAssignOut, dependencies=[guards.StudyStaff])
 def assign_labels(study_id: ItemId, body: LabelAssignIn, user: ResearcherUser, db: SessionDep) -> LabelAssignOut:
     """Map every record of the study carrying one of `raw_labels` onto an object (`object_id`, or a new
     one named `new_object_name`), in one transaction; the labels join the object's aliases, so later

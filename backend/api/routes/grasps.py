@@ -27,6 +27,7 @@ from backend.core.blobstore import BlobCorrupt
 from backend.models import CanonicalObject, Grasp, RobotSession, SessionStatus, User
 from backend.schemas import AwareDatetime, GraspMetadata, GraspOut, GraspPage, GraspUpdate
 from backend.services import grasps as grasp_service
+from backend.services import objects as object_service
 from backend.services import sessions
 from backend.services.errors import ServiceError, forbidden
 from backend.services.wanted import award_bonus
@@ -43,7 +44,7 @@ def _visible_grasp(db: SessionDep, grasp_id: int, user: User | None) -> Grasp:
     if not is_staff(user):
         owner = db.scalar(select(RobotSession.user_id).where(RobotSession.id == grasp.session_id))
         if owner != user.id:
-            raise forbidden(f"grasp {grasp_id} belongs to another participant's session")
+            raise access.not_found(f"grasp {grasp_id}")
     else:
         access.require_row_access(db, user, grasp.study_id, f"grasp {grasp_id}")
     return grasp
@@ -180,7 +181,7 @@ def update_grasp(grasp_id: ItemId, body: GraspUpdate, db: SessionDep, settings: 
     changes = body.model_dump(exclude_unset=True)
     if robot is not None and user is None:
         if robot.id != grasp.robot_id:
-            raise forbidden(f"grasp {grasp_id} was recorded by another robot")
+            raise access.not_found(f"grasp {grasp_id}")
         allowed = {"raw_label", "placement_section", "placement_hit"}
     elif user is not None and is_staff(user):
         access.require_row_access(db, user, grasp.study_id, f"grasp {grasp_id}")
@@ -189,7 +190,7 @@ def update_grasp(grasp_id: ItemId, body: GraspUpdate, db: SessionDep, settings: 
         assert user is not None
         session = db.get(RobotSession, grasp.session_id) if grasp.session_id else None
         if session is None or session.user_id != user.id:
-            raise forbidden(f"grasp {grasp_id} belongs to another participant's session")
+            raise access.not_found(f"grasp {grasp_id}")
         sessions.end_if_time_up(db, session, settings)
         if session.status != SessionStatus.live:
             db.commit()
@@ -199,13 +200,15 @@ def update_grasp(grasp_id: ItemId, body: GraspUpdate, db: SessionDep, settings: 
     if refused:
         raise forbidden(f"you may not change {', '.join(sorted(refused))} of grasp {grasp_id}")
     if "object_id" in changes and changes["object_id"] is not None:
-        get_or_404(db, CanonicalObject, changes["object_id"], "object")
+        target = db.get(CanonicalObject, changes["object_id"])
+        if target is None or target.study_id != grasp.study_id:  # only the record's own study's objects
+            raise ServiceError(404, f"object {changes['object_id']} not found among the objects of this record's study")
     if "success" in changes and changes["success"] is None:
         raise ServiceError(422, "success cannot be null")
     for key, value in changes.items():
         setattr(grasp, key, value)
     if "raw_label" in changes and "object_id" not in changes and grasp.object_id is None:
-        grasp.object_id = grasp_service.object_for_label(db, grasp.raw_label)
+        grasp.object_id = object_service.object_for_label(db, grasp.study_id, grasp.raw_label)
     award_bonus(db, grasp, settings)
     db.commit()
     return grasp

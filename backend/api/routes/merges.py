@@ -13,7 +13,7 @@ from fastapi import APIRouter, Query, Request, Response, status
 from sqlalchemy import select
 from sqlalchemy.orm import Session
 
-from backend.api import access
+from backend.api import access, guards
 from backend.api.deps import BlobsDep, ItemId, ResearcherUser, SessionDep, get_or_404
 from backend.api.responses import attachment
 from backend.api.routes.perception import _enqueue
@@ -41,7 +41,7 @@ TRAIN_TASK = "worker.merge_tasks.train_merge_classifier"
 # --- candidates ---------------------------------------------------------------------------------
 
 def _candidate(db: Session, user: User, candidate_id: int) -> MergeCandidate:
-    """The candidate, if its study is the caller's (or it has none): 404 unknown, 403 another's."""
+    """The candidate, if its study is the caller's (or it has none): 404 unknown or another's."""
     candidate: MergeCandidate = get_or_404(db, MergeCandidate, candidate_id, "merge candidate")
     access.require_row_access(db, user, candidate.study_id, f"merge candidate {candidate_id}")
     return candidate
@@ -98,7 +98,7 @@ def merge_cloud(candidate_id: ItemId, user: ResearcherUser, db: SessionDep, blob
                              "X-Base-Points": str(base_points)})
 
 
-@router.put("/merges/{candidate_id}/verdict", response_model=MergeCandidateOut)
+@router.put("/merges/{candidate_id}/verdict", response_model=MergeCandidateOut, dependencies=[guards.CandidateStaff])
 def judge_merge(candidate_id: ItemId, body: VerdictIn, user: ResearcherUser, db: SessionDep) -> MergeCandidate:
     """Judge a candidate (researcher): `merge: true` if both sides are the same object and the
     registration put them together correctly, else `false`. A verdict may be changed."""

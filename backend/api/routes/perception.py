@@ -17,7 +17,7 @@ from fastapi.concurrency import run_in_threadpool
 from sqlalchemy import func, select
 from sqlalchemy.orm import Session
 
-from backend.api import access
+from backend.api import access, guards
 from backend.api.capacity import overloaded, recognitions_busy
 from backend.api.deps import (
     BlobsDep,
@@ -112,11 +112,13 @@ def read_model(model_id: ItemId, user: ResearcherUser, db: SessionDep) -> ModelO
     return _model_out(_visible_model(db, user, model_id))
 
 
-@router.post("/models/{model_id}/grasp-outcomes", response_model=ModelOut)
-def add_grasp_outcome(model_id: ItemId, body: GraspOutcomeIn, user: ResearcherUser, db: SessionDep) -> ModelOut:
+@router.post("/models/{model_id}/grasp-outcomes", response_model=ModelOut, dependencies=[guards.ModelOutcomeCaller])
+def add_grasp_outcome(model_id: ItemId, body: GraspOutcomeIn, db: SessionDep) -> ModelOut:
     """Record one executed attempt of a model's grasp (and whether it held): its attempts and successes
-    grow, and recognitions rank the model's grasps by them from then on. 404 names a grasp the model lacks."""
-    row = _visible_model(db, user, model_id)
+    grow, and recognitions rank the model's grasps by them from then on. The robot that executed it
+    reports it with its robot token (any robot running one of the model's study's conditions); the
+    study's staff may record a correction with their login. 404 names a grasp the model lacks."""
+    row: ObjectModelRow = get_or_404(db, ObjectModelRow, model_id, "model")
     record_grasp_outcome(db, model_id, body.grasp_id, body.success)
     db.commit()
     db.refresh(row)
@@ -200,12 +202,12 @@ async def recognise(
     all (403 beyond, saying so).
 
     Refused before any work is queued: 422 for a cloud that cannot be read or checked, 409 when the
-    scope has no active models, 403 for a `study_id` of a study that is not the caller's. Each API
+    scope has no active models, 404 for a `study_id` of a study that is not the caller's. Each API
     process waits on at most `CROWDGRASP_RECOGNITION_MAX_IN_FLIGHT` recognitions at once; beyond that
     it answers 503 with `Retry-After` at once, as it does when no worker answers within
     `CROWDGRASP_RECOGNITION_TIMEOUT_SECONDS`."""
     if study_id is not None:
-        # A study's models are its researchers' data, like its grasps: 404 unknown, 403 someone else's.
+        # A study's models are its researchers' data, like its grasps: 404 unknown or someone else's.
         await run_in_threadpool(access.require_study_access, db, user, study_id)
     state = request.app.state
     if state.recognitions_in_flight >= settings.recognition_max_in_flight:

@@ -12,7 +12,7 @@ from fastapi.responses import StreamingResponse
 from sqlalchemy import select
 from sqlalchemy.orm import Session
 
-from backend.api import access
+from backend.api import access, guards
 from backend.api.deps import (
     CurrentUser,
     ItemId,
@@ -56,7 +56,7 @@ def _latest_entry(db: Session, study_id: int, user: User) -> QueueEntry | None:
                      .order_by(QueueEntry.id.desc()).limit(1))
 
 
-@router.post("/studies/{study_id}/join", response_model=QueueOut)
+@router.post("/studies/{study_id}/join", response_model=QueueOut, dependencies=[guards.StudyVisible])
 def join(study_id: ItemId, user: CurrentUser, db: SessionDep, settings: SettingsDep) -> QueueOut:
     """Join an on-the-fly study. If a robot is free now you get a slot at once (`status: ready`, begin it
     within the offer time); otherwise you wait in line with your position and an estimated wait."""

@@ -25,6 +25,6 @@ def read_study_report(study_id: ItemId, user: ResearcherUser, db: SessionDep) ->
     exactly as typed, is the most common text among their object's records; `agreement_after` (curated
     objects) the share whose label, case, punctuation and plurals aside, is their object's most common one.
 
-    The study's owner, members and admins; 404 unknown study, 403 someone else's study or a participant."""
+    The study's owner, members and admins; 404 unknown or someone else's study, 403 a participant."""
     study = access.require_study_access(db, user, study_id)
     return StudyReportOut.model_validate(study_report(db, study))

@@ -8,7 +8,7 @@ from fastapi import APIRouter, Body, Query, Request
 from sqlalchemy import select
 from sqlalchemy.orm import Session
 
-from backend.api import access
+from backend.api import access, guards
 from backend.api.deps import (
     CurrentUser,
     ItemId,
@@ -26,17 +26,17 @@ from backend.core.db import utcnow
 from backend.models import Condition, Grasp, Robot, RobotSession, SessionLog, SessionStatus, User
 from backend.schemas import GraspSummary, LogIn, LogOut, MacOut, SessionEndIn, SessionOut, WatchOut
 from backend.services import sessions
-from backend.services.errors import ServiceError, conflict, forbidden
+from backend.services.errors import ServiceError, conflict
 
 router = APIRouter(prefix="/sessions", tags=["sessions"])
 
 
 def _visible_session(db: Session, session_id: int, user: User, settings: Settings) -> RobotSession:
-    """Its participant, or staff of its study (403 for another researcher's study)."""
+    """Its participant, or staff of its study; 404 for anyone else, as if it did not exist."""
     session: RobotSession = get_or_404(db, RobotSession, session_id, "session")
     if session.user_id != user.id:
         if not is_staff(user):
-            raise forbidden(f"session {session_id} belongs to another participant")
+            raise access.not_found(f"session {session_id}")
         access.require_row_access(db, user, session.study_id, f"session {session_id}")
     if sessions.end_if_time_up(db, session, settings):
         db.commit()
@@ -147,7 +147,7 @@ def watch_session(session_id: ItemId, request: Request, user: ResearcherUser, db
                     auth=MacOut(**mac.as_dict()))
 
 
-@router.post("/{session_id}/logs", response_model=LogOut, status_code=201)
+@router.post("/{session_id}/logs", response_model=LogOut, status_code=201, dependencies=[guards.SessionLogger])
 def add_log(session_id: ItemId, body: LogIn, db: SessionDep, settings: SettingsDep, user: OptionalUser,
             robot: OptionalRobot) -> SessionLog:
     """Record a log entry (RMS `logs`): the session's participant or its robot, only while it is live."""

@@ -10,7 +10,7 @@ from fastapi import APIRouter, HTTPException, Query, Request, Response, status
 from sqlalchemy import func, select
 from sqlalchemy.orm import Session, selectinload
 
-from backend.api import access
+from backend.api import access, guards
 from backend.api.deps import (
     CurrentUser,
     ItemId,
@@ -50,7 +50,7 @@ def _study(db: Session, study_id: int) -> Study:
 
 
 def _staff_study(db: Session, user: User, study_id: int) -> Study:
-    """The study, for staff who may change it (owner, member, admin): 404 unknown, 403 another's."""
+    """The study, for staff who may change it (owner, member, admin): 404 unknown or another's."""
     return access.require_study_access(db, user, study_id)
 
 
@@ -115,7 +115,7 @@ def create_study(body: StudyIn, user: ResearcherUser, db: SessionDep, settings: 
 async def read_study(request: Request, study_id: ItemId, user: CurrentUser, db: SessionDep,
                      settings: SettingsDep) -> Response:
     """One study with its conditions and what each achievement scores. Participants read any study;
-    researchers their own and those they are members of (403 for another's)."""
+    researchers their own and those they are members of (404 for another's, as for an unknown id)."""
     key = None if is_staff(user) else ("study", study_id)
     views: study_views.StudyViews = request.app.state.study_views
     return json_response(await views.answer(key, partial(_study_page, db, user, settings, study_id)))
@@ -178,7 +178,8 @@ def list_members(study_id: ItemId, user: ResearcherUser, db: SessionDep) -> list
     return _members(db, _staff_study(db, user, study_id))
 
 
-@router.post("/studies/{study_id}/members", response_model=list[MemberOut], status_code=status.HTTP_201_CREATED)
+@router.post("/studies/{study_id}/members", response_model=list[MemberOut], status_code=status.HTTP_201_CREATED,
+             dependencies=[guards.StudyOwner])
 def add_member(study_id: ItemId, body: MemberIn, user: ResearcherUser, db: SessionDep) -> list[MemberOut]:
     """Add a researcher, by email, as a member (the owner or an admin). Answers the members now.
     404 no account with that email; 422 the account is a participant's; 409 already the owner or a member."""
@@ -222,7 +223,8 @@ def list_conditions(study_id: ItemId, user: CurrentUser, db: SessionDep) -> list
     return list(_readable_study(db, user, study_id).conditions)
 
 
-@router.post("/studies/{study_id}/conditions", response_model=ConditionOut, status_code=status.HTTP_201_CREATED)
+@router.post("/studies/{study_id}/conditions", response_model=ConditionOut, status_code=status.HTTP_201_CREATED,
+             dependencies=[guards.StudyStaff])
 def create_condition(study_id: ItemId, body: ConditionIn, user: ResearcherUser, db: SessionDep) -> Condition:
     """Add a condition: an interface variant on a robot (the study's owner, members, admins)."""
     study = _staff_study(db, user, study_id)
@@ -294,7 +296,7 @@ def _requested_starts(body: SlotsIn, study: Study) -> list[datetime]:
 @router.post("/studies/{study_id}/slots", response_model=list[SlotOut] | list[SlotPreview],
              status_code=status.HTTP_201_CREATED,
              responses={200: {"model": list[SlotPreview], "description": "`dry_run=true`: the would-be slots, stored nowhere"},
-                        409: {"description": "A slot overlaps another (on the robot, or in a non-parallel study)"}})
+                        409: {"description": "A slot overlaps another (on the robot, or in a non-parallel study)"}}, dependencies=[guards.StudyStaff])
 def create_slots(study_id: ItemId, body: SlotsIn, user: ResearcherUser, db: SessionDep, response: Response,
                  dry_run: Annotated[bool, Query(description="Answer 200 with every would-be slot and its "
                                                             "`conflict`, storing nothing.")] = False,
@@ -342,7 +344,7 @@ def list_slots(study_id: ItemId, user: CurrentUser, db: SessionDep, upcoming_onl
 def delete_slot(slot_id: ItemId, user: ResearcherUser, db: SessionDep) -> Message:
     """Remove an unbooked slot (the study's owner, members, admins)."""
     slot: Slot = get_or_404(db, Slot, slot_id, "slot")
-    _staff_study(db, user, slot.study_id)
+    access.require_row_access(db, user, slot.study_id, f"slot {slot_id}")
     if db.scalar(select(func.count()).select_from(Appointment).where(Appointment.slot_id == slot.id)):
         raise ServiceError(409, f"slot {slot_id} has appointments; cancel them first")
     db.delete(slot)
