@@ -366,7 +366,7 @@ export interface paths {
         /**
          * Read Study
          * @description One study with its conditions and what each achievement scores. Participants read any study;
-         *     researchers their own and those they are members of (403 for another's).
+         *     researchers their own and those they are members of (404 for another's, as for an unknown id).
          */
         get: operations["read_study_api_v1_studies__study_id__get"];
         put?: never;
@@ -916,13 +916,15 @@ export interface paths {
         };
         /**
          * List Objects
-         * @description All canonical objects.
+         * @description The canonical objects of the caller's studies and those of no study, by name (staff only).
          */
         get: operations["list_objects_api_v1_objects_get"];
         put?: never;
         /**
          * Create Object
-         * @description Add a canonical object (researcher); unmapped grasps labelled with its name or aliases are mapped to it.
+         * @description Add a canonical object to one of the caller's studies; that study's unmapped records labelled
+         *     with its name or an alias are mapped to it. Without `study_id` (admins only) it serves the
+         *     records imported without a study.
          */
         post: operations["create_object_api_v1_objects_post"];
         delete?: never;
@@ -940,16 +942,22 @@ export interface paths {
         };
         /**
          * Read Object
-         * @description One canonical object.
+         * @description One canonical object (staff of its study).
          */
         get: operations["read_object_api_v1_objects__object_id__get"];
         /**
          * Replace Object
-         * @description Rename an object or change its aliases (researcher); newly matching unmapped grasps are mapped.
+         * @description Rename an object or change its aliases (staff of its study); its study's newly matching unmapped
+         *     records are mapped. Records already mapped keep their object.
          */
         put: operations["replace_object_api_v1_objects__object_id__put"];
         post?: never;
-        delete?: never;
+        /**
+         * Delete Object
+         * @description Delete an object (staff of its study): its records and models keep their crowd labels and become
+         *     unmapped, ready to map onto another object.
+         */
+        delete: operations["delete_object_api_v1_objects__object_id__delete"];
         options?: never;
         head?: never;
         patch?: never;
@@ -1052,7 +1060,9 @@ export interface paths {
         /**
          * Add Grasp Outcome
          * @description Record one executed attempt of a model's grasp (and whether it held): its attempts and successes
-         *     grow, and recognitions rank the model's grasps by them from then on. 404 names a grasp the model lacks.
+         *     grow, and recognitions rank the model's grasps by them from then on. The robot that executed it
+         *     reports it with its robot token (any robot running one of the model's study's conditions); the
+         *     study's staff may record a correction with their login. 404 names a grasp the model lacks.
          */
         post: operations["add_grasp_outcome_api_v1_models__model_id__grasp_outcomes_post"];
         delete?: never;
@@ -1097,8 +1107,12 @@ export interface paths {
          *     needs to pick it up. With `segment=true`, one such answer per object in the scene, with centroid
          *     and bounding box.
          *
+         *     The cloud is not kept: the worker reads it from a file deleted once the request is answered,
+         *     whatever the answer. A guest account may upload at most `CROWDGRASP_GUEST_UPLOAD_MAX_BYTES` in
+         *     all (403 beyond, saying so).
+         *
          *     Refused before any work is queued: 422 for a cloud that cannot be read or checked, 409 when the
-         *     scope has no active models, 403 for a `study_id` of a study that is not the caller's. Each API
+         *     scope has no active models, 404 for a `study_id` of a study that is not the caller's. Each API
          *     process waits on at most `CROWDGRASP_RECOGNITION_MAX_IN_FLIGHT` recognitions at once; beyond that
          *     it answers 503 with `Retry-After` at once, as it does when no worker answers within
          *     `CROWDGRASP_RECOGNITION_TIMEOUT_SECONDS`.
@@ -1486,7 +1500,7 @@ export interface paths {
          *     exactly as typed, is the most common text among their object's records; `agreement_after` (curated
          *     objects) the share whose label, case, punctuation and plurals aside, is their object's most common one.
          *
-         *     The study's owner, members and admins; 404 unknown study, 403 someone else's study or a participant.
+         *     The study's owner, members and admins; 404 unknown or someone else's study, 403 a participant.
          */
         get: operations["read_study_report_api_v1_studies__study_id__report_get"];
         put?: never;
@@ -1506,9 +1520,10 @@ export interface paths {
         };
         /**
          * Study Wanted
-         * @description The objects this study's database needs most (fewest views so far): a pickup of one earns
-         *     `bonus_points` on top of the usual points. Empty until researchers define canonical objects.
-         *     Participants read any study's; researchers their own studies'.
+         * @description The objects this study's database needs most (fewest views so far), by name: a pickup of one
+         *     earns `bonus_points` on top of the usual points. Empty until its staff define canonical objects.
+         *     Participants read it for a study they take part in (a booking, a place in its queue or a
+         *     session); staff for their own studies.
          */
         get: operations["study_wanted_api_v1_studies__study_id__wanted_get"];
         put?: never;
@@ -2526,6 +2541,23 @@ export interface components {
              */
             agreement: number | null;
         };
+        /** ObjectCreate */
+        ObjectCreate: {
+            /** Name */
+            name: string;
+            /**
+             * Description
+             * @default
+             */
+            description: string;
+            /** Aliases */
+            aliases?: string[];
+            /**
+             * Study Id
+             * @description The study the object belongs to: its staff manage it, and only its records map onto it. Researchers must give one of their studies; an admin may leave it out for records imported without a study.
+             */
+            study_id?: number | null;
+        };
         /** ObjectIn */
         ObjectIn: {
             /** Name */
@@ -2542,6 +2574,11 @@ export interface components {
         ObjectOut: {
             /** Id */
             id: number;
+            /**
+             * Study Id
+             * @description The study it belongs to; null: the records imported without a study.
+             */
+            study_id: number | null;
             /** Name */
             name: string;
             /** Description */
@@ -5261,7 +5298,10 @@ export interface operations {
     };
     list_objects_api_v1_objects_get: {
         parameters: {
-            query?: never;
+            query?: {
+                /** @description Only this study's objects. */
+                study_id?: number | null;
+            };
             header?: never;
             path?: never;
             cookie?: never;
@@ -5277,6 +5317,15 @@ export interface operations {
                     "application/json": components["schemas"]["ObjectOut"][];
                 };
             };
+            /** @description Validation Error */
+            422: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["HTTPValidationError"];
+                };
+            };
         };
     };
     create_object_api_v1_objects_post: {
@@ -5288,7 +5337,7 @@ export interface operations {
         };
         requestBody: {
             content: {
-                "application/json": components["schemas"]["ObjectIn"];
+                "application/json": components["schemas"]["ObjectCreate"];
             };
         };
         responses: {
@@ -5365,6 +5414,37 @@ export interface operations {
                 };
                 content: {
                     "application/json": components["schemas"]["ObjectOut"];
+                };
+            };
+            /** @description Validation Error */
+            422: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["HTTPValidationError"];
+                };
+            };
+        };
+    };
+    delete_object_api_v1_objects__object_id__delete: {
+        parameters: {
+            query?: never;
+            header?: never;
+            path: {
+                object_id: number;
+            };
+            cookie?: never;
+        };
+        requestBody?: never;
+        responses: {
+            /** @description Successful Response */
+            200: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["Message"];
                 };
             };
             /** @description Validation Error */

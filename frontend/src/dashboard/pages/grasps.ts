@@ -37,7 +37,9 @@ export async function mount(root: HTMLElement, _args: string[]): Promise<() => v
     session_id: h("input", { type: "number", min: "1", "data-testid": "field-session_id", placeholder: "any" }) as HTMLInputElement,
     label: h("input", { type: "text", "data-testid": "field-label", placeholder: "any" }) as HTMLInputElement,
     object_id: h("select", { "data-testid": "field-object_id" }, h("option", { value: "" }, "any"),
-      ...objects.map((o) => h("option", { value: String(o.id) }, o.name))) as HTMLSelectElement,
+      // each study has objects of its own, so the same name may come once per study
+      ...objects.map((o) => h("option", { value: String(o.id) },
+        o.study_id === null ? o.name : `${o.name} (${studyName.get(o.study_id) ?? `study ${o.study_id}`})`))) as HTMLSelectElement,
     success: h("select", { "data-testid": "field-success" }, h("option", { value: "" }, "any"),
       h("option", { value: "true" }, "picked up"), h("option", { value: "false" }, "failed")) as HTMLSelectElement,
     since: h("input", { type: "date", "data-testid": "field-since" }) as HTMLInputElement,

@@ -143,7 +143,8 @@ export async function mount(root: HTMLElement, _args: string[]): Promise<() => v
     try {
       const [found, objs] = await Promise.all([
         call(client.GET("/api/v1/studies/{study_id}/labels", { params: { path: { study_id: studyId } } })),
-        call(client.GET("/api/v1/objects")) as Promise<ObjectOut[]>,
+        // only this study's objects: its labels map onto nothing else
+        call(client.GET("/api/v1/objects", { params: { query: { study_id: studyId } } })) as Promise<ObjectOut[]>,
       ]);
       labels = found;
       objects = objs;
