@@ -208,8 +208,11 @@ async def caller_is_staff(request: Request) -> bool:
         log.info("could not check a login for a health probe: %s", exc)
         return False
     finally:
-        with anyio.CancelScope(shield=True):
-            await anyio.to_thread.run_sync(_end_session, session, limiter=_TEARDOWN_THREADS)
+        if not session.in_transaction():  # a cached login: no connection was taken
+            session.close()
+        else:
+            with anyio.CancelScope(shield=True):
+                await anyio.to_thread.run_sync(_end_session, session, limiter=_TEARDOWN_THREADS)
 
 
 def get_or_404(db: Session, model: type[Row], item_id: int, what: str) -> Row:
