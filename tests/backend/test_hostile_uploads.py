@@ -179,3 +179,23 @@ def test_the_hostile_upload_benchmark_runs(capsys: pytest.CaptureFixture[str]) -
     assert bench_hostile.main(["--seconds", "1", "--rounds", "1", "--burst", "4", "--readers", "2"]) == 0
     out = capsys.readouterr().out
     assert "reads alone" in out and "hostile {422: " in out and "files left in the blob store: 0" in out
+
+
+def test_the_worker_reads_the_request_s_upload_and_checks_it(tmp_path: Path) -> None:
+    import hashlib
+
+    from backend.core.blobstore import BlobCorrupt, BlobStore
+    from backend.core.config import Settings
+    from worker.tasks import _query_cloud
+
+    settings = Settings(data_dir=tmp_path)
+    data = (REALDATA / "milk_color.pcd").read_bytes()
+    digest = hashlib.sha256(data).hexdigest()
+    UploadStore(settings.upload_root).put("ab" * 16, data)
+    blobs = BlobStore(settings.blob_root)
+    assert _query_cloud(settings, blobs, digest, "ab" * 16) == data
+    with pytest.raises(BlobCorrupt):
+        _query_cloud(settings, blobs, "0" * 64, "ab" * 16)
+    UploadStore(settings.upload_root).delete("ab" * 16)
+    with pytest.raises(FileNotFoundError):  # answered already: recognize_stored says 410 to nobody
+        _query_cloud(settings, blobs, digest, "ab" * 16)
