@@ -200,3 +200,14 @@ def test_lists_before_the_vertices_are_skipped_by_arithmetic(tmp_path: Path) -> 
     faces["n"][10] = 4  # varying lengths before the vertices: refused beyond the walked bound, in words
     with pytest.raises(CloudError, match="list lengths vary"):
         read_cloud(header + faces.tobytes() + points.tobytes())
+
+
+def test_a_header_line_of_megabytes_is_refused_before_it_is_split() -> None:
+    # split into words, 32 MiB of "a " would be 16 million strings (about 1 GB)
+    data = b"VERSION 0.7\nFIELDS x y z" + b" a" * (16 * 1024 * 1024) + b"\nDATA ascii\n"
+    tracemalloc.start()
+    with pytest.raises(CloudError, match="header line 2 is longer than 65536 bytes"):
+        read_cloud(data)
+    _, peak = tracemalloc.get_traced_memory()
+    tracemalloc.stop()
+    assert peak < 1024 * 1024

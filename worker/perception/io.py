@@ -45,8 +45,10 @@ MAX_FIELDS = 256
 MAX_PLY_ELEMENTS = 64
 #: Bytes of one PCD point or one fixed-size PLY row (a SHOT descriptor point is about 1.4 KiB).
 MAX_POINT_BYTES = 8192
-#: Header lines read before giving up on finding its end.
+#: Header lines read before giving up on finding its end, and the longest one (a FIELDS line of
+#: MAX_FIELDS names is a few KiB): a line is split into words, so its length bounds that list.
 MAX_HEADER_LINES = 200
+MAX_HEADER_LINE_BYTES = 64 * 1024
 #: An LZF back-reference of 3 bytes yields at most 264 bytes, so no stream expands more than this.
 LZF_MAX_EXPANSION = 88
 #: Rows of a binary PLY element whose list lengths vary that are walked one by one before the
@@ -124,8 +126,11 @@ def _split_header(data: bytes, name: str, terminator: str) -> tuple[list[str], i
     pos = 0
     lines: list[str] = []
     while True:
-        end = data.find(b"\n", pos)
+        end = data.find(b"\n", pos, pos + MAX_HEADER_LINE_BYTES + 1)
         if end < 0:
+            if len(data) - pos > MAX_HEADER_LINE_BYTES:
+                raise CloudError(f"{name}: header line {len(lines) + 1} is longer than {MAX_HEADER_LINE_BYTES} bytes "
+                                 f"(no {terminator} line before it)", "bad_header")
             raise CloudError(f"{name}: header has no {terminator} line", "bad_header")
         line = data[pos:end].decode("latin-1").strip()
         pos = end + 1
@@ -162,8 +167,9 @@ def _token_ends(text: memoryview | bytes) -> np.ndarray:
     return np.append(ends, ws.size) if not ws[-1] else ends
 
 
-def _ascii_values(text: memoryview | bytes, count: int, name: str, what: str) -> np.ndarray:
-    """The first ``count`` numbers of an ascii body as float64, or CloudError (too few, not numbers).
+def _ascii_values(text: memoryview | bytes, count: int, name: str, what: str, exact: bool = False) -> np.ndarray:
+    """The first ``count`` numbers of an ascii body as float64, or CloudError (too few, not numbers, or
+    with ``exact`` more than ``count``).
 
     Bounded by the text actually present: tokens are counted before any is converted."""
     if count == 0:
@@ -176,6 +182,9 @@ def _ascii_values(text: memoryview | bytes, count: int, name: str, what: str) ->
     if len(ends) < count:
         raise CloudError(f"{name}: truncated data: the header declares {what}, {count} values, "
                          f"but the file holds {len(ends)}", "truncated")
+    if exact and len(ends) > count:
+        raise CloudError(f"{name}: malformed rows: they hold {len(ends)} values, but the header declares {what}, "
+                         f"{count} values", "truncated")
     chunk = bytes(text[: int(ends[count - 1])]).decode("latin-1")
     with warnings.catch_warnings():
         warnings.simplefilter("error")  # NumPy warns (or raises) on text that is not a number
@@ -563,10 +572,7 @@ def _ply_ascii_columns(data: bytes, body: int, elements: list[_PlyElement], name
             end = int(line_starts[first + element.count]) if first + element.count < len(line_starts) else len(text)
             n_props = len(element.props)
             values = _ascii_values(text[start:end], element.count * n_props, name,
-                                   f"{element.count} vertices × {n_props} properties")
-            if len(_token_ends(text[start:end])) != element.count * n_props:
-                raise CloudError(f"{name}: malformed vertex rows: they hold more values than "
-                                 f"{element.count} vertices × {n_props} properties", "truncated")
+                                   f"{element.count} vertices × {n_props} properties", exact=True)
             table = values.reshape(element.count, n_props)
             columns = {p.name: (table[:, i], p.dtype) for i, p in enumerate(element.props)}
         first += element.count
