@@ -211,3 +211,37 @@ def test_a_header_line_of_megabytes_is_refused_before_it_is_split() -> None:
     _, peak = tracemalloc.get_traced_memory()
     tracemalloc.stop()
     assert peak < 1024 * 1024
+
+
+@given(text=st.text(alphabet=" \n\t1a.", max_size=60), chunk=st.integers(1, 9), count=st.integers(0, 30))
+@settings(max_examples=300, deadline=None, derandomize=True)
+def test_chunked_scans_count_tokens_and_lines_like_split(text: str, chunk: int, count: int) -> None:
+    from worker.perception import io as cloud_io
+
+    data = text.encode()
+    old, cloud_io.SCAN_CHUNK_BYTES = cloud_io.SCAN_CHUNK_BYTES, chunk
+    try:
+        tokens = [m.end() for m in re.finditer(rb"\S+", data)]
+        assert cloud_io._token_count(data) == len(tokens)
+        expected = (tokens[count - 1], count) if 0 < count <= len(tokens) else (-1, len(tokens))
+        if count > 0:
+            assert cloud_io._after_tokens(data, count) == expected
+        lines = data.splitlines(keepends=True) if b"\r" not in data else None
+        if lines is not None and count > 0:
+            ends = list(np.cumsum([len(line) for line in lines]))
+            want = (int(ends[count - 1]), count) if count <= len(lines) else (-1, len(lines))
+            assert cloud_io._after_lines(data, count) == want
+    finally:
+        cloud_io.SCAN_CHUNK_BYTES = old
+
+
+def test_ascii_scans_hold_no_entry_per_line_or_value() -> None:
+    # 16 million empty lines declared as faces before the vertices: counted piece by piece
+    header = (b"ply\nformat ascii 1.0\nelement face 16000000\nproperty list uchar int vertex_indices\n"
+              b"element vertex 3\nproperty float x\nproperty float y\nproperty float z\nend_header\n")
+    data = header + b"\n" * 16_000_000 + b"0 0 0\n1 0 0\n0 1 0\n"
+    tracemalloc.start()
+    cloud = read_cloud(data)
+    _, peak = tracemalloc.get_traced_memory()
+    tracemalloc.stop()
+    assert len(cloud) == 3 and peak < 24 * 1024 * 1024, peak

@@ -19,6 +19,7 @@ import io as _io
 import logging
 import struct
 import warnings
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import BinaryIO
@@ -54,6 +55,8 @@ LZF_MAX_EXPANSION = 88
 #: Rows of a binary PLY element whose list lengths vary that are walked one by one before the
 #: vertices (uniform lists, such as triangles, are skipped by arithmetic whatever their number).
 MAX_VARYING_LIST_ROWS = 100_000
+#: Bytes of ascii text scanned at a time when counting its values or lines.
+SCAN_CHUNK_BYTES = 1 << 20
 
 _WHITESPACE = np.zeros(256, dtype=bool)
 _WHITESPACE[[9, 10, 11, 12, 13, 32]] = True
@@ -157,14 +160,57 @@ def _check_present(name: str, what: str, need: int, have: int) -> None:
                          f"but only {have} bytes follow", "truncated")
 
 
-def _token_ends(text: memoryview | bytes) -> np.ndarray:
-    """Offsets just past each whitespace-separated token (vectorised: no Python loop over tokens)."""
-    ws = _WHITESPACE[np.frombuffer(text, dtype=np.uint8)]
-    if ws.size == 0:
-        return np.zeros(0, dtype=np.intp)
-    # a token ends where a non-space is followed by a space, or by the end of the text
+def _scan_chunks(text: memoryview | bytes) -> Iterator[tuple[int, np.ndarray, bool]]:
+    """``(offset, bytes, last)`` of the text in SCAN_CHUNK_BYTES pieces, each with one byte of the next
+    (so a token's end at a piece's edge is seen): scans hold a piece's worth of temporaries, never one
+    entry per token or line of the whole text."""
+    raw = np.frombuffer(text, dtype=np.uint8)
+    for a in range(0, max(len(raw), 1), SCAN_CHUNK_BYTES):
+        yield a, raw[a:a + SCAN_CHUNK_BYTES + 1], a + SCAN_CHUNK_BYTES >= len(raw)
+
+
+def _token_ends_in(piece: np.ndarray, last: bool) -> np.ndarray:
+    """Offsets (in the piece) just past each token ending in it; its extra byte belongs to the next piece."""
+    ws = _WHITESPACE[piece]
     ends = np.flatnonzero(~ws[:-1] & ws[1:]) + 1
-    return np.append(ends, ws.size) if not ws[-1] else ends
+    if last and ws.size and not ws[-1]:
+        ends = np.append(ends, ws.size)
+    return ends
+
+
+def _after_tokens(text: memoryview | bytes, count: int) -> tuple[int, int]:
+    """(offset just past the ``count``-th whitespace-separated token, or -1 when there are fewer; the
+    tokens counted, all of them when there are fewer)."""
+    seen = 0
+    for a, piece, last in _scan_chunks(text):
+        ends = _token_ends_in(piece, last)
+        if seen + len(ends) >= count:
+            return a + int(ends[count - seen - 1]), count
+        seen += len(ends)
+    return -1, seen
+
+
+def _token_count(text: memoryview | bytes) -> int:
+    return sum(len(_token_ends_in(piece, last)) for _, piece, last in _scan_chunks(text))
+
+
+def _after_lines(text: memoryview | bytes, count: int) -> tuple[int, int]:
+    """(offset just past the ``count``-th line, or -1 when there are fewer; the lines counted). A last
+    line without its newline counts."""
+    if count == 0:
+        return 0, 0
+    seen = 0
+    for a, piece, _ in _scan_chunks(text):
+        newlines = piece[:SCAN_CHUNK_BYTES] == 10
+        n = int(np.count_nonzero(newlines))
+        if seen + n >= count:
+            return a + int(np.flatnonzero(newlines)[count - seen - 1]) + 1, count
+        seen += n
+    if len(text) and text[-1] != 10:  # an unterminated last line
+        seen += 1
+        if seen == count:
+            return len(text), count
+    return -1, seen
 
 
 def _ascii_values(text: memoryview | bytes, count: int, name: str, what: str, exact: bool = False) -> np.ndarray:
@@ -173,19 +219,21 @@ def _ascii_values(text: memoryview | bytes, count: int, name: str, what: str, ex
 
     Bounded by the text actually present: tokens are counted before any is converted."""
     if count == 0:
+        if exact and _token_count(text):
+            raise CloudError(f"{name}: malformed rows: they hold values, but the header declares {what}", "truncated")
         return np.zeros(0)
     # every value takes at least one character and one separator: refuse a count the text cannot hold
     if count > (len(text) + 1) // 2:
         raise CloudError(f"{name}: truncated data: the header declares {what}, {count} values, but the "
                          f"{len(text)} bytes of text hold at most {(len(text) + 1) // 2}", "truncated")
-    ends = _token_ends(text)
-    if len(ends) < count:
+    end, seen = _after_tokens(text, count)
+    if end < 0:
         raise CloudError(f"{name}: truncated data: the header declares {what}, {count} values, "
-                         f"but the file holds {len(ends)}", "truncated")
-    if exact and len(ends) > count:
-        raise CloudError(f"{name}: malformed rows: they hold {len(ends)} values, but the header declares {what}, "
-                         f"{count} values", "truncated")
-    chunk = bytes(text[: int(ends[count - 1])]).decode("latin-1")
+                         f"but the file holds {seen}", "truncated")
+    if exact and _token_count(text[end:]):
+        raise CloudError(f"{name}: malformed rows: they hold more values than the header declares ({what}, "
+                         f"{count} values)", "truncated")
+    chunk = bytes(text[:end]).decode("latin-1")
     with warnings.catch_warnings():
         warnings.simplefilter("error")  # NumPy warns (or raises) on text that is not a number
         try:
@@ -559,23 +607,20 @@ def _ply_ascii_columns(data: bytes, body: int, elements: list[_PlyElement], name
     """Vertex columns of an ascii PLY: one line per item, so the elements before the vertices are skipped
     by counting lines (vectorised), and every element's declared count must have its lines."""
     text = memoryview(data)[body:]
-    line_starts = np.concatenate(([0], np.flatnonzero(np.frombuffer(text, dtype=np.uint8) == 10) + 1))
-    lines = len(line_starts) - (1 if line_starts[-1] == len(text) else 0)
-    first = 0
+    first, at = 0, 0  # items (lines) before this element, and where they end
     columns: dict[str, tuple[np.ndarray, str]] = {}
     for element in elements:
-        if first + element.count > lines:
+        end, seen = _after_lines(text[at:], element.count)
+        if end < 0:
             raise CloudError(f"{name}: truncated data: the header declares {element.count} items of '{element.name}', "
-                             f"but only {max(0, lines - first)} lines are left for them", "truncated")
+                             f"but only {seen} lines are left for them", "truncated")
         if element.name == "vertex" and not columns:
-            start = int(line_starts[first])
-            end = int(line_starts[first + element.count]) if first + element.count < len(line_starts) else len(text)
             n_props = len(element.props)
-            values = _ascii_values(text[start:end], element.count * n_props, name,
+            values = _ascii_values(text[at:at + end], element.count * n_props, name,
                                    f"{element.count} vertices × {n_props} properties", exact=True)
             table = values.reshape(element.count, n_props)
             columns = {p.name: (table[:, i], p.dtype) for i, p in enumerate(element.props)}
-        first += element.count
+        first, at = first + element.count, at + end
     return columns
 
 
