@@ -78,6 +78,7 @@ bench: install services
 	$(PY) -m worker.bench_build
 	$(PY) -m worker.grasp_eval
 	$(PY) -m robot_bridge.bench
+	$(PY) -m tests.e2e.bench_teleop
 	$(PY) -m backend.bench_load --plot docs/img/load-latency.png
 
 clean:

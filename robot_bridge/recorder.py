@@ -37,6 +37,11 @@ LABEL_GRACE_S = 20.0  # a placed record waits this long for its label before it 
 LATE_LABEL_S = 600.0  # after that, a label still arriving this long after placement goes as a PATCH
 SETTLE_WINDOW_S = 0.3  # the lifted gripper must hold still this long ...
 SETTLE_TOLERANCE_M = 0.004  # ... within this, before the Kinect capture
+# Where a placed object lies is seen once the hand has left it: while the open fingers and forearm are
+# still over it, their points join its cluster and pull its centre towards the robot, into the section
+# in front of it.
+WITHDRAWN_M = 0.08  # the tool this far from where it let go has left the object
+WITHDRAW_WAIT_S = 5.0  # a hand that stays longer is self-filtered and the object seen with it
 SETTLE_GIVE_UP_S = 3.0  # after placement, wait this long for a label before posting without one
 ARM_NAMES = {"l": "left", "r": "right"}
 
@@ -284,6 +289,7 @@ class GraspRecorder:
             if record is None:
                 return
             key = record.key
+            await self._hand_withdrawn(arm)
             capture = await self.source.capture()
             section, centroid = None, None
             if capture is not None and state.release_position is not None:
@@ -295,6 +301,9 @@ class GraspRecorder:
                 if segmentation is not None:
                     centroid = segmentation.centroid
                     section = self.locate_section(float(centroid[0]), float(centroid[1]))
+                    log.info("placement of %s: %d points centred at (%.3f, %.3f), section %s; let go at (%.3f, %.3f)",
+                             key, len(segmentation.points), centroid[0], centroid[1], section,
+                             state.release_position[0], state.release_position[1])
             hit = None if record.highlighted is None else section == record.highlighted
             record.placed, record.placed_at = True, time.time()
             self.uploader.update(key, placement_section=section, placement_hit=hit, closed=True, ready=record.labelled)
@@ -306,6 +315,16 @@ class GraspRecorder:
                 self.records.pop(key, None)
         finally:
             state.phase = "idle"
+
+    async def _hand_withdrawn(self, arm: str) -> None:
+        """Wait (at most ``WITHDRAW_WAIT_S``) until the arm's tool is ``WITHDRAWN_M`` from where it let go."""
+        released = self.arms[arm].release_position
+        deadline = time.monotonic() + WITHDRAW_WAIT_S
+        while released is not None and time.monotonic() < deadline:
+            latest = (self.source.observe() or {}).get(arm)
+            if latest is None or float(np.linalg.norm(latest.tool_position - released)) >= WITHDRAWN_M:
+                return
+            await asyncio.sleep(0.1)
 
     def _post_overdue(self, now: float) -> None:
         """Post placed records whose label is late; a label arriving later still goes, as a PATCH."""

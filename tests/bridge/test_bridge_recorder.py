@@ -95,3 +95,58 @@ def test_grasp_lift_place_and_a_late_label(tmp_path: Path, monkeypatch: pytest.M
     assert abs(record["lift_height"] - 0.08) < 0.01
     with pytest.raises(ValueError):
         asyncio.run(GraspRecorder(robot, GraspUploader(tmp_path / "x", None, None), section_at).label("nothing"))
+
+
+class ArmOverTheObject(ScriptedRobot):
+    """An object let go near the front edge of section 5; while the open hand stays over it, the 'Kinect'
+    sees the forearm too, sloping from the object towards the robot, outside the self-filter's boxes."""
+
+    resting = np.array([0.67, 0.0, 0.535])  # a 5 cm cube on the table (top 0.499), 5 cm inside section 5
+
+    async def capture(self) -> Capture:
+        table = np.column_stack([self.rng.uniform(0.37, 0.87, 30000), self.rng.uniform(-0.6, 0.6, 30000), np.full(30000, 0.499)])
+        held = self.gap < 0.08
+        cube = self.rng.uniform(-0.025, 0.025, (2000, 3)) + (self.tool if held else self.resting)
+        parts = [table, cube]
+        if not held and np.linalg.norm(self.tool - self.resting) < 0.08:  # the open hand is still there
+            t = self.rng.uniform(0.0, 1.0, 3000)
+            parts.append(np.column_stack([0.643 - 0.25 * t, self.rng.uniform(-0.03, 0.03, 3000), 0.53 + 0.17 * t]))
+        points = np.concatenate(parts)
+        colours = np.full((len(points), 3), 200, np.uint8)
+        return Capture(points, colours, "head_mount_kinect_rgb_optical_frame", np.array([0, 0, 1.4]), np.array([0, 0, 0, 1.0]),
+                       {"l_gripper_palm_link": (self.tool + [0, 0, 0.18], DOWN)}, time.time())
+
+
+def test_a_placement_is_seen_once_the_hand_has_left_the_object(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """The forearm over a just-released object would pull its centre into the section in front of it:
+    the recorder waits for the hand to withdraw before it looks."""
+    monkeypatch.setattr(recorder_module, "LABEL_GRACE_S", 0.3)
+    backend = FakeBackend()
+    events: list[dict[str, Any]] = []
+    robot = ArmOverTheObject()
+
+    async def scenario() -> None:
+        uploader = GraspUploader(tmp_path, backend.url, TOKEN, retry_initial_s=0.05)
+        uploader.start()
+        recorder = GraspRecorder(robot, uploader, section_at, on_event=events.append, rate_hz=50, seed=4)
+        recorder.start()
+        robot.tool = robot.resting + [0, 0, 0.2]
+        robot.target, robot.gap, robot.forces = 0.0, 0.05, (12.0, 11.0)
+        await _until(lambda: any(e["type"] == "grasped" for e in events))
+        robot.tool = robot.tool + [0, 0, 0.08]
+        await _until(lambda: any(e["type"] == "captured" for e in events))
+        robot.tool = robot.resting + [0, 0, 0.03]  # lowered onto its spot and let go
+        robot.target, robot.gap, robot.forces = 0.09, 0.09, (0.0, 0.0)
+        await asyncio.sleep(1.6)  # the participant lingers past the object's settling second
+        assert not any(e["type"] == "placed" for e in events)
+        robot.tool = robot.resting + [0, 0, 0.15]  # then lifts the hand away
+        await _until(lambda: any(e["type"] == "placed" for e in events))
+        await recorder.stop()
+        await uploader.stop()
+
+    try:
+        asyncio.run(scenario())
+    finally:
+        backend.close()
+    placed = next(e for e in events if e["type"] == "placed")
+    assert placed["section"] == 5, placed

@@ -131,6 +131,60 @@ def press(page: Page, key: str, times: int = 1) -> None:
         time.sleep(0.12)  # each press is a new goal: let the throttle pass it on
 
 
+CLEAR_RADIUS = 0.075  # m around a placement spot that must show bare table: a fruit's radius, and room to settle
+SECTION_MARGIN = 0.06  # m from a spot to its section's edges: the fruit's centre stays well inside
+REACH = 0.76  # m from the shoulder in the table's plane: within the arm's reach pointing down (ARM_REACH)
+
+
+def clear_spot_in_section(page: Page, section: int, arm: str) -> tuple[float, float]:
+    """Where to put the held object down in ``section`` (x, y on the table, base_footprint), as a person
+    picks a spot: one where the picture shows bare section within ``CLEAR_RADIUS``, as near the section's
+    middle on this arm's side as the arm reaches. The highlighted section is painted green on the table,
+    so bare table is the colour most of the section's pixels have; objects, their shadows and the arm
+    are not. The clearest spot when none is wholly bare."""
+    image = camera_image(page).astype(float) / 255
+    height, width = image.shape[:2]
+    box = page.get_by_test_id("camera-image").bounding_box()
+    assert box is not None
+    (x0, x1), (y0, y1) = SECTIONS[section]
+    # the middle of the section's depth (a fruit let go often rolls a few cm towards the robot), on the
+    # arm's side of it
+    preferred = np.array([(x0 + x1) / 2, np.clip(SHOULDER_Y[arm], y0 + 0.1, y1 - 0.1)])
+
+    def pixels(points: list[tuple[float, float]]) -> np.ndarray:
+        """The picture's colours at table points, NaN where a point is outside the picture."""
+        projected = page.evaluate("([points, z]) => points.map(([x, y]) => window.crowdgraspTeleop.project(x, y, z))",
+                                  [[list(p) for p in points], TABLE_TOP])
+        colours = np.full((len(points), 3), np.nan)
+        for i, uv in enumerate(projected):
+            if uv is None:
+                continue
+            u, v = int(uv[0] * width / box["width"]), int(uv[1] * height / box["height"])
+            if 0 <= u < width and 0 <= v < height:
+                colours[i] = image[v, u]
+        return colours
+
+    grid = [(float(x), float(y)) for x in np.arange(x0 + 0.01, x1, 0.01) for y in np.arange(y0 + 0.01, y1, 0.01)]
+    bare = np.nanmedian(pixels(grid), axis=0)
+    ring = [(r * np.cos(a), r * np.sin(a)) for r in (0.0, 0.025, 0.05, CLEAR_RADIUS) for a in np.linspace(0, 2 * np.pi, 16, endpoint=False)]
+    grid_spots = [np.array([x, y]) for x in np.arange(x0 + SECTION_MARGIN, x1 - SECTION_MARGIN + 1e-9, 0.02)
+                  for y in np.arange(y0 + SECTION_MARGIN, y1 - SECTION_MARGIN + 1e-9, 0.02)]
+    candidates = [c for c in [preferred, *grid_spots] if np.hypot(c[0], c[1] - SHOULDER_Y[arm]) < REACH]
+    candidates.sort(key=lambda c: float(np.linalg.norm(c - preferred)))
+    best, best_fraction = (candidates or [preferred])[0], -1.0
+    for spot in candidates:
+        # within the section only: its boundary lines are not bare section, and the fruit's centre stays
+        # SECTION_MARGIN inside them
+        around = [(spot[0] + dx, spot[1] + dy) for dx, dy in ring]
+        colours = pixels([(x, y) for x, y in around if x0 + 0.012 < x < x1 - 0.012 and y0 + 0.012 < y < y1 - 0.012])
+        fraction = float(np.mean(np.linalg.norm(colours - bare, axis=1) < 0.1))  # NaN compares False: not seen
+        if fraction == 1.0:
+            return float(spot[0]), float(spot[1])
+        if fraction > best_fraction:
+            best, best_fraction = spot, fraction
+    return float(best[0]), float(best[1])
+
+
 @dataclass
 class PickResult:
     cycle_s: float
@@ -173,16 +227,16 @@ def pick_label_place(page: Page, label: str, shot: Callable[[str], object] = lam
     expect(page.get_by_test_id("view-panel")).to_have_attribute("data-highlight-drawn", "true")
     shot("14-highlighted-section")
 
-    # place: click the highlighted section in the picture (where it is nearest this arm), lower, open
-    (x0, x1), (y0, y1) = SECTIONS[section]
-    # as near the middle as the arm reaches: a round fruit may roll a little when let go
-    px = float(np.clip(0.45, x0 + 0.11, x1 - 0.11))
-    py = float(np.clip(SHOULDER_Y[arm], y0 + 0.13, y1 - 0.13))
+    # place: click a clear spot of the highlighted section in the picture (where it is nearest this arm),
+    # lower, open; a fruit let go on another object rolls off it, out of the section
+    px, py = clear_spot_in_section(page, section, arm)
     target = page.evaluate(f"window.crowdgraspTeleop.project({px}, {py}, {TABLE_TOP + 0.03})")
     assert target is not None
     box = page.get_by_test_id("camera-image").bounding_box()
     assert box is not None
     page.mouse.click(box["x"] + target[0], box["y"] + target[1])
+    wait_until(lambda: (p := tool_position(page, arm)) is not None and np.hypot(p[0] - px, p[1] - py) < 0.02, 20,
+               f"the {arm} gripper above the placement spot ({px:.2f}, {py:.2f})")
     settle(page, arm, ASSIST_Z, timeout=20)
     press(page, "Shift+F", 2)
     press(page, "F")
