@@ -16,6 +16,23 @@ class BlobCorrupt(Exception):
     """A stored blob no longer matches its sha256."""
 
 
+def atomic_write(path: Path, data: bytes, durable: bool = False) -> None:
+    """Write ``data`` to ``path`` through a temp file in the same folder and a rename, so a reader never
+    sees a partial file; ``durable`` also fsyncs it before the rename."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=".incoming-")
+    try:
+        with os.fdopen(fd, "wb") as handle:
+            handle.write(data)
+            if durable:
+                handle.flush()
+                os.fsync(handle.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
 class BlobStore:
     def __init__(self, root: Path) -> None:
         self.root = Path(root)
@@ -31,18 +48,7 @@ class BlobStore:
         path = self.path_for(digest)
         if path.exists():
             return digest
-        path.parent.mkdir(parents=True, exist_ok=True)
-        # Write to a temp file in the same folder, fsync, then rename: readers never see a partial blob.
-        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=".incoming-")
-        try:
-            with os.fdopen(fd, "wb") as handle:
-                handle.write(data)
-                handle.flush()
-                os.fsync(handle.fileno())
-            os.replace(tmp, path)
-        except BaseException:
-            Path(tmp).unlink(missing_ok=True)
-            raise
+        atomic_write(path, data, durable=True)
         log.debug("stored blob %s (%d bytes)", digest, len(data))
         return digest
 
@@ -70,16 +76,7 @@ class UploadStore:
         return self.root / key
 
     def put(self, key: str, data: bytes) -> None:
-        path = self.path_for(key)
-        self.root.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(dir=self.root, prefix=".incoming-")
-        try:
-            with os.fdopen(fd, "wb") as handle:
-                handle.write(data)
-            os.replace(tmp, path)
-        except BaseException:
-            Path(tmp).unlink(missing_ok=True)
-            raise
+        atomic_write(self.path_for(key), data)
 
     def get(self, key: str, sha256: str | None = None) -> bytes:
         """The upload's bytes (FileNotFoundError once deleted); checked against ``sha256`` when given."""

@@ -10,8 +10,6 @@ import csv
 import io
 import json
 import logging
-import os
-import tempfile
 import zipfile
 from collections.abc import Iterator
 from dataclasses import dataclass, field
@@ -22,7 +20,7 @@ import numpy as np
 from sqlalchemy import select
 from sqlalchemy.orm import Session
 
-from backend.core.blobstore import BlobCorrupt, BlobStore
+from backend.core.blobstore import BlobCorrupt, BlobStore, atomic_write
 from backend.core.config import Settings
 from backend.core.csv_safety import guard_record, unguard_record
 from backend.core.db import utcnow
@@ -108,9 +106,9 @@ def export_to_folder(db: Session, blobs: BlobStore, study_id: int, directory: Pa
     (directory / "clouds").mkdir(parents=True, exist_ok=True)
     rows = []
     for row, data in iter_export(db, blobs, study_id):
-        _atomic_write(directory / row["cloud"], data)
+        atomic_write(directory / row["cloud"], data)
         rows.append(row)
-    _atomic_write(directory / MANIFEST, _manifest_text(rows).encode())
+    atomic_write(directory / MANIFEST, _manifest_text(rows).encode())
     return len(rows)
 
 
@@ -123,18 +121,6 @@ def export_zip(db: Session, blobs: BlobStore, study_id: int) -> bytes:
             rows.append(row)
         archive.writestr(MANIFEST, _manifest_text(rows))
     return buffer.getvalue()
-
-
-def _atomic_write(path: Path, data: bytes) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=".partial-")
-    try:
-        with os.fdopen(fd, "wb") as handle:
-            handle.write(data)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
 
 
 @dataclass

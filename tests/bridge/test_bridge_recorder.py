@@ -35,11 +35,15 @@ class ScriptedRobot:
         return {"l": ArmObservation(time.time(), self.gap, self.target, self.forces, self.tool.copy(), DOWN)}
 
     async def capture(self) -> Capture:
-        table = np.column_stack([self.rng.uniform(0.37, 0.87, 30000), self.rng.uniform(-0.6, 0.6, 30000), np.full(30000, 0.499)])
         cube = self.rng.uniform(-0.025, 0.025, (2000, 3)) + self.tool  # the held (or just released) object
         if self.tool[2] < 0.56:
             cube[:, 2] = np.abs(cube[:, 2] - self.tool[2]) + 0.51  # resting on the table
-        points = np.concatenate([table, cube])
+        return self.view(cube)
+
+    def view(self, *above_table: np.ndarray) -> Capture:
+        """The Kinect's view of the table with these points on it, and the palm's pose for the self-filter."""
+        table = np.column_stack([self.rng.uniform(0.37, 0.87, 30000), self.rng.uniform(-0.6, 0.6, 30000), np.full(30000, 0.499)])
+        points = np.concatenate([table, *above_table])
         colours = np.full((len(points), 3), 200, np.uint8)
         palm = (self.tool + [0, 0, 0.18], DOWN)
         return Capture(points, colours, "head_mount_kinect_rgb_optical_frame", np.array([0, 0, 1.4]), np.array([0, 0, 0, 1.0]),
@@ -104,17 +108,13 @@ class ArmOverTheObject(ScriptedRobot):
     resting = np.array([0.67, 0.0, 0.535])  # a 5 cm cube on the table (top 0.499), 5 cm inside section 5
 
     async def capture(self) -> Capture:
-        table = np.column_stack([self.rng.uniform(0.37, 0.87, 30000), self.rng.uniform(-0.6, 0.6, 30000), np.full(30000, 0.499)])
         held = self.gap < 0.08
         cube = self.rng.uniform(-0.025, 0.025, (2000, 3)) + (self.tool if held else self.resting)
-        parts = [table, cube]
         if not held and np.linalg.norm(self.tool - self.resting) < 0.08:  # the open hand is still there
             t = self.rng.uniform(0.0, 1.0, 3000)
-            parts.append(np.column_stack([0.643 - 0.25 * t, self.rng.uniform(-0.03, 0.03, 3000), 0.53 + 0.17 * t]))
-        points = np.concatenate(parts)
-        colours = np.full((len(points), 3), 200, np.uint8)
-        return Capture(points, colours, "head_mount_kinect_rgb_optical_frame", np.array([0, 0, 1.4]), np.array([0, 0, 0, 1.0]),
-                       {"l_gripper_palm_link": (self.tool + [0, 0, 0.18], DOWN)}, time.time())
+            forearm = np.column_stack([0.643 - 0.25 * t, self.rng.uniform(-0.03, 0.03, 3000), 0.53 + 0.17 * t])
+            return self.view(cube, forearm)
+        return self.view(cube)
 
 
 def test_a_placement_is_seen_once_the_hand_has_left_the_object(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
