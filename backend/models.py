@@ -8,6 +8,7 @@ from typing import Any
 
 from sqlalchemy import (
     JSON,
+    BigInteger,
     Boolean,
     Enum,
     Float,
@@ -80,6 +81,8 @@ class User(Base):
     is_anonymous: Mapped[bool] = mapped_column(Boolean, default=False)
     tutorial_done: Mapped[bool] = mapped_column(Boolean, default=False)
     created_at: Mapped[datetime] = mapped_column(UTCDateTime, default=utcnow)
+    # bytes of clouds a guest has uploaded in all, refused uploads included (CROWDGRASP_GUEST_UPLOAD_MAX_BYTES)
+    uploaded_bytes: Mapped[int] = mapped_column(BigInteger, default=0, server_default=text("0"))
 
 
 class AuthToken(Base):

@@ -1,4 +1,4 @@
-"""canonical objects belong to a study
+"""canonical objects belong to a study; a guest's upload volume is counted
 
 Revision ID: 0008
 Revises: 0007
@@ -10,6 +10,9 @@ records (grasps, models) use it; one used by several studies is copied into each
 and model is pointed at its own study's copy, so every mapping is kept. An object nothing uses yet
 was wanted by every study, so it is copied into each study (and stays without one when there is no
 study). Records without a study keep objects without one.
+
+``users.uploaded_bytes`` counts what a guest account has uploaded in all, in the database so that the
+bound holds across API processes and restarts.
 """
 from __future__ import annotations
 
@@ -71,9 +74,13 @@ def upgrade() -> None:
     _move_into_studies(connection)
     with op.batch_alter_table('objects', schema=None) as batch_op:
         batch_op.create_unique_constraint('uq_objects_study_name', ['study_id', 'name'])
+    with op.batch_alter_table('users', schema=None) as batch_op:
+        batch_op.add_column(sa.Column('uploaded_bytes', sa.BigInteger(), server_default=sa.text('0'), nullable=False))
 
 
 def downgrade() -> None:
+    with op.batch_alter_table('users', schema=None) as batch_op:
+        batch_op.drop_column('uploaded_bytes')
     connection = op.get_bind()
     # one global object per name again: the copies fold into the oldest, and their records follow it
     rows = connection.execute(sa.text("SELECT id, name FROM objects ORDER BY id")).all()

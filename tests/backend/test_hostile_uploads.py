@@ -9,9 +9,11 @@ from pathlib import Path
 from typing import Any
 
 import pytest
+from fastapi.testclient import TestClient
 
 from backend.core.blobstore import UploadStore
 from backend.core.replies import send_reply
+from backend.main import create_app
 from backend.models import ObjectModelRow
 from backend.services import datasets
 from backend.services.errors import ServiceError
@@ -166,6 +168,11 @@ def test_a_guests_upload_volume_is_bounded_in_words(api: Api) -> None:
     assert refused.json()["detail"] == ("guest accounts may upload at most 428 KiB of clouds in all; this one (143 KiB) "
                                         "would bring yours to 571 KiB. Register an account to upload more.")
     assert _recognise(api, _guest(api), "milk.pcd", data).status_code == 409  # another guest has its own tally
+    # the tally is the account's, not the process's: another API process (or a restart) refuses it too
+    with TestClient(create_app(api.settings, run_reaper=False)) as other_process:
+        again = other_process.post("/api/v1/recognitions", headers={"Authorization": f"Bearer {guest}"},
+                                   files={"cloud": ("milk.pcd", data, "application/octet-stream")})
+        assert again.status_code == 403 and "at most 428 KiB" in again.json()["detail"], again.text
     registered = api.post("/auth/register", json={"email": "r@example.org", "password": "participant-pw"})
     api.client.cookies.clear()
     for _ in range(4):  # registered accounts are not bounded

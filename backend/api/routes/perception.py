@@ -225,7 +225,8 @@ async def _recognise(request: Request, db: Session, user: User, settings: Settin
     data = await cloud.read(settings.max_upload_bytes + 1)
     if len(data) > settings.max_upload_bytes:
         raise ServiceError(413, f"cloud: larger than the {settings.max_upload_bytes} byte limit")
-    charge_upload(request, user, len(data), settings)  # before parsing: a refused upload cost its bytes too
+    # before parsing: a refused upload cost its bytes too
+    await run_in_threadpool(charge_upload, db, user, len(data), settings)
     digest = await run_in_threadpool(_check, data, cloud.filename, settings)
     if await run_in_threadpool(_active_model_count, db, params["study_id"]) == 0:
         scope = f"study {params['study_id']}" if params["study_id"] is not None else "the global scope"
