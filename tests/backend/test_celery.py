@@ -13,11 +13,24 @@ import pytest
 from fastapi.testclient import TestClient
 
 from backend.core.config import Settings
+from backend.core.migrate import upgrade
 from backend.main import create_app
 from tests.conftest import REDIS_URL
 
 pytestmark = pytest.mark.slow
 ROOT = Path(__file__).resolve().parents[2]
+
+
+def _staff_token(app: object, client: TestClient) -> str:
+    from backend.models import Role
+    from backend.services import accounts
+
+    with app.state.sessionmaker() as db:  # type: ignore[attr-defined]
+        accounts.create_user(db, "researcher@example.org", "staff-password", Role.researcher)
+        db.commit()
+    login = client.post("/api/v1/auth/login", json={"email": "researcher@example.org", "password": "staff-password"})
+    client.cookies.clear()
+    return str(login.json()["access_token"])
 
 
 @pytest.mark.parametrize("transport", ["embedded", "redis"])
@@ -27,6 +40,7 @@ def test_worker_answers_health_check(transport: str, tmp_path: Path) -> None:
         env |= {"CROWDGRASP_BROKER_URL": REDIS_URL, "CROWDGRASP_RESULT_BACKEND": REDIS_URL}
     settings = Settings(data_dir=tmp_path, broker_url=env.get("CROWDGRASP_BROKER_URL"),
                         result_backend=env.get("CROWDGRASP_RESULT_BACKEND"), frontend_dist=tmp_path / "none")
+    upgrade(settings.sqlalchemy_url)  # a staff login reads who answered
     app = create_app(settings, run_reaper=False)
     with TestClient(app) as client:
         assert client.get("/api/v1/health").json() == {"status": "ok"}
@@ -44,7 +58,10 @@ def test_worker_answers_health_check(transport: str, tmp_path: Path) -> None:
                     break
                 assert worker.poll() is None, worker.stderr.read().decode()[-2000:]
             assert answer.get("workers") == "ok", answer
-            assert answer["answered_by"]["worker"] == socket.gethostname() and answer["answered_by"]["pid"] > 0
+            assert "answered_by" not in answer  # which worker answered is for staff only
+            staff = client.get("/api/v1/health?workers=true", headers={"Authorization": f"Bearer {_staff_token(app, client)}"})
+            answered_by = staff.json()["answered_by"]
+            assert answered_by["worker"] == socket.gethostname() and answered_by["pid"] > 0
         finally:
             worker.terminate()
             worker.wait(timeout=20)

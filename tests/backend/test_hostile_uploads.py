@@ -23,7 +23,9 @@ from tests.conftest import REALDATA
 from tests.worker.test_io_fuzz import hostile_pcd_bomb, hostile_ply_faces
 
 #: A refusal is parsing a header: well under this, even on a busy machine (the test client included).
-REFUSAL_SECONDS = 1.0
+# CPU seconds of this process (the app serves from a thread of it): a bound a busy machine does not
+# stretch, as a wall-clock one would; the benchmark (backend.bench_hostile) gives the answer times
+REFUSAL_CPU_SECONDS = 1.0
 HOSTILE = [("faces.ply", hostile_ply_faces(), "2000000 items of 'face'"),
            ("bomb.pcd", hostile_pcd_bomb(), "6250000 points")]
 
@@ -51,27 +53,27 @@ def _with_a_model(api: Api) -> None:
         db.commit()
 
 
-@pytest.mark.parametrize("name, data, words", HOSTILE)
+@pytest.mark.parametrize("name, data, words", HOSTILE, ids=[name for name, _, _ in HOSTILE])
 def test_hostile_recognition_uploads_answer_422_at_once_and_store_nothing(api: Api, name: str, data: bytes,
                                                                           words: str) -> None:
     token = _guest(api)
     _with_a_model(api)  # so that only the cloud can refuse it
-    t0 = time.perf_counter()
+    t0 = time.process_time()
     response = _recognise(api, token, name, data)
-    assert time.perf_counter() - t0 < REFUSAL_SECONDS
+    assert time.process_time() - t0 < REFUSAL_CPU_SECONDS
     assert response.status_code == 422, response.text
     detail = response.json()["detail"]
     assert detail.startswith(f"cloud: {name}:") and words in detail, detail
     assert _stored_files(api) == []
 
 
-@pytest.mark.parametrize("name, data, words", HOSTILE)
+@pytest.mark.parametrize("name, data, words", HOSTILE, ids=[name for name, _, _ in HOSTILE])
 def test_hostile_grasp_uploads_answer_422_at_once_and_store_nothing(api: Api, name: str, data: bytes, words: str) -> None:
     w, _, _ = live_world(api)
     before = table_counts(api)
-    t0 = time.perf_counter()
+    t0 = time.process_time()
     response = upload(api, w.robot["token"], data, metadata(), filename=name)
-    assert time.perf_counter() - t0 < REFUSAL_SECONDS
+    assert time.process_time() - t0 < REFUSAL_CPU_SECONDS
     assert response.status_code == 422 and words in response.json()["detail"], response.text
     assert table_counts(api) == before and _stored_files(api) == []
 
@@ -84,11 +86,11 @@ def test_a_hostile_dataset_import_names_the_file_and_stores_nothing(api: Api, tm
         (folder / "clouds" / name).write_bytes(data)
     (folder / "manifest.csv").write_text("cloud,label\nclouds/good.pcd,milk\nclouds/faces.ply,mug\nclouds/bomb.pcd,mug\n")
     before = table_counts(api)
-    t0 = time.perf_counter()
+    t0 = time.process_time()
     with api.session() as db:
         report = datasets.import_folder(db, api.app.state.blobs, folder, api.settings)  # type: ignore[attr-defined]
         db.rollback()
-    assert time.perf_counter() - t0 < 2 * REFUSAL_SECONDS
+    assert time.process_time() - t0 < 2 * REFUSAL_CPU_SECONDS
     assert report.imported == 0 and len(report.problems) == 2, report.problems
     assert "line 3: clouds/faces.ply" in report.problems[0] and "items of 'face'" in report.problems[0]
     assert "line 4: clouds/bomb.pcd" in report.problems[1] and "6250000 points" in report.problems[1]

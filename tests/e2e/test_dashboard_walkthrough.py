@@ -308,7 +308,7 @@ def test_researcher_runs_a_study_from_the_dashboard(served: Platform, gl_browser
     outsider = served.api(OUTSIDER, PASSWORD)
     assert study_id not in [s["id"] for s in outsider.get("/studies", params={"include_past": True}).json()]
     assert outsider.get("/sessions", params={"status": "live"}).json() == []
-    assert outsider.get(f"/studies/{study_id}/slots").status_code == 403
+    assert outsider.get(f"/studies/{study_id}/slots").status_code == 404  # as if it did not exist
     assert outsider.post(f"/sessions/{session_id}/watch").status_code in (403, 404)
     other = context.browser.new_context(viewport={"width": 1300, "height": 900})
     other_page = other.new_page()

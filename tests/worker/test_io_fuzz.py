@@ -26,6 +26,7 @@ from worker.perception.errors import CloudError
 from worker.perception.io import ReadLimits, pcd_bytes, ply_bytes, read_cloud
 
 #: Generous per-input bounds: a refusal takes milliseconds, a real file tens of them.
+# CPU seconds of the reading thread: a busy machine does not stretch them as it does wall-clock time
 MAX_SECONDS_PER_INPUT = 1.0
 #: Peak memory allowed beyond what the input itself could fairly need (float64 copies of its values).
 MEMORY_SLACK_BYTES = 32 * 1024 * 1024
@@ -110,7 +111,7 @@ def _mutate(data: bytes, ops: list[tuple[str, int, int]]) -> bytes:
 def _read_bounded(data: bytes) -> Cloud | CloudError:
     """Read and validate as the API does, asserting the time and memory bounds."""
     tracemalloc.start()
-    t0 = time.perf_counter()
+    t0 = time.thread_time()
     try:
         cloud = validate(read_cloud(data, name="fuzz", limits=API_LIMITS), require_color=False, max_extent_m=1e9,
                          min_points=1, name="fuzz")
@@ -118,7 +119,7 @@ def _read_bounded(data: bytes) -> Cloud | CloudError:
     except CloudError as exc:  # anything else propagates and fails the test
         result = exc
     finally:
-        elapsed = time.perf_counter() - t0
+        elapsed = time.thread_time() - t0
         _, peak = tracemalloc.get_traced_memory()
         tracemalloc.stop()
     assert elapsed < MAX_SECONDS_PER_INPUT, f"{elapsed:.2f} s for an input of {len(data)} bytes: {data[:300]!r}"
@@ -167,11 +168,11 @@ def hostile_pcd_bomb(points: int = 6_250_000) -> bytes:
     (hostile_ply_faces(), ["2000000 items of 'face'", "only"]),
     (hostile_ply_faces(10**12), ["1000000000000 items of 'face'"]),
     (hostile_pcd_bomb(), ["6250000 points", "at most 2000000"]),
-])
+], ids=["ply-faces-first", "ply-10^12-faces", "pcd-bomb"])
 def test_issue_19_files_are_refused_in_milliseconds(data: bytes, words: list[str]) -> None:
-    t0 = time.perf_counter()
+    t0 = time.thread_time()
     result = _read_bounded(data)
-    assert time.perf_counter() - t0 < 0.1
+    assert time.thread_time() - t0 < 0.1
     assert isinstance(result, CloudError)
     for word in words:
         assert word in str(result), str(result)
@@ -193,9 +194,9 @@ def test_lists_before_the_vertices_are_skipped_by_arithmetic(tmp_path: Path) -> 
     faces["n"] = 3
     header = (b"ply\nformat binary_little_endian 1.0\nelement face 1000000\nproperty list uchar int vertex_indices\n"
               b"element vertex 1000\nproperty float x\nproperty float y\nproperty float z\nend_header\n")
-    t0 = time.perf_counter()
+    t0 = time.thread_time()
     cloud = read_cloud(header + faces.tobytes() + points.tobytes())
-    assert time.perf_counter() - t0 < 0.2  # a million faces, no Python loop over them
+    assert time.thread_time() - t0 < 0.2  # a million faces, no Python loop over them
     np.testing.assert_allclose(cloud.points, points, atol=1e-7)
     faces["n"][10] = 4  # varying lengths before the vertices: refused beyond the walked bound, in words
     with pytest.raises(CloudError, match="list lengths vary"):
