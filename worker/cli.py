@@ -59,9 +59,10 @@ def evaluate(directory: str, iterations: int, train_fraction: float, seed: int, 
 
     Per object, a random TRAIN_FRACTION of the views builds the models (Algorithm 1), the rest is
     recognised; repeated ITERATIONS times. Prints accuracy mean ± std, the confusion matrix,
-    models per object and timings.
+    models per object and timings. An object with too few views for a training and a test view
+    (fewer than 2) is left out, and said so; with no object left it exits 1 with the reason.
     """
-    from .evaluate import EvalConfig
+    from .evaluate import EvalConfig, EvaluationRefused
     from .evaluate import evaluate as run
     from .perception.classifier import MergeClassifier
     from .perception.errors import PerceptionError
@@ -77,12 +78,18 @@ def evaluate(directory: str, iterations: int, train_fraction: float, seed: int, 
         click.echo(f"skipped {path}: {reason}", err=True)
     if not items:
         raise click.ClickException(f"{directory}: no readable clouds")
-    res = run(items, EvalConfig(iterations=iterations, train_fraction=train_fraction, seed=seed,
-                                baseline=baseline, alpha=alpha), clf, truth=_load_truth(directory, items))
+    try:
+        res = run(items, EvalConfig(iterations=iterations, train_fraction=train_fraction, seed=seed,
+                                    baseline=baseline, alpha=alpha), clf, truth=_load_truth(directory, items))
+    except EvaluationRefused as exc:  # no test view: no accuracy to print
+        raise click.ClickException(f"{directory}: {exc}") from exc
+    for left in res["left_out"]:
+        click.echo(f"left out {left['reason']}", err=True)
     res["unreadable"] = [{"view": p, "reason": r} for p, r in bad]
     t = res["timing"]
     click.echo(f"accuracy {100 * res['accuracy_mean']:.1f}% ± {100 * res['accuracy_std']:.1f}% over "
-               f"{iterations} iterations ({res['objects']} objects, {res['views']} views, {res['method']})")
+               f"{iterations} iterations ({res['objects']} objects, {res['views']} views, {res['test_views']} "
+               f"test views, {res['method']})")
     click.echo(f"models per object {res['models_per_object']:.2f}; build {t['build_s']:.1f} s; "
                f"recognition p50 {t['recognize_ms_p50']:.0f} ms, p95 {t['recognize_ms_p95']:.0f} ms")
     if "models_per_rest_pose" in res:

@@ -10,7 +10,8 @@ from __future__ import annotations
 
 import logging
 import time
-from collections.abc import Callable
+from collections import Counter
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 
 import numpy as np
@@ -56,6 +57,19 @@ class EvalConfig:
     stranger_bar: float | None = DEFAULT_STRANGER_BAR  # None: the open set by the descriptor bar alone
 
 
+def train_count(views: int, fraction: float) -> int:
+    """How many of an object's ``views`` train: ``fraction`` of them, rounded, but at least one each
+    side when there are two or more (one view can only train)."""
+    k = int(round(views * fraction))
+    return min(max(k, 1), views - 1) if views > 1 else views
+
+
+def views_needed(fraction: float) -> int:
+    """The fewest views an object needs for :func:`split` to give it a training and a test view
+    (2 for every fraction, since the split keeps one each side)."""
+    return next(n for n in range(1, 10_000) if 0 < train_count(n, fraction) < n)
+
+
 def split(labels: list[str], fraction: float, rng: np.random.Generator) -> tuple[list[int], list[int]]:
     """Per label, a random ``fraction`` of the indices for training (at least one each side when possible)."""
     train, test = [], []
@@ -64,11 +78,66 @@ def split(labels: list[str], fraction: float, rng: np.random.Generator) -> tuple
         by.setdefault(lab, []).append(i)
     for lab in sorted(by):
         idx = list(rng.permutation(by[lab]))
-        k = int(round(len(idx) * fraction))
-        k = min(max(k, 1), len(idx) - 1) if len(idx) > 1 else len(idx)
+        k = train_count(len(idx), fraction)
         train += idx[:k]
         test += idx[k:]
     return sorted(train), sorted(test)
+
+
+def plural(n: int, word: str) -> str:
+    return f"{n} {word}{'' if n == 1 else 's'}"
+
+
+@dataclass
+class LeftOut:
+    """An object the evaluation leaves out: too few usable views for a training and a test view."""
+
+    label: str
+    views: int
+    needed: int
+
+    def describe(self, unit: str = "view") -> str:
+        return f"{self.label} has {plural(self.views, unit)}, needs at least {self.needed}"
+
+    def to_dict(self, unit: str = "view") -> dict:
+        return {"object": self.label, "views": self.views, "needed": self.needed, "reason": self.describe(unit)}
+
+
+class EvaluationRefused(ValueError):
+    """Nothing can be evaluated: no object has enough views for a training and a test view.
+
+    An evaluation with no test view has no accuracy; reporting 0% ± 0% would be a guess."""
+
+    def __init__(self, left_out: list[LeftOut], needed: int, unit: str = "view") -> None:
+        self.left_out, self.needed, self.unit = left_out, needed, unit
+        super().__init__(self.describe())
+
+    def describe(self, unit: str | None = None) -> str:
+        unit = unit or self.unit
+        why = f"every object needs at least {plural(self.needed, unit)} (one to train on, one to test)"
+        if not self.left_out:
+            return f"nothing to evaluate: there are no usable labelled {unit}s; {why}"
+        return (f"nothing to evaluate: {why}, and none has that many: "
+                + "; ".join(o.describe(unit) for o in self.left_out))
+
+
+def eligible(clean: list[tuple], fraction: float, also_labels: Iterable[str] = (),
+             unit: str = "view") -> tuple[list[tuple], list[LeftOut]]:
+    """The items of the objects with enough views to split, and the objects left out (``also_labels``:
+    objects in scope whose views were all unusable, left out with 0). Raises :class:`EvaluationRefused`
+    when no object is left."""
+    needed = views_needed(fraction)
+    counts = Counter(lab for _, lab, *_ in clean)
+    for lab in also_labels:
+        counts.setdefault(lab, 0)
+    left_out = [LeftOut(lab, n, needed) for lab, n in sorted(counts.items()) if n < needed]
+    dropped = {o.label for o in left_out}
+    kept = [item for item in clean if item[1] not in dropped]
+    if not kept:
+        raise EvaluationRefused(left_out, needed, unit)
+    for o in left_out:
+        log.info("evaluation leaves out %s", o.describe(unit))
+    return kept, left_out
 
 
 #: An evaluation item: ``(view_id, label, cloud)`` or ``(view_id, label, cloud, up)``, ``up`` the
@@ -90,16 +159,21 @@ def validated(items: list[Item]) -> tuple[list[tuple[str, str, Cloud, np.ndarray
 
 def evaluate(items: list[Item], config: EvalConfig | None = None,
              classifier: MergeClassifier | None = None, progress: bool = True,
-             truth: dict | None = None) -> dict:
+             truth: dict | None = None, also_labels: Iterable[str] = (), unit: str = "view") -> dict:
     """Run the protocol on ``items`` = ``[(view_id, label, cloud), ...]``; returns the result document.
 
     With ``truth`` (``{view_id: worker.render.ViewTruth}`` for every item, as a rendered dataset's
     manifest gives) the document adds ``models_per_rest_pose`` (models over the rest poses each
     object's training views cover, mean over objects and iterations) and ``wrong_merge_rate`` (the
-    share of the merges made that the renderer's ground truth calls wrong, over all iterations)."""
+    share of the merges made that the renderer's ground truth calls wrong, over all iterations).
+
+    Objects with too few views for a training and a test view are left out (``left_out`` says which,
+    with ``also_labels`` for objects whose views were all unusable, in words of ``unit``); with none
+    left it raises :class:`EvaluationRefused` rather than report an accuracy over no test view."""
     cfg = config or EvalConfig()
     rng = np.random.default_rng(cfg.seed)
     clean, skipped = validated(items)
+    clean, left_out = eligible(clean, cfg.train_fraction, also_labels, unit)
     labels_all = sorted({lab for _, lab, *_ in clean})
     pos = {lab: i for i, lab in enumerate(labels_all + [UNKNOWN])}
     confusion = np.zeros((len(labels_all), len(labels_all) + 1), dtype=int)
@@ -171,6 +245,9 @@ def evaluate(items: list[Item], config: EvalConfig | None = None,
         "config": {k: getattr(cfg, k) for k in cfg.__dataclass_fields__},
         "queries": queries,
         "views": len(clean), "objects": len(labels_all), "skipped": skipped,
+        "test_views": int(sum(r["test_views"] for r in iterations)),
+        "views_needed": views_needed(cfg.train_fraction),
+        "left_out": [o.to_dict(unit) for o in left_out],
     }
 
 

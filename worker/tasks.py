@@ -589,10 +589,8 @@ def _answer(doc: dict[str, Any], labels_to_objects: dict[int, int | None]) -> di
 @app.task(bind=True, name="worker.tasks.evaluate", acks_late=True, autoretry_for=TRANSIENT, max_retries=2)
 def evaluate(self: Task, job_id: int) -> dict[str, Any]:
     """The paper's protocol on a study's labelled grasps: ``params`` = ``study_id``, ``iterations``,
-    ``train_fraction``, ``seed``."""
-    from worker.evaluate import EvalConfig
-    from worker.evaluate import evaluate as run_protocol
-
+    ``train_fraction``, ``seed``. Objects with too few usable records are left out (the result's
+    ``left_out``); with none left the job fails with the reason instead of reporting an accuracy."""
     settings = get_settings()
     url = settings.sqlalchemy_url
 
@@ -600,15 +598,49 @@ def evaluate(self: Task, job_id: int) -> dict[str, Any]:
         progress = JobProgress(self, job_id, url)
         with session_scope(url) as db:
             views = collect_views(db, BlobStore(settings.blob_root), params)
-        progress(0.05, f"evaluating on {len(views.items)} views of {len(views.labels)} objects", force=True)
-        config = EvalConfig(iterations=int(params.get("iterations", 5)),
-                            train_fraction=float(params.get("train_fraction", 0.5)), seed=int(params.get("seed", 0)))
-        result = jsonable(run_protocol([(i.view_id, i.label, i.cloud, i.up) for i in views.items], config, progress=False))
-        result["skipped_views"] = [{"view": v, "reason": r} for v, r in views.skipped]
-        with session_scope(url) as db:
-            job = job_row(db, job_id)
-            job.status, job.progress, job.finished_at, job.result = JobStatus.succeeded, 1.0, utcnow(), result
-            job.message = f"accuracy {result['accuracy_mean']:.3f} ± {result['accuracy_std']:.3f}"
-        return {"job_id": job_id, "status": "succeeded"}
+        progress(0.05, f"evaluating on {len(views.items)} records of {len(views.labels)} objects", force=True)
+        return evaluation_outcome(job_id, url, params, views)
 
     return run_job(job_id, settings, work)
+
+
+def evaluation_outcome(job_id: int, url: str, params: dict[str, Any], views: CollectedViews) -> dict[str, Any]:
+    """Run the protocol on the collected views and store its result on the job, or fail the job with
+    the plain reason when no object has a training and a test record."""
+    from worker.evaluate import EvalConfig, EvaluationRefused
+    from worker.evaluate import evaluate as run_protocol
+
+    config = EvalConfig(iterations=int(params.get("iterations", 5)),
+                        train_fraction=float(params.get("train_fraction", 0.5)), seed=int(params.get("seed", 0)))
+    skipped_views = [{"view": v, "reason": r} for v, r in views.skipped]
+    try:
+        result = jsonable(run_protocol([(i.view_id, i.label, i.cloud, i.up) for i in views.items], config,
+                                       progress=False, also_labels=views.labels, unit="record"))
+    except EvaluationRefused as refused:
+        reason = str(refused)
+        log.info("evaluation job %d refused: %s", job_id, reason)
+        with session_scope(url) as db:
+            job = job_row(db, job_id)
+            job.status, job.finished_at, job.error, job.message = JobStatus.failed, utcnow(), reason, f"refused: {reason}"
+            job.result = {"refused": reason, "views_needed": refused.needed, "test_views": 0,
+                          "left_out": [o.to_dict("record") for o in refused.left_out], "skipped_views": skipped_views}
+        return {"job_id": job_id, "status": "failed", "error": reason}
+    result["skipped_views"] = skipped_views
+    with session_scope(url) as db:
+        job = job_row(db, job_id)
+        job.status, job.progress, job.finished_at, job.result = JobStatus.succeeded, 1.0, utcnow(), result
+        job.message = evaluation_message(result)
+    return {"job_id": job_id, "status": "succeeded"}
+
+
+def evaluation_message(result: dict[str, Any]) -> str:
+    """The job's one line: the accuracy, over what, and which objects were left out."""
+    from worker.evaluate import plural
+
+    line = (f"accuracy {result['accuracy_mean']:.3f} ± {result['accuracy_std']:.3f} over "
+            f"{plural(result['test_views'], 'test record')} of {plural(result['objects'], 'object')}")
+    left_out = result.get("left_out") or []
+    if left_out:
+        line += f"; left out {plural(len(left_out), 'object')} with too few records: " + "; ".join(
+            o["reason"] for o in left_out)
+    return line

@@ -242,6 +242,16 @@ def score_candidate(query: Prepared, im: IndexedModel, alpha: float, seed: int =
                      float(close.mean()), float("nan"), r.transformation)
 
 
+def best_per_model(cands: list[Candidate]) -> list[Candidate]:
+    """One candidate per model, its best registration, lowest ``s_err`` first: the retry registers the
+    nearest model again, and that second try replaces the first rather than listing the model twice."""
+    best: dict[str, Candidate] = {}
+    for c in cands:
+        if c.model_id not in best or c.s_err < best[c.model_id].s_err:
+            best[c.model_id] = c
+    return sorted(best.values(), key=lambda c: c.s_err)
+
+
 def recognize(cloud: Cloud, index: ModelIndex, *, alpha: float = 0.5, shortlist_size: int = DEFAULT_SHORTLIST,
               margin: float = DEFAULT_MARGIN,
               min_score: float = DEFAULT_MIN_SCORE, max_distance: float | None = DEFAULT_MAX_DISTANCE,
@@ -294,7 +304,7 @@ def recognize(cloud: Cloud, index: ModelIndex, *, alpha: float = 0.5, shortlist_
         more = [t for t in shortlist(desc, index, len(tried) + fallback) if t[1].model.model_id not in tried]
         for dist, im in [short[0]] + more[:fallback]:
             score(dist, im, seed + 1)
-        cands.sort(key=lambda c: c.s_err)
+        cands = best_per_model(cands)
     best = cands[0]
     best_score = 1.0 - best.s_err
     label = best.label if best_score >= min_score else UNKNOWN
