@@ -632,10 +632,11 @@ class ModelOut(ORMModel):
 class EvaluationIn(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
-    study_id: DbInt
-    iterations: int = Field(5, ge=1, le=50)
-    train_fraction: float = Field(0.5, gt=0, lt=1)
-    seed: int = Field(0, ge=0, le=2**31 - 1)
+    study_id: DbInt = Field(description="Evaluate this study's labelled records of successful pickups.")
+    iterations: int = Field(5, ge=1, le=50, description="Random train/test splits, each evaluated afresh.")
+    train_fraction: float = Field(0.5, gt=0, lt=1, description="Share of each object's records that trains; every "
+                                  "object keeps at least one record each side, so it needs at least 2.")
+    seed: int = Field(0, ge=0, le=2**31 - 1, description="Seed of the random splits (the same seed, the same splits).")
 
 
 class RecognitionOut(BaseModel):
@@ -795,11 +796,24 @@ class ReportConfusion(BaseModel):
     matrix: list[list[int]]
 
 
+class ReportLeftOut(BaseModel):
+    object: str = Field(description="The object (its canonical name, or the crowd label when unmapped).")
+    records: int = Field(description="Its usable labelled records of successful pickups.")
+    needed: int = Field(description="How many it needs: one to train on, one to test.")
+    reason: str = Field(description="The same in words, e.g. `mug has 1 record, needs at least 2`.")
+
+
 class ReportEvaluation(BaseModel):
     job_id: int
     finished_at: datetime | None
-    accuracy_mean: float
-    accuracy_std: float
+    accuracy_mean: float | None = Field(description="Mean recognition accuracy over the iterations; null when the "
+                                                    "evaluation recognised no test view (see `no_accuracy_reason`).")
+    accuracy_std: float | None = Field(description="Its standard deviation over the iterations; null with it.")
+    no_accuracy_reason: str | None = Field(
+        None, description="Why there is no accuracy: the evaluation was refused (no object had a training and a "
+                          "test record) or recognised no test view; null when there is one.")
+    test_views: int | None = Field(None, description="Test views recognised over all iterations; null: not recorded.")
+    left_out: list[ReportLeftOut] = Field([], description="Objects left out for too few records, with why.")
     iterations: int
     models_per_object: float | None = Field(description="The evaluation's own models per object (its training builds).")
     confusion: ReportConfusion
@@ -817,4 +831,6 @@ class StudyReportOut(BaseModel):
     models: int = Field(description="The study's active models.")
     models_per_object: float | None = Field(description="Active models per modelled object (per distinct model label); "
                                                         "null: none built.")
-    evaluation: ReportEvaluation | None = Field(description="The study's latest succeeded evaluation; null: none yet.")
+    evaluation: ReportEvaluation | None = Field(
+        description="The study's latest succeeded evaluation, else its latest refused one (accuracy null, with why); "
+                    "null: none yet.")

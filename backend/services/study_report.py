@@ -28,7 +28,7 @@ from dataclasses import dataclass
 from datetime import datetime
 from typing import Any
 
-from sqlalchemy import func, select
+from sqlalchemy import and_, case, func, or_, select
 from sqlalchemy.orm import Session
 
 from backend.core.db import utcnow
@@ -170,22 +170,67 @@ def label_figures(db: Session, study_id: int, models: Counter[int]) -> tuple[dic
 
 # --- evaluation ----------------------------------------------------------------------------------
 
+def test_views_of(result: dict[str, Any]) -> int | None:
+    """How many test views the evaluation recognised: its ``test_views``, else the sum over its iterations,
+    else its confusion matrix's total (results written before evaluations counted them); None: unknown."""
+    if isinstance(result.get("test_views"), int):
+        return int(result["test_views"])
+    iterations = result.get("iterations")
+    if isinstance(iterations, list) and iterations and all(isinstance(it, dict) and "test_views" in it for it in iterations):
+        return sum(int(it["test_views"]) for it in iterations)
+    matrix = (result.get("confusion") or {}).get("matrix")
+    if isinstance(matrix, list) and matrix:
+        return sum(int(n) for row in matrix for n in row)
+    return None
+
+
+def left_out_of(result: dict[str, Any]) -> list[dict[str, Any]]:
+    """The objects the evaluation left out, in the report's shape (the worker writes ``views``)."""
+    out = []
+    for o in result.get("left_out") or []:
+        if isinstance(o, dict) and "object" in o:
+            records = int(o.get("views", o.get("records", 0)) or 0)
+            out.append({"object": str(o["object"]), "records": records, "needed": int(o.get("needed") or 0),
+                        "reason": str(o.get("reason") or "")})
+    return out
+
+
+def no_accuracy_reason(job: Job, test_views: int | None) -> str | None:
+    """Why the evaluation has no accuracy to report (None: it has one)."""
+    result = job.result or {}
+    if job.status == JobStatus.failed:
+        return f"evaluation #{job.id} was refused: {result.get('refused') or job.error}"
+    if test_views == 0:
+        return (f"evaluation #{job.id} recognised no test view, so it has no accuracy: every object needs at "
+                "least 2 labelled records of successful pickups (one to train on, one to test); run it again "
+                "once the objects have them")
+    return None
+
+
 def latest_evaluation(db: Session, study_id: int) -> dict[str, Any] | None:
-    """The study's latest succeeded evaluation job, in the report's shape (one query); None without one."""
+    """The study's latest succeeded evaluation, else its latest refused one (too few records), in the
+    report's shape (one query); None without either. An evaluation without a test view reports no
+    accuracy, only why."""
+    refused = and_(Job.status == JobStatus.failed, Job.result["refused"].as_string().is_not(None))
     job = db.scalars(select(Job).where(
-        Job.kind == JobKind.evaluation, Job.status == JobStatus.succeeded,
+        Job.kind == JobKind.evaluation, or_(Job.status == JobStatus.succeeded, refused),
         Job.params["study_id"].as_integer() == study_id).order_by(
-        Job.finished_at.desc(), Job.id.desc()).limit(1)).first()
+        case((Job.status == JobStatus.succeeded, 0), else_=1), Job.finished_at.desc(), Job.id.desc()).limit(1)).first()
     if job is None:
         return None
     result = job.result or {}
     confusion = result.get("confusion") or {}
     labels = [str(label) for label in confusion.get("labels") or []]
     iterations = result.get("iterations")
+    test_views = test_views_of(result)
+    reason = no_accuracy_reason(job, test_views)
     return {
         "job_id": job.id, "finished_at": job.finished_at,
-        "accuracy_mean": float(result.get("accuracy_mean") or 0.0),
-        "accuracy_std": float(result.get("accuracy_std") or 0.0),
+        "accuracy_mean": None if reason else float(result.get("accuracy_mean") or 0.0),
+        "accuracy_std": None if reason else float(result.get("accuracy_std") or 0.0),
+        "no_accuracy_reason": reason,
+        "test_views": test_views,
+        "left_out": left_out_of(result),
         "iterations": len(iterations) if isinstance(iterations, list) else int(iterations or 0),
         "models_per_object": result.get("models_per_object") if isinstance(result.get("models_per_object"),
                                                                              (int, float)) else None,

@@ -37,6 +37,7 @@ from backend.core.config import Settings
 from backend.models import Job, JobKind, ObjectModelRow, User
 from backend.schemas import EvaluationIn, GraspOutcomeIn, GraspStats, JobOut, ModelBuildIn, ModelOut, RecognitionOut
 from backend.services.errors import ServiceError
+from backend.services.evaluations import queued_message, require_evaluable
 from backend.services.grasps import validate_cloud
 from backend.services.object_models import grasp_stats, record_grasp_outcome
 
@@ -266,20 +267,32 @@ async def _recognise(request: Request, db: Session, user: User, settings: Settin
     return answer
 
 
-@router.post("/evaluations", response_model=JobOut, status_code=status.HTTP_202_ACCEPTED)
+@router.post("/evaluations", response_model=JobOut, status_code=status.HTTP_202_ACCEPTED,
+             responses={409: {"description": "No object of the study has enough labelled records of successful "
+                                             "pickups (2: one to train on, one to test); the detail names each "
+                                             "object, its records and how many it needs"}})
 def start_evaluation(body: EvaluationIn, request: Request, user: ResearcherUser, db: SessionDep) -> Job:
     """Run the paper's protocol on a study's labelled grasps (researcher): per object a random
     train/test split, build models from the training views, recognise the test views, repeat. The
-    study's owner, members and admins."""
+    study's owner, members and admins.
+
+    Every object needs at least 2 labelled records of successful pickups, one to train on and one to
+    test, whatever `train_fraction`. Objects with fewer are left out (the queued job's `message` names
+    them, the result's `left_out` too); when no object has enough the request is refused with 409 and
+    nothing is queued: an evaluation with no test view has no accuracy."""
     access.require_study_access(db, user, body.study_id)
-    job = Job(kind=JobKind.evaluation, params=body.model_dump(), created_by=user.id)
+    scope = require_evaluable(db, body.study_id)
+    job = Job(kind=JobKind.evaluation, params=body.model_dump(), created_by=user.id, message=queued_message(scope))
     return _enqueue(request, db, job, "worker.tasks.evaluate", QUEUE_BUILDS)
 
 
 @router.get("/evaluations/{job_id}", response_model=JobOut)
 def read_evaluation(job_id: ItemId, user: ResearcherUser, db: SessionDep) -> Job:
     """An evaluation: `result` holds accuracy_mean, accuracy_std, iterations, confusion
-    (labels, matrix), models_per_object and timing once `status` is succeeded."""
+    (labels, matrix), models_per_object, timing, `test_views` and `left_out` (objects with too few
+    usable records, each with `object`, `views`, `needed` and `reason`) once `status` is succeeded.
+    An evaluation the worker refused (no object had a usable training and test record) has `status`
+    failed, the reason in `error`, and `result` with `refused` (the same reason) and `left_out`."""
     job: Job = get_or_404(db, Job, job_id, "evaluation")
     if job.kind != JobKind.evaluation:
         raise ServiceError(404, f"evaluation {job_id} not found (job {job_id} is a {job.kind.value})")

@@ -1138,6 +1138,11 @@ export interface paths {
          * @description Run the paper's protocol on a study's labelled grasps (researcher): per object a random
          *     train/test split, build models from the training views, recognise the test views, repeat. The
          *     study's owner, members and admins.
+         *
+         *     Every object needs at least 2 labelled records of successful pickups, one to train on and one to
+         *     test, whatever `train_fraction`. Objects with fewer are left out (the queued job's `message` names
+         *     them, the result's `left_out` too); when no object has enough the request is refused with 409 and
+         *     nothing is queued: an evaluation with no test view has no accuracy.
          */
         post: operations["start_evaluation_api_v1_evaluations_post"];
         delete?: never;
@@ -1156,7 +1161,10 @@ export interface paths {
         /**
          * Read Evaluation
          * @description An evaluation: `result` holds accuracy_mean, accuracy_std, iterations, confusion
-         *     (labels, matrix), models_per_object and timing once `status` is succeeded.
+         *     (labels, matrix), models_per_object, timing, `test_views` and `left_out` (objects with too few
+         *     usable records, each with `object`, `views`, `needed` and `reason`) once `status` is succeeded.
+         *     An evaluation the worker refused (no object had a usable training and test record) has `status`
+         *     failed, the reason in `error`, and `result` with `refused` (the same reason) and `left_out`.
          */
         get: operations["read_evaluation_api_v1_evaluations__job_id__get"];
         put?: never;
@@ -1722,20 +1730,26 @@ export interface components {
         };
         /** EvaluationIn */
         EvaluationIn: {
-            /** Study Id */
+            /**
+             * Study Id
+             * @description Evaluate this study's labelled records of successful pickups.
+             */
             study_id: number;
             /**
              * Iterations
+             * @description Random train/test splits, each evaluated afresh.
              * @default 5
              */
             iterations: number;
             /**
              * Train Fraction
+             * @description Share of each object's records that trains; every object keeps at least one record each side, so it needs at least 2.
              * @default 0.5
              */
             train_fraction: number;
             /**
              * Seed
+             * @description Seed of the random splits (the same seed, the same splits).
              * @default 0
              */
             seed: number;
@@ -2759,10 +2773,32 @@ export interface components {
             job_id: number;
             /** Finished At */
             finished_at: string | null;
-            /** Accuracy Mean */
-            accuracy_mean: number;
-            /** Accuracy Std */
-            accuracy_std: number;
+            /**
+             * Accuracy Mean
+             * @description Mean recognition accuracy over the iterations; null when the evaluation recognised no test view (see `no_accuracy_reason`).
+             */
+            accuracy_mean: number | null;
+            /**
+             * Accuracy Std
+             * @description Its standard deviation over the iterations; null with it.
+             */
+            accuracy_std: number | null;
+            /**
+             * No Accuracy Reason
+             * @description Why there is no accuracy: the evaluation was refused (no object had a training and a test record) or recognised no test view; null when there is one.
+             */
+            no_accuracy_reason?: string | null;
+            /**
+             * Test Views
+             * @description Test views recognised over all iterations; null: not recorded.
+             */
+            test_views?: number | null;
+            /**
+             * Left Out
+             * @description Objects left out for too few records, with why.
+             * @default []
+             */
+            left_out: components["schemas"]["ReportLeftOut"][];
             /** Iterations */
             iterations: number;
             /**
@@ -2848,6 +2884,29 @@ export interface components {
              * @description After curation (curated objects): over the same records, the share whose label as curation reads it (case, punctuation and plurals aside) is their object's most common one; the record-weighted mean of `objects[].agreement`.
              */
             agreement_after: number | null;
+        };
+        /** ReportLeftOut */
+        ReportLeftOut: {
+            /**
+             * Object
+             * @description The object (its canonical name, or the crowd label when unmapped).
+             */
+            object: string;
+            /**
+             * Records
+             * @description Its usable labelled records of successful pickups.
+             */
+            records: number;
+            /**
+             * Needed
+             * @description How many it needs: one to train on, one to test.
+             */
+            needed: number;
+            /**
+             * Reason
+             * @description The same in words, e.g. `mug has 1 record, needs at least 2`.
+             */
+            reason: string;
         };
         /** ReportObject */
         ReportObject: {
@@ -3429,7 +3488,7 @@ export interface components {
              * @description Active models per modelled object (per distinct model label); null: none built.
              */
             models_per_object: number | null;
-            /** @description The study's latest succeeded evaluation; null: none yet. */
+            /** @description The study's latest succeeded evaluation, else its latest refused one (accuracy null, with why); null: none yet. */
             evaluation: components["schemas"]["ReportEvaluation"] | null;
         };
         /** StudyUpdate */
@@ -5720,6 +5779,13 @@ export interface operations {
                 content: {
                     "application/json": components["schemas"]["JobOut"];
                 };
+            };
+            /** @description No object of the study has enough labelled records of successful pickups (2: one to train on, one to test); the detail names each object, its records and how many it needs */
+            409: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content?: never;
             };
             /** @description Validation Error */
             422: {
