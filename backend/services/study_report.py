@@ -28,7 +28,7 @@ from dataclasses import dataclass
 from datetime import datetime
 from typing import Any
 
-from sqlalchemy import and_, case, func, or_, select
+from sqlalchemy import func, select
 from sqlalchemy.orm import Session
 
 from backend.core.db import utcnow
@@ -170,6 +170,10 @@ def label_figures(db: Session, study_id: int, models: Counter[int]) -> tuple[dic
 
 # --- evaluation ----------------------------------------------------------------------------------
 
+def _finished(job: Job) -> datetime:
+    return job.finished_at or job.created_at
+
+
 def test_views_of(result: dict[str, Any]) -> int | None:
     """How many test views the evaluation recognised: its ``test_views``, else the sum over its iterations,
     else its confusion matrix's total (results written before evaluations counted them); None: unknown."""
@@ -207,15 +211,21 @@ def no_accuracy_reason(job: Job, test_views: int | None) -> str | None:
     return None
 
 
+def _latest_evaluation_job(db: Session, study_id: int, *where: Any) -> Job | None:
+    return db.scalars(select(Job).where(Job.kind == JobKind.evaluation, Job.params["study_id"].as_integer() == study_id,
+                                        *where).order_by(Job.finished_at.desc(), Job.id.desc()).limit(1)).first()
+
+
 def latest_evaluation(db: Session, study_id: int) -> dict[str, Any] | None:
-    """The study's latest succeeded evaluation, else its latest refused one (too few records), in the
-    report's shape (one query); None without either. An evaluation without a test view reports no
-    accuracy, only why."""
-    refused = and_(Job.status == JobStatus.failed, Job.result["refused"].as_string().is_not(None))
-    job = db.scalars(select(Job).where(
-        Job.kind == JobKind.evaluation, or_(Job.status == JobStatus.succeeded, refused),
-        Job.params["study_id"].as_integer() == study_id).order_by(
-        case((Job.status == JobStatus.succeeded, 0), else_=1), Job.finished_at.desc(), Job.id.desc()).limit(1)).first()
+    """The study's latest succeeded evaluation with an accuracy, else its latest one without (refused for too
+    few records, or an old one that recognised no test view), in the report's shape (one or two queries);
+    None without any. An evaluation without a test view reports no accuracy, only why."""
+    job = _latest_evaluation_job(db, study_id, Job.status == JobStatus.succeeded)
+    if job is None or no_accuracy_reason(job, test_views_of(job.result or {})):
+        refused = _latest_evaluation_job(db, study_id, Job.status == JobStatus.failed,
+                                         Job.result["refused"].as_string().is_not(None))
+        if refused is not None and (job is None or _finished(refused) >= _finished(job)):
+            job = refused
     if job is None:
         return None
     result = job.result or {}

@@ -4,14 +4,24 @@
 
 import { h } from "../../dom";
 import { accuracyChart, confusionChart, type Chart } from "../charts";
-import { call, client, messageOf } from "../client";
+import { call, client, DashboardApiError, messageOf } from "../client";
 import { table, withProgress } from "../forms";
 import { errorLine, inlineField, JobProgress, num, pct, studyPicker, type Job } from "./data-common";
+
+interface LeftOut {
+  object?: string;
+  views?: number;
+  needed?: number;
+  reason?: string;
+}
 
 interface EvaluationResult {
   accuracy_mean?: number;
   accuracy_std?: number;
-  iterations?: { accuracy?: number }[];
+  iterations?: { accuracy?: number; test_views?: number }[];
+  test_views?: number;
+  left_out?: LeftOut[];
+  refused?: string;
   confusion?: { labels?: string[]; predicted?: string[]; matrix?: number[][] };
   models_per_object?: Record<string, number> | number;
   timing?: { build_s?: number; recognize_ms_p50?: number; recognize_ms_p95?: number };
@@ -30,6 +40,34 @@ function recentIds(): number[] {
 
 function remember(id: number): void {
   localStorage.setItem(RECENT_KEY, JSON.stringify([id, ...recentIds().filter((v) => v !== id)].slice(0, 10)));
+}
+
+/** Test views the evaluation recognised: its own count, else its iterations' or its matrix's (older results). */
+function testViews(r: EvaluationResult): number | null {
+  if (typeof r.test_views === "number") return r.test_views;
+  const its = r.iterations ?? [];
+  if (its.length && its.every((it) => typeof it.test_views === "number")) return its.reduce((n, it) => n + (it.test_views ?? 0), 0);
+  const matrix = r.confusion?.matrix;
+  return matrix?.length ? matrix.flat().reduce((n, v) => n + v, 0) : null;
+}
+
+/** The objects left out for too few records, as a table (crowd-written names set as text). */
+function leftOutTable(leftOut: LeftOut[]): HTMLElement {
+  const { root, body } = table("evaluation-left-out-table", ["Object", "Usable records", "Needed", "Why"]);
+  leftOut.forEach((o, i) => body.append(h("tr", { "data-testid": `evaluation-left-out-row-${i}` },
+    h("td", { class: "crowd-text" }, o.object ?? ""), h("td", { class: "num" }, String(o.views ?? "–")),
+    h("td", { class: "num" }, String(o.needed ?? "–")), h("td", { class: "crowd-text" }, o.reason ?? ""))));
+  return root;
+}
+
+/** Why there is no accuracy to show: a refused evaluation, or one with no test view. */
+export function refusalCard(title: string, reason: string, leftOut: LeftOut[] = []): HTMLElement {
+  return h("div", { class: "card refusal", "data-testid": "evaluation-refused", role: "alert" },
+    h("h2", {}, title),
+    h("p", { "data-testid": "evaluation-refused-reason" }, reason),
+    h("p", { class: "muted small" }, "Each object needs at least 2 labelled records of successful pickups: one to train its models on, one to recognise. "
+      + "Record more pickups of these objects, or put records of the same object under one name on the Labels page, then run the evaluation again."),
+    leftOut.length ? leftOutTable(leftOut) : "");
 }
 
 export async function mount(root: HTMLElement, args: string[]): Promise<() => void> {
@@ -61,6 +99,12 @@ export async function mount(root: HTMLElement, args: string[]): Promise<() => vo
   function showResult(job: Job): void {
     clearCharts();
     const r = (job.result ?? {}) as EvaluationResult;
+    if (testViews(r) === 0) {  // stored before evaluations refused: its 0% is no accuracy
+      resultHost.replaceChildren(refusalCard(`Evaluation #${job.id} has no accuracy`,
+        "It recognised no test view: no object had a record left to test after training, so there is nothing to measure.", r.left_out ?? []));
+      return;
+    }
+    const leftOut = r.left_out ?? [];
     const accuracies = (r.iterations ?? []).map((it) => it.accuracy ?? 0);
     const params = job.params as Record<string, unknown>;
     const confusion = r.confusion ?? {};
@@ -78,7 +122,10 @@ export async function mount(root: HTMLElement, args: string[]): Promise<() => vo
       h("p", { "data-testid": "evaluation-summary" }, "Recognition accuracy ",
         h("strong", { "data-testid": "evaluation-accuracy" }, `${pct(r.accuracy_mean)} ± ${pct(r.accuracy_std)}`),
         ` over ${accuracies.length} iteration${accuracies.length === 1 ? "" : "s"} (study #${String(params.study_id ?? "?")}, train fraction ${String(params.train_fraction ?? "?")}, seed ${String(params.seed ?? "?")}). `,
-        `Build ${num(timing.build_s, 1)} s; recognition p50 ${num(timing.recognize_ms_p50, 0)} ms, p95 ${num(timing.recognize_ms_p95, 0)} ms.`),
+        `${testViews(r) ?? "?"} test records recognised. Build ${num(timing.build_s, 1)} s; recognition p50 ${num(timing.recognize_ms_p50, 0)} ms, p95 ${num(timing.recognize_ms_p95, 0)} ms.`),
+      leftOut.length ? h("div", { class: "card", "data-testid": "evaluation-left-out" },
+        h("p", {}, `Left out: ${leftOut.length} object${leftOut.length === 1 ? "" : "s"} with too few records to train and test (not in the accuracy or the matrix).`),
+        leftOutTable(leftOut)) : "",
       h("section", {}, h("h3", {}, "Accuracy per iteration"), accuracyHost),
       h("section", {}, h("h3", {}, "Confusion matrix (test views, all iterations)"), confusionHost,
         h("details", {}, h("summary", {}, "As a table"), matrixTable)));
@@ -91,11 +138,18 @@ export async function mount(root: HTMLElement, args: string[]): Promise<() => vo
     try {
       const job = await call(client.GET("/api/v1/evaluations/{job_id}", { params: { path: { job_id: id } } }));
       if (job.status === "succeeded") showResult(job);
-      else if (job.status === "failed") resultHost.replaceChildren(errorLine(`Evaluation #${id} failed: ${job.error ?? job.message}`));
+      else if (job.status === "failed") showFailure(job);
       else await follow(job);
     } catch (error) {
       resultHost.replaceChildren(errorLine(messageOf(error)));
     }
+  }
+
+  function showFailure(job: Job): void {
+    const r = (job.result ?? {}) as EvaluationResult;
+    resultHost.replaceChildren(r.refused
+      ? refusalCard(`Evaluation #${job.id} was refused`, r.refused, r.left_out ?? [])
+      : errorLine(`Evaluation #${job.id} failed: ${job.error ?? job.message}`));
   }
 
   async function follow(job: Job): Promise<void> {
@@ -105,17 +159,26 @@ export async function mount(root: HTMLElement, args: string[]): Promise<() => vo
     remember(job.id);
     showRecent();
     const done = await progress.follow(job);
-    if (done.status === "failed") throw new Error(`The evaluation failed: ${done.error ?? done.message}`);
-    await open(done.id);
+    await open(done.id);  // a failure (a refusal among them) is shown with its reason there
   }
 
   runButton.onclick = () => void withProgress(runButton, "Evaluating…", runStatus, async () => {
     if (studyId === null) throw new Error("Pick a study first.");
     clearCharts();
     resultHost.replaceChildren();
-    const job = await call(client.POST("/api/v1/evaluations", { body: {
-      study_id: studyId, iterations: Number(iterations.value), train_fraction: Number(trainFraction.value), seed: Number(seed.value),
-    } }));
+    let job: Job;
+    try {
+      job = await call(client.POST("/api/v1/evaluations", { body: {
+        study_id: studyId, iterations: Number(iterations.value), train_fraction: Number(trainFraction.value), seed: Number(seed.value),
+      } }));
+    } catch (error) {
+      // 409: the study has no object with a training and a test record; the API names them
+      if (error instanceof DashboardApiError && error.status === 409) {
+        resultHost.replaceChildren(refusalCard("Nothing to evaluate yet", error.message));
+        return;
+      }
+      throw error;
+    }
     history.replaceState(null, "", `#/dash/evaluations/${job.id}`);
     await follow(job);
   });

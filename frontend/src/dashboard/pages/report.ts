@@ -39,8 +39,9 @@ function headline(r: Report): HTMLElement {
     tile("agreement", "Label agreement", `${pct(l.agreement_before)} → ${pct(l.agreement_after)}`,
       "before → after curation"),
     tile("models-per-object", "Models per object", num(r.models_per_object, 2), `${plural(r.models, "active model")}`),
-    tile("accuracy", "Recognition accuracy", e ? `${pct(e.accuracy_mean)} ± ${pct(e.accuracy_std)}` : "–",
-      e ? `evaluation #${e.job_id}, ${plural(e.iterations, "iteration")}` : "no evaluation yet"));
+    tile("accuracy", "Recognition accuracy", e && !e.no_accuracy_reason ? `${pct(e.accuracy_mean)} ± ${pct(e.accuracy_std)}` : "–",
+      !e ? "no evaluation yet" : e.no_accuracy_reason ? `none from evaluation #${e.job_id}: see why under Recognition`
+        : `evaluation #${e.job_id}, ${plural(e.iterations, "iteration")}`));
 }
 
 function sessionsTable(r: Report): HTMLElement {
@@ -86,6 +87,30 @@ function confusionTable(e: NonNullable<Report["evaluation"]>): HTMLElement {
   return root;
 }
 
+/** The latest evaluation in words: its accuracy, or why it has none; and the objects it left out. */
+function evaluationFacts(e: Report["evaluation"]): HTMLElement[] {
+  if (!e) {
+    return [h("p", { class: "muted", "data-testid": "report-evaluation" }, "No evaluation of this study has finished yet: run one under ",
+      h("a", { href: "#/dash/evaluations" }, "Evaluation"), ".")];
+  }
+  const link = h("a", { href: `#/dash/evaluations/${e.job_id}` }, `evaluation #${e.job_id}`);
+  const out: HTMLElement[] = [e.no_accuracy_reason
+    ? h("p", { class: "report-notice", "data-testid": "report-evaluation", role: "note" }, "No recognition accuracy. ",
+      h("span", { "data-testid": "report-evaluation-reason" }, e.no_accuracy_reason), " (", link, ").")
+    : h("p", { "data-testid": "report-evaluation" }, "Accuracy ",
+      h("strong", {}, `${pct(e.accuracy_mean)} ± ${pct(e.accuracy_std)}`),
+      ` over ${plural(e.iterations, "iteration")}${e.test_views !== null && e.test_views !== undefined ? ` and ${plural(e.test_views, "test record")}` : ""} (`,
+      link, `${e.finished_at ? `, ${when(e.finished_at)}` : ""}).`)];
+  if (e.left_out?.length) {
+    const { root, body } = table("report-left-out-table", ["Left out", "Records", "Needed"]);
+    e.left_out.forEach((o, i) => body.append(h("tr", { "data-testid": `report-left-out-row-${i}` },
+      h("td", { class: "crowd-text" }, o.object), h("td", { class: "num" }, String(o.records)), h("td", { class: "num" }, String(o.needed)))));
+    out.push(h("p", { class: "muted small", "data-testid": "report-left-out" },
+      `${plural(e.left_out.length, "object")} had too few labelled records of successful pickups to train and test, and ${e.left_out.length === 1 ? "was" : "were"} left out:`), root);
+  }
+  return out;
+}
+
 export async function mount(root: HTMLElement, args: string[]): Promise<() => void> {
   let charts: Chart[] = [];
   const requested = Number(args[0]);
@@ -116,6 +141,7 @@ export async function mount(root: HTMLElement, args: string[]): Promise<() => vo
     const objectsHost = h("div", {});
     const confusionHost = h("div", {});
     const e = r.evaluation;
+    const measured = e !== null && e !== undefined && !e.no_accuracy_reason;  // an accuracy to show, with its matrix
     host.replaceChildren(
       h("p", { class: "muted small", "data-testid": "report-generated" },
         `${r.study_name} (#${r.study_id}), as of ${when(r.generated_at)}. `,
@@ -130,26 +156,21 @@ export async function mount(root: HTMLElement, args: string[]): Promise<() => vo
           + "case, punctuation and plurals aside, is its most common one."),
         objectsTable(r), objectsHost),
       h("section", {}, h("h2", {}, "Recognition"),
-        e ? h("p", { "data-testid": "report-evaluation" }, "Accuracy ",
-          h("strong", {}, `${pct(e.accuracy_mean)} ± ${pct(e.accuracy_std)}`),
-          ` over ${plural(e.iterations, "iteration")} (`, h("a", { href: `#/dash/evaluations/${e.job_id}` }, `evaluation #${e.job_id}`),
-          `${e.finished_at ? `, ${when(e.finished_at)}` : ""}).`)
-          : h("p", { class: "muted", "data-testid": "report-evaluation" }, "No evaluation of this study has finished yet: run one under ",
-            h("a", { href: "#/dash/evaluations" }, "Evaluation"), "."),
+        ...evaluationFacts(e),
         confusionHost,
-        e && e.confusion.matrix.length ? h("details", {}, h("summary", {}, "The confusion matrix as a table"), confusionTable(e)) : ""));
+        measured && e.confusion.matrix.length ? h("details", {}, h("summary", {}, "The confusion matrix as a table"), confusionTable(e)) : ""));
     charts.push(ratesChart(ratesHost, [
       { name: "grasp success", value: r.grasps.success_rate },
       { name: "placement hits", value: r.grasps.placement_hit_rate },
       { name: "label agreement before", value: r.labels.agreement_before },
       { name: "label agreement after", value: r.labels.agreement_after },
-      { name: "recognition accuracy", value: e ? e.accuracy_mean : null },
+      { name: "recognition accuracy", value: measured ? e.accuracy_mean : null },
     ]));
     if (r.objects.length) {
       charts.push(objectAgreementChart(objectsHost, r.objects.map((o) => ({
         name: o.name, before: o.agreement_before, after: o.agreement, models: o.models, records: o.records }))));
     }
-    if (e && e.confusion.labels.length && e.confusion.matrix.length) {
+    if (measured && e.confusion.labels.length && e.confusion.matrix.length) {
       charts.push(confusionChart(confusionHost, e.confusion.labels, e.confusion.predicted, e.confusion.matrix));
     }
   }
