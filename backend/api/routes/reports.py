@@ -17,8 +17,9 @@ def read_study_report(study_id: ItemId, user: ResearcherUser, db: SessionDep) ->
     """The study in figures: participants; sessions (completed, ended early, running) and their hours; grasp
     records, records per session hour, the pickup success rate and placement hits; the labels and their
     agreement before and after curation; per canonical object its records, models and agreement; models per
-    object; and the latest succeeded evaluation with its confusion matrix. A study with no data yet answers
-    zeros and nulls. Rates are fractions in [0, 1].
+    object; and the latest succeeded evaluation with its confusion matrix (without one, the latest evaluation
+    that has no accuracy, with `no_accuracy_reason` saying why: refused for too few records, or no test view).
+    A study with no data yet answers zeros and nulls. Rates are fractions in [0, 1].
 
     Label agreement is measured per canonical object, over the labelled records curation mapped onto one
     (records on no object are in neither figure): `agreement_before` (raw text) is the share whose text,
