@@ -61,7 +61,7 @@ function leftOutTable(leftOut: LeftOut[]): HTMLElement {
 }
 
 /** Why there is no accuracy to show: a refused evaluation, or one with no test view. */
-export function refusalCard(title: string, reason: string, leftOut: LeftOut[] = []): HTMLElement {
+function refusalCard(title: string, reason: string, leftOut: LeftOut[] = []): HTMLElement {
   return h("div", { class: "card refusal", "data-testid": "evaluation-refused", role: "alert" },
     h("h2", {}, title),
     h("p", { "data-testid": "evaluation-refused-reason" }, reason),
