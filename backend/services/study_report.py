@@ -2,7 +2,8 @@
 labels agree before and after curation, the models per object and the latest recognition evaluation.
 
 Everything comes from the study's rows in a fixed number of queries (sessions, a grasp aggregate, the labels
-grouped by text, curation's per-object agreement, the models grouped by object, the latest evaluation job),
+grouped by text, curation's per-object agreement, the models grouped by object, the latest evaluation job
+and, when it has no accuracy, the latest refused one),
 never one query per row, so a report of a study with thousands of records costs what a small one does.
 
 Definitions (they are the API's, see :class:`backend.schemas.StudyReportOut`):

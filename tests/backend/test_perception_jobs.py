@@ -127,6 +127,9 @@ def test_build_models_then_recognise_held_out_views(worker_api: Api, tmp_path: P
     assert done["status"] == "succeeded", done
     assert 0.0 <= done["result"]["accuracy_mean"] <= 1.0 and len(done["result"]["iterations"]) == 1
     assert done["result"]["confusion"]["labels"] == sorted(OBJECTS) and "recognize_ms_p95" in done["result"]["timing"]
+    # half of each object's records tested, none left out
+    assert done["result"]["left_out"] == [] and done["result"]["test_views"] == len(OBJECTS) * TRAIN_VIEWS // 2
+    assert f"over {len(OBJECTS) * TRAIN_VIEWS // 2} test records of {len(OBJECTS)} objects" in done["message"]
     assert api.get(f"/evaluations/{started.json()['id']}", w.researcher).status_code == 404  # a build, not an evaluation
 
     # new views of every object merge into the active models, one task per object; an object whose
