@@ -1138,6 +1138,11 @@ export interface paths {
          * @description Run the paper's protocol on a study's labelled grasps (researcher): per object a random
          *     train/test split, build models from the training views, recognise the test views, repeat. The
          *     study's owner, members and admins.
+         *
+         *     Every object needs at least 2 labelled records of successful pickups, one to train on and one to
+         *     test, whatever `train_fraction`. Objects with fewer are left out (the queued job's `message` names
+         *     them, the result's `left_out` too); when no object has enough the request is refused with 409 and
+         *     nothing is queued: an evaluation with no test view has no accuracy.
          */
         post: operations["start_evaluation_api_v1_evaluations_post"];
         delete?: never;
@@ -1156,7 +1161,10 @@ export interface paths {
         /**
          * Read Evaluation
          * @description An evaluation: `result` holds accuracy_mean, accuracy_std, iterations, confusion
-         *     (labels, matrix), models_per_object and timing once `status` is succeeded.
+         *     (labels, matrix), models_per_object, timing, `test_views` and `left_out` (objects with too few
+         *     usable records, each with `object`, `views`, `needed` and `reason`) once `status` is succeeded.
+         *     An evaluation the worker refused (no object had a usable training and test record) has `status`
+         *     failed, the reason in `error`, and `result` with `refused` (the same reason) and `left_out`.
          */
         get: operations["read_evaluation_api_v1_evaluations__job_id__get"];
         put?: never;
@@ -1492,8 +1500,9 @@ export interface paths {
          * @description The study in figures: participants; sessions (completed, ended early, running) and their hours; grasp
          *     records, records per session hour, the pickup success rate and placement hits; the labels and their
          *     agreement before and after curation; per canonical object its records, models and agreement; models per
-         *     object; and the latest succeeded evaluation with its confusion matrix. A study with no data yet answers
-         *     zeros and nulls. Rates are fractions in [0, 1].
+         *     object; and the latest succeeded evaluation with its confusion matrix (without one, the latest evaluation
+         *     that has no accuracy, with `no_accuracy_reason` saying why: refused for too few records, or no test view).
+         *     A study with no data yet answers zeros and nulls. Rates are fractions in [0, 1].
          *
          *     Label agreement is measured per canonical object, over the labelled records curation mapped onto one
          *     (records on no object are in neither figure): `agreement_before` (raw text) is the share whose text,
@@ -1722,20 +1731,26 @@ export interface components {
         };
         /** EvaluationIn */
         EvaluationIn: {
-            /** Study Id */
+            /**
+             * Study Id
+             * @description Evaluate this study's labelled records of successful pickups.
+             */
             study_id: number;
             /**
              * Iterations
+             * @description Random train/test splits, each evaluated afresh.
              * @default 5
              */
             iterations: number;
             /**
              * Train Fraction
+             * @description Share of each object's records that trains; every object keeps at least one record each side, so it needs at least 2.
              * @default 0.5
              */
             train_fraction: number;
             /**
              * Seed
+             * @description Seed of the random splits (the same seed, the same splits).
              * @default 0
              */
             seed: number;
@@ -2759,10 +2774,32 @@ export interface components {
             job_id: number;
             /** Finished At */
             finished_at: string | null;
-            /** Accuracy Mean */
-            accuracy_mean: number;
-            /** Accuracy Std */
-            accuracy_std: number;
+            /**
+             * Accuracy Mean
+             * @description Mean recognition accuracy over the iterations; null when the evaluation recognised no test view (see `no_accuracy_reason`).
+             */
+            accuracy_mean: number | null;
+            /**
+             * Accuracy Std
+             * @description Its standard deviation over the iterations; null with it.
+             */
+            accuracy_std: number | null;
+            /**
+             * No Accuracy Reason
+             * @description Why there is no accuracy: the evaluation was refused (no object had a training and a test record) or recognised no test view; null when there is one.
+             */
+            no_accuracy_reason?: string | null;
+            /**
+             * Test Views
+             * @description Test views recognised over all iterations; null: not recorded.
+             */
+            test_views?: number | null;
+            /**
+             * Left Out
+             * @description Objects left out for too few records, with why.
+             * @default []
+             */
+            left_out: components["schemas"]["ReportLeftOut"][];
             /** Iterations */
             iterations: number;
             /**
@@ -2848,6 +2885,29 @@ export interface components {
              * @description After curation (curated objects): over the same records, the share whose label as curation reads it (case, punctuation and plurals aside) is their object's most common one; the record-weighted mean of `objects[].agreement`.
              */
             agreement_after: number | null;
+        };
+        /** ReportLeftOut */
+        ReportLeftOut: {
+            /**
+             * Object
+             * @description The object (its canonical name, or the crowd label when unmapped).
+             */
+            object: string;
+            /**
+             * Records
+             * @description Its usable labelled records of successful pickups.
+             */
+            records: number;
+            /**
+             * Needed
+             * @description How many it needs: one to train on, one to test.
+             */
+            needed: number;
+            /**
+             * Reason
+             * @description The same in words, e.g. `mug has 1 record, needs at least 2`.
+             */
+            reason: string;
         };
         /** ReportObject */
         ReportObject: {
@@ -3429,7 +3489,7 @@ export interface components {
              * @description Active models per modelled object (per distinct model label); null: none built.
              */
             models_per_object: number | null;
-            /** @description The study's latest succeeded evaluation; null: none yet. */
+            /** @description The study's latest succeeded evaluation, else its latest refused one (accuracy null, with why); null: none yet. */
             evaluation: components["schemas"]["ReportEvaluation"] | null;
         };
         /** StudyUpdate */
@@ -5720,6 +5780,13 @@ export interface operations {
                 content: {
                     "application/json": components["schemas"]["JobOut"];
                 };
+            };
+            /** @description No object of the study has enough labelled records of successful pickups (2: one to train on, one to test); the detail names each object, its records and how many it needs */
+            409: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content?: never;
             };
             /** @description Validation Error */
             422: {
