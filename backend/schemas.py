@@ -638,6 +638,63 @@ class EvaluationIn(BaseModel):
     seed: int = Field(0, ge=0, le=2**31 - 1)
 
 
+class PregraspOut(BaseModel):
+    position: list[float] = Field(description="The pre-grasp's tool frame position (metres, query frame).")
+    quaternion_xyzw: list[float] = Field(description="Its orientation, (x, y, z, w): the grasp's own.")
+    pose: list[list[float]] = Field(description="The same as a 4×4 matrix.")
+
+
+class RestPoseOut(BaseModel):
+    model_id: int | str = Field(description="The model (one rest pose of the object) whose crowd grasp this is.")
+    registration_tilt_deg: float = Field(description="Degrees between the model's up and the query's, as registered.")
+    as_query: bool = Field(description="Whether the model shows the object in the query's rest pose (after standing it up).")
+    stood_up: bool = Field(description="A lying bar the registration rolled over, stood back upright.")
+
+
+class PlannedGraspOut(BaseModel):
+    """One grasp ready to execute in the query cloud's frame (the tool frame: x the approach axis,
+    y the closing direction, z along the pads)."""
+
+    model_config = ConfigDict(extra="allow")
+
+    grasp_id: str | None = Field(None, description="The grasp's id in its model: report its outcome with it "
+                                                   "(`POST /models/{model_id}/grasp-outcomes`).")
+    model_id: int | str | None = Field(None, description="The model whose grasp statistics it belongs to.")
+    source_view: str | None = Field(None, description="The grasp record it came from.")
+    position: list[float] = Field(description="The tool frame's position at the grasp (metres, query frame).")
+    quaternion_xyzw: list[float] = Field(description="The tool frame's orientation, (x, y, z, w).")
+    pose: list[list[float]] = Field(description="The grasp as a 4×4 matrix (query frame).")
+    pregrasp: PregraspOut | None = Field(None, description="Where the approach starts: 10 cm back along the approach axis.")
+    approach: list[float] | None = Field(None, description="Unit vector the gripper moves along from the pre-grasp to the grasp.")
+    closing: list[float] | None = Field(None, description="Unit vector the fingers close along.")
+    opening_m: float | None = Field(None, description="Open the gripper this wide before the approach (metres).")
+    rest_pose: RestPoseOut | None = Field(None, description="The rest pose the grasp was recorded in.")
+    corrections: list[str] = Field([], description="What planning did to the registered pose, in order.")
+    attempts: int = Field(description="Executions recorded for this grasp (the crowd's pick counts as one).")
+    successes: int = Field(description="Of them, lifted and held.")
+    success_rate: float = Field(description="successes / attempts (0 without attempts).")
+
+
+class PlannedGraspDebug(BaseModel):
+    grasp_id: str | None
+    model_id: int | str
+    kept: bool = Field(description="Whether it is in `grasps`.")
+    why: str = Field(description='"kept", or why it was dropped.')
+    corrections: list[str]
+    rest_pose: RestPoseOut
+
+
+class GraspPlanningOut(BaseModel):
+    """How the answer's grasps were planned: every registered grasp, kept or dropped, and why."""
+
+    planned: bool = Field(description="false with `plan=false`: the grasps are the registration's, uncorrected.")
+    support_plane: dict[str, Any] | None = Field(None, description="`normal` (unit, pointing up) and `offset` "
+                                                                   "(normal·p + offset = 0) in the query's frame; null: none known.")
+    skipped_corrections: list[str] = Field([], description="Corrections not applied for want of a support plane (or with plan=false).")
+    grasps: list[PlannedGraspDebug] = Field([], description="Every grasp considered, in ranking order.")
+    ms: float | None = Field(None, description="Worker time spent planning, in milliseconds.")
+
+
 class RecognitionOut(BaseModel):
     model_config = ConfigDict(extra="allow")
 
@@ -648,9 +705,14 @@ class RecognitionOut(BaseModel):
     model_id: int | None = None
     score: float | None = None
     candidates: list[dict[str, Any]] = []
-    grasps: list[dict[str, Any]] = Field([], description="The model's grasps in the query cloud's frame, best success rate first.")
+    grasps: list[PlannedGraspOut] = Field([], description=(
+        "The recognised object's grasps ready to execute in the query cloud's frame, best first: corrected against "
+        "the query's points and the support plane, each with its pre-grasp, approach, opening, rest pose and "
+        "statistics. Execute the first the arm reaches."))
+    grasp_planning: GraspPlanningOut | None = Field(None, description="Why each grasp was kept or dropped (debug).")
     model_to_query: list[list[float]] | None = None
-    objects: list[dict[str, Any]] | None = Field(None, description="With `segment=true`: one answer per object in the scene.")
+    objects: list[dict[str, Any]] | None = Field(None, description="With `segment=true`: one answer per object in the scene "
+                                                                   "(each with its own `grasps` and `grasp_planning`).")
     ms: float = Field(description="Worker time for this recognition, in milliseconds.")
 
 

@@ -110,9 +110,14 @@ def models_list(study_id: int | None) -> None:
 @click.argument("cloud", type=click.Path(exists=True, dir_okay=False, path_type=Path))
 @click.option("--study", "study_id", type=int, default=None, help="Use this study's models (default: the global ones).")
 @click.option("--segment", is_flag=True, help="The cloud is a whole tabletop scene: answer per object.")
+@click.option("--support-plane", default=None, metavar="HEIGHT | 'A B C D'",
+              help="The plane the object rests on, in the cloud's frame: a table height (+z up) or a x + b y + c z + d = 0. "
+                   "Grasps are planned clear of it (with --segment the segmented table is used).")
+@click.option("--no-planning", is_flag=True, help="The model's grasps as registered, uncorrected.")
 @click.option("--json", "as_json", is_flag=True, help="Print the full answer as JSON.")
-def recognize(cloud: Path, study_id: int | None, segment: bool, as_json: bool) -> None:
-    """Recognise one cloud (PCD or PLY) against the current models."""
+def recognize(cloud: Path, study_id: int | None, segment: bool, support_plane: str | None, no_planning: bool,
+              as_json: bool) -> None:
+    """Recognise one cloud (PCD or PLY) against the current models; its grasps planned as the REST API plans them."""
     from worker.tasks import recognize as recognize_task
 
     settings = get_settings()
@@ -123,7 +128,8 @@ def recognize(cloud: Path, study_id: int | None, segment: bool, as_json: bool) -
     uploads.put(key, data)
     try:
         answer = recognize_task(hashlib.sha256(data).hexdigest(), cloud.name,
-                                {"study_id": study_id, "segment": segment, "upload": key})
+                                {"study_id": study_id, "segment": segment, "upload": key,
+                                 "support_plane": support_plane, "plan": not no_planning})
     finally:
         uploads.delete(key)
     if "error" in answer:
@@ -135,4 +141,7 @@ def recognize(cloud: Path, study_id: int | None, segment: bool, as_json: bool) -
         where = f" at {[round(c, 3) for c in item['centroid']]}" if "centroid" in item else ""
         click.echo(f"{item['label']}{where}  score {item['score']:.3f}  model {item['model_id']}  "
                    f"{len(item['grasps'])} grasps")
+        skipped = (item.get("grasp_planning") or {}).get("skipped_corrections")
+        if skipped:
+            click.echo(f"  not applied (no support plane): {', '.join(skipped)}", err=True)
     click.echo(f"({answer['ms']:.0f} ms)", err=True)

@@ -533,11 +533,17 @@ def recognize(self: Task, cloud_sha256: str, filename: str, params: dict[str, An
 
 
 def recognize_stored(cloud_sha256: str, filename: str, params: dict[str, Any]) -> dict[str, Any]:
-    """The recognition itself (also what ``crowdgrasp recognize`` runs in its own process)."""
+    """The recognition itself (also what ``crowdgrasp recognize`` runs in its own process).
+
+    Every answer's grasps are planned (``worker.perception.grasp_planning``) against the query's
+    points and the support plane: the tabletop segmentation's with ``segment``, else
+    ``params["support_plane"]`` (a table height or ``a b c d``), else none (and the answer's
+    ``grasp_planning`` says which corrections were skipped). ``plan=False``: the registered grasps as
+    they are (the paper's way; kept for comparison).
+    """
     from worker.perception.errors import PerceptionError
     from worker.perception.io import read_cloud
-    from worker.perception.recognition import DEFAULT_MAX_DISTANCE, recognize_scene
-    from worker.perception.recognition import recognize as recognize_cloud
+    from worker.perception.recognition import DEFAULT_MAX_DISTANCE
 
     settings = get_settings()
     blobs = BlobStore(settings.blob_root)
@@ -555,16 +561,63 @@ def recognize_stored(cloud_sha256: str, filename: str, params: dict[str, Any]) -
     try:
         index = _index_for(rows, blobs)
         cloud = read_cloud(data, name=filename)
-        alpha = float(params.get("alpha", 0.5))
-        max_distance = DEFAULT_MAX_DISTANCE if params.get("open_set", True) else None
+        options = RecognitionOptions(alpha=float(params.get("alpha", 0.5)),
+                                     max_distance=DEFAULT_MAX_DISTANCE if params.get("open_set", True) else None,
+                                     plan=bool(params.get("plan", True)))
         if params.get("segment"):
-            found_objects = recognize_scene(cloud, index, alpha=alpha, max_distance=max_distance)
-            objects = [_answer(found, labels_to_objects) for found in found_objects]
+            objects = [_answer(found, labels_to_objects) for found in recognise_scene_planned(cloud, index, options)]
             return jsonable({"objects": objects, "ms": 1000 * (time.perf_counter() - t0)})
-        answer = _answer(recognize_cloud(cloud, index, alpha=alpha, max_distance=max_distance).to_dict(), labels_to_objects)
+        plane = _support_plane(params.get("support_plane"), cloud.points)
+        answer = _answer(recognise_planned(cloud, index, options, plane), labels_to_objects)
         return jsonable({**answer, "ms": 1000 * (time.perf_counter() - t0)})
     except PerceptionError as exc:
         return {"error": str(exc), "status_code": 422}
+    except ValueError as exc:  # a support_plane the API let through but the library refuses
+        return {"error": str(exc), "status_code": 422}
+
+
+@dataclass(frozen=True)
+class RecognitionOptions:
+    alpha: float = 0.5
+    max_distance: float | None = None
+    plan: bool = True
+
+
+def _support_plane(text: str | None, points: np.ndarray) -> Any:
+    from worker.perception.grasp_planning import parse_support_plane
+
+    return parse_support_plane(text, towards=points) if text not in (None, "") else None
+
+
+def recognise_planned(cloud: Any, index: ModelIndex, options: RecognitionOptions, plane: Any = None) -> dict[str, Any]:
+    """One segmented cloud recognised, its grasps planned against it and ``plane`` (a SupportPlane or None)."""
+    from worker.perception.cloud import validate
+    from worker.perception.grasp_planning import plan_grasps, registrations_for
+    from worker.perception.recognition import recognize as recognize_cloud
+
+    cloud = validate(cloud, name="query")
+    result = recognize_cloud(cloud, index, alpha=options.alpha, max_distance=options.max_distance, validated=True)
+    doc = result.to_dict()
+    if not options.plan:
+        doc["grasp_planning"] = {"planned": False, "skipped_corrections": ["every correction (plan=false)"]}
+        return doc
+    t0 = time.perf_counter()
+    plan = plan_grasps(cloud.points, registrations_for(cloud, index, result, cloud.points, options.alpha), plane)
+    doc["grasps"] = [g.to_dict() for g in plan.kept]
+    doc["grasp_planning"] = {"planned": True, **plan.debug(), "ms": 1000 * (time.perf_counter() - t0)}
+    return doc
+
+
+def recognise_scene_planned(scene: Any, index: ModelIndex, options: RecognitionOptions, max_objects: int = 10
+                            ) -> list[dict[str, Any]]:
+    """A tabletop scene segmented, each object recognised and its grasps planned on the table's plane."""
+    from worker.perception.grasp_planning import SupportPlane
+    from worker.perception.segmentation import segment_tabletop
+
+    tabletop = segment_tabletop(scene)
+    plane = SupportPlane.from_coefficients(tabletop.plane)  # its normal already faces the segments
+    return [{**recognise_planned(seg.cloud, index, options, plane), **seg.to_dict()}
+            for seg in tabletop.segments[:max_objects]]
 
 
 def _query_cloud(settings: Settings, blobs: BlobStore, cloud_sha256: str, upload: str | None) -> bytes:
@@ -579,7 +632,7 @@ def _answer(doc: dict[str, Any], labels_to_objects: dict[int, int | None]) -> di
     """A recognition document with the model id as the database's id and its canonical object."""
     model_id = int(doc["model_id"]) if doc.get("model_id") not in (None, "") else None
     kept: dict[str, Any] = {k: doc[k] for k in ("label", "score", "candidates", "grasps", "model_to_query", "centroid",
-                                "bbox_min", "bbox_max", "points", "reason") if k in doc}
+                                "bbox_min", "bbox_max", "points", "reason", "grasp_planning") if k in doc}
     return {**kept, "model_id": model_id,
             "object_id": labels_to_objects.get(model_id) if model_id is not None else None}
 

@@ -230,3 +230,60 @@ def test_grasp_records_that_know_up_are_built_upright(worker_api: Api, tmp_path:
         model_ups = [np.asarray(v["transform"])[:3, :3] @ ups[v["view_id"]] for v in model["views"]]
         for up in model_ups[1:]:  # a yaw and a translation never tilt a view's up direction
             assert float(np.dot(up, model_ups[0])) > np.cos(np.radians(1.0)), (model["label"], model_ups)
+
+
+@pytest.mark.parametrize("database_url", ["postgres"], indirect=True)
+def test_a_recognition_answers_planned_grasps_ready_to_execute(worker_api: Api, tmp_path: Path) -> None:
+    """Records with gripper poses built into models by a real worker: ``POST /recognitions`` answers
+    each grasp with its pre-grasp, approach, opening, rest pose and statistics, and says why grasps
+    were kept or dropped and which corrections it skipped without a support plane."""
+    import json
+
+    import numpy as np
+
+    api = worker_api
+    w = make_world(api)
+    train_dir, held_out = _split(tmp_path, OBJECTS[:1], views=3)
+    rows = list(csv.DictReader((train_dir / "manifest.csv").open()))
+    for row in rows:  # a grasp at each view's centroid, approaching along the cloud's x axis
+        centre = read_cloud((train_dir / row["cloud"]).read_bytes()).points.mean(axis=0)
+        row["grasp_pose"] = json.dumps({"frame": "base_link", "position": [float(v) for v in centre],
+                                        "orientation": [0.0, 0.0, 0.0, 1.0]})
+    with (train_dir / "manifest.csv").open("w", newline="") as handle:
+        writer = csv.DictWriter(handle, fieldnames=["cloud", "label", "grasp_pose"])
+        writer.writeheader()
+        writer.writerows(rows)
+    with api.session() as db:
+        datasets.import_folder(db, BlobStore(api.settings.blob_root), train_dir, api.settings, w.study["id"])
+        db.commit()
+    job = wait_for_job(api, w.researcher, api.post("/model-builds", w.researcher,
+                                                   json={"study_id": w.study["id"], "mode": "full"}).json()["id"])
+    assert job["status"] == "succeeded", job
+    query = held_out[OBJECTS[0]].read_bytes()
+    low = float(read_cloud(query).points[:, 2].min())
+
+    def recognise(**form: str) -> dict:
+        response = api.client.post("/api/v1/recognitions", headers={"Authorization": f"Bearer {w.researcher}"},
+                                   files={"cloud": ("q.pcd", query)}, data={"study_id": str(w.study["id"]), **form})
+        assert response.status_code == 200, response.text
+        return response.json()
+
+    planned = recognise(support_plane=f"0 0 1 {-(low - 0.5):.4f}")  # a plane half a metre behind the cloud
+    assert planned["label"] == OBJECTS[0] and planned["grasps"], planned
+    planning = planned["grasp_planning"]
+    assert planning["planned"] and planning["skipped_corrections"] == [] and planning["support_plane"]["normal"] == [0, 0, 1]
+    assert len(planning["grasps"]) >= len(planned["grasps"]) and all(g["why"] for g in planning["grasps"])
+    for grasp in planned["grasps"]:
+        pose = np.asarray(grasp["pose"])
+        assert np.allclose(grasp["pregrasp"]["position"], pose[:3, 3] - 0.1 * pose[:3, 0])
+        assert np.allclose(grasp["approach"], pose[:3, 0]) and grasp["opening_m"] == 0.09
+        assert str(grasp["rest_pose"]["model_id"]) == str(grasp["model_id"])
+        assert grasp["attempts"] >= 1 and 0 <= grasp["success_rate"] <= 1 and grasp["grasp_id"]
+    without = recognise()
+    assert without["grasp_planning"]["support_plane"] is None
+    assert "raised clear of the support plane" in without["grasp_planning"]["skipped_corrections"]
+    raw = recognise(plan="false")
+    assert raw["grasp_planning"]["planned"] is False and raw["grasps"][0]["pregrasp"] is None
+    bad = api.client.post("/api/v1/recognitions", headers={"Authorization": f"Bearer {w.researcher}"},
+                          files={"cloud": ("q.pcd", query)}, data={"support_plane": "the table"})
+    assert bad.status_code == 422 and "support_plane" in bad.json()["detail"]

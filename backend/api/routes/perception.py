@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import asyncio
 import hashlib
+import math
 import time
 import uuid
 from typing import Annotated
@@ -191,11 +192,20 @@ async def recognise(
     alpha: Annotated[float, Form(ge=0, le=1, description="Weight of the distance error in s_err.")] = 0.5,
     open_set: Annotated[bool, Form(description='Answer "unknown" for a cloud that resembles no model (the default); '
                                                "false: always the nearest model, as the paper's closed-set evaluation.")] = True,
+    support_plane: Annotated[str | None, Form(max_length=200, description=(
+        "The plane the object rests on, in the cloud's frame: one number (a table height, +z up) or four, "
+        "`a b c d` (a x + b y + c z + d = 0). Grasps are raised clear of it and dropped when in it. "
+        "With `segment=true` the segmentation's table plane is used instead."))] = None,
+    plan: Annotated[bool, Form(description="Plan the grasps against the query (the default); false: the model's "
+                                           "grasps as the registration carries them, uncorrected.")] = True,
 ) -> dict:
     """Recognise an object: its label (or "unknown"), the model, a score and the candidates, and the
-    model's grasps transformed into the query cloud's frame, best success rate first: what a robot
-    needs to pick it up. With `segment=true`, one such answer per object in the scene, with centroid
-    and bounding box.
+    object's grasps ready to execute in the query cloud's frame, best first: each corrected against the
+    query's points (upright, levelled, centred on them, clear of the support plane, over its footprint),
+    with its pre-grasp, approach direction, opening, rest pose and statistics; `grasp_planning` says why
+    each was kept or dropped. What a robot needs to pick it up: execute the first grasp the arm reaches.
+    With `segment=true`, one such answer per object in the scene, with centroid and bounding box, its
+    grasps planned on the segmented table.
 
     The cloud is not kept: the worker reads it from a file deleted once the request is answered,
     whatever the answer. A guest account may upload at most `CROWDGRASP_GUEST_UPLOAD_MAX_BYTES` in
@@ -206,6 +216,8 @@ async def recognise(
     process waits on at most `CROWDGRASP_RECOGNITION_MAX_IN_FLIGHT` recognitions at once; beyond that
     it answers 503 with `Retry-After` at once, as it does when no worker answers within
     `CROWDGRASP_RECOGNITION_TIMEOUT_SECONDS`."""
+    if support_plane is not None:
+        support_plane = _checked_plane(support_plane)
     if study_id is not None:
         # A study's models are its researchers' data, like its grasps: 404 unknown or someone else's.
         await run_in_threadpool(access.require_study_access, db, user, study_id)
@@ -215,9 +227,23 @@ async def recognise(
     state.recognitions_in_flight += 1
     try:
         return await _recognise(request, db, user, settings, cloud, {
-            "study_id": study_id, "segment": segment, "alpha": alpha, "open_set": open_set})
+            "study_id": study_id, "segment": segment, "alpha": alpha, "open_set": open_set,
+            "support_plane": support_plane, "plan": plan})
     finally:
         state.recognitions_in_flight -= 1
+
+
+def _checked_plane(text: str) -> str:
+    """``support_plane`` as the worker parses it: one finite number or four with (a, b, c) not zero."""
+    try:
+        values = [float(v) for v in text.replace(",", " ").split()]
+    except ValueError:
+        values = []
+    finite = all(math.isfinite(v) for v in values)
+    if not finite or len(values) not in (1, 4) or (len(values) == 4 and not any(values[:3])):
+        raise ServiceError(422, f"support_plane: {text[:60]!r} is not a plane: give a table height (one number, +z up) "
+                                "or four numbers a b c d (a x + b y + c z + d = 0)")
+    return " ".join(repr(v) for v in values)
 
 
 async def _recognise(request: Request, db: Session, user: User, settings: Settings, cloud: UploadFile,

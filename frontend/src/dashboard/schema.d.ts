@@ -1103,9 +1103,12 @@ export interface paths {
         /**
          * Recognise
          * @description Recognise an object: its label (or "unknown"), the model, a score and the candidates, and the
-         *     model's grasps transformed into the query cloud's frame, best success rate first: what a robot
-         *     needs to pick it up. With `segment=true`, one such answer per object in the scene, with centroid
-         *     and bounding box.
+         *     object's grasps ready to execute in the query cloud's frame, best first: each corrected against the
+         *     query's points (upright, levelled, centred on them, clear of the support plane, over its footprint),
+         *     with its pre-grasp, approach direction, opening, rest pose and statistics; `grasp_planning` says why
+         *     each was kept or dropped. What a robot needs to pick it up: execute the first grasp the arm reaches.
+         *     With `segment=true`, one such answer per object in the scene, with centroid and bounding box, its
+         *     grasps planned on the segmented table.
          *
          *     The cloud is not kept: the worker reads it from a file deleted once the request is answered,
          *     whatever the answer. A guest account may upload at most `CROWDGRASP_GUEST_UPLOAD_MAX_BYTES` in
@@ -1624,6 +1627,17 @@ export interface components {
              * @default true
              */
             open_set: boolean;
+            /**
+             * Support Plane
+             * @description The plane the object rests on, in the cloud's frame: one number (a table height, +z up) or four, `a b c d` (a x + b y + c z + d = 0). Grasps are raised clear of it and dropped when in it. With `segment=true` the segmentation's table plane is used instead.
+             */
+            support_plane?: string | null;
+            /**
+             * Plan
+             * @description Plan the grasps against the query (the default); false: the model's grasps as the registration carries them, uncorrected.
+             * @default true
+             */
+            plan: boolean;
         };
         /** Body_upload_grasp_api_v1_grasps_post */
         Body_upload_grasp_api_v1_grasps_post: {
@@ -1867,6 +1881,41 @@ export interface components {
             limit: number;
             /** Offset */
             offset: number;
+        };
+        /**
+         * GraspPlanningOut
+         * @description How the answer's grasps were planned: every registered grasp, kept or dropped, and why.
+         */
+        GraspPlanningOut: {
+            /**
+             * Planned
+             * @description false with `plan=false`: the grasps are the registration's, uncorrected.
+             */
+            planned: boolean;
+            /**
+             * Support Plane
+             * @description `normal` (unit, pointing up) and `offset` (normal·p + offset = 0) in the query's frame; null: none known.
+             */
+            support_plane?: {
+                [key: string]: unknown;
+            } | null;
+            /**
+             * Skipped Corrections
+             * @description Corrections not applied for want of a support plane (or with plan=false).
+             * @default []
+             */
+            skipped_corrections: string[];
+            /**
+             * Grasps
+             * @description Every grasp considered, in ranking order.
+             * @default []
+             */
+            grasps: components["schemas"]["PlannedGraspDebug"][];
+            /**
+             * Ms
+             * @description Worker time spent planning, in milliseconds.
+             */
+            ms?: number | null;
         };
         /** GraspStats */
         GraspStats: {
@@ -2591,6 +2640,105 @@ export interface components {
              */
             created_at: string;
         };
+        /** PlannedGraspDebug */
+        PlannedGraspDebug: {
+            /** Grasp Id */
+            grasp_id: string | null;
+            /** Model Id */
+            model_id: number | string;
+            /**
+             * Kept
+             * @description Whether it is in `grasps`.
+             */
+            kept: boolean;
+            /**
+             * Why
+             * @description "kept", or why it was dropped.
+             */
+            why: string;
+            /** Corrections */
+            corrections: string[];
+            rest_pose: components["schemas"]["RestPoseOut"];
+        };
+        /**
+         * PlannedGraspOut
+         * @description One grasp ready to execute in the query cloud's frame (the tool frame: x the approach axis,
+         *     y the closing direction, z along the pads).
+         */
+        PlannedGraspOut: {
+            /**
+             * Grasp Id
+             * @description The grasp's id in its model: report its outcome with it (`POST /models/{model_id}/grasp-outcomes`).
+             */
+            grasp_id?: string | null;
+            /**
+             * Model Id
+             * @description The model whose grasp statistics it belongs to.
+             */
+            model_id?: number | string | null;
+            /**
+             * Source View
+             * @description The grasp record it came from.
+             */
+            source_view?: string | null;
+            /**
+             * Position
+             * @description The tool frame's position at the grasp (metres, query frame).
+             */
+            position: number[];
+            /**
+             * Quaternion Xyzw
+             * @description The tool frame's orientation, (x, y, z, w).
+             */
+            quaternion_xyzw: number[];
+            /**
+             * Pose
+             * @description The grasp as a 4×4 matrix (query frame).
+             */
+            pose: number[][];
+            /** @description Where the approach starts: 10 cm back along the approach axis. */
+            pregrasp?: components["schemas"]["PregraspOut"] | null;
+            /**
+             * Approach
+             * @description Unit vector the gripper moves along from the pre-grasp to the grasp.
+             */
+            approach?: number[] | null;
+            /**
+             * Closing
+             * @description Unit vector the fingers close along.
+             */
+            closing?: number[] | null;
+            /**
+             * Opening M
+             * @description Open the gripper this wide before the approach (metres).
+             */
+            opening_m?: number | null;
+            /** @description The rest pose the grasp was recorded in. */
+            rest_pose?: components["schemas"]["RestPoseOut"] | null;
+            /**
+             * Corrections
+             * @description What planning did to the registered pose, in order.
+             * @default []
+             */
+            corrections: string[];
+            /**
+             * Attempts
+             * @description Executions recorded for this grasp (the crowd's pick counts as one).
+             */
+            attempts: number;
+            /**
+             * Successes
+             * @description Of them, lifted and held.
+             */
+            successes: number;
+            /**
+             * Success Rate
+             * @description successes / attempts (0 without attempts).
+             */
+            success_rate: number;
+        } & {
+            [key: string]: unknown;
+        };
         /**
          * PointsOut
          * @description What each achievement is worth, so the page can say so before it happens.
@@ -2602,6 +2750,24 @@ export interface components {
             placement_hit: number;
             /** Wanted Bonus */
             wanted_bonus: number;
+        };
+        /** PregraspOut */
+        PregraspOut: {
+            /**
+             * Position
+             * @description The pre-grasp's tool frame position (metres, query frame).
+             */
+            position: number[];
+            /**
+             * Quaternion Xyzw
+             * @description Its orientation, (x, y, z, w): the grasp's own.
+             */
+            quaternion_xyzw: number[];
+            /**
+             * Pose
+             * @description The same as a 4×4 matrix.
+             */
+            pose: number[][];
         };
         /** QueueOut */
         QueueOut: {
@@ -2700,17 +2866,17 @@ export interface components {
             }[];
             /**
              * Grasps
-             * @description The model's grasps in the query cloud's frame, best success rate first.
+             * @description The recognised object's grasps ready to execute in the query cloud's frame, best first: corrected against the query's points and the support plane, each with its pre-grasp, approach, opening, rest pose and statistics. Execute the first the arm reaches.
              * @default []
              */
-            grasps: {
-                [key: string]: unknown;
-            }[];
+            grasps: components["schemas"]["PlannedGraspOut"][];
+            /** @description Why each grasp was kept or dropped (debug). */
+            grasp_planning?: components["schemas"]["GraspPlanningOut"] | null;
             /** Model To Query */
             model_to_query?: number[][] | null;
             /**
              * Objects
-             * @description With `segment=true`: one answer per object in the scene.
+             * @description With `segment=true`: one answer per object in the scene (each with its own `grasps` and `grasp_planning`).
              */
             objects?: {
                 [key: string]: unknown;
@@ -2912,6 +3078,29 @@ export interface components {
              * @description Session hours, each from its start to its end (a running one: to now).
              */
             hours: number;
+        };
+        /** RestPoseOut */
+        RestPoseOut: {
+            /**
+             * Model Id
+             * @description The model (one rest pose of the object) whose crowd grasp this is.
+             */
+            model_id: number | string;
+            /**
+             * Registration Tilt Deg
+             * @description Degrees between the model's up and the query's, as registered.
+             */
+            registration_tilt_deg: number;
+            /**
+             * As Query
+             * @description Whether the model shows the object in the query's rest pose (after standing it up).
+             */
+            as_query: boolean;
+            /**
+             * Stood Up
+             * @description A lying bar the registration rolled over, stood back upright.
+             */
+            stood_up: boolean;
         };
         /** RobotCheckOut */
         RobotCheckOut: {
