@@ -60,7 +60,7 @@ demo: install frontend
 
 # Static checks first: an undefined name or a type error fails the build before any test runs.
 lint: $(STAMP)
-	$(VENV)/bin/ruff check backend worker robot_bridge crowdgrasp tests
+	$(VENV)/bin/ruff check backend worker robot_bridge crowdgrasp bench tests
 	$(VENV)/bin/mypy
 
 test: install frontend services lint
@@ -76,7 +76,7 @@ bench: install services
 	$(PY) -m worker.bench
 	$(PY) -m worker.bench_index
 	$(PY) -m worker.bench_build
-	$(PY) -m worker.grasp_eval
+	$(PY) -m bench.grasp_eval
 	$(PY) -m robot_bridge.bench
 	$(PY) -m tests.e2e.bench_teleop
 	$(PY) -m backend.bench_load --plot docs/img/load-latency.png

@@ -46,7 +46,7 @@ class LazyGroup(click.Group):
         "models": "worker.platform_cli:models",
         "recognize": "worker.platform_cli:recognize",
         "evaluate": "worker.cli:evaluate",
-        "grasp-eval": "worker.grasp_eval:grasp_eval_command",
+        "grasp-eval": "bench.grasp_eval.cli:grasp_eval_command",
         "bridge": "robot_bridge.cli:bridge",
         "sim": "robot_bridge.sim_ros2.cli:sim",
         "backup": "backend.backup_cli:backup",

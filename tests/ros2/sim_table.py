@@ -7,10 +7,10 @@ from pathlib import Path
 import numpy as np
 import pybullet as p
 
+from bench.grasp_eval.rig import pose_from
 from robot_bridge.config import DEFAULT_OBJECTS, default_objects_dir
 from robot_bridge.sim.objects import read_convex_parts
 from robot_bridge.sim.scene import TABLE_TOP_Z
-from worker.grasp_eval import pose_from
 
 
 def lay_the_table(spool: Path, seed: int) -> dict[str, tuple[float, float, float]]:
