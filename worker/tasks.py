@@ -602,7 +602,7 @@ def recognise_planned(cloud: Any, index: ModelIndex, options: RecognitionOptions
         doc["grasp_planning"] = {"planned": False, "skipped_corrections": ["every correction (plan=false)"]}
         return doc
     t0 = time.perf_counter()
-    plan = plan_grasps(cloud.points, registrations_for(cloud, index, result, cloud.points, options.alpha), plane)
+    plan = plan_grasps(cloud.points, registrations_for(cloud, index, result, plane, options.alpha), plane)
     doc["grasps"] = [g.to_dict() for g in plan.kept]
     doc["grasp_planning"] = {"planned": True, **plan.debug(), "ms": 1000 * (time.perf_counter() - t0)}
     return doc

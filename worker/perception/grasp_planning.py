@@ -453,12 +453,23 @@ def plan_grasps(query_points: np.ndarray, registrations: list[Registered], suppo
     return GraspPlan(planned, support_plane, skipped)
 
 
-def registrations_for(query: Any, index: ModelIndex, recognition: Recognition, query_points: np.ndarray,
+def shows_query_pose(registered: Registered, level: np.ndarray, levelled_points: np.ndarray) -> bool:
+    """Whether a registered model shows the query's rest pose: upright, or a rolled bar that stands up
+    as tall as the query (``level`` takes the query's frame to one with the support plane's normal up)."""
+    to_query = level @ registered.model_to_query
+    if tilt_of(to_query) <= MAX_UPRIGHT_TILT:
+        return True
+    centre = registered.model_points.mean(axis=0)
+    return stood_upright_if_same_height(to_query, centre, registered.model_points, levelled_points) is not None
+
+
+def registrations_for(query: Any, index: ModelIndex, recognition: Recognition, support_plane: SupportPlane | None = None,
                       alpha: float = 0.5) -> list[Registered]:
     """The recognised label's registered models, best first: the winner, the other candidates of its
-    label, and, when none of them stands in the query's rest pose, the label's models the recognition
-    did not register (an object seen in three rest poses has a model per pose, and the shortlist may
-    hold only another pose's). ``query`` is the query :class:`~.cloud.Cloud`."""
+    label, and, when none of them shows the query's rest pose (:func:`shows_query_pose`), the label's
+    models the recognition did not register (an object seen in three rest poses has a model per pose,
+    and the shortlist may hold only another pose's: each more registration costs as much as the
+    recognition's own, so it is done only then). ``query`` is the query :class:`~.cloud.Cloud`."""
     from .preprocess import prepare
     from .recognition import score_candidate
 
@@ -472,7 +483,9 @@ def registrations_for(query: Any, index: ModelIndex, recognition: Recognition, q
                      and c.model_id in models), key=lambda c: c.s_err)
     out += [Registered(c.model_id, c.label, models[c.model_id].cloud.points, models[c.model_id].grasps,
                        np.linalg.inv(c.transformation), c.s_err) for c in others]
-    if any(tilt_of(r.model_to_query) <= MAX_UPRIGHT_TILT for r in out):
+    level = levelling_transform(support_plane)
+    levelled_points = query.points @ level[:3, :3].T
+    if any(shows_query_pose(r, level, levelled_points) for r in out):
         return out
     registered = {c.model_id for c in recognition.candidates}
     prepared: dict[float, Any] = {}
