@@ -33,7 +33,7 @@ from __future__ import annotations
 
 import logging
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
@@ -410,28 +410,25 @@ def registered_groups(registrations: list[Registered], query_points: np.ndarray)
 
 def plan_one(grasp: Grasp, query_points: np.ndarray, table_z: float | None, gripper: Gripper = PR2_GRIPPER
              ) -> tuple[Grasp, list[str], bool, str]:
-    """Centre one grasp on the query's points and check it against the support plane and the footprint:
-    (the grasp, corrections applied, kept, why)."""
+    """Centre one grasp on the query's points and check it against the support plane (at ``table_z``,
+    None: unknown) and the footprint: (the grasp, the corrections applied, kept, why)."""
     done = []
-    pose = centred_lengthwise(grasp.pose, query_points, gripper)
-    if not np.array_equal(pose, grasp.pose):
-        done.append("centred along the pads")
-    across = centred_on_segment(pose, query_points, gripper)
-    if not np.array_equal(across, pose):
-        done.append("centred between the fingers")
-    pose = across
+    pose = grasp.pose
+    steps = [("centred along the pads", lambda q: centred_lengthwise(q, query_points, gripper)),
+             ("centred between the fingers", lambda q: centred_on_segment(q, query_points, gripper))]
     if table_z is not None:
-        raised = raised_clear_of_table(pose, table_z, gripper)
-        if not np.array_equal(raised, pose):
-            done.append("raised clear of the support plane")
-        pose = raised
-        if not clear_of_table(pose, table_z, gripper):
-            return Grasp(pose, grasp.attempts, grasp.successes, grasp.grasp_id, grasp.source_view, grasp.meta), done, False, \
-                "the fingers or the pre-grasp would be in the support plane"
+        steps.append(("raised clear of the support plane", lambda q: raised_clear_of_table(q, table_z, gripper)))
+    for name, correct in steps:
+        corrected = correct(pose)
+        if not np.array_equal(corrected, pose):
+            done.append(name)
+        pose = corrected
+    planned = replace(grasp, pose=pose)
+    if table_z is not None and not clear_of_table(pose, table_z, gripper):
+        return planned, done, False, "the fingers or the pre-grasp would be in the support plane"
     if not over_footprint(pose, query_points):
-        return Grasp(pose, grasp.attempts, grasp.successes, grasp.grasp_id, grasp.source_view, grasp.meta), done, False, \
-            "off the query's footprint (a failed registration's grasp)"
-    return Grasp(pose, grasp.attempts, grasp.successes, grasp.grasp_id, grasp.source_view, grasp.meta), done, True, "kept"
+        return planned, done, False, "off the query's footprint (a failed registration's grasp)"
+    return planned, done, True, "kept"
 
 
 def plan_grasps(query_points: np.ndarray, registrations: list[Registered], support_plane: SupportPlane | None = None,
@@ -453,23 +450,15 @@ def plan_grasps(query_points: np.ndarray, registrations: list[Registered], suppo
     return GraspPlan(planned, support_plane, skipped)
 
 
-def shows_query_pose(registered: Registered, level: np.ndarray, levelled_points: np.ndarray) -> bool:
-    """Whether a registered model shows the query's rest pose: upright, or a rolled bar that stands up
-    as tall as the query (``level`` takes the query's frame to one with the support plane's normal up)."""
-    to_query = level @ registered.model_to_query
-    if tilt_of(to_query) <= MAX_UPRIGHT_TILT:
-        return True
-    centre = registered.model_points.mean(axis=0)
-    return stood_upright_if_same_height(to_query, centre, registered.model_points, levelled_points) is not None
-
-
 def registrations_for(query: Any, index: ModelIndex, recognition: Recognition, support_plane: SupportPlane | None = None,
                       alpha: float = 0.5) -> list[Registered]:
     """The recognised label's registered models, best first: the winner, the other candidates of its
-    label, and, when none of them shows the query's rest pose (:func:`shows_query_pose`), the label's
-    models the recognition did not register (an object seen in three rest poses has a model per pose,
-    and the shortlist may hold only another pose's: each more registration costs as much as the
-    recognition's own, so it is done only then). ``query`` is the query :class:`~.cloud.Cloud`."""
+    label, and, when none of them is registered upright (within ``MAX_UPRIGHT_TILT`` of the support
+    plane's normal), the label's models the recognition did not register: an object seen in three
+    rest poses has a model per pose, and the shortlist may hold only another pose's. Each more
+    registration costs as much as the recognition's own, so it is done only then; a rolled bar that
+    could be stood up still gets them, since a model registered upright beats a stood-up one.
+    ``query`` is the query :class:`~.cloud.Cloud`."""
     from .preprocess import prepare
     from .recognition import score_candidate
 
@@ -484,8 +473,7 @@ def registrations_for(query: Any, index: ModelIndex, recognition: Recognition, s
     out += [Registered(c.model_id, c.label, models[c.model_id].cloud.points, models[c.model_id].grasps,
                        np.linalg.inv(c.transformation), c.s_err) for c in others]
     level = levelling_transform(support_plane)
-    levelled_points = query.points @ level[:3, :3].T
-    if any(shows_query_pose(r, level, levelled_points) for r in out):
+    if any(tilt_of(level @ r.model_to_query) <= MAX_UPRIGHT_TILT for r in out):
         return out
     registered = {c.model_id for c in recognition.candidates}
     prepared: dict[float, Any] = {}
@@ -500,4 +488,4 @@ def registrations_for(query: Any, index: ModelIndex, recognition: Recognition, s
         rest.append(Registered(c.model_id, c.label, indexed.model.cloud.points, indexed.model.grasps,
                                np.linalg.inv(c.transformation), c.s_err))
     log.debug("registered %d more models of %s for their rest poses", len(rest), recognition.label)
-    return out + sorted(rest, key=lambda r: r.s_err)
+    return out[:1] + sorted(out[1:] + rest, key=lambda r: r.s_err)  # the winner, then by registration error
