@@ -192,3 +192,16 @@ def test_the_plan_works_in_a_frame_whose_up_is_not_z() -> None:
     plane = SupportPlane.from_coefficients(list(turn[:3, :3] @ [0, 0, 1]) + [-TABLE_Z], towards=turned_query)
     planned = plan_grasps(turned_query, [turned], plane).kept[0].grasp.pose
     assert np.allclose(planned, turn @ level, atol=1e-6)
+
+
+def test_a_failed_registration_s_grasps_are_dropped_off_the_footprint_and_the_best_tried_come_first() -> None:
+    query, registered = _bar_scene(np.random.default_rng(29), 0.0)
+    far = registered.model_to_query.copy()
+    far[1, 3] += 0.3  # a registration 30 cm off the bar
+    tried = Grasp(top_down([0.0, 0.0, 0.0]), 4, 4, grasp_id="8")  # held four times in four: ranks first
+    lost = Registered("13", "marker", registered.model_points, [registered.grasps[0], tried], far, 0.4)
+    plan = plan_grasps(query, [registered, lost], SupportPlane.at_height(TABLE_Z))
+    assert [g.grasp.grasp_id for g in plan.kept] == ["7"]
+    dropped = [g for g in plan.grasps if not g.kept]
+    assert [g.grasp.grasp_id for g in dropped] == ["8", "7"]  # the model's own order: 4/4 before 2/3
+    assert all("footprint" in g.why for g in dropped)
