@@ -129,13 +129,13 @@ export async function mount(root: HTMLElement, args: string[]): Promise<() => vo
   function showGrasps(r: Recognition): void {
     const planning = r.grasp_planning;
     const considered = planning?.grasps ?? [];
-    const { root: t, body } = table("grasps-table", ["rank", "model", "grasp", "kept", "why", "corrections"]);
-    considered.forEach((g, i) => body.append(h("tr", { "data-testid": `grasps-row-${i}`, ...(g.kept ? {} : { class: "muted" }) },
+    const { root: t, body } = table("planned-grasps-table", ["rank", "model", "grasp", "kept", "why", "corrections"]);
+    considered.forEach((g, i) => body.append(h("tr", { "data-testid": `planned-grasps-row-${i}`, ...(g.kept ? {} : { class: "muted" }) },
       h("td", {}, String(i + 1)), h("td", {}, g.model_id === undefined ? "–" : h("a", { href: `#/dash/models/${g.model_id}` }, `#${g.model_id}`)),
       h("td", {}, g.grasp_id ?? "–"), h("td", {}, g.kept ? "yes" : "no"), h("td", {}, g.why ?? ""),
       h("td", { class: "small" }, (g.corrections ?? []).join(", ")))));
     const skipped = planning?.skipped_corrections ?? [];
-    const note = skipped.length ? h("p", { class: "muted small", "data-testid": "grasps-skipped" },
+    const note = skipped.length ? h("p", { class: "muted small", "data-testid": "planned-grasps-skipped" },
       `Not applied: ${skipped.join("; ")}. Give a support plane to plan the grasps clear of the table.`) : "";
     graspsHost.replaceChildren(h("h2", {}, "Grasps considered, in ranking order"), note,
       considered.length ? t : h("p", { class: "muted" }, "No grasps."));
