@@ -222,3 +222,13 @@ def test_no_production_module_imports_the_benchmarks() -> None:
                 if any(n == "bench" or n.startswith("bench.") for n in names):
                     importers.append(str(path.relative_to(root)))
     assert importers == []
+
+
+def test_grasp_eval_against_a_running_platform_needs_its_robot_token_and_a_login(monkeypatch: pytest.MonkeyPatch,
+                                                                                 tmp_path: Path) -> None:
+    for name in ("CROWDGRASP_ROBOT_TOKEN", "CROWDGRASP_EMAIL", "CROWDGRASP_PASSWORD"):
+        monkeypatch.delenv(name, raising=False)
+    result = CliRunner().invoke(grasp_eval_command, ["--objects", "1", "--trials", "1", "--api", "http://127.0.0.1:9"])
+    assert result.exit_code == 2 and "CROWDGRASP_ROBOT_TOKEN" in result.output
+    kept = CliRunner().invoke(grasp_eval_command, ["--api", "http://127.0.0.1:9", "--keep", str(tmp_path)])
+    assert kept.exit_code == 2 and "cannot go with --keep" in kept.output
