@@ -532,6 +532,16 @@ def recognize(self: Task, cloud_sha256: str, filename: str, params: dict[str, An
     return answer
 
 
+@dataclass(frozen=True)
+class RecognitionOptions:
+    """How a recognition runs: eq. 8's ``alpha``, the open set's descriptor bar (None: closed set),
+    and whether its grasps are planned."""
+
+    alpha: float = 0.5
+    max_distance: float | None = None
+    plan: bool = True
+
+
 def recognize_stored(cloud_sha256: str, filename: str, params: dict[str, Any]) -> dict[str, Any]:
     """The recognition itself (also what ``crowdgrasp recognize`` runs in its own process).
 
@@ -574,13 +584,6 @@ def recognize_stored(cloud_sha256: str, filename: str, params: dict[str, Any]) -
         return {"error": str(exc), "status_code": 422}
     except ValueError as exc:  # a support_plane the API let through but the library refuses
         return {"error": str(exc), "status_code": 422}
-
-
-@dataclass(frozen=True)
-class RecognitionOptions:
-    alpha: float = 0.5
-    max_distance: float | None = None
-    plan: bool = True
 
 
 def _support_plane(text: str | None, points: np.ndarray) -> Any:

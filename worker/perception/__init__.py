@@ -12,6 +12,7 @@ Modules, each small and free of web or database code:
 - :mod:`.descriptor` — a global descriptor for the recognition shortlist
 - :mod:`.recognition` — recognition by ``s_err``, with grasps in the query frame
 - :mod:`.grasps` — grasp poses and their statistics
+- :mod:`.grasp_planning` — a recognition's grasps made ready to execute against the query and its support plane
 - :mod:`.segmentation` — tabletop plane removal and Euclidean clustering
 - :mod:`.store` — serialising object models
 """
