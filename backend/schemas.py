@@ -690,6 +690,8 @@ class GraspPlanningOut(BaseModel):
     planned: bool = Field(description="false with `plan=false`: the grasps are the registration's, uncorrected.")
     support_plane: dict[str, Any] | None = Field(None, description="`normal` (unit, pointing up) and `offset` "
                                                                    "(normal·p + offset = 0) in the query's frame; null: none known.")
+    up: str | None = Field(None, description="Which way planning took as up: the support plane's normal, or without one "
+                                             "the cloud's +z (a robot's base frame, as grasp records are).")
     skipped_corrections: list[str] = Field([], description="Corrections not applied for want of a support plane (or with plan=false).")
     grasps: list[PlannedGraspDebug] = Field([], description="Every grasp considered, in ranking order.")
     ms: float | None = Field(None, description="Worker time spent planning, in milliseconds.")

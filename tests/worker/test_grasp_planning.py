@@ -177,7 +177,7 @@ def test_without_a_support_plane_the_plan_says_which_corrections_it_skipped() ->
     query, registered = _bar_scene(np.random.default_rng(19), 0.0)
     plan = plan_grasps(query, [registered], None)
     assert plan.skipped and any("support plane" in s for s in plan.skipped)
-    assert plan.kept and plan.debug()["support_plane"] is None
+    assert plan.kept and plan.debug()["support_plane"] is None and "assumed" in plan.debug()["up"]
 
 
 def test_the_plan_works_in_a_frame_whose_up_is_not_z() -> None:

@@ -375,7 +375,9 @@ class GraspPlan:
         return [g for g in self.grasps if g.kept]
 
     def debug(self) -> dict[str, Any]:
-        return {"support_plane": None if self.support_plane is None else self.support_plane.to_dict(),
+        up = ("the support plane's normal" if self.support_plane is not None
+              else "+z of the cloud's frame (no support plane: a robot's base frame is assumed)")
+        return {"support_plane": None if self.support_plane is None else self.support_plane.to_dict(), "up": up,
                 "skipped_corrections": self.skipped, "grasps": [g.debug() for g in self.grasps]}
 
 

@@ -1900,6 +1900,11 @@ export interface components {
                 [key: string]: unknown;
             } | null;
             /**
+             * Up
+             * @description Which way planning took as up: the support plane's normal, or without one the cloud's +z (a robot's base frame, as grasp records are).
+             */
+            up?: string | null;
+            /**
              * Skipped Corrections
              * @description Corrections not applied for want of a support plane (or with plan=false).
              * @default []

@@ -45,6 +45,7 @@ interface PlannedGrasp {
 
 interface Planning {
   planned?: boolean;
+  up?: string | null;
   skipped_corrections?: string[];
   grasps?: { grasp_id?: string | null; model_id?: number | string; kept?: boolean; why?: string; corrections?: string[] }[];
 }
@@ -136,7 +137,7 @@ export async function mount(root: HTMLElement, args: string[]): Promise<() => vo
       h("td", { class: "small" }, (g.corrections ?? []).join(", ")))));
     const skipped = planning?.skipped_corrections ?? [];
     const note = skipped.length ? h("p", { class: "muted small", "data-testid": "planned-grasps-skipped" },
-      `Not applied: ${skipped.join("; ")}. Give a support plane to plan the grasps clear of the table.`) : "";
+      `Not applied: ${skipped.join("; ")}. Up was taken as ${planning?.up ?? "+z"}. Give a support plane to plan the grasps clear of the table.`) : "";
     graspsHost.replaceChildren(h("h2", {}, "Grasps considered, in ranking order"), note,
       considered.length ? t : h("p", { class: "muted" }, "No grasps."));
   }
