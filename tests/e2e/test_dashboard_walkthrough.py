@@ -321,7 +321,8 @@ def test_researcher_runs_a_study_from_the_dashboard(served: Platform, gl_browser
     other_page.get_by_test_id("dash-nav-studies").click()
     expect(other_page.get_by_test_id("studies-empty")).to_be_visible()
     other_page.goto(f"{served.url}/#/dash/study/{study_id}")
-    expect(other_page.get_by_test_id("error")).to_contain_text("another researcher")
+    # another researcher's study: the page says what it would for an id nobody has
+    expect(other_page.get_by_test_id("error")).to_contain_text(f"study {study_id} not found")
     other.close()
     # the member does see it
     assert study_id in [s["id"] for s in served.api(COLLEAGUE, PASSWORD).get("/studies").json()]
