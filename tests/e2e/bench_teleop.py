@@ -48,7 +48,7 @@ def main() -> None:
                                   "js_files": {name: round(size / 1000, 1) for name, size in files}}
     with tempfile.TemporaryDirectory() as tmp, running_robot_platform(Path(tmp)) as platform, sync_playwright() as pw:
         browser = pw.chromium.launch(executable_path=CHROMIUM, args=GL_ARGS, headless=True)
-        context = browser.new_context(viewport={"width": 1280, "height": 860})
+        context = browser.new_context(viewport={"width": 1280, "height": 860}, bypass_csp=True)  # as tests/e2e/conftest.py
         page = context.new_page()
         page.set_default_timeout(20_000)
         sign_up(page, platform.url, "bench@example.org")

@@ -176,7 +176,10 @@ def test_researcher_runs_a_study_from_the_dashboard(served: Platform, gl_browser
     now = datetime.now(UTC)
     zone = local_zone_mid_morning(now)
     local = now.astimezone(ZoneInfo(zone))
-    context = gl_browser.new_context(viewport={"width": 1300, "height": 900}, timezone_id=zone, accept_downloads=True)
+    # bypass_csp: Playwright's wait_for_function evaluates its predicate, which the pages' CSP forbids
+    # (tests/e2e/test_csp.py runs the pages under the policy)
+    context = gl_browser.new_context(viewport={"width": 1300, "height": 900}, timezone_id=zone, accept_downloads=True,
+                                     bypass_csp=True)
     page = context.new_page()
     page.set_default_timeout(20_000)
     errors: list[str] = []
@@ -310,7 +313,7 @@ def test_researcher_runs_a_study_from_the_dashboard(served: Platform, gl_browser
     assert outsider.get("/sessions", params={"status": "live"}).json() == []
     assert outsider.get(f"/studies/{study_id}/slots").status_code == 404  # as if it did not exist
     assert outsider.post(f"/sessions/{session_id}/watch").status_code in (403, 404)
-    other = context.browser.new_context(viewport={"width": 1300, "height": 900})
+    other = context.browser.new_context(viewport={"width": 1300, "height": 900}, bypass_csp=True)
     other_page = other.new_page()
     other_page.goto(f"{served.url}/#/login")
     other_page.get_by_test_id("email").fill(OUTSIDER)

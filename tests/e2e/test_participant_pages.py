@@ -59,8 +59,8 @@ def test_participant_signs_up_joins_and_begins(live_server: LiveServer, page) ->
 
 
 def test_second_participant_waits_in_the_live_queue(live_server: LiveServer, browser) -> None:  # noqa: ANN001
-    first = browser.new_context()
-    second = browser.new_context()
+    first = browser.new_context(bypass_csp=True)  # as tests/e2e/conftest.py's pages
+    second = browser.new_context(bypass_csp=True)
     try:
         p1, p2 = first.new_page(), second.new_page()
         for p, email in ((p1, "first@example.org"), (p2, "second@example.org")):
