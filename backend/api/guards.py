@@ -21,10 +21,17 @@ def _study_owner(study_id: ItemId, user: ResearcherUser, db: SessionDep) -> None
     access.require_member_manager(user, access.require_study_access(db, user, study_id))
 
 
-def _object_staff(object_id: ItemId, user: ResearcherUser, db: SessionDep) -> None:
+def visible_object(db: SessionDep, user: ResearcherUser, object_id: int) -> CanonicalObject:
+    """The object, for staff of its study (any researcher for one with no study); 404 otherwise."""
+    access.require_staff(user)
     obj = db.get(CanonicalObject, object_id)
     if obj is None or not access.can_access_study(db, user, obj.study_id):
         raise access.not_found(f"object {object_id}")
+    return obj
+
+
+def _object_staff(object_id: ItemId, user: ResearcherUser, db: SessionDep) -> None:
+    visible_object(db, user, object_id)
 
 
 def _candidate_staff(candidate_id: ItemId, user: ResearcherUser, db: SessionDep) -> None:

@@ -24,17 +24,8 @@ from backend.services.wanted import wanted_objects
 router = APIRouter(prefix="/objects", tags=["objects"])
 
 
-def _visible_object(db: SessionDep, user: CurrentUser, object_id: int) -> CanonicalObject:
-    """The object, for staff of its study (any researcher for one with no study); 404 otherwise."""
-    access.require_staff(user)
-    obj = db.get(CanonicalObject, object_id)
-    if obj is None or not access.can_access_study(db, user, obj.study_id):
-        raise access.not_found(f"object {object_id}")
-    return obj
-
-
 def _changeable_object(db: SessionDep, user: CurrentUser, object_id: int) -> CanonicalObject:
-    obj = _visible_object(db, user, object_id)
+    obj = guards.visible_object(db, user, object_id)
     if obj.study_id is None and not access.is_admin(user):
         raise forbidden(f"object {object_id} serves the records imported without a study: only an admin changes it")
     return obj
@@ -75,7 +66,7 @@ def create_object(body: ObjectCreate, user: ResearcherUser, db: SessionDep) -> C
 @router.get("/{object_id}", response_model=ObjectOut)
 def read_object(object_id: ItemId, user: ResearcherUser, db: SessionDep) -> CanonicalObject:
     """One canonical object (staff of its study)."""
-    return _visible_object(db, user, object_id)
+    return guards.visible_object(db, user, object_id)
 
 
 @router.put("/{object_id}", response_model=ObjectOut, dependencies=[guards.ObjectStaff])
